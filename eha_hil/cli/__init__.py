@@ -1,0 +1,49 @@
+"""The ``eha-hil`` command line: one module per subcommand, no protocol or control logic here."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+from eha_hil.config import ConfigError
+from eha_hil.control.factory import UnstableLoopError
+
+from . import paper, simulate
+
+# Exit codes shared by every subcommand.
+EXIT_OK = 0
+EXIT_FAILURE = 1
+EXIT_BAD_CONFIG = 2      # also argparse's code for a bad command line
+EXIT_UNSTABLE = 3        # refused by the stability check
+
+SUBCOMMANDS = (simulate, paper)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="eha-hil",
+        description="Hardware-in-the-loop EHA position control over CAN: ESO + backstepping.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for module in SUBCOMMANDS:
+        module.add_subparser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or EXIT_OK)
+    except ConfigError as err:
+        print(f"eha-hil: configuration refused: {err}", file=sys.stderr)
+        return EXIT_BAD_CONFIG
+    except UnstableLoopError as err:
+        print(f"eha-hil: {err}", file=sys.stderr)
+        return EXIT_UNSTABLE
+    except KeyboardInterrupt:
+        print("eha-hil: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,80 @@
+"""Building a controller from a preset, and the stability check every run starts with."""
+
+from __future__ import annotations
+
+from .backstepping import ESOBacksteppingController
+from .base import PositionController
+from .gains import PRESETS, GainPreset, preset_for
+from .limits import CommandLimits
+from .pid import PIDController
+from .stability import LinearPlant, StabilityReport, assess, chain_plant
+
+CONTROLLERS = ("eso", "pid")
+
+
+class UnstableLoopError(RuntimeError):
+    """The linearised loop of a configuration has a pole outside the unit circle."""
+
+    def __init__(self, report: StabilityReport, preset: str, controller: str,
+                 suggestion: tuple[str, StabilityReport] | None):
+        self.report = report
+        hint = ""
+        if suggestion is not None:
+            name, good = suggestion
+            hint = (f"; preset '{name}' is stable here (spectral radius "
+                    f"{good.spectral_radius:.6f}): use --gains {name}")
+        super().__init__(f"refusing to run controller '{controller}' with gain preset '{preset}': "
+                         f"{report.summary()}{hint}")
+
+
+def make_controller(kind: str, preset: GainPreset, rate_hz: float, g0: float,
+                    limits: CommandLimits, model_delay: float = 0.0) -> PositionController:
+    ts = 1.0 / rate_hz
+    if kind == "eso":
+        return ESOBacksteppingController(preset.eso, g0, ts, limits, model_delay)
+    if kind == "pid":
+        return PIDController(preset.pid, ts, limits)
+    raise ValueError(f"unknown controller {kind!r}; known: {', '.join(CONTROLLERS)}")
+
+
+def check_plants(kind: str, g0: float, hydraulic: LinearPlant | None) -> list[LinearPlant]:
+    """The plant models a controller is checked on (see :mod:`eha_hil.control.stability`)."""
+    plants = [chain_plant(g0)] if kind == "eso" else []
+    if hydraulic is not None:
+        plants.append(hydraulic)
+    if not plants:
+        raise ValueError("the PID controller can only be checked on a hydraulic plant model")
+    return plants
+
+
+def check_loop(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay: float,
+               limits: CommandLimits, hydraulic: LinearPlant | None,
+               model_delay: float | None = None) -> StabilityReport:
+    """Spectral radius of this configuration's loop (does not raise)."""
+    controller = make_controller(kind, preset, rate_hz, g0, limits,
+                                 delay if model_delay is None else model_delay)
+    return assess(controller, check_plants(kind, g0, hydraulic), delay)
+
+
+def require_stable(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay: float,
+                   limits: CommandLimits, hydraulic: LinearPlant | None,
+                   model_delay: float | None = None) -> StabilityReport:
+    """The check of every run: the report if stable, else :class:`UnstableLoopError`."""
+    report = check_loop(kind, preset, rate_hz, g0, delay, limits, hydraulic, model_delay)
+    if report.stable:
+        return report
+    raise UnstableLoopError(report, preset.name, kind,
+                            _working_preset(kind, preset, rate_hz, g0, delay, limits, hydraulic,
+                                            model_delay))
+
+
+def _working_preset(kind, preset, rate_hz, g0, delay, limits, hydraulic, model_delay):
+    """The first stable preset, the one designed for this rate tried first."""
+    candidates = [preset_for("auto", rate_hz)] + list(PRESETS.values())
+    for other in candidates:
+        if other.name == preset.name:
+            continue
+        report = check_loop(kind, other, rate_hz, g0, delay, limits, hydraulic, model_delay)
+        if report.stable:
+            return other.name, report
+    return None

@@ -1,0 +1,86 @@
+"""Gain presets: the paper's Table 1, and gains designed for each supported loop rate.
+
+A preset tunes both controllers. ``paper`` is Table 1 with the continuous observer: it only
+behaves like the paper at update rates near 100 kHz. The rate presets follow one design rule,
+:func:`design_for_rate`, written in terms of the sample time so that it scales with the rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .backstepping import ESOGains
+from .pid import PIDGains
+
+
+@dataclass(frozen=True)
+class GainPreset:
+    name: str
+    eso: ESOGains
+    pid: PIDGains
+    rate_hz: float | None      # the loop rate it was designed for (None: continuous design)
+    description: str
+
+
+PAPER = GainPreset(
+    "paper",
+    ESOGains(observer="continuous", wo=400.0 * math.pi, k1=200.0, k2=400.0, k3=400.0,
+             kd1=100.0, kd2=100.0, nu1=1.0, nu2=1.0, kd_max=math.inf, damping="sqrt"),
+    PIDGains(kP=5000.0, kI=100.0, kD=100.0, kff=20.0, velocity_cutoff_hz=100.0),
+    None,
+    "Table 1 of the paper, continuous observer; needs an update rate near 100 kHz",
+)
+
+# Design rule of the rate presets. The observer and backstepping bandwidths are bounded by the
+# plant, not by the rate: above about 450 rad/s, 2 um of encoder noise and a bulk modulus at half
+# its nominal value (the 12 Hz hydraulic mode it gives) cost more than the bandwidth gains
+# (tools/robustness.py measures both). The rate bounds them from above (wo*Ts <= 0.45, where the
+# sampled observer still has margin) and sets how far the nonlinear damping may go.
+OBSERVER_WO_MAX = 450.0       # rad/s
+OBSERVER_WO_TS_MAX = 0.45     # wo*Ts: discrete observer poles at z >= exp(-0.45) = 0.64
+BACKSTEPPING_WO_OVER_K = 5.625  # k1 = k2 = k3 = wo/5.625: 80 rad/s beside wo = 450 rad/s
+DAMPING_KD1 = 3e4             # 1/(m s): the e1 part adds 3/s at zero error, 300/s at 10 mm
+DAMPING_NU1 = 1e-8            # m^2: (0.1 mm)^2, so that sqrt(e1^2 + nu1) follows |e1| past 0.1 mm
+DAMPING_D_AT_CAP = 1000.0     # m/s^3: kd reaches its cap at this lumped disturbance
+# (k3 + kd_max)*Ts = 0.65. With a one-sample transport delay the e3 loop alone is
+# e3[k+1] = e3[k] - g*e3[k-1], g = (k3 + kd)*Ts, stable only for g < 1; with the observer and the
+# hydraulic mode in the loop the bound drops to about 0.8. 0.65 keeps a margin at every delay up
+# to one sample; the stability check verifies the loop over the whole range of kd up to the cap.
+DAMPING_CAP_TS = 0.65
+
+
+def design_for_rate(rate_hz: float) -> GainPreset:
+    """Gains for a loop at ``rate_hz`` that keep the paper's structure (see the rule above)."""
+    if not (rate_hz > 0 and math.isfinite(rate_hz)):
+        raise ValueError(f"loop rate must be a finite number > 0, got {rate_hz}")
+    fs = rate_hz
+    wo = min(OBSERVER_WO_MAX, OBSERVER_WO_TS_MAX * fs)
+    k = wo / BACKSTEPPING_WO_OVER_K
+    kd_max = DAMPING_CAP_TS * fs - k
+    if kd_max <= 0:
+        raise ValueError(f"loop rate {rate_hz:g} Hz is too low for the design rule")
+    eso = ESOGains(observer="discrete", wo=wo, k1=k, k2=k, k3=k,
+                   kd1=DAMPING_KD1, nu1=DAMPING_NU1, kd2=kd_max / DAMPING_D_AT_CAP, nu2=1.0,
+                   kd_max=kd_max, damping="sqrt")
+    name = f"{rate_hz / 1000:g}khz" if rate_hz % 1000 == 0 else f"{rate_hz:g}hz"
+    return GainPreset(name, eso, PAPER.pid, rate_hz,
+                      f"designed for {rate_hz:g} Hz by the rate design rule")
+
+
+PRESETS: dict[str, GainPreset] = {p.name: p for p in (PAPER, design_for_rate(1000.0),
+                                                      design_for_rate(2000.0))}
+
+
+def preset_for(name: str, rate_hz: float) -> GainPreset:
+    """``auto`` is the preset designed for this rate (or the design rule applied to it)."""
+    if name == "auto":
+        for preset in PRESETS.values():
+            if preset.rate_hz == rate_hz:
+                return preset
+        return design_for_rate(rate_hz)
+    try:
+        return PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown gain preset {name!r}; known: auto, "
+                         f"{', '.join(PRESETS)}") from None

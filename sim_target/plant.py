@@ -1,0 +1,372 @@
+"""Single-rod electro-hydrostatic actuator: paper eq. 1, and a realistic variant of it.
+
+States ``(xp, xv, PA, PB, wm)``: piston position [m] and velocity [m/s], chamber pressures [Pa],
+and the motor speed [rad/s] actually turning the pump (equal to the command in the ``paper``
+fidelity, the output of the drive's speed loop in the ``realistic`` one). Equations and symbols
+follow ``shared/paper/equations.md``; the values the paper leaves open follow ``plant-spec.md``.
+
+Integration is classical RK4 at a fixed step, the motor-speed command held over the step. Everything
+here is pure: a state goes in, a new state comes out, no clock and no randomness (the encoder noise
+lives in :mod:`sim_target.encoder`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping, NamedTuple
+
+import numpy as np
+
+from eha_hil.config import (
+    ConfigError,
+    from_mapping,
+    require_choice,
+    require_finite,
+    require_non_negative,
+    require_positive,
+)
+
+FIDELITIES = ("paper", "realistic")
+# RK4 is stable on a real decay rate for h*rate < 2.785; keep a margin below it.
+RK4_SAFE_STEP = 2.5
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Every parameter of the simulated EHA (SI units). Defaults: plant-spec.md, ``realistic``."""
+
+    fidelity: str = "realistic"
+    # Paper Table 1
+    k: float = 4000.0            # load spring [N/m]
+    b: float = 100.0             # viscous damping [N s/m]
+    m: float = 80.0              # moving mass [kg]
+    SA: float = 7.94226e-5       # piston area, chamber A [m^2]
+    SB: float = 5.43251e-5       # annulus area, chamber B [m^2]
+    Dp: float = 8.43521e-8       # pump displacement [m^3/rad]
+    Cp: float = 2e-13            # pump leakage [m^5/(N s)]
+    beta: float = 1.8e9          # true bulk modulus [Pa]; the controller only knows the nominal one
+    # Open values fixed by plant-spec.md
+    xp_lim: float = 0.10         # stroke is -xp_lim .. +xp_lim [m]
+    VA0: float = 1.2e-5          # chamber A volume at xp = 0 [m^3]
+    VB0: float = 8.5e-6          # chamber B volume at xp = 0 [m^3]
+    FL: float = 200.0            # load force, opposing positive motion [N]
+    a0: float = 30.0             # Coulomb friction [N]
+    a1: float = 20.0             # Stribeck excess [N]
+    v0: float = 0.01             # Stribeck velocity [m/s]
+    a2: float = 50.0             # viscous friction on top of b [N s/m]
+    v_sign: float = 1e-4         # sgn(v) is smoothed as tanh(v / v_sign) [m/s]
+    xp0: float = 0.0             # initial position [m]
+    PB0: float = 2.0e6           # initial chamber B pressure [Pa]; PA follows from force balance
+    # Realistic fidelity only
+    Pc: float = 1.0e6            # charge accumulator pressure [Pa]
+    Kcv: float = 1e-10           # check-valve conductance to the accumulator [m^3/(s Pa)]
+    cv_band: float = 1e5         # pressure difference over which the check valves change over [Pa]
+    P_relief: float = 25e6       # relief-valve cracking pressure, both chambers [Pa]
+    K_relief: float = 1e-10      # relief-valve conductance above cracking [m^3/(s Pa)]
+    w_max: float = 300.0         # motor speed limit [rad/s]
+    tau_w: float = 1e-3          # drive speed-loop time constant [s] (0: ideal speed source)
+    stop_k: float = 1e7          # end-stop stiffness [N/m]
+    stop_c: float = 1e4          # end-stop damping [N s/m]
+    encoder_resolution: float = 1e-6  # position quantum [m] (0: none)
+    encoder_noise: float = 0.0   # Gaussian encoder noise, standard deviation [m]
+    step_hz: float = 10_000.0    # RK4 integration rate [Hz]
+
+    def __post_init__(self) -> None:
+        require_choice("fidelity", self.fidelity, FIDELITIES)
+        for name in ("m", "SA", "SB", "Dp", "beta", "xp_lim", "VA0", "VB0", "v0", "v_sign",
+                     "Pc", "P_relief", "step_hz"):
+            require_positive(name, getattr(self, name))
+        for name in ("k", "b", "Cp", "a0", "a1", "a2", "Kcv", "cv_band", "K_relief", "tau_w",
+                     "stop_k", "stop_c", "encoder_resolution", "encoder_noise", "PB0"):
+            require_non_negative(name, getattr(self, name))
+        require_non_negative("w_max", self.w_max, allow_inf=True)
+        require_finite("FL", self.FL)
+        require_finite("xp0", self.xp0)
+        if self.VA0 - self.SA * self.xp_lim <= 0:
+            raise ConfigError("VA0", f"chamber A empties inside the stroke: VA0 - SA*xp_lim = "
+                                     f"{self.VA0 - self.SA * self.xp_lim:.3g} m^3 <= 0")
+        if self.VB0 - self.SB * self.xp_lim <= 0:
+            raise ConfigError("VB0", f"chamber B empties inside the stroke: VB0 - SB*xp_lim = "
+                                     f"{self.VB0 - self.SB * self.xp_lim:.3g} m^3 <= 0")
+        if abs(self.xp0) >= self.xp_lim:
+            raise ConfigError("xp0", f"initial position {self.xp0} m lies outside the stroke "
+                                     f"+-{self.xp_lim} m")
+        if self.fidelity == "realistic" and self.P_relief <= self.Pc:
+            raise ConfigError("P_relief", f"relief pressure {self.P_relief:g} Pa must exceed the "
+                                          f"charge pressure Pc = {self.Pc:g} Pa")
+
+    @classmethod
+    def preset(cls, fidelity: str = "realistic", **overrides: Any) -> "PlantConfig":
+        """The plant-spec.md defaults of one fidelity; ``paper`` has an ideal encoder."""
+        require_choice("fidelity", fidelity, FIDELITIES)
+        base = {"fidelity": fidelity}
+        if fidelity == "paper":
+            base["encoder_resolution"] = 0.0
+        base.update(overrides)
+        return cls(**base)
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any], prefix: str = "plant") -> "PlantConfig":
+        """From a TOML table: ``fidelity`` picks the base preset, other keys override it."""
+        fidelity = values.get("fidelity", "realistic")
+        try:
+            base = cls.preset(fidelity)
+        except ConfigError as err:
+            raise ConfigError(f"{prefix}.{err.field}", err.reason) from None
+        return from_mapping(cls, values, prefix=prefix, base=base)
+
+    @property
+    def g0(self) -> float:
+        """Input gain of the control-oriented model at xp = 0 (equations.md section 2)."""
+        return self.beta * self.Dp * (self.SA / self.VA0 + self.SB / self.VB0) / self.m
+
+    def hydraulic_natural_frequency(self, xp: float = 0.0) -> float:
+        """Undamped natural frequency [rad/s] of the linearised piston-oil mass-spring.
+
+        The two oil columns are springs of stiffness beta*S^2/V in parallel with the load spring.
+        """
+        va = self.VA0 + self.SA * xp
+        vb = self.VB0 - self.SB * xp
+        k_oil = self.beta * (self.SA**2 / va + self.SB**2 / vb)
+        return math.sqrt((k_oil + self.k) / self.m)
+
+
+class PlantState(NamedTuple):
+    xp: float
+    xv: float
+    PA: float
+    PB: float
+    wm: float
+
+
+class PlantDiagnostics(NamedTuple):
+    """Internal quantities at one state, for validation and plots (not used by the controller)."""
+
+    accel: float        # d xv/dt [m/s^2]
+    jerk: float         # d^2 xv/dt^2 [m/s^3]
+    disturbance: float  # lumped d = jerk - g0*w_cmd of the control-oriented model [m/s^3]
+    friction: float     # Ff(xv) [N]
+    stop_force: float   # end-stop force [N]
+    q_pump: float       # Dp*wm [m^3/s], into A
+    q_leak: float       # Cp*(PA - PB) [m^3/s], A to B
+    q_cv_a: float       # accumulator into A [m^3/s]
+    q_cv_b: float       # accumulator into B [m^3/s]
+    q_relief_a: float   # out of A [m^3/s]
+    q_relief_b: float   # out of B [m^3/s]
+    VA: float
+    VB: float
+    dPA: float
+    dPB: float
+
+
+class EHAPlant:
+    """The EHA of one :class:`PlantConfig`; pure functions of a :class:`PlantState`."""
+
+    def __init__(self, config: PlantConfig):
+        self.config = config
+        self.realistic = config.fidelity == "realistic"
+        self.h_max = 1.0 / config.step_hz
+        self._derivative = self._derivative_realistic if self.realistic else self._derivative_paper
+
+    # -- states -------------------------------------------------------------------------------
+    def initial_state(self) -> PlantState:
+        """At rest at ``xp0`` with the chamber pressures in force balance (plant-spec.md)."""
+        c = self.config
+        pa = (c.FL + c.SB * c.PB0 + c.k * c.xp0) / c.SA
+        return PlantState(c.xp0, 0.0, pa, c.PB0, 0.0)
+
+    def holding_command(self, state: PlantState) -> float:
+        """Motor speed that keeps a resting piston at rest: it replaces the pump leakage flow."""
+        c = self.config
+        return c.Cp * (state.PA - state.PB) / c.Dp
+
+    def motor_command(self, w_cmd: float) -> float:
+        """The speed the drive aims for: the command within the motor speed limit."""
+        if self.realistic:
+            lim = self.config.w_max
+            return lim if w_cmd > lim else -lim if w_cmd < -lim else w_cmd
+        return w_cmd
+
+    # -- dynamics -----------------------------------------------------------------------------
+    def derivative(self, state: PlantState, w_cmd: float, load: float | None = None) -> tuple:
+        """d(state)/dt under motor-speed command ``w_cmd`` and load force ``load`` [N]."""
+        fl = self.config.FL if load is None else load
+        return self._derivative(*state, self.motor_command(w_cmd), fl)
+
+    def _derivative_paper(self, xp, xv, pa, pb, wm, w, fl):
+        c = self.config
+        va = c.VA0 + c.SA * xp
+        vb = c.VB0 - c.SB * xp
+        u = xv / c.v0
+        ff = (c.a0 + c.a1 * math.exp(-u * u)) * math.tanh(xv / c.v_sign) + c.a2 * xv
+        acc = (-c.k * xp - c.b * xv + c.SA * pa - c.SB * pb - fl - ff) / c.m
+        q = c.Dp * w
+        leak = c.Cp * (pa - pb)
+        dpa = c.beta / va * (q - c.SA * xv - leak)
+        dpb = c.beta / vb * (-q + c.SB * xv + leak)
+        return xv, acc, dpa, dpb, 0.0
+
+    def _derivative_realistic(self, xp, xv, pa, pb, wm, w, fl):
+        c = self.config
+        va = c.VA0 + c.SA * xp
+        vb = c.VB0 - c.SB * xp
+        u = xv / c.v0
+        ff = (c.a0 + c.a1 * math.exp(-u * u)) * math.tanh(xv / c.v_sign) + c.a2 * xv
+        fs = self._stop_force(xp, xv)
+        acc = (-c.k * xp - c.b * xv + c.SA * pa - c.SB * pb - fl - ff + fs) / c.m
+        if c.tau_w > 0.0:
+            dwm = (w - wm) / c.tau_w
+        else:
+            wm, dwm = w, 0.0
+        q = c.Dp * wm
+        leak = c.Cp * (pa - pb)
+        qa_cv, qb_cv = self._check_valve_flows(pa, pb)
+        ra = c.K_relief * (pa - c.P_relief) if pa > c.P_relief else 0.0
+        rb = c.K_relief * (pb - c.P_relief) if pb > c.P_relief else 0.0
+        dpa = c.beta / va * (q - c.SA * xv - leak + qa_cv - ra)
+        dpb = c.beta / vb * (-q + c.SB * xv + leak + qb_cv - rb)
+        # No chamber falls below vacuum: the oil cavitates rather than pulling a tension.
+        if pa <= 0.0 and dpa < 0.0:
+            dpa = 0.0
+        if pb <= 0.0 and dpb < 0.0:
+            dpb = 0.0
+        return xv, acc, dpa, dpb, dwm
+
+    def _stop_force(self, xp: float, xv: float) -> float:
+        """End stops push the piston back; the min/max keeps them from pulling it on rebound."""
+        c = self.config
+        if xp > c.xp_lim:
+            return min(0.0, -c.stop_k * (xp - c.xp_lim) - c.stop_c * xv)
+        if xp < -c.xp_lim:
+            return max(0.0, -c.stop_k * (xp + c.xp_lim) - c.stop_c * xv)
+        return 0.0
+
+    def _check_valve_flows(self, pa: float, pb: float) -> tuple[float, float]:
+        """Pilot-operated check valves join the lower-pressure chamber to the accumulator.
+
+        The change-over is smoothed over ``cv_band`` so that the right-hand side stays continuous.
+        """
+        c = self.config
+        share_a = 0.5 * (1.0 - math.tanh((pa - pb) / c.cv_band))
+        return c.Kcv * share_a * (c.Pc - pa), c.Kcv * (1.0 - share_a) * (c.Pc - pb)
+
+    def step(self, state: PlantState, w_cmd: float, h: float, load: float | None = None
+             ) -> PlantState:
+        """Advance by ``h`` with the command held: one RK4 step, more where the oil is stiff.
+
+        The check and relief valves make the chamber pressure relax at beta*K/V, tens of
+        thousands per second in a small chamber; RK4 is stable only for h*rate below 2.78. The
+        step is split where that bound would be passed, so the count depends on the state alone
+        and the integration stays deterministic.
+        """
+        fl = self.config.FL if load is None else load
+        w = self.motor_command(w_cmd)
+        n = self._stiff_substeps(state, h) if self.realistic else 1
+        if n == 1:
+            return self._rk4(state, w, h, fl)
+        h_sub = h / n
+        for _ in range(n):
+            state = self._rk4(state, w, h_sub, fl)
+        return state
+
+    def _stiff_substeps(self, state: PlantState, h: float) -> int:
+        c = self.config
+        v_small = min(c.VA0 + c.SA * state.xp, c.VB0 - c.SB * state.xp)
+        if v_small <= 0.0:
+            return 1  # the piston left the cylinder: the caller stops on the stroke limit
+        conductance = c.Kcv
+        if max(state.PA, state.PB) > 0.9 * c.P_relief:
+            conductance += c.K_relief
+        rate = c.beta * conductance / v_small
+        return max(1, math.ceil(h * rate / RK4_SAFE_STEP))
+
+    def _rk4(self, state: PlantState, w: float, h: float, fl: float) -> PlantState:
+        f = self._derivative
+        x0, v0, a0, b0, m0 = state
+        k1 = f(x0, v0, a0, b0, m0, w, fl)
+        hh = 0.5 * h
+        k2 = f(x0 + hh * k1[0], v0 + hh * k1[1], a0 + hh * k1[2], b0 + hh * k1[3],
+               m0 + hh * k1[4], w, fl)
+        k3 = f(x0 + hh * k2[0], v0 + hh * k2[1], a0 + hh * k2[2], b0 + hh * k2[3],
+               m0 + hh * k2[4], w, fl)
+        k4 = f(x0 + h * k3[0], v0 + h * k3[1], a0 + h * k3[2], b0 + h * k3[3],
+               m0 + h * k3[4], w, fl)
+        h6 = h / 6.0
+        x = x0 + h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
+        v = v0 + h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
+        pa = a0 + h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+        pb = b0 + h6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
+        if not self.realistic:
+            return PlantState(x, v, pa, pb, w)
+        wm = m0 + h6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4]) if self.config.tau_w > 0 else w
+        return PlantState(x, v, pa if pa > 0.0 else 0.0, pb if pb > 0.0 else 0.0, wm)
+
+    def advance(self, state: PlantState, w_cmd: float, duration: float,
+                load: float | None = None) -> PlantState:
+        """Integrate over ``duration`` in equal RK4 steps no longer than ``1/step_hz``."""
+        if duration <= 0.0:
+            return state
+        n = max(1, math.ceil(duration / self.h_max - 1e-9))
+        h = duration / n
+        for _ in range(n):
+            state = self.step(state, w_cmd, h, load)
+        return state
+
+    # -- validation ---------------------------------------------------------------------------
+    def diagnostics(self, state: PlantState, w_cmd: float, load: float | None = None,
+                    g0: float | None = None) -> PlantDiagnostics:
+        """Forces, flows and the true lumped disturbance at one state (analytic jerk).
+
+        The disturbance is relative to ``g0``, the input gain the controller assumes (default:
+        this plant's own, which differs from the controller's when beta is off-nominal).
+        """
+        c = self.config
+        g0 = c.g0 if g0 is None else g0
+        fl = c.FL if load is None else load
+        w = self.motor_command(w_cmd)
+        xp, xv, pa, pb, wm = state
+        dx, acc, dpa, dpb, _ = self._derivative(xp, xv, pa, pb, wm, w, fl)
+        w_pump = wm if (self.realistic and c.tau_w > 0) else w
+        va = c.VA0 + c.SA * xp
+        vb = c.VB0 - c.SB * xp
+        u = xv / c.v0
+        th = math.tanh(xv / c.v_sign)
+        stribeck = c.a1 * math.exp(-u * u)
+        ff = (c.a0 + stribeck) * th + c.a2 * xv
+        dff_dv = ((c.a0 + stribeck) * (1.0 - th * th) / c.v_sign
+                  - 2.0 * u / c.v0 * stribeck * th + c.a2)
+        fs = self._stop_force(xp, xv) if self.realistic else 0.0
+        dfs = (-c.stop_k * xv - c.stop_c * acc) if fs != 0.0 else 0.0
+        jerk = (-c.k * xv - c.b * acc + c.SA * dpa - c.SB * dpb - dff_dv * acc + dfs) / c.m
+        if self.realistic:
+            qa_cv, qb_cv = self._check_valve_flows(pa, pb)
+            ra = c.K_relief * max(0.0, pa - c.P_relief)
+            rb = c.K_relief * max(0.0, pb - c.P_relief)
+        else:
+            qa_cv = qb_cv = ra = rb = 0.0
+        return PlantDiagnostics(
+            accel=acc, jerk=jerk, disturbance=jerk - g0 * w_cmd,
+            friction=ff, stop_force=fs, q_pump=c.Dp * w_pump, q_leak=c.Cp * (pa - pb),
+            q_cv_a=qa_cv, q_cv_b=qb_cv, q_relief_a=ra, q_relief_b=rb, VA=va, VB=vb,
+            dPA=dpa, dPB=dpb)
+
+    def linearise(self, xp: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Continuous (A, B, C) of eq. 1 about rest at ``xp``, moving (Coulomb slope excluded).
+
+        States [xp, xv, PA, PB], input motor speed, output xp. The friction slope counted is the
+        viscous part b + a2: the tanh smoothing of sgn(v) is a numerical device, not damping.
+        """
+        c = self.config
+        va = c.VA0 + c.SA * xp
+        vb = c.VB0 - c.SB * xp
+        a = np.array([
+            [0.0, 1.0, 0.0, 0.0],
+            [-c.k / c.m, -(c.b + c.a2) / c.m, c.SA / c.m, -c.SB / c.m],
+            [0.0, -c.beta * c.SA / va, -c.beta * c.Cp / va, c.beta * c.Cp / va],
+            [0.0, c.beta * c.SB / vb, c.beta * c.Cp / vb, -c.beta * c.Cp / vb],
+        ])
+        b = np.array([[0.0], [0.0], [c.beta * c.Dp / va], [-c.beta * c.Dp / vb]])
+        cm = np.array([[1.0, 0.0, 0.0, 0.0]])
+        return a, b, cm
+

@@ -1,0 +1,94 @@
+"""The stability check: its composition on known loops, its verdicts, agreement with simulation."""
+
+import math
+
+import numpy as np
+import pytest
+
+from eha_hil.control.base import DiscreteLinearModel
+from eha_hil.control.factory import UnstableLoopError
+from eha_hil.control.gains import PRESETS
+from eha_hil.control.limits import UNLIMITED
+from eha_hil.control.stability import LinearPlant, closed_loop_matrix, spectral_radius
+from eha_hil.simulation import SimulationConfig, simulate
+from sim_target.plant import PlantConfig
+
+
+def _integrator():
+    return LinearPlant(np.zeros((1, 1)), np.ones((1, 1)), np.ones((1, 1)), "integrator")
+
+
+def _gain(k):
+    # u[k] = -k*y[k]; one dummy controller state
+    return DiscreteLinearModel(np.zeros((1, 1)), np.zeros(1), np.zeros(1), -k, "P")
+
+
+def test_closed_loop_of_an_integrator_without_delay():
+    ts, k = 1e-3, 300.0
+    m = closed_loop_matrix(_integrator(), _gain(k), ts, 0.0)
+    assert spectral_radius(m) == pytest.approx(abs(1 - k * ts))
+
+
+def test_closed_loop_of_an_integrator_with_a_one_sample_delay():
+    ts, k = 1e-3, 300.0
+    m = closed_loop_matrix(_integrator(), _gain(k), ts, ts)
+    # x[k+1] = x[k] - k*Ts*x[k-1]: roots of z^2 - z + k*Ts
+    expected = max(abs(np.roots([1.0, -1.0, k * ts])))
+    assert spectral_radius(m) == pytest.approx(expected)
+    # half a sample: x[k+1] = x - kTs/2 x[k] - kTs/2 x[k-1]
+    m = closed_loop_matrix(_integrator(), _gain(k), ts, ts / 2)
+    expected = max(abs(np.roots([1.0, -(1 - k * ts / 2), k * ts / 2])))
+    assert spectral_radius(m) == pytest.approx(expected)
+
+
+def _cfg(**kw):
+    kw.setdefault("plant", PlantConfig.preset("paper"))
+    return SimulationConfig(**kw)
+
+
+def test_refuses_paper_gains_at_1khz_and_names_a_preset_that_works():
+    with pytest.raises(UnstableLoopError) as err:
+        _cfg(gains="paper", rate_hz=1000.0).stability()
+    msg = str(err.value)
+    assert "spectral radius" in msg and "--gains 1khz" in msg
+    assert err.value.report.spectral_radius > 1.5
+
+
+def test_paper_gains_even_at_100khz_need_the_delay_below_one_sample():
+    # kd reaches 1e5 at |d| = 1000 m/s^3: kd*Ts = 1 with a one-sample delay is past the edge.
+    with pytest.raises(UnstableLoopError):
+        _cfg(gains="paper", rate_hz=1e5, delay=1e-5,
+             plant=PlantConfig.preset("paper", step_hz=1e5)).stability()
+
+
+@pytest.mark.parametrize("preset, rate, delay_periods", [
+    ("1khz", 1000.0, 0.0), ("1khz", 1000.0, 0.5), ("1khz", 1000.0, 1.0),
+    ("2khz", 2000.0, 0.0), ("2khz", 2000.0, 0.5), ("2khz", 2000.0, 1.0),
+    ("paper", 1e5, 0.0), ("paper", 1e5, 0.5)])
+def test_accepts_the_presets_at_their_rates(preset, rate, delay_periods):
+    for controller in ("eso", "pid"):
+        report = _cfg(gains=preset, rate_hz=rate, delay=delay_periods / rate,
+                      controller=controller,
+                      plant=PlantConfig.preset("paper", step_hz=max(rate, 1e4))).stability()
+        assert report.stable
+
+
+def test_refused_configuration_diverges_in_simulation_and_accepted_one_does_not():
+    bad = _cfg(gains="paper", rate_hz=1000.0, check=False, limits=UNLIMITED, duration=0.5)
+    r = simulate(bad)
+    assert not r.stability.stable
+    assert r.diverged_at is not None and r.diverged_at < 0.5
+    good = simulate(_cfg(gains="1khz", rate_hz=1000.0, limits=UNLIMITED, duration=0.5))
+    assert good.diverged_at is None
+
+
+def test_check_covers_the_whole_range_of_the_damping_gain():
+    from eha_hil.control.backstepping import ESOBacksteppingController
+
+    eso = PRESETS["1khz"].eso
+    ctrl = ESOBacksteppingController(eso, 24.69, 1e-3, UNLIMITED)
+    labels = [label for label, _ in ctrl.linearisation_points()]
+    kds = [float(label.split("=")[1]) for label in labels]
+    assert min(kds) == pytest.approx(eso.damping_gain(0.0, 0.0))
+    assert max(kds) == pytest.approx(eso.kd_max)
+    assert not math.isinf(max(kds))

@@ -1,0 +1,78 @@
+#!/usr/bin/env python3
+"""Robustness of a gain preset (issue 2): sine RMS under plant and loop variations.
+
+Each variation changes the true plant or loop while the controller keeps its nominal model
+(g0 from the nominal bulk modulus, observer assuming no transport delay). Printed as the ratio
+to the nominal RMS of the same plant fidelity; a run that diverges or is refused shows as such.
+
+    python tools/robustness.py --rate 1000
+    python tools/robustness.py --rate 2000 --gains 2khz --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from multiprocessing import Pool
+
+from eha_hil.simulation import SimulationConfig, simulate
+from sim_target.plant import PlantConfig
+
+
+def variations(rate: float) -> list[tuple[str, dict, dict]]:
+    """(label, plant overrides, loop overrides)."""
+    ts = 1.0 / rate
+    out = [("nominal", {}, {})]
+    out += [(f"beta x{s:g}", {"beta": s * 1.8e9}, {}) for s in (0.5, 0.75, 1.25, 1.5)]
+    out += [(f"load {f:g} N", {"FL": f}, {}) for f in (0.0, 500.0, 1000.0)]
+    out += [(f"noise {n * 1e6:g} um", {"encoder_noise": n}, {}) for n in (1e-6, 2e-6)]
+    out += [(f"delay {d:g} Ts", {}, {"delay": d * ts, "model_delay": 0.0}) for d in (0.25, 0.5)]
+    return out
+
+
+def _run(job):
+    fidelity, label, plant_kw, loop_kw, rate, gains, duration = job
+    cfg = SimulationConfig(scenario="sine", rate_hz=rate, gains=gains, duration=duration,
+                           plant=PlantConfig.preset(fidelity, **plant_kw), **loop_kw)
+    r = simulate(dataclasses.replace(cfg, check=False))
+    s = r.summary()
+    return fidelity, label, s["rms_error_m"], s["diverged"]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rate", type=float, default=1000.0)
+    ap.add_argument("--gains", default="auto")
+    ap.add_argument("--duration", type=float, default=10.0)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    jobs = [(fid, label, pk, lk, args.rate, args.gains, args.duration)
+            for fid in ("paper", "realistic") for label, pk, lk in variations(args.rate)]
+    with Pool(args.jobs) as pool:
+        results = pool.map(_run, jobs)
+    nominal = {fid: rms for fid, label, rms, _ in results if label == "nominal"}
+    rows = []
+    for fid, label, rms, diverged in results:
+        ratio = None if rms is None or not nominal[fid] else rms / nominal[fid]
+        rows.append({"plant": fid, "variation": label, "rms_error_m": rms, "diverged": diverged,
+                     "ratio_to_nominal": ratio})
+    if args.json:
+        json.dump(rows, sys.stdout, indent=2)
+        print()
+        return 0
+    print(f"sine RMS after 1 s, {args.rate:g} Hz, gains {args.gains}; ratio to nominal")
+    for row in rows:
+        rms = "diverged" if row["diverged"] else f"{row['rms_error_m'] * 1e6:8.2f} um"
+        ratio = "" if row["ratio_to_nominal"] is None else f"x{row['ratio_to_nominal']:.2f}"
+        print(f"  {row['plant']:9s} {row['variation']:14s} {rms:>12s}  {ratio}")
+    worst = max((r["ratio_to_nominal"] or float("inf")) for r in rows)
+    print(f"worst ratio: x{worst:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
