@@ -1,0 +1,1 @@
+"""Control core: pure, bus-free and clock-free (observer, controllers, references, check)."""
