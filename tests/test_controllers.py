@@ -59,7 +59,7 @@ def test_saturated_command_is_what_the_observer_sees():
     ctrl.reset(0.0)
     u = ctrl.step(0.0, RefSample(0.01, 0.0, 0.0, 0.0))   # 10 mm error: far beyond the limit
     assert abs(ctrl.unlimited_command) > 50.0
-    assert u == 50.0 and ctrl.observer.u_hist[0] == 50.0
+    assert u == 50.0 and ctrl.observer.last_command == 50.0
 
 
 def test_slew_limit():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from eha_hil.control.discretise import integrator_chain, zoh_delayed
-from eha_hil.control.eso import ExtendedStateObserver, paper_gains
+from eha_hil.control.eso import DiscreteESO, make_observer, paper_gains
 
 G0 = 24.69
 
@@ -24,7 +24,7 @@ def test_paper_gains_are_table_1():
                                                      (2000, 450, 1.0), (1000, 300, 0.25)])
 def test_error_poles_sit_at_the_image_of_minus_wo(form, rate, wo, delay_periods):
     ts = 1.0 / rate
-    obs = ExtendedStateObserver(G0, wo, ts, delay_periods * ts, form)
+    obs = make_observer(G0, wo, ts, delay_periods * ts, form)
     # Repeated eigenvalues are ill-conditioned: compare the characteristic polynomial instead.
     target = np.poly([math.exp(-wo * ts)] * 4)
     assert np.allclose(np.poly(obs.f), target, atol=1e-9)
@@ -57,7 +57,7 @@ def test_discrete_observer_converges_to_states_and_a_constant_disturbance(delay_
     n = 200
     truth, hist = _chain_truth(ts, n, lambda k: 5.0 * math.sin(0.05 * k), lambda t: d,
                                delay=delay_periods * ts)
-    obs = ExtendedStateObserver(G0, wo, ts, delay_periods * ts, "discrete")
+    obs = make_observer(G0, wo, ts, delay_periods * ts, "discrete")
     obs.reset(0.0)
     for k in range(n):
         xhat = obs.update(truth[k, 0])
@@ -74,7 +74,7 @@ def test_continuous_observer_shows_the_closed_form_ramp_lag():
     l1, l2, l3, l4 = paper_gains(wo)
     a, b = integrator_chain(4, 2)
     a[3, :] = 0.0
-    obs = ExtendedStateObserver(G0, wo, ts, 0.0, "continuous")
+    obs = make_observer(G0, wo, ts, 0.0, "continuous")
     obs.reset(0.0)
     # true plant: x4 = d ramps; integrate the chain exactly with expm over each step
     aug_a = np.eye(4, k=1)
@@ -92,16 +92,41 @@ def test_continuous_observer_shows_the_closed_form_ramp_lag():
 
 def test_missing_sample_is_a_pure_prediction():
     ts = 1e-3
-    obs = ExtendedStateObserver(G0, 450.0, ts, 0.0, "discrete")
-    obs.load_state_vector(np.array([0.001, 0.01, 0.1, -2.0, 3.0, 0.001]))  # xhat, u[k-1], y[k-1]
-    predicted = obs.phi @ obs.xhat + obs.gamma @ obs.u_hist
+    obs = DiscreteESO(G0, 450.0, ts, 0.0)
+    obs.reset(0.001, u=3.0)
+    obs.update(0.001)
+    obs.commit(3.0)
+    before = np.array(obs.xhat)
+    predicted = obs.phi @ before + obs.gamma[:, 0] * 3.0
     assert np.allclose(obs.update(None), predicted)
-    # x3 integrates g0*u + d over the sample
-    assert predicted[2] == pytest.approx(0.1 + ts * (G0 * 3.0 - 2.0))
+    # at rest under the holding command nothing moves: d = -g0*u exactly cancels the input
+    assert np.allclose(predicted, before)
+
+
+def test_an_aged_sample_is_corrected_where_it_was_taken():
+    """Two observers see the same trajectory; one gets every sample 0.6 periods late. Both
+    converge to the same state at the loop instants."""
+    ts, wo, d, age = 1e-3, 450.0, -200.0, 0.6e-3
+    n = 300
+    truth, hist = _chain_truth(ts, n + 1, lambda k: 4.0 * math.sin(0.03 * k), lambda t: d)
+    fresh, aged = DiscreteESO(G0, wo, ts), DiscreteESO(G0, wo, ts)
+    fresh.reset(0.0)
+    aged.reset(0.0)
+    grid = np.arange(n + 1) * ts
+    for k in range(n):
+        # the truth 0.6 periods before instant k (interpolated: error ~ a^2*x3/8, sub-nm here)
+        y_aged = np.interp(k * ts - age, grid, truth[:, 0]) if k > 0 else 0.0
+        a = fresh.update(truth[k, 0])
+        b = aged.update(y_aged, age if k > 0 else 0.0)
+        fresh.commit(hist[k])
+        aged.commit(hist[k])
+    assert b[3] == pytest.approx(d, rel=0.02)
+    assert b[1] == pytest.approx(truth[n - 1, 1], rel=1e-3)
+    assert a[1] == pytest.approx(truth[n - 1, 1], rel=1e-6)
 
 
 def test_reset_starts_at_rest_with_the_command_in_force():
-    obs = ExtendedStateObserver(G0, 450.0, 1e-3, 0.0, "discrete")
+    obs = make_observer(G0, 450.0, 1e-3, 0.0, "discrete")
     obs.reset(0.004, u=2.0)
     assert list(obs.xhat) == [0.004, 0.0, 0.0, -G0 * 2.0]
     # a resting plant under that command keeps the estimate put

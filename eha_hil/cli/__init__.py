@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from eha_hil.config import ConfigError
 from eha_hil.control.factory import UnstableLoopError
 
-from . import paper, simulate
+from . import demo, paper, run, sim, simulate
 
 # Exit codes shared by every subcommand.
 EXIT_OK = 0
@@ -17,7 +17,7 @@ EXIT_FAILURE = 1
 EXIT_BAD_CONFIG = 2      # also argparse's code for a bad command line
 EXIT_UNSTABLE = 3        # refused by the stability check
 
-SUBCOMMANDS = (simulate, paper)
+SUBCOMMANDS = (demo, run, sim, simulate, paper)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,10 +40,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UnstableLoopError as err:
         print(f"eha-hil: {err}", file=sys.stderr)
         return EXIT_UNSTABLE
-    except KeyboardInterrupt:
-        print("eha-hil: interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    except BrokenPipeError:
+        # stdout closed by a pager or `head`: not an error of ours, and nothing left to say
+        sys.stderr.close()
+        return EXIT_OK

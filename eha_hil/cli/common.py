@@ -6,7 +6,9 @@ import argparse
 import dataclasses
 import json
 import math
+import signal
 import sys
+import threading
 from typing import Any
 
 from eha_hil.config import ConfigError, load_toml
@@ -78,3 +80,48 @@ def _jsonable(x: Any) -> Any:
 
 def format_um(x: float | None) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{x * 1e6:.2f} um"
+
+
+def install_stop_signals(stop: threading.Event) -> None:
+    """SIGTERM and SIGINT end the run through the loop's own shutdown (disabled zero-speed
+    commands, logs flushed and closed), never by unwinding from inside a cycle."""
+    def handler(signum, frame):
+        stop.set()
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, handler)
+
+
+def add_bus_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--interface", default=None,
+                   help="python-can interface: socketcan, virtual, remote, pcan, ... "
+                        "(default: the config file's, else virtual)")
+    p.add_argument("--channel", default=None,
+                   help="can0, vcan0, ws://127.0.0.1:PORT/ for remote, ...")
+    p.add_argument("--bitrate", type=int, default=None)
+
+
+def print_run_summary(s: dict) -> None:
+    out = sys.stdout
+    out.write(f"{s['mode']} run: {s['controller']} / {s['scenario']} / {s['rate_hz']:g} Hz / "
+              f"gains {s['gains']}, final state {s['final_state']}\n")
+    out.write(f"  stability check: {'stable' if s['stable'] else 'UNSTABLE'}, spectral radius "
+              f"{s['spectral_radius']:.6f}\n")
+    out.write(f"  rms error {format_um(s['rms_error_m'])}, max error {format_um(s['max_error_m'])}"
+              f" (encoder samples against the reference)\n")
+    out.write(f"  cycles {s['cycles']}, missed {s['missed_cycles']}, rejected frames "
+              f"{s['frames']['gateway_rx']['rejected_total']}\n")
+    tm = s["timing"]
+    if tm["compute_p50_s"] is not None:
+        out.write(f"  compute p50 {tm['compute_p50_s'] * 1e6:.0f} us, p99 "
+                  f"{tm['compute_p99_s'] * 1e6:.0f} us; lateness p99 "
+                  f"{tm['lateness_p99_s'] * 1e6:.0f} us, max {tm['lateness_max_s'] * 1e6:.0f} us\n")
+    for ev in s["fault_events"]:
+        out.write(f"  FAULT {ev['code']} at t = {ev['t']:.4f} s: {ev['detail']}\n")
+    for st in s.get("steps", []):
+        settle = "never" if st["settling_time_s"] is None else f"{st['settling_time_s']:.3f} s"
+        out.write(f"  step at {st['t_start']:g} s: overshoot {st['overshoot_pct']:.1f} %, "
+                  f"settling {settle}, steady-state error "
+                  f"{format_um(st['steady_state_error_m'])}\n")
+    if "log" in s:
+        out.write(f"  log: {s['log']['frames']} frames in {s['log']['path']}\n")

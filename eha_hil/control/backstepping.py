@@ -35,7 +35,7 @@ import numpy as np
 from eha_hil.config import ConfigError, require_choice, require_non_negative, require_positive
 
 from .base import PositionController
-from .eso import OBSERVER_FORMS, ExtendedStateObserver
+from .eso import OBSERVER_FORMS, make_observer
 from .limits import CommandLimits
 from .references import RefSample
 
@@ -90,7 +90,7 @@ class ESOBacksteppingController(PositionController):
         require_positive("g0", g0)
         self.gains = gains
         self.g0 = g0
-        self.observer = ExtendedStateObserver(g0, gains.wo, ts, model_delay, gains.observer)
+        self.observer = make_observer(g0, gains.wo, ts, model_delay, gains.observer)
         self.kd = 0.0
         self.unlimited_command = 0.0
         self._frozen_kd: float | None = None
@@ -101,10 +101,10 @@ class ESOBacksteppingController(PositionController):
         self.kd = self.gains.damping_gain(0.0, -self.g0 * u0)
         self.unlimited_command = u0
 
-    def law(self, xhat: np.ndarray, ref: RefSample) -> tuple[float, float]:
+    def law(self, xhat, ref: RefSample) -> tuple[float, float]:
         """Eq. 28: the unlimited command and the damping gain used."""
         g = self.gains
-        x1, x2, x3, d = float(xhat[0]), float(xhat[1]), float(xhat[2]), float(xhat[3])
+        x1, x2, x3, d = xhat
         r, r1, r2, r3 = ref
         k1, k2 = g.k1, g.k2
         e1 = x1 - r
@@ -116,18 +116,20 @@ class ESOBacksteppingController(PositionController):
         kd = g.damping_gain(e1, d) if self._frozen_kd is None else self._frozen_kd
         return (-(g.k3 + kd) * e3 + x3d_dot - d) / self.g0, kd
 
-    def step(self, y: float | None, ref: RefSample) -> float:
-        xhat = self.observer.update(y)
+    def step(self, y: float | None, ref: RefSample, age: float = 0.0) -> float:
+        xhat = self.observer.update(y, age)
         w, self.kd = self.law(xhat, ref)
         self.unlimited_command = w
-        u = self._limit(w)
+        u = self._limit(w, float(xhat[0]))
         self.observer.commit(u)
         self.last_command = u
         return u
 
+    def skip_periods(self, periods: int) -> None:
+        self.observer.skip(periods)
+
     def estimates(self) -> tuple[float, float, float, float]:
-        x = self.observer.xhat
-        return float(x[0]), float(x[1]), float(x[2]), float(x[3])
+        return tuple(float(v) for v in self.observer.xhat)
 
     # -- linearisation ------------------------------------------------------------------------
     def state_vector(self) -> np.ndarray:

@@ -49,17 +49,20 @@ class PositionController(ABC):
         """Start from rest at measured position ``y0`` with command ``u0`` in force."""
 
     @abstractmethod
-    def step(self, y: float | None, ref: RefSample) -> float:
-        """One sample: newest measurement (or None) in, limited command out."""
+    def step(self, y: float | None, ref: RefSample, age: float = 0.0) -> float:
+        """One sample: newest measurement (or None) and its age [s] in, limited command out."""
+
+    def skip_periods(self, periods: int) -> None:
+        """The loop missed ``periods`` deadlines (the last command stayed in force)."""
 
     def estimates(self) -> tuple[float, float, float, float] | None:
         """Observer estimates ``(x1, x2, x3, d)``, for controllers that have them."""
         return None
 
-    def _limit(self, u: float) -> float:
+    def _limit(self, u: float, position: float | None) -> float:
         if not self._limits_on:
             return u
-        return self.limits.apply(u, self.last_command, self.ts)
+        return self.limits.apply(u, self.last_command, self.ts, position)
 
     # -- linearisation ------------------------------------------------------------------------
     @abstractmethod
@@ -81,7 +84,8 @@ class PositionController(ABC):
         finally:
             self._limits_on, self.last_command = saved
 
-    def linear_models(self) -> list[DiscreteLinearModel]:
+    def linear_models(self, age: float = 0.0) -> list[DiscreteLinearModel]:
+        """One linear model per operating point, for measurements ``age`` seconds old."""
         saved = self.state_vector().copy()
         models = []
         try:
@@ -94,10 +98,10 @@ class PositionController(ABC):
                         basis = np.zeros(n)
                         basis[i] = 1.0
                         self.load_state_vector(basis)
-                        c[i] = self.step(0.0, ZERO_REF)
+                        c[i] = self.step(0.0, ZERO_REF, age)
                         a[:, i] = self.state_vector()
                     self.load_state_vector(np.zeros(n))
-                    d = self.step(1.0, ZERO_REF)
+                    d = self.step(1.0, ZERO_REF, age)
                     b = self.state_vector().copy()
                 models.append(DiscreteLinearModel(a, b, c, d, label))
         finally:

@@ -2,25 +2,25 @@
 
 The observed model is the control-oriented one of equations.md section 2 extended by the lumped
 disturbance: ``x = [x1, x2, x3, d]``, ``dx1 = x2, dx2 = x3, dx3 = g0*u + d, dd = 0``; only ``x1`` is
-measured. Two realisations share one update,
-``xhat[k] = F xhat[k-1] + G u_hist + H0 y[k-1] + H1 y[k]``:
+measured. Both realisations are clocked by the loop (one ``update`` per period ``Ts``) and know
+the loop's transport delay: a command committed at step k acts from ``k*Ts + delay`` on.
 
-``discrete``
+``discrete`` (:class:`DiscreteESO`)
     The "current observer" ESO of Miklosovic, Radke & Gao, "Discrete implementation and
-    generalization of the extended state observer", ACC 2006: predict with the ZOH-exact model,
-    correct with the newest measurement. All four poles of ``(I - L C) Phi`` sit at
-    ``z = exp(-wo*Ts)``, the image of the continuous design's ``s = -wo``, so the error dynamics
-    of the sampled observer match the continuous one at every rate, and the correction uses y[k]
-    in the same cycle (no extra sample of delay). ``H0 = 0``.
-``continuous``
+    generalization of the extended state observer", ACC 2006: predict with the exact model,
+    correct with the newest measurement; all four poles of ``(I - L C) Phi(Ts)`` sit at
+    ``z = exp(-wo*Ts)``, the image of the continuous design's ``s = -wo``. The estimate lives at
+    the instant the last sample was *taken*: a sample ``age`` seconds old is corrected where it
+    belongs, and the state handed to the controller is that estimate predicted to now along the
+    known commands (a Smith predictor for the sample's age). Ages may vary from cycle to cycle
+    (a drive on its own clock) without touching the observer's error dynamics.
+``continuous`` (:class:`ContinuousESO`)
     The paper's observer, eq. 21 with ``L = [4wo, 6wo^2, 4wo^3, wo^4]``, integrated exactly over
-    each sample with u held (and delayed as configured) and y interpolated linearly between its
-    last two samples (first-order hold). It equals the continuous design only when ``wo*Ts`` is
-    small: used for the paper reproduction.
+    each period with u held (and delayed) and y interpolated linearly between its last two
+    samples (first-order hold). It equals the continuous design only when ``wo*Ts`` is small:
+    the paper reproduction at 100 kHz. Samples must be fresh (age 0).
 
-The model's input delay is the loop's transport delay: a command computed at sample k acts from
-``k*Ts + delay`` on (see :mod:`eha_hil.control.discretise`). A missing measurement turns an update
-into a pure prediction.
+A missing measurement turns an update into a pure prediction.
 """
 
 from __future__ import annotations
@@ -28,8 +28,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from scipy.linalg import expm
+
+from collections import deque
 
 from .discretise import integrator_chain, zoh_delayed
 
@@ -78,48 +79,159 @@ def first_order_hold(a: np.ndarray, gain: np.ndarray, ts: float) -> tuple[np.nda
     return by_level - by_slope, by_slope
 
 
-class ExtendedStateObserver:
-    """Fourth-order ESO on position only; ``xhat = [x1, x2, x3, d]``."""
+def chain_step(x1: float, x2: float, x3: float, d: float, u: float, g0: float, h: float
+               ) -> tuple[float, float, float, float]:
+    """Exact solution of the chain over ``h`` with ``u`` held: dx3 = g0*u + d, d constant."""
+    j = g0 * u + d
+    hh = h * h
+    return (x1 + h * x2 + 0.5 * hh * x3 + hh * h / 6.0 * j,
+            x2 + h * x3 + 0.5 * hh * j,
+            x3 + h * j,
+            d)
 
-    def __init__(self, g0: float, wo: float, ts: float, delay: float = 0.0,
-                 form: str = "discrete"):
-        if form not in OBSERVER_FORMS:
-            raise ValueError(f"observer form must be one of {OBSERVER_FORMS}, got {form!r}")
-        if not (wo > 0 and math.isfinite(wo)):
-            raise ValueError(f"observer bandwidth wo must be > 0, got {wo}")
-        self.g0, self.wo, self.ts, self.delay, self.form = g0, wo, ts, delay, form
+
+class DiscreteESO:
+    """Current-observer ESO on the instants the samples were taken (see the module docstring)."""
+
+    form = "discrete"
+    # Commands kept for the linearised check: enough to span a sample age plus delay of up to
+    # two periods.
+    PROBE_COMMANDS = 3
+
+    def __init__(self, g0: float, wo: float, ts: float, delay: float = 0.0):
+        _check_bandwidth(wo)
+        self.g0, self.wo, self.ts, self.delay = g0, wo, ts, delay
         a, b = integrator_chain(4, 2)
-        b = b * g0
-        self.phi, gammas = zoh_delayed(a, b, ts, delay)
-        self.gamma = np.hstack(gammas)            # columns act on u[k-1], u[k-2], ...
-        if form == "discrete":
-            self.gain = current_observer_gain(self.phi, math.exp(-wo * ts))
-            correct = np.eye(4) - np.outer(self.gain, C_OUT[0])
-            self.f = correct @ self.phi
-            self.g = correct @ self.gamma
-            self.h0 = np.zeros(4)
-            self.h1 = self.gain.copy()
-        else:
-            self.gain = paper_gains(wo)
-            a_cl = a - np.outer(self.gain, C_OUT[0])
-            self.f, g_list = zoh_delayed(a_cl, b, ts, delay)
-            self.g = np.hstack(g_list)
-            if self.g.shape[1] < self.gamma.shape[1]:
-                self.g = np.hstack([self.g, np.zeros((4, self.gamma.shape[1] - self.g.shape[1]))])
-            self.h0, self.h1 = first_order_hold(a_cl, self.gain, ts)
-        self.history_length = self.gamma.shape[1]
-        self.xhat = np.zeros(4)
-        self.u_hist = np.zeros(self.history_length)
-        self.y_prev = 0.0
+        self.phi, gammas = zoh_delayed(a, b * g0, ts, delay)
+        self.gamma = np.hstack(gammas)
+        self.gain = current_observer_gain(self.phi, math.exp(-wo * ts))
+        self._l = tuple(float(v) for v in self.gain)
+        self.f = (np.eye(4) - np.outer(self.gain, C_OUT[0])) @ self.phi
+        self.reset(0.0)
 
     def reset(self, y: float, u: float = 0.0) -> None:
         """Start at rest at the measured position, as if ``u`` had always been applied."""
+        self._xs = (y, 0.0, 0.0, -self.g0 * u)   # estimate at the last sample instant
+        self._t_sample = 0.0
+        self._now = 0.0
+        self._u_before = u                       # command in force before the schedule
+        self._schedule: deque[tuple[float, float]] = deque()   # (time it acts, command)
+        self._regular_pattern = False
+        self.xhat = self._xs
+
+    def update(self, y: float | None, age: float = 0.0) -> tuple[float, float, float, float]:
+        """One period: correct with ``y`` taken ``age`` seconds ago (None: no sample), and
+        return the estimate predicted to now."""
+        if self._regular_pattern:
+            self._rebuild_pattern(age)
+        t_sample = self._now - age
+        if y is not None and t_sample >= self._t_sample - 1e-12:
+            x1, x2, x3, d = self._propagate(self._xs, self._t_sample, t_sample)
+            innovation = y - x1
+            l1, l2, l3, l4 = self._l
+            self._xs = (x1 + l1 * innovation, x2 + l2 * innovation, x3 + l3 * innovation,
+                        d + l4 * innovation)
+            self._t_sample = t_sample
+            self._forget_before(t_sample)
+        self.xhat = self._propagate(self._xs, self._t_sample, self._now)
+        return self.xhat
+
+    def commit(self, u: float) -> None:
+        """Record the command sent this period (after the limits: no windup); next period."""
+        self._schedule.append((self._now + self.delay, u))
+        self._now += self.ts
+
+    def skip(self, periods: int) -> None:
+        """The loop missed ``periods`` deadlines: no command was sent, the last one held."""
+        self._now += periods * self.ts
+
+    @property
+    def last_command(self) -> float:
+        return self._schedule[-1][1] if self._schedule else self._u_before
+
+    def _propagate(self, x: tuple, t0: float, t1: float) -> tuple:
+        """The chain from ``t0`` to ``t1`` under the commands in force on the way."""
+        u = self._u_before
+        t = t0
+        x1, x2, x3, d = x
+        g0 = self.g0
+        for t_act, u_next in self._schedule:
+            if t_act <= t:
+                u = u_next
+                continue
+            if t_act >= t1:
+                break
+            x1, x2, x3, d = chain_step(x1, x2, x3, d, u, g0, t_act - t)
+            t, u = t_act, u_next
+        if t1 > t:
+            x1, x2, x3, d = chain_step(x1, x2, x3, d, u, g0, t1 - t)
+        return x1, x2, x3, d
+
+    def _forget_before(self, t: float) -> None:
+        while len(self._schedule) > 1 and self._schedule[1][0] <= t:
+            self._u_before = self._schedule.popleft()[1]
+        if self._schedule and self._schedule[0][0] <= t:
+            self._u_before = self._schedule.popleft()[1]
+
+    def error_poles(self) -> np.ndarray:
+        """Eigenvalues of the estimation-error dynamics ``(I - L C) Phi(Ts)`` (z-plane)."""
+        return np.linalg.eigvals(self.f)
+
+    # -- state as a vector, for the linearised stability check ---------------------------------
+    # Layout: the estimate at the last sample, then the last PROBE_COMMANDS commands, newest
+    # first. Times follow the regular pattern of a loop whose samples all have the same age:
+    # last sample one period before this step's sample, commands at (now - j*Ts + delay).
+    def state_vector(self) -> np.ndarray:
+        commands = [u for _, u in reversed(self._schedule)][: self.PROBE_COMMANDS]
+        commands += [self._u_before] * (self.PROBE_COMMANDS - len(commands))
+        return np.array([*self._xs, *commands])
+
+    def load_state_vector(self, v: np.ndarray) -> None:
+        self._xs = tuple(float(x) for x in v[:4])
+        self._probe_commands = [float(u) for u in v[4:]]
+        self._regular_pattern = True
+
+    def _rebuild_pattern(self, age: float) -> None:
+        self._regular_pattern = False
+        self._now = 0.0
+        self._t_sample = -self.ts - age
+        n = len(self._probe_commands)
+        self._schedule = deque((-(j + 1) * self.ts + self.delay, self._probe_commands[j])
+                               for j in reversed(range(n)))
+        self._u_before = self._probe_commands[-1]
+
+
+class ContinuousESO:
+    """The paper's continuous ESO integrated exactly over each period (see the module docstring).
+
+    ``xhat[k] = F xhat[k-1] + G u_hist + H0 y[k-1] + H1 y[k]``.
+    """
+
+    form = "continuous"
+
+    def __init__(self, g0: float, wo: float, ts: float, delay: float = 0.0):
+        _check_bandwidth(wo)
+        self.g0, self.wo, self.ts, self.delay = g0, wo, ts, delay
+        a, b = integrator_chain(4, 2)
+        b = b * g0
+        self.phi, gammas = zoh_delayed(a, b, ts, delay)
+        self.gamma = np.hstack(gammas)
+        self.gain = paper_gains(wo)
+        a_cl = a - np.outer(self.gain, C_OUT[0])
+        self.f, g_list = zoh_delayed(a_cl, b, ts, delay)
+        self.g = np.hstack(g_list + [np.zeros((4, 1))] * (len(gammas) - len(g_list)))
+        self.h0, self.h1 = first_order_hold(a_cl, self.gain, ts)
+        self.reset(0.0)
+
+    def reset(self, y: float, u: float = 0.0) -> None:
         self.xhat = np.array([y, 0.0, 0.0, -self.g0 * u])
-        self.u_hist[:] = u
+        self.u_hist = np.full(self.gamma.shape[1], u)
         self.y_prev = y
 
-    def update(self, y: float | None) -> np.ndarray:
-        """Advance one sample; ``y`` is the newest position, or None if no sample arrived."""
+    def update(self, y: float | None, age: float = 0.0) -> np.ndarray:
+        if age != 0.0:
+            raise ValueError("the continuous observer takes fresh samples only (age 0); "
+                             "use the discrete observer for a loop with sample ages")
         if y is None:
             self.xhat = self.phi @ self.xhat + self.gamma @ self.u_hist
             self.y_prev = float(self.xhat[0])
@@ -130,15 +242,19 @@ class ExtendedStateObserver:
         return self.xhat
 
     def commit(self, u: float) -> None:
-        """Record the command actually sent this sample (after saturation: no windup)."""
         self.u_hist[1:] = self.u_hist[:-1]
         self.u_hist[0] = u
 
+    def skip(self, periods: int) -> None:
+        raise ValueError("the continuous observer runs at a fixed rate and cannot skip periods")
+
+    @property
+    def last_command(self) -> float:
+        return float(self.u_hist[0])
+
     def error_poles(self) -> np.ndarray:
-        """Eigenvalues of the estimation-error dynamics ``F`` (z-plane)."""
         return np.linalg.eigvals(self.f)
 
-    # -- state as a vector, for the linearised stability check ---------------------------------
     def state_vector(self) -> np.ndarray:
         return np.concatenate([self.xhat, self.u_hist, [self.y_prev]])
 
@@ -146,3 +262,20 @@ class ExtendedStateObserver:
         self.xhat = np.array(v[:4], dtype=float)
         self.u_hist = np.array(v[4:-1], dtype=float)
         self.y_prev = float(v[-1])
+
+
+ExtendedStateObserver = DiscreteESO | ContinuousESO
+
+
+def make_observer(g0: float, wo: float, ts: float, delay: float = 0.0,
+                  form: str = "discrete") -> DiscreteESO | ContinuousESO:
+    if form == "discrete":
+        return DiscreteESO(g0, wo, ts, delay)
+    if form == "continuous":
+        return ContinuousESO(g0, wo, ts, delay)
+    raise ValueError(f"observer form must be one of {OBSERVER_FORMS}, got {form!r}")
+
+
+def _check_bandwidth(wo: float) -> None:
+    if not (wo > 0 and math.isfinite(wo)):
+        raise ValueError(f"observer bandwidth wo must be > 0, got {wo}")

@@ -49,32 +49,32 @@ def check_plants(kind: str, g0: float, hydraulic: LinearPlant | None) -> list[Li
 
 def check_loop(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay: float,
                limits: CommandLimits, hydraulic: LinearPlant | None,
-               model_delay: float | None = None) -> StabilityReport:
+               model_delay: float | None = None, sample_age: float = 0.0) -> StabilityReport:
     """Spectral radius of this configuration's loop (does not raise)."""
     controller = make_controller(kind, preset, rate_hz, g0, limits,
                                  delay if model_delay is None else model_delay)
-    return assess(controller, check_plants(kind, g0, hydraulic), delay)
+    return assess(controller, check_plants(kind, g0, hydraulic), delay, sample_age)
 
 
 def require_stable(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay: float,
                    limits: CommandLimits, hydraulic: LinearPlant | None,
-                   model_delay: float | None = None) -> StabilityReport:
+                   model_delay: float | None = None, sample_age: float = 0.0
+                   ) -> StabilityReport:
     """The check of every run: the report if stable, else :class:`UnstableLoopError`."""
-    report = check_loop(kind, preset, rate_hz, g0, delay, limits, hydraulic, model_delay)
+    args = (rate_hz, g0, delay, limits, hydraulic, model_delay, sample_age)
+    report = check_loop(kind, preset, *args)
     if report.stable:
         return report
-    raise UnstableLoopError(report, preset.name, kind,
-                            _working_preset(kind, preset, rate_hz, g0, delay, limits, hydraulic,
-                                            model_delay))
+    raise UnstableLoopError(report, preset.name, kind, _working_preset(kind, preset, args))
 
 
-def _working_preset(kind, preset, rate_hz, g0, delay, limits, hydraulic, model_delay):
+def _working_preset(kind: str, preset: GainPreset, args: tuple
+                    ) -> tuple[str, StabilityReport] | None:
     """The first stable preset, the one designed for this rate tried first."""
-    candidates = [preset_for("auto", rate_hz)] + list(PRESETS.values())
-    for other in candidates:
+    for other in [preset_for("auto", args[0])] + list(PRESETS.values()):
         if other.name == preset.name:
             continue
-        report = check_loop(kind, other, rate_hz, g0, delay, limits, hydraulic, model_delay)
+        report = check_loop(kind, other, *args)
         if report.stable:
             return other.name, report
     return None

@@ -14,8 +14,18 @@ from eha_hil.config import ConfigError, require_non_negative
 
 @dataclass(frozen=True)
 class CommandLimits:
+    """Speed saturation, slew rate, and soft position limits that brake instead of driving on.
+
+    Within ``brake_zone`` of a soft limit the speed allowed towards it tapers linearly from
+    ``w_max`` to zero at the limit; beyond the limit only speed away from it is allowed. Speed
+    away from a limit is never restricted, so the actuator can always be brought back.
+    """
+
     w_max: float = 300.0          # |command| bound [rad/s]: the drive's speed limit
     slew_max: float = math.inf    # |d command/dt| bound [rad/s^2]
+    soft_min: float = -math.inf   # soft position limits [m]
+    soft_max: float = math.inf
+    brake_zone: float = 0.0       # [m]
 
     def __post_init__(self) -> None:
         if not self.w_max > 0:
@@ -23,9 +33,13 @@ class CommandLimits:
         require_non_negative("slew_max", self.slew_max, allow_inf=True)
         if self.slew_max == 0:
             raise ConfigError("slew_max", "must be > 0 (a zero slew rate could never move)")
+        if not self.soft_min < self.soft_max:
+            raise ConfigError("soft_min", f"soft limits out of order: [{self.soft_min}, "
+                                          f"{self.soft_max}]")
+        require_non_negative("brake_zone", self.brake_zone)
 
-    def apply(self, u: float, u_prev: float, ts: float) -> float:
-        """``u`` moved at most ``slew_max*ts`` away from ``u_prev``, then within +-w_max."""
+    def apply(self, u: float, u_prev: float, ts: float, position: float | None = None) -> float:
+        """``u`` moved at most ``slew_max*ts`` from ``u_prev``, within +-w_max and the brakes."""
         if math.isfinite(self.slew_max):
             step = self.slew_max * ts
             if u > u_prev + step:
@@ -33,7 +47,21 @@ class CommandLimits:
             elif u < u_prev - step:
                 u = u_prev - step
         lim = self.w_max
-        return lim if u > lim else -lim if u < -lim else u
+        u = lim if u > lim else -lim if u < -lim else u
+        if position is not None:
+            if u > 0.0:
+                u = min(u, self._towards(self.soft_max - position))
+            elif u < 0.0:
+                u = max(u, -self._towards(position - self.soft_min))
+        return u
+
+    def _towards(self, distance: float) -> float:
+        """Largest speed allowed towards a limit ``distance`` away (<= 0: past it)."""
+        if distance <= 0.0:
+            return 0.0
+        if distance >= self.brake_zone:
+            return math.inf
+        return self.w_max * distance / self.brake_zone
 
 
 UNLIMITED = CommandLimits(w_max=math.inf)

@@ -59,7 +59,8 @@ class PIDController(PositionController):
         self.integral = u0 / self.gains.kI if self.gains.kI > 0 else 0.0
         self.last_command = u0
 
-    def step(self, y: float | None, ref: RefSample) -> float:
+    def step(self, y: float | None, ref: RefSample, age: float = 0.0) -> float:
+        # The baseline takes samples as they come; their age is not compensated.
         g = self.gains
         if y is None:
             y = self.y_prev  # no new sample: hold the last one (zero velocity increment)
@@ -68,7 +69,7 @@ class PIDController(PositionController):
         self.y_prev = y
         integral = self.integral + self.ts * e
         w = g.kP * e + g.kI * integral + g.kD * (ref.dx - self.velocity) + g.kff * ref.dx
-        u = self._limit(w)
+        u = self._limit(w, y)
         pushing_further = (w > u and e > 0) or (w < u and e < 0)
         if not pushing_further:
             self.integral = integral

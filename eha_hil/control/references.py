@@ -63,6 +63,41 @@ class Shifted(Reference):
 
 
 @dataclass(frozen=True)
+class Blended(Reference):
+    """``inner`` joined from rest at ``start``: ``r = start + S(t/T)*(inner(t) - start)``.
+
+    ``S = 35u^4 - 84u^5 + 70u^6 - 20u^7`` rises from 0 to 1 with its first three derivatives zero
+    at both ends, so the reference leaves the measured position at rest and meets ``inner`` with
+    position, velocity, acceleration and jerk continuous: arming makes no jump in the command.
+    """
+
+    inner: Reference
+    start: float
+    duration_s: float
+
+    def sample(self, t: float) -> RefSample:
+        if t >= self.duration_s:
+            return self.inner.sample(t)
+        if t <= 0.0:
+            return RefSample(self.start, 0.0, 0.0, 0.0)
+        T = self.duration_s
+        u = t / T
+        s0 = u**4 * (35 - 84 * u + 70 * u * u - 20 * u**3)
+        s1 = 140 * u**3 * (1 - u) ** 3 / T
+        s2 = 420 * u**2 * (1 - u) ** 2 * (1 - 2 * u) / T**2
+        s3 = 840 * u * (1 - u) * (1 - 5 * u + 5 * u * u) / T**3
+        r = self.inner.sample(t)
+        gap = r.x - self.start
+        return RefSample(self.start + s0 * gap,
+                         s1 * gap + s0 * r.dx,
+                         s2 * gap + 2 * s1 * r.dx + s0 * r.ddx,
+                         s3 * gap + 3 * s2 * r.dx + 3 * s1 * r.ddx + s0 * r.dddx)
+
+    def steps(self, t_final: float | None = None) -> list[StepSegment]:
+        return self.inner.steps(t_final)
+
+
+@dataclass(frozen=True)
 class Sine(Reference):
     """``amplitude * sin(omega * t)``; the paper's Fig. 3 is 0.015 m at 0.5*pi rad/s."""
 

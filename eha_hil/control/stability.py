@@ -136,13 +136,17 @@ class StabilityReport:
                 f"{w.operating_point}) at {self.rate_hz:g} Hz, delay {self.delay_s * 1e3:.3g} ms")
 
 
-def assess(controller: PositionController, plants: list[LinearPlant], delay: float
-           ) -> StabilityReport:
-    """Worst spectral radius of the loop over the plants and the controller's operating points."""
-    models = controller.linear_models()
+def assess(controller: PositionController, plants: list[LinearPlant], delay: float,
+           sample_age: float = 0.0) -> StabilityReport:
+    """Worst spectral radius of the loop over the plants and the controller's operating points.
+
+    ``delay`` runs from the deadline to the command acting; samples are ``sample_age`` older
+    than the deadline, so the plant sees ``sample_age + delay`` from sample to command.
+    """
+    models = controller.linear_models(sample_age)
     points = []
     for plant in plants:
         for model in models:
-            m = closed_loop_matrix(plant, model, controller.ts, delay)
+            m = closed_loop_matrix(plant, model, controller.ts, delay + sample_age)
             points.append(LoopPoint(plant.label, model.label, spectral_radius(m)))
     return StabilityReport(1.0 / controller.ts, delay, tuple(points))

@@ -1,0 +1,119 @@
+"""Opening the bus from configuration, and the loop's non-blocking receive and send.
+
+``open_bus`` accepts any python-can interface by name (``socketcan`` on ``can0``/``vcan0``,
+``virtual``, ``remote`` for python-can-remote, ``pcan``, ``kvaser``, ...), with bitrate and receive
+filters for the identifiers the node consumes. On SocketCAN the filters are installed in the
+kernel, so foreign frames never reach the process; elsewhere python-can filters in software.
+
+``BusIO`` never blocks the loop and never lets a bus error escape: a failed send is counted and
+dropped (the next cycle sends a fresh command; nothing stale is queued for replay), consecutive
+failures back off exponentially up to ``max_backoff_cycles``, and the caller reads
+``consecutive_failures`` to decide when the bus has failed.
+"""
+
+from __future__ import annotations
+
+import errno
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+
+from eha_hil.config import ConfigError, require_positive
+
+SEND_ERRORS = (can.CanError, OSError, BrokenPipeError, ValueError)
+
+
+def wire_time_s(dlc: int, bitrate: float, extended: bool = False) -> float:
+    """Worst-case wire time of a classic CAN data frame, bit stuffing included.
+
+    A standard frame carries 44 + 8*dlc bits of which 34 + 8*dlc are stuffable (one stuff bit
+    per four), plus 3 bits of interframe space: 111 to 135 bits for 8 data bytes.
+    """
+    base, stuffable = (64, 54) if extended else (44, 34)
+    bits = base + 8 * dlc + (stuffable + 8 * dlc - 1) // 4 + 3
+    return bits / bitrate
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    interface: str = "virtual"
+    channel: str = "eha0"
+    bitrate: int = 1_000_000
+    kernel_filters: bool | None = None   # default: on for socketcan, off elsewhere
+    options: dict[str, Any] = field(default_factory=dict)   # passed to can.Bus as is
+
+    def __post_init__(self) -> None:
+        if not self.interface:
+            raise ConfigError("bus.interface", "must name a python-can interface")
+        if self.interface not in can.interfaces.VALID_INTERFACES:
+            raise ConfigError("bus.interface", f"unknown interface {self.interface!r}; python-can "
+                                               f"knows {', '.join(sorted(can.interfaces.VALID_INTERFACES))}")
+        require_positive("bus.bitrate", self.bitrate)
+
+    @property
+    def filters_in_use(self) -> bool:
+        return self.interface == "socketcan" if self.kernel_filters is None else self.kernel_filters
+
+
+def open_bus(cfg: BusConfig, receive_ids: list[int], **extra: Any) -> can.BusABC:
+    kwargs: dict[str, Any] = {"interface": cfg.interface, "channel": cfg.channel, **cfg.options,
+                              **extra}
+    if cfg.interface not in ("virtual", "remote"):
+        kwargs.setdefault("bitrate", cfg.bitrate)
+    if cfg.filters_in_use:
+        kwargs["can_filters"] = [{"can_id": i, "can_mask": 0x7FF, "extended": False}
+                                 for i in receive_ids]
+    try:
+        return can.Bus(**kwargs)
+    except (can.CanError, OSError, ImportError, ValueError, TypeError) as err:
+        raise ConfigError("bus", f"cannot open {cfg.interface} channel {cfg.channel!r}: "
+                                 f"{err}") from err
+
+
+class BusIO:
+    def __init__(self, bus: can.BusABC, max_drain: int = 256, max_backoff_cycles: int = 16):
+        self.bus = bus
+        self.max_drain = max_drain
+        self.max_backoff_cycles = max_backoff_cycles
+        self.sent = 0
+        self.send_failures = 0
+        self.consecutive_failures = 0
+        self.receive_failures = 0
+        self.last_error: str | None = None
+        self._skip = 0
+
+    def drain(self) -> list[can.Message]:
+        """Everything received since the last call (at most ``max_drain`` frames)."""
+        out = []
+        try:
+            for _ in range(self.max_drain):
+                msg = self.bus.recv(0.0)
+                if msg is None:
+                    break
+                out.append(msg)
+        except SEND_ERRORS as err:
+            self.receive_failures += 1
+            self.last_error = f"receive: {err}"
+        return out
+
+    def send(self, msg: can.Message, force: bool = False) -> bool:
+        """Try once, never block. After failures, skip 1, 2, 4, ... cycles unless ``force``."""
+        if self._skip > 0 and not force:
+            self._skip -= 1
+            self.consecutive_failures += 1
+            return False
+        try:
+            self.bus.send(msg, timeout=0.0)
+        except SEND_ERRORS as err:
+            self.send_failures += 1
+            self.consecutive_failures += 1
+            code = getattr(err, "error_code", None)
+            self.last_error = (f"send: {err}" + (" (ENOBUFS: transmit queue full)"
+                                                 if code == errno.ENOBUFS else ""))
+            self._skip = min(self.max_backoff_cycles, 2 ** min(self.consecutive_failures - 1, 8)) - 1
+            return False
+        self.sent += 1
+        self.consecutive_failures = 0
+        self._skip = 0
+        return True

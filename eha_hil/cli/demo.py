@@ -1,0 +1,101 @@
+"""``eha-hil demo``: gateway and simulated drive on python-can's virtual bus, no hardware.
+
+By default both run in real time, each in its own thread on its own clock, as on hardware.
+``--lockstep`` runs them in simulated time instead: the drive advances one period per gateway
+cycle, deterministic and faster than real time (what CI relies on).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import threading
+
+from eha_hil.gateway import GatewayConfig
+from eha_hil.runner import RunResult, run_lockstep, run_realtime_demo
+from eha_hil.settings import load_settings
+from sim_target.node import TIMINGS, DriveConfig
+
+from .common import (add_loop_options, command_limits, install_stop_signals, plant_config,
+                     print_json, print_run_summary)
+
+EPILOG = """\
+examples:
+  eha-hil demo                                   # 10 s sine, real time, 1 kHz
+  eha-hil demo --lockstep --scenario step --json
+  eha-hil demo --lockstep --log run.log && cantools decode dbc/eha.dbc < run.log
+  eha-hil demo --drive-timing sync --plot run.png
+
+exit status: 0 ran (faults are reported, not failures), 2 bad configuration, 3 refused by the
+stability check
+"""
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="gateway and simulated drive on the virtual bus",
+                       description=__doc__, epilog=EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_loop_options(p)
+    p.add_argument("--lockstep", action="store_true", help="simulated time, deterministic")
+    p.add_argument("--config", metavar="FILE.toml",
+                   help="gateway settings (timing, safety, limits, ...) as for 'eha-hil run'")
+    p.add_argument("--drive-timing", choices=TIMINGS, default="free",
+                   help="free: the drive samples on its own clock; sync: when a command arrives")
+    p.add_argument("--transport-delay", type=float, default=None, metavar="S",
+                   help="deadline to command acting; lock-step models it, the gateway's "
+                        "observer assumes it (default 0.2 ms)")
+    p.add_argument("--noise", type=float, default=None, metavar="M",
+                   help="encoder noise, standard deviation [m]")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log", metavar="FILE",
+                   help="raw frames; format from the suffix (.log candump, .asc, .blf, .csv)")
+    p.set_defaults(func=run)
+
+
+def gateway_config(args: argparse.Namespace) -> GatewayConfig:
+    base = load_settings(args.config).gateway if args.config else GatewayConfig()
+    timing = dataclasses.replace(base.timing, rate_hz=args.rate, drive_timing=args.drive_timing)
+    if args.transport_delay is not None:
+        timing = dataclasses.replace(timing, transport_delay_s=args.transport_delay)
+    return dataclasses.replace(base, controller=args.controller, gains=args.gains,
+                               scenario=args.scenario, jerk_limited=args.jerk_limited,
+                               limits=command_limits(args), timing=timing)
+
+
+def run(args: argparse.Namespace) -> int:
+    gw = gateway_config(args)
+    overrides = {} if args.noise is None else {"encoder_noise": args.noise}
+    plant = plant_config(args, **overrides)
+    drive = DriveConfig(period_s=gw.timing.period, timing=args.drive_timing, seed=args.seed)
+    stop = threading.Event()
+    install_stop_signals(stop)
+    if args.lockstep:
+        result = run_lockstep(gw, plant, drive, args.duration, log_path=args.log, stop=stop)
+    else:
+        result = run_realtime_demo(gw, plant, drive, args.duration, log_path=args.log, stop=stop)
+    finish(args, result)
+    return 0
+
+
+def finish(args: argparse.Namespace, result: RunResult) -> None:
+    if args.plot:
+        plot(args.plot, result)
+    if args.json:
+        print_json(result.summary())
+    else:
+        print_run_summary(result.summary())
+
+
+def plot(path: str, r: RunResult) -> None:
+    import numpy as np
+
+    from eha_hil.plotting import plot_run
+
+    rows = r.rows
+    sel = ~np.isnan(rows["t_scn"]) & ~np.isnan(rows["y"])   # controlled cycles with a sample
+    cfg = r.gateway.cfg
+    title = (f"{cfg.controller} over CAN ({r.mode}), {cfg.scenario}, {cfg.timing.rate_hz:g} Hz, "
+             f"gains {r.gateway.preset.name}")
+    plot_run(path, rows["t_scn"][sel] - rows["age"][sel], rows["ref_sample"][sel],
+             rows["y"][sel], rows["command"][sel], title, None,
+             rows["d"][sel] if cfg.controller == "eso" else None)

@@ -1,0 +1,61 @@
+"""``eha-hil sim``: the simulated EHA drive alone on a bus, standing in for the hardware.
+
+Runs the plant in real time, consumes EHA_SPEED_CMD, publishes EHA_ENCODER and
+EHA_DRIVE_STATUS, and keeps its own command watchdog. On ``vcan0`` or across processes over
+python-can-remote it is the other node for ``eha-hil run``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+
+from eha_hil.busio import BusConfig
+from eha_hil.runner import run_drive
+from eha_hil.settings import load_settings, with_overrides
+from sim_target.node import TIMINGS, DriveConfig
+from sim_target.plant import FIDELITIES
+
+from .common import add_bus_options, install_stop_signals, plant_config
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="the simulated drive alone on a bus",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", metavar="FILE.toml", help="bus settings as for 'eha-hil run'")
+    add_bus_options(p)
+    p.add_argument("--plant", choices=FIDELITIES, default="realistic")
+    p.add_argument("--plant-config", metavar="FILE.toml")
+    p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="sample rate")
+    p.add_argument("--timing", choices=TIMINGS, default="free")
+    p.add_argument("--watchdog", type=float, default=0.05, metavar="S")
+    p.add_argument("--noise", type=float, default=None, metavar="M")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--axis", type=int, default=None)
+    p.add_argument("--duration", type=float, default=None, metavar="S")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    s = load_settings(args.config) if args.config else None
+    bus = s.bus if s is not None else BusConfig()
+    if s is not None or any(v is not None for v in (args.interface, args.channel, args.bitrate)):
+        from eha_hil.settings import RunSettings
+
+        bus = with_overrides(RunSettings(bus=bus), interface=args.interface,
+                             channel=args.channel, bitrate=args.bitrate).bus
+    axis = args.axis if args.axis is not None else (s.axis if s is not None else 0)
+    plant = plant_config(args, **({} if args.noise is None else {"encoder_noise": args.noise}))
+    drive_cfg = DriveConfig(period_s=1.0 / args.rate, timing=args.timing,
+                            watchdog_s=args.watchdog, seed=args.seed)
+    stop = threading.Event()
+    install_stop_signals(stop)
+    drive = run_drive(plant, drive_cfg, bus, args.duration, stop,
+                      dbc=s.dbc if s is not None else None, axis=axis)
+    json.dump({"samples_sent": drive.samples_sent, "final_state": drive.drive_state.name,
+               "fault": drive.fault.name, "rx": drive.receiver.summary(),
+               "send_failures": drive.send_failures}, sys.stdout)
+    sys.stdout.write("\n")
+    return 0

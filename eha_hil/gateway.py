@@ -1,0 +1,458 @@
+"""The gateway: one control cycle over the bus, its state machine and its safety reactions.
+
+States (``EHA_GW_STATUS.GwState``)::
+
+    START -> WAIT_FEEDBACK -> ARMING -> RUNNING
+                 ^              |         |
+                 |              v         v
+                 +--- reset --- FAULT <---+        (any state) -> STOPPED on shutdown
+
+- WAIT_FEEDBACK: commands go out disabled at zero speed; ``feedback_samples`` consecutive valid
+  encoder samples move on.
+- ARMING: the observer starts at the measured position, the reference is the scenario joined
+  from that position at rest (:class:`~eha_hil.control.references.Blended`) over ``blend_s``.
+- RUNNING: the same law, the reference now the scenario itself.
+- FAULT: from the cycle a fault is detected every command is zero speed with Enable off. The
+  fault latches until a valid ``EHA_RESET_REQ`` (E2E-checked, so a stray frame cannot clear it)
+  or, opt-in, until ``rearm_delay_s`` has passed; either way the gateway waits for feedback anew.
+- STOPPED: shutdown; disabled zero-speed commands.
+
+Each cycle: drain the receive queue (every frame accepted or counted), take the newest valid
+encoder sample and its real age, run the detections, step the controller (arming and running
+only), send the command, record. Time comes in as an argument: the gateway reads no clock but a
+performance counter for its own compute time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+from eha_hil.busio import BusIO, wire_time_s
+from eha_hil.config import ConfigError, require_choice, require_non_negative, require_positive
+from eha_hil.control.factory import CONTROLLERS, make_controller, require_stable
+from eha_hil.control.gains import preset_for
+from eha_hil.control.limits import CommandLimits
+from eha_hil.control.references import SCENARIOS, Blended, JerkLimits, RefSample, scenario_reference
+from eha_hil.control.stability import StabilityReport, hydraulic_plant
+from eha_hil.protocol import FrameReceiver, Protocol, Received, Rejection
+from eha_hil.recorder import CycleRecorder
+from eha_hil.states import CONTROLLER_IDS, DriveState, FaultCode, GatewayState
+from sim_target.plant import EHAPlant, PlantConfig
+
+AGE_SOURCES = ("stamp", "receive")
+# A rejection of a consumed message counts towards the fault of its class.
+REJECTION_FAULT = {
+    Rejection.E2E_CRC: FaultCode.E2E_CRC,
+    Rejection.E2E_REPEAT: FaultCode.E2E_COUNTER,
+    Rejection.E2E_JUMP: FaultCode.E2E_COUNTER,
+    Rejection.WRONG_DLC: FaultCode.BAD_FRAME,
+    Rejection.OUT_OF_RANGE: FaultCode.BAD_FRAME,
+    Rejection.NON_FINITE: FaultCode.BAD_FRAME,
+    Rejection.DECODE_ERROR: FaultCode.BAD_FRAME,
+    Rejection.REMOTE_FRAME: FaultCode.BAD_FRAME,
+    Rejection.ERROR_FRAME: FaultCode.BUS_ERROR,
+}
+
+
+@dataclass(frozen=True)
+class TimingConfig:
+    rate_hz: float = 1000.0
+    # The observer's model: a command computed at a deadline acts this much later (compute
+    # plus the command frame on the wire).
+    transport_delay_s: float = 0.0002
+    # How the age of an encoder sample is known: "stamp" = now minus the SampleTime the drive
+    # wrote (drive and gateway share a clock: same host, or lock-step); "receive" = since the
+    # frame's bus timestamp, plus its wire time and the drive's sampling latency.
+    age_source: str = "stamp"
+    drive_latency_s: float = 0.0
+    # When the drive samples (sim_target.node): "free" on its own clock, so a sample is 0 to one
+    # period old; "sync" when the command arrives, so it is one period less the delay old.
+    drive_timing: str = "free"
+    # Real time only: the last part of each wait is spent polling the clock instead of
+    # sleeping. Sharper deadlines on a core of its own; on a shared machine it starves others.
+    spin_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        require_positive("timing.rate_hz", self.rate_hz)
+        require_non_negative("timing.spin_s", self.spin_s)
+        require_choice("timing.drive_timing", self.drive_timing, ("free", "sync"))
+        if self.rate_hz > 10_000:
+            raise ConfigError("timing.rate_hz", f"{self.rate_hz:g} Hz is beyond what a CAN loop "
+                                                f"carries (4 kHz at 100 % bus load)")
+        require_non_negative("timing.transport_delay_s", self.transport_delay_s)
+        require_choice("timing.age_source", self.age_source, AGE_SOURCES)
+        require_non_negative("timing.drive_latency_s", self.drive_latency_s)
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def sample_ages(self) -> tuple[float, ...]:
+        """Ages of the encoder sample at a deadline that the stability check must cover."""
+        if self.drive_timing == "sync":
+            return (max(0.0, self.period - self.transport_delay_s),)
+        return (0.0, self.period)
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    encoder_timeout_periods: int = 3     # ENCODER_TIMEOUT after this many periods without sample
+    bad_frame_limit: int = 5             # rejections of one class within the window trip it
+    bad_frame_window_s: float = 0.1
+    max_counter_delta: int = 3           # alive-counter jump tolerated (frames lost)
+    soft_limits_m: tuple[float, float] = (-0.095, 0.095)
+    brake_zone_m: float = 0.005          # commands towards a soft limit taper to 0 over this
+    tracking_error_m: float = 0.025      # beyond the 20 mm steps of the step scenario
+    tracking_error_time_s: float = 0.1
+    bus_error_cycles: int = 10           # consecutive failed sends before BUS_ERROR
+    auto_rearm: bool = False
+    rearm_delay_s: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.encoder_timeout_periods < 1:
+            raise ConfigError("safety.encoder_timeout_periods", "must be >= 1")
+        if self.bad_frame_limit < 1:
+            raise ConfigError("safety.bad_frame_limit", "must be >= 1")
+        require_positive("safety.bad_frame_window_s", self.bad_frame_window_s)
+        if not 1 <= self.max_counter_delta <= 14:
+            raise ConfigError("safety.max_counter_delta", "must lie in 1..14")
+        lo, hi = self.soft_limits_m
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ConfigError("safety.soft_limits_m", f"limits out of order or not finite: "
+                                                      f"[{lo}, {hi}]")
+        require_non_negative("safety.brake_zone_m", self.brake_zone_m)
+        if 2 * self.brake_zone_m >= hi - lo:
+            raise ConfigError("safety.brake_zone_m", "the two brake zones overlap")
+        require_positive("safety.tracking_error_m", self.tracking_error_m)
+        require_positive("safety.tracking_error_time_s", self.tracking_error_time_s)
+        if self.bus_error_cycles < 1:
+            raise ConfigError("safety.bus_error_cycles", "must be >= 1")
+        require_positive("safety.rearm_delay_s", self.rearm_delay_s)
+
+
+@dataclass(frozen=True)
+class ArmingConfig:
+    feedback_samples: int = 3
+    blend_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.feedback_samples < 1:
+            raise ConfigError("arming.feedback_samples", "must be >= 1")
+        require_non_negative("arming.blend_s", self.blend_s)
+
+
+@dataclass(frozen=True)
+class GatewayConfig:
+    controller: str = "eso"
+    gains: str = "auto"
+    scenario: str = "sine"
+    jerk_limited: bool = False
+    jerk_limits: JerkLimits = field(default_factory=JerkLimits)
+    limits: CommandLimits = field(default_factory=CommandLimits)
+    timing: TimingConfig = field(default_factory=TimingConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    arming: ArmingConfig = field(default_factory=ArmingConfig)
+    status_period_s: float = 0.02
+    # Nominal plant: g0 for the controller, and the linearised model of the stability check.
+    plant: PlantConfig = field(default_factory=PlantConfig)
+
+    def __post_init__(self) -> None:
+        require_choice("controller", self.controller, CONTROLLERS)
+        require_choice("scenario", self.scenario, SCENARIOS)
+        if not 0.01 <= self.status_period_s <= 0.1:
+            raise ConfigError("status_period_s", "the heartbeat runs at 10-100 Hz: "
+                                                 f"0.01..0.1 s, got {self.status_period_s}")
+        try:
+            preset = preset_for(self.gains, self.timing.rate_hz)
+        except ValueError as err:
+            raise ConfigError("gains", str(err)) from None
+        if self.controller == "eso" and preset.eso.observer == "continuous":
+            raise ConfigError("gains", f"preset {preset.name!r} uses the continuous observer, "
+                                       f"which needs update rates near 100 kHz and fresh "
+                                       f"samples; a CAN loop needs a discrete preset (auto, "
+                                       f"1khz, 2khz)")
+
+    def command_limits(self) -> CommandLimits:
+        lo, hi = self.safety.soft_limits_m
+        return dataclasses.replace(self.limits, soft_min=lo, soft_max=hi,
+                                   brake_zone=self.safety.brake_zone_m)
+
+
+@dataclass
+class FaultEvent:
+    code: FaultCode
+    t: float
+    detail: str
+
+    def as_dict(self) -> dict:
+        return {"code": self.code.name, "t": self.t, "detail": self.detail}
+
+
+class RejectionWindow:
+    """Counts rejections per fault class over a sliding time window."""
+
+    def __init__(self, window_s: float):
+        self.window_s = window_s
+        self._events: dict[FaultCode, deque] = {}
+
+    def add(self, code: FaultCode, t: float, n: int = 1) -> int:
+        q = self._events.setdefault(code, deque())
+        for _ in range(n):
+            q.append(t)
+        while q and q[0] <= t - self.window_s:
+            q.popleft()
+        return len(q)
+
+    def clear(self) -> None:
+        self._events.clear()
+
+
+class Gateway:
+    def __init__(self, cfg: GatewayConfig, protocol: Protocol, io: BusIO,
+                 recorder: CycleRecorder | None = None, bitrate: float = 1e6):
+        self.cfg = cfg
+        self.protocol = protocol
+        self.io = io
+        self.recorder = recorder or CycleRecorder()
+        self.ts = cfg.timing.period
+        nominal = EHAPlant(cfg.plant)
+        self.g0 = cfg.plant.g0
+        self._hydraulic = hydraulic_plant(*nominal.linearise(0.0))
+        self.preset = preset_for(cfg.gains, cfg.timing.rate_hz)
+        self.limits = cfg.command_limits()
+        self.controller = make_controller(cfg.controller, self.preset, cfg.timing.rate_hz,
+                                          self.g0, self.limits, cfg.timing.transport_delay_s)
+        self.receiver = FrameReceiver(protocol, ("EHA_ENCODER", "EHA_DRIVE_STATUS",
+                                                 "EHA_RESET_REQ"),
+                                      max_counter_delta=cfg.safety.max_counter_delta)
+        self.scenario = scenario_reference(cfg.scenario, jerk_limited=cfg.jerk_limited,
+                                           jerk_limits=cfg.jerk_limits, duration=math.inf)
+        self._encoder_wire_s = wire_time_s(8, bitrate)
+        self._status_every = max(1, round(cfg.status_period_s * cfg.timing.rate_hz))
+        self.state = GatewayState.START
+        self.fault = FaultCode.NONE
+        self.fault_events: list[FaultEvent] = []
+        self.first_safe_command_t: float | None = None
+        self.cycle_index = 0
+        self.overruns = 0
+        self._missing = 0
+        self._valid_streak = 0
+        self._last_seq: int | None = None
+        self._last_y: float | None = None
+        self._t_arm: float | None = None
+        self._reference = None
+        self._fault_since: float | None = None
+        self._tracking_over_since: float | None = None
+        self._rejections = RejectionWindow(cfg.safety.bad_frame_window_s)
+        self._reset_requested = False
+        self._t_prev: float | None = None
+        self.drive_state: DriveState | None = None
+
+    # -- start-up ----------------------------------------------------------------------------
+    def check_stability(self) -> StabilityReport:
+        """The check every run starts with, at each sample age the timing allows (raises
+        UnstableLoopError); the worst report is returned."""
+        c = self.cfg
+        reports = [require_stable(c.controller, self.preset, c.timing.rate_hz, self.g0,
+                                  c.timing.transport_delay_s, self.limits, self._hydraulic,
+                                  sample_age=age) for age in c.timing.sample_ages()]
+        return max(reports, key=lambda r: r.spectral_radius)
+
+    def request_reset(self) -> None:
+        """A local fault reset (the CLI's); the bus path is EHA_RESET_REQ."""
+        self._reset_requested = True
+
+    # -- the cycle ---------------------------------------------------------------------------
+    def cycle(self, t: float, lateness: float = 0.0, bus_now: float | None = None) -> None:
+        """One period at deadline ``t`` (gateway clock); ``bus_now`` for receive-time ages."""
+        t_start = time.perf_counter()
+        if self.state == GatewayState.START:
+            self.state = GatewayState.WAIT_FEEDBACK
+        if self._t_prev is not None:
+            skipped = round((t - self._t_prev) / self.ts) - 1
+            if skipped > 0:
+                self.overruns += skipped
+                if self.state in (GatewayState.ARMING, GatewayState.RUNNING):
+                    self.controller.skip_periods(skipped)
+        self._t_prev = t
+        sample = self._receive(t, bus_now if bus_now is not None else t)
+        y = age = math.nan
+        if sample is not None:
+            y, age = sample
+        self._detect_feedback(t, sample)
+        self._advance_state(t, sample)
+
+        command, enable, ref, ref_sample = 0.0, False, math.nan, math.nan
+        if self.state in (GatewayState.ARMING, GatewayState.RUNNING):
+            command, enable, ref = self._control(t, sample)
+            if sample is not None:
+                ref_sample = ref if age == 0.0 else self._reference.sample(
+                    t - self._t_arm - age).x
+        if not enable:
+            command = 0.0
+            if self.fault != FaultCode.NONE and self.first_safe_command_t is None:
+                self.first_safe_command_t = t
+        self._send_command(t, command, enable)
+        # Half a heartbeat out of phase with the drive's status (both start at t = 0): the two
+        # extra frames never land in one cycle.
+        if self.cycle_index % self._status_every == self._status_every // 2:
+            self._send_status(t)
+        compute = time.perf_counter() - t_start
+        self._record(t, lateness, compute, age, y, ref, ref_sample, command, enable)
+        self.cycle_index += 1
+
+    def shutdown(self, t: float, frames: int = 3) -> None:
+        """Stop: disabled zero-speed commands, sent even if the bus has been failing."""
+        self.state = GatewayState.STOPPED
+        for _ in range(frames):
+            self._send_command(t, 0.0, False, force=True)
+        self._send_status(t, force=True)
+
+    # -- receive -----------------------------------------------------------------------------
+    def _receive(self, t: float, bus_now: float) -> tuple[float, float] | None:
+        newest: Received | None = None
+        for msg in self.io.drain():
+            got = self.receiver.classify(msg)
+            if isinstance(got, Rejection):
+                code = REJECTION_FAULT.get(got)
+                if code is not None:
+                    n = self._rejections.add(code, t)
+                    if n >= self.cfg.safety.bad_frame_limit:
+                        self._trip(code, t, f"{n} frames rejected ({got.value}) within "
+                                            f"{self.cfg.safety.bad_frame_window_s:g} s")
+                continue
+            if got is None:
+                continue
+            if got.name == "EHA_ENCODER":
+                seq = int(got.values["SampleSeq"])
+                if seq == self._last_seq or got.values["EncoderStatus"] != 0:
+                    continue
+                newest = got
+                self._last_seq = seq
+            elif got.name == "EHA_DRIVE_STATUS":
+                self._on_drive_status(t, got.values)
+            elif got.name == "EHA_RESET_REQ" and int(got.values["Request"]) == 1:
+                self._reset_requested = True
+        if newest is None:
+            return None
+        y = float(newest.values["Position"])
+        if self.cfg.timing.age_source == "stamp":
+            now_us = int(round(t * 1e6))
+            age = (((now_us - int(newest.values["SampleTime"])) + 32768) % 65536 - 32768) / 1e6
+        else:
+            age = (bus_now - newest.timestamp) + self._encoder_wire_s \
+                + self.cfg.timing.drive_latency_s
+        return y, age
+
+    def _on_drive_status(self, t: float, values: dict) -> None:
+        self.drive_state = DriveState(int(values["DriveState"]))
+        if self.drive_state == DriveState.FAULT and self.state in (GatewayState.ARMING,
+                                                                   GatewayState.RUNNING):
+            self._trip(FaultCode.DRIVE_FAULT, t, f"drive reports fault {int(values['DriveFault'])}")
+
+    # -- detection and states ----------------------------------------------------------------
+    def _detect_feedback(self, t: float, sample: tuple[float, float] | None) -> None:
+        if sample is None:
+            self._missing += 1
+            self._valid_streak = 0
+        else:
+            self._missing = 0
+            self._valid_streak += 1
+            self._last_y = sample[0]
+        active = self.state in (GatewayState.ARMING, GatewayState.RUNNING)
+        if active and self._missing > self.cfg.safety.encoder_timeout_periods:
+            self._trip(FaultCode.ENCODER_TIMEOUT, t,
+                       f"no valid encoder sample for {self._missing} periods")
+        if self.io.consecutive_failures >= self.cfg.safety.bus_error_cycles:
+            self._trip(FaultCode.BUS_ERROR, t, f"{self.io.consecutive_failures} sends failed "
+                                               f"in a row: {self.io.last_error}")
+        if sample is not None and active:
+            lo, hi = self.cfg.safety.soft_limits_m
+            if not lo <= sample[0] <= hi:
+                self._trip(FaultCode.SOFT_LIMIT, t, f"position {sample[0]:.6f} m outside "
+                                                    f"[{lo}, {hi}]")
+
+    def _trip(self, code: FaultCode, t: float, detail: str) -> None:
+        if self.state in (GatewayState.FAULT, GatewayState.STOPPED):
+            return
+        self.state = GatewayState.FAULT
+        self.fault = code
+        self._fault_since = t
+        self.fault_events.append(FaultEvent(code, t, detail))
+
+    def _advance_state(self, t: float, sample: tuple[float, float] | None) -> None:
+        s = self.state
+        if s == GatewayState.FAULT:
+            rearm = (self.cfg.safety.auto_rearm and self._fault_since is not None
+                     and t - self._fault_since >= self.cfg.safety.rearm_delay_s)
+            if self._reset_requested or rearm:
+                self._reset_requested = False
+                self.fault = FaultCode.NONE
+                self._rejections.clear()
+                self.receiver.resync()
+                self._valid_streak = 0
+                self.state = GatewayState.WAIT_FEEDBACK
+            return
+        self._reset_requested = False
+        if s == GatewayState.WAIT_FEEDBACK and self._valid_streak >= self.cfg.arming.feedback_samples:
+            self._arm(t, sample[0])
+        elif s == GatewayState.ARMING and t - self._t_arm >= self.cfg.arming.blend_s:
+            self.state = GatewayState.RUNNING
+
+    def _arm(self, t: float, y0: float) -> None:
+        self.controller.reset(y0, 0.0)
+        self._t_arm = t
+        self._reference = Blended(self.scenario, y0, self.cfg.arming.blend_s)
+        self._tracking_over_since = None
+        self.state = GatewayState.ARMING
+
+    def scenario_time(self, t: float) -> float | None:
+        return None if self._t_arm is None else t - self._t_arm
+
+    def _control(self, t: float, sample: tuple[float, float] | None) -> tuple[float, bool, float]:
+        ref: RefSample = self._reference.sample(t - self._t_arm)
+        y, age = (None, 0.0) if sample is None else sample
+        u = self.controller.step(y, ref, age)
+        est = self.controller.estimates()
+        if not math.isfinite(u) or (est is not None and not all(map(math.isfinite, est))):
+            self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"controller output {u!r}")
+            return 0.0, False, ref.x
+        if sample is not None and self.state == GatewayState.RUNNING:
+            if abs(sample[0] - ref.x) > self.cfg.safety.tracking_error_m:
+                if self._tracking_over_since is None:
+                    self._tracking_over_since = t
+                elif t - self._tracking_over_since >= self.cfg.safety.tracking_error_time_s:
+                    self._trip(FaultCode.TRACKING_ERROR, t, f"|error| {abs(sample[0] - ref.x):.6f}"
+                                                            f" m beyond the bound for "
+                                                            f"{t - self._tracking_over_since:.3f} s")
+                    return 0.0, False, ref.x
+            else:
+                self._tracking_over_since = None
+        return u, True, ref.x
+
+    # -- send and record ---------------------------------------------------------------------
+    def _send_command(self, t: float, speed: float, enable: bool, force: bool = False) -> None:
+        values = {"Enable": int(enable), "MotorSpeedCmd": speed if enable else 0.0,
+                  "GwCycle": self.cycle_index & 0xFFFF}
+        self.io.send(self.protocol.speed_cmd.frame(values, timestamp=t), force=force)
+
+    def _send_status(self, t: float, force: bool = False) -> None:
+        values = {"GwState": int(self.state), "ActiveFault": int(self.fault),
+                  "Controller": CONTROLLER_IDS[self.cfg.controller],
+                  "LoopOverruns": min(self.overruns, 65535),
+                  "RejectedFrames": min(self.receiver.rejected_total, 65535)}
+        self.io.send(self.protocol.gw_status.frame(values, timestamp=t), force=force)
+
+    def _record(self, t, lateness, compute, age, y, ref, ref_sample, command, enable) -> None:
+        est = self.controller.estimates() if self._t_arm is not None else None
+        x1, x2, x3, d = est if est is not None else (math.nan,) * 4
+        t_scn = math.nan if self._t_arm is None else t - self._t_arm
+        # One tuple into the preallocated row: the order of recorder.CYCLE_FIELDS.
+        self.recorder.append((t, t_scn, lateness, compute, age, y, ref, ref_sample, command,
+                              enable, int(self.state), int(self.fault), x1, x2, x3, d,
+                              getattr(self.controller, "kd", math.nan),
+                              self.receiver.rejected_total, self.io.send_failures))

@@ -1,0 +1,106 @@
+"""E2E-protected encoding and decoding of one message, through cantools.
+
+Encoding is strict (cantools refuses out-of-range values, naming signal, bound and value), then
+AUTOSAR E2E profile 2 protection: ``cantools.autosar.compute_profile2_crc`` over bytes 1..7 and
+the data ID that the alive counter selects. Decoding never raises: a frame that fails any check
+comes back as a :class:`Rejection`, which the caller counts.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import Enum
+from typing import Any
+
+import can
+from cantools.autosar import compute_profile2_crc
+from cantools.database.errors import DecodeError
+
+from .schema import MESSAGES, MessageSpec, Schema
+
+
+class Rejection(str, Enum):
+    UNKNOWN_ID = "unknown_id"        # outside the schema (or an extended identifier)
+    ERROR_FRAME = "error_frame"
+    REMOTE_FRAME = "remote_frame"
+    WRONG_DLC = "wrong_dlc"
+    E2E_CRC = "e2e_crc"
+    E2E_REPEAT = "e2e_repeat"        # alive counter did not advance
+    E2E_JUMP = "e2e_jump"            # alive counter jumped beyond the tolerance
+    OUT_OF_RANGE = "out_of_range"    # decodes, but a value lies outside the DBC min/max
+    NON_FINITE = "non_finite"
+    DECODE_ERROR = "decode_error"
+
+
+class MessageCodec:
+    """Encode/decode of one message of one axis."""
+
+    def __init__(self, spec: MessageSpec):
+        self.spec = spec
+        self.message = spec.message
+        self.frame_id = spec.frame_id
+        self.name = spec.message.name
+        self.length = spec.message.length
+        # Bounds widened by a rounding tolerance, computed once: the per-frame check is plain
+        # comparisons. Integer-coded signals always decode finite; only float ones are checked.
+        self._ranges = [(s.name, s.minimum - 1e-9 * max(1.0, abs(s.minimum)),
+                         s.maximum + 1e-9 * max(1.0, abs(s.maximum)))
+                        for s in spec.message.signals
+                        if s.minimum is not None and s.maximum is not None]
+        self._floats = [s.name for s in spec.message.signals if s.is_float]
+        self._tx_counter = 0
+
+    def crc(self, payload: bytes | bytearray, counter: int) -> int:
+        return compute_profile2_crc(payload, self.spec.data_ids[counter & 0x0F])
+
+    def encode(self, values: dict[str, Any], counter: int) -> bytes:
+        """Payload with counter and CRC; raises cantools' EncodeError on a bad value."""
+        payload = bytearray(self.message.encode({**values, "E2E_CRC": 0, "E2E_Counter": counter},
+                                                strict=True))
+        payload[0] = self.crc(payload, counter)
+        return bytes(payload)
+
+    def frame(self, values: dict[str, Any], timestamp: float = 0.0) -> can.Message:
+        """The next frame of this sender: the alive counter advances by one per frame."""
+        data = self.encode(values, self._tx_counter)
+        self._tx_counter = (self._tx_counter + 1) & 0x0F
+        return can.Message(arbitration_id=self.frame_id, data=data, is_extended_id=False,
+                           timestamp=timestamp)
+
+    def decode(self, data: bytes | bytearray) -> dict[str, float] | Rejection:
+        """Signal values of a protected payload, or the reason it is rejected."""
+        if len(data) != self.length:
+            return Rejection.WRONG_DLC
+        counter = data[1] & 0x0F
+        if self.crc(data, counter) != data[0]:
+            return Rejection.E2E_CRC
+        try:
+            values = self.message.decode(data, decode_choices=False, allow_truncated=False,
+                                         allow_excess=False)
+        except (DecodeError, ValueError):
+            return Rejection.DECODE_ERROR
+        for name in self._floats:
+            if not math.isfinite(values[name]):
+                return Rejection.NON_FINITE
+        for name, lo, hi in self._ranges:
+            v = values[name]
+            if v < lo or v > hi:
+                return Rejection.OUT_OF_RANGE
+        return values
+
+
+class Protocol:
+    """The codecs of every message of one axis, and the identifier map."""
+
+    def __init__(self, schema: Schema):
+        self.schema = schema
+        self.codecs = {name: MessageCodec(schema[name]) for name in MESSAGES}
+        self.by_id = {c.frame_id: c for c in self.codecs.values()}
+        self.speed_cmd = self.codecs["EHA_SPEED_CMD"]
+        self.encoder = self.codecs["EHA_ENCODER"]
+        self.drive_status = self.codecs["EHA_DRIVE_STATUS"]
+        self.gw_status = self.codecs["EHA_GW_STATUS"]
+        self.reset_req = self.codecs["EHA_RESET_REQ"]
+
+    def ids_of(self, names) -> list[int]:
+        return [self.codecs[n].frame_id for n in names]

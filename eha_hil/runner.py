@@ -1,0 +1,407 @@
+"""The imperative shell: clocks, threads and buses around the gateway and the drive node.
+
+One code path, two clocks. The gateway and the drive node are the same objects in every run;
+what differs is who supplies the time:
+
+- :func:`run_lockstep`: one thread, simulated time. Each period the drive takes the commands
+  that arrived (sent at the previous deadline, arriving ``transport_delay`` later), integrates
+  to the deadline and publishes its sample; then the gateway runs its cycle. Deterministic.
+- :func:`run_realtime_demo`: gateway and drive each in a thread on its own
+  :class:`~eha_hil.clock.MonotonicClock`, over python-can's virtual bus.
+- :func:`run_gateway` and :func:`run_drive`: one node on a real bus (SocketCAN, remote, ...)
+  until a duration passes or ``stop`` is set; the other node is whatever is on the bus.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import gc
+import math
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+import numpy as np
+
+from eha_hil.busio import BusConfig, BusIO, open_bus
+from eha_hil.clock import MonotonicClock, SimClock
+from eha_hil.config import ConfigError
+from eha_hil.control.stability import StabilityReport
+from eha_hil.gateway import Gateway, GatewayConfig
+from eha_hil.metrics import SINE_SKIP_S, rms, step_metrics
+from eha_hil.protocol import Protocol, load_schema
+from eha_hil.recorder import CycleRecorder
+from eha_hil.states import GatewayState
+from sim_target.node import DriveConfig, DriveNode
+from sim_target.plant import PlantConfig
+
+GATEWAY_RX = ("EHA_ENCODER", "EHA_DRIVE_STATUS", "EHA_RESET_REQ")
+DRIVE_RX = ("EHA_SPEED_CMD",)
+
+
+# -- frame log -------------------------------------------------------------------------------
+class FrameLog:
+    """Raw frames of the bus to a file; the format follows the suffix as python-can's writers
+    do (``.log`` candump, ``.asc``, ``.blf``, ``.csv``, ``.trc``, ...). Closed on every exit path."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        try:
+            self.writer = can.Logger(str(self.path))
+        except ValueError as err:
+            raise ConfigError("--log", f"{self.path}: {err}") from None
+        self.frames = 0
+
+    def write(self, msg: can.Message) -> None:
+        self.writer.on_message_received(msg)
+        self.frames += 1
+
+    def close(self) -> None:
+        self.writer.stop()
+
+
+# -- fixed-rate loop ---------------------------------------------------------------------------
+def run_fixed_rate(clock: MonotonicClock, period: float,
+                   cycle: Callable[[float, float], None], stop: threading.Event,
+                   cycles: int | None = None, t0: float | None = None) -> int:
+    """Call ``cycle(deadline, lateness)`` at absolute deadlines ``t0 + k*period``.
+
+    Never ``sleep(period)``: each wait is towards an absolute deadline, so lateness does not
+    accumulate. A cycle that wakes more than a period late skips the deadlines already passed
+    rather than bursting to catch up; the skipped deadlines are counted and returned.
+    """
+    t0 = clock.now() if t0 is None else t0
+    k = 0
+    missed = 0
+    while not stop.is_set() and (cycles is None or k < cycles):
+        deadline = t0 + k * period
+        woke = clock.sleep_until(deadline)
+        late = woke - deadline
+        if late >= period:
+            skipped = int(late // period)
+            missed += skipped
+            k += skipped
+            deadline = t0 + k * period
+            late = woke - deadline
+        cycle(deadline, late)
+        k += 1
+    return missed
+
+
+@contextlib.contextmanager
+def realtime_gc():
+    """No garbage-collector pause inside the loop: what exists at start is frozen out of the
+    collector's reach and collection is off until the run ends (per-cycle garbage is freed by
+    reference counting)."""
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
+        gc.unfreeze()
+
+
+def drain(bus: can.BusABC, limit: int = 1024) -> list[can.Message]:
+    out = []
+    for _ in range(limit):
+        msg = bus.recv(0.0)
+        if msg is None:
+            break
+        out.append(msg)
+    return out
+
+
+def virtual_channel() -> str:
+    """A fresh in-process channel, so that concurrent runs never hear each other."""
+    return f"eha-{uuid.uuid4().hex[:12]}"
+
+
+# -- results -----------------------------------------------------------------------------------
+@dataclass
+class RunResult:
+    gateway: Gateway
+    rows: np.ndarray
+    stability: StabilityReport
+    mode: str
+    missed_cycles: int = 0
+    wall_time_s: float = 0.0
+    drive: DriveNode | None = None
+    log: FrameLog | None = None
+    extra: dict = field(default_factory=dict)
+
+    def tracking(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(scenario time at the sample, measured position, reference there) while controlled."""
+        r = self.rows
+        sel = np.isin(r["state"], (GatewayState.ARMING, GatewayState.RUNNING)) & ~np.isnan(r["y"])
+        sel &= ~np.isnan(r["ref_sample"])
+        return r["t_scn"][sel] - r["age"][sel], r["y"][sel], r["ref_sample"][sel]
+
+    def summary(self) -> dict:
+        gw = self.gateway
+        cfg = gw.cfg
+        t_scn, y, ref = self.tracking()
+        window = t_scn >= (SINE_SKIP_S if cfg.scenario == "sine" else 0.0)
+        err = (y - ref)[window]
+        rows = self.rows
+        lat = rows["lateness"]
+        comp = rows["compute"]
+        faults = [e.as_dict() for e in gw.fault_events]
+        out = {
+            "mode": self.mode,
+            "controller": cfg.controller,
+            "scenario": cfg.scenario,
+            "rate_hz": cfg.timing.rate_hz,
+            "gains": gw.preset.name,
+            "stable": self.stability.stable,
+            "spectral_radius": self.stability.spectral_radius,
+            "rms_error_m": rms(err) if err.size else None,
+            "max_error_m": float(np.max(np.abs(err))) if err.size else None,
+            "cycles": int(rows.size),
+            "missed_cycles": int(self.missed_cycles),
+            "final_state": gw.state.name,
+            "fault_events": faults,
+            "first_safe_command_after_fault_s": None,
+            "max_abs_command_after_fault_rad_s": None,
+            "timing": {
+                "lateness_p50_s": _pct(lat, 50), "lateness_p99_s": _pct(lat, 99),
+                "lateness_max_s": float(np.max(lat)) if lat.size else None,
+                "compute_p50_s": _pct(comp, 50), "compute_p99_s": _pct(comp, 99),
+                "encoder_age_p50_s": _pct(rows["age"][~np.isnan(rows["age"])], 50),
+            },
+            "frames": {"gateway_rx": gw.receiver.summary(), "sent": gw.io.sent,
+                       "send_failures": gw.io.send_failures},
+            "wall_time_s": self.wall_time_s,
+        }
+        if faults:
+            t_fault = gw.fault_events[0].t
+            if gw.first_safe_command_t is not None:
+                out["first_safe_command_after_fault_s"] = gw.first_safe_command_t - t_fault
+            after = rows["t"] >= t_fault
+            out["max_abs_command_after_fault_rad_s"] = (
+                float(np.max(np.abs(rows["command"][after]))) if after.any() else 0.0)
+        if cfg.scenario == "step" and t_scn.size:
+            segs = gw.scenario.steps(float(t_scn[-1]))
+            out["steps"] = [step_metrics(t_scn, y, s._replace(t_end=min(s.t_end, t_scn[-1])))
+                            .as_dict() for s in segs if s.t_start < t_scn[-1] - 0.25]
+        if self.drive is not None:
+            out["drive"] = {"samples_sent": self.drive.samples_sent,
+                            "final_state": self.drive.drive_state.name,
+                            "fault": self.drive.fault.name,
+                            "rx": self.drive.receiver.summary()}
+        if self.log is not None:
+            out["log"] = {"path": str(self.log.path), "frames": self.log.frames}
+        out.update(self.extra)
+        return out
+
+
+def _pct(x: np.ndarray, q: float) -> float | None:
+    x = x[np.isfinite(x)]
+    return float(np.percentile(x, q)) if x.size else None
+
+
+# -- lock-step ---------------------------------------------------------------------------------
+def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
+                 duration: float, transport_delay: float | None = None,
+                 log_path: str | Path | None = None, dbc: str | Path | None = None,
+                 on_cycle: Callable[[int, Gateway, DriveNode], None] | None = None,
+                 stop: threading.Event | None = None) -> RunResult:
+    """Gateway and drive over the virtual bus in simulated time (see the module docstring).
+
+    ``transport_delay`` (default: the gateway's model of it) is from a deadline to the command
+    acting in the drive. ``on_cycle`` is called before each gateway cycle (fault injection).
+    """
+    ts = gw_cfg.timing.period
+    delay = gw_cfg.timing.transport_delay_s if transport_delay is None else transport_delay
+    if not 0 <= delay < ts:
+        raise ConfigError("transport_delay", f"lock-step needs 0 <= delay < one period, got {delay}")
+    schema = load_schema(dbc)
+    clock = SimClock()
+    channel = virtual_channel()
+    n = int(round(duration * gw_cfg.timing.rate_hz))
+    wall0 = time.perf_counter()
+    with ExitStack() as stack:
+        # preserve_timestamps: frames carry the sender's simulated time, not the wall clock.
+        gw_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel,
+                                             preserve_timestamps=True))
+        drive_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel,
+                                                preserve_timestamps=True))
+        log = log_bus = None
+        if log_path is not None:
+            log_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
+            log = FrameLog(log_path)
+            stack.callback(log.close)
+        drive = DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send, start_time=0.0)
+        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16))
+        stability = gateway.check_stability()
+        t = 0.0
+        for k in range(n):
+            if stop is not None and stop.is_set():
+                break
+            t = k * ts
+            clock.sleep_until(t)
+            for msg in drain(drive_bus):
+                drive.on_frame(msg, msg.timestamp + delay)
+            drive.advance_to(t)
+            if on_cycle is not None:
+                on_cycle(k, gateway, drive)
+            gateway.cycle(t, 0.0, clock.bus_time())
+            if log is not None:
+                for msg in drain(log_bus):
+                    log.write(msg)
+        t_end = t + ts
+        gateway.shutdown(t_end)
+        for msg in drain(drive_bus):
+            drive.on_frame(msg, msg.timestamp + delay)
+        drive.advance_to(t_end + ts)
+        if log is not None:
+            for msg in drain(log_bus):
+                log.write(msg)
+    return RunResult(gateway, gateway.recorder.rows(), stability, "lockstep",
+                     wall_time_s=time.perf_counter() - wall0, drive=drive, log=log,
+                     extra={"transport_delay_s": delay, "drive_timing": drive_cfg.timing})
+
+
+# -- real time -------------------------------------------------------------------------------
+class _DriveThread(threading.Thread):
+    def __init__(self, drive_factory: Callable[[float], DriveNode], bus: can.BusABC,
+                 clock: MonotonicClock, period: float, stop: threading.Event):
+        super().__init__(name="eha-drive", daemon=True)
+        self.bus, self.clock, self.period, self.stop_event = bus, clock, period, stop
+        self.drive = drive_factory(clock.now())
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        def tick(deadline: float, late: float) -> None:
+            now = self.clock.now()
+            for msg in drain(self.bus):
+                self.drive.on_frame(msg, self.clock.to_local(msg.timestamp))
+            self.drive.advance_to(now)
+
+        try:
+            run_fixed_rate(self.clock, self.period, tick, self.stop_event, t0=self.drive.t)
+        except BaseException as err:  # reported by the caller, never lost with the thread
+            self.error = err
+
+
+def _start_log(stack: ExitStack, bus_factory: Callable[[], can.BusABC],
+               log_path: str | Path | None) -> FrameLog | None:
+    if log_path is None:
+        return None
+    log = FrameLog(log_path)
+    stack.callback(log.close)
+    bus = bus_factory()
+    stack.callback(bus.shutdown)
+    notifier = can.Notifier(bus, [log.write], timeout=0.05)
+    stack.callback(notifier.stop)      # runs before bus.shutdown: the thread must stop first
+    return log
+
+
+def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
+                      duration: float, log_path: str | Path | None = None,
+                      dbc: str | Path | None = None, stop: threading.Event | None = None,
+                      spin_s: float = 0.0) -> RunResult:
+    """Gateway and simulated drive in two threads, each on its own clock, virtual bus."""
+    schema = load_schema(dbc)
+    channel = virtual_channel()
+    stop = stop or threading.Event()
+    drive_stop = threading.Event()
+    n = int(round(duration * gw_cfg.timing.rate_hz))
+    wall0 = time.perf_counter()
+    with ExitStack() as stack:
+        log = _start_log(stack, lambda: can.Bus(interface="virtual", channel=channel), log_path)
+        gw_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
+        drive_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
+        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16))
+        stability = gateway.check_stability()
+        drive_clock, gw_clock = MonotonicClock(spin_s), MonotonicClock(spin_s)
+        drive_thread = _DriveThread(
+            lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,
+                                 start_time=t0),
+            drive_bus, drive_clock, drive_cfg.period_s, drive_stop)
+        # The two threads share one interpreter: start the gateway's deadlines half a drive
+        # period after the drive's, so that their cycles interleave instead of contending.
+        t0 = drive_thread.drive.t + 0.5 * drive_cfg.period_s + 0.01
+        missed = 0
+        with realtime_gc():
+            drive_thread.start()
+            stack.callback(drive_thread.join, 2.0)
+            stack.callback(drive_stop.set)
+            try:
+                missed = run_fixed_rate(
+                    gw_clock, gw_cfg.timing.period,
+                    lambda deadline, late: gateway.cycle(deadline, late, gw_clock.bus_time()),
+                    stop, cycles=n, t0=t0)
+            finally:
+                gateway.shutdown(gw_clock.now())
+                time.sleep(max(0.01, 3 * drive_cfg.period_s))   # let the drive act on the stop
+        if drive_thread.error is not None:
+            raise drive_thread.error
+    return RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
+                     missed_cycles=missed, wall_time_s=time.perf_counter() - wall0,
+                     drive=drive_thread.drive, log=log,
+                     extra={"drive_timing": drive_cfg.timing})
+
+
+def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | None,
+                stop: threading.Event, log_path: str | Path | None = None,
+                dbc: str | Path | None = None, axis: int = 0,
+                on_start: Callable[[Gateway], None] | None = None) -> RunResult:
+    """The gateway against whatever drive is on the configured bus, until ``stop``."""
+    schema = load_schema(dbc, axis)
+    protocol = Protocol(schema)
+    rx_ids = protocol.ids_of(GATEWAY_RX)
+    n = None if duration is None else int(round(duration * gw_cfg.timing.rate_hz))
+    capacity = n + 16 if n is not None else int(600 * gw_cfg.timing.rate_hz)
+    clock = MonotonicClock(gw_cfg.timing.spin_s)
+    wall0 = time.perf_counter()
+    missed = 0
+    with ExitStack() as stack:
+        log = _start_log(stack, lambda: open_bus(bus_cfg, []), log_path)
+        bus = open_bus(bus_cfg, rx_ids)
+        stack.callback(bus.shutdown)
+        gateway = Gateway(gw_cfg, protocol, BusIO(bus), CycleRecorder(capacity),
+                          bitrate=bus_cfg.bitrate)
+        stability = gateway.check_stability()
+        if on_start is not None:
+            on_start(gateway)
+        try:
+            with realtime_gc():
+                missed = run_fixed_rate(
+                    clock, gw_cfg.timing.period,
+                    lambda deadline, late: gateway.cycle(deadline, late, clock.bus_time()),
+                    stop, cycles=n)
+        finally:
+            gateway.shutdown(clock.now())
+    return RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
+                     missed_cycles=missed, wall_time_s=time.perf_counter() - wall0, log=log)
+
+
+def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig,
+              duration: float | None, stop: threading.Event, dbc: str | Path | None = None,
+              axis: int = 0, spin_s: float = 0.0) -> DriveNode:
+    """The simulated drive alone on a bus, standing in for the hardware."""
+    schema = load_schema(dbc, axis)
+    protocol = Protocol(schema)
+    clock = MonotonicClock(spin_s)
+    cycles = None if duration is None else int(math.ceil(duration / drive_cfg.period_s))
+    with ExitStack() as stack:
+        bus = open_bus(bus_cfg, protocol.ids_of(DRIVE_RX))
+        stack.callback(bus.shutdown)
+        drive = DriveNode(plant_cfg, drive_cfg, protocol, bus.send, start_time=clock.now())
+
+        def tick(deadline: float, late: float) -> None:
+            now = clock.now()
+            for msg in drain(bus):
+                drive.on_frame(msg, clock.to_local(msg.timestamp))
+            drive.advance_to(now)
+
+        with realtime_gc():
+            run_fixed_rate(clock, drive_cfg.period_s, tick, stop, cycles=cycles, t0=drive.t)
+    return drive

@@ -1,0 +1,82 @@
+"""The configuration file of ``eha-hil run`` (and ``demo --config``): TOML, refused by field.
+
+    [bus]       interface, channel, bitrate, kernel_filters, [bus.options] passed to can.Bus
+    [gateway]   controller, gains, scenario, jerk_limited, status_period_s, axis, dbc,
+                duration_s (0: until stopped), log
+    [timing]    rate_hz, transport_delay_s, age_source, drive_latency_s, drive_timing
+    [limits]    w_max, slew_max
+    [safety]    encoder_timeout_periods, bad_frame_limit, bad_frame_window_s, soft_limits_m, ...
+    [arming]    feedback_samples, blend_s
+    [plant]     the nominal plant the controller's g0 and the stability check come from
+
+Every key is optional; an unknown key or a bad value refuses to start with its dotted name.
+``tools/gateway.toml`` is a complete example with the defaults.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from eha_hil.busio import BusConfig
+from eha_hil.config import ConfigError, from_mapping, load_toml
+from eha_hil.control.limits import CommandLimits
+from eha_hil.gateway import ArmingConfig, GatewayConfig, SafetyConfig, TimingConfig
+from sim_target.plant import PlantConfig
+
+RUN_KEYS = ("axis", "dbc", "duration_s", "log")
+SECTIONS = ("bus", "gateway", "timing", "limits", "safety", "arming", "plant")
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    gateway: GatewayConfig = field(default_factory=GatewayConfig)
+    bus: BusConfig = field(default_factory=BusConfig)
+    axis: int = 0
+    dbc: str | None = None
+    duration_s: float | None = None
+    log: str | None = None
+
+
+def settings_from_mapping(doc: dict[str, Any]) -> RunSettings:
+    for key in doc:
+        if key not in SECTIONS:
+            raise ConfigError(key, f"unknown section (known: {', '.join(SECTIONS)})")
+    gw_table = dict(doc.get("gateway", {}))
+    run = {k: gw_table.pop(k) for k in RUN_KEYS if k in gw_table}
+    gw_fields: dict[str, Any] = {}
+    for name, cls in (("timing", TimingConfig), ("safety", SafetyConfig),
+                      ("arming", ArmingConfig), ("limits", CommandLimits)):
+        if name in doc:
+            gw_fields[name] = from_mapping(cls, doc[name], prefix=name)
+    if "plant" in doc:
+        gw_fields["plant"] = PlantConfig.from_mapping(doc["plant"])
+    base = GatewayConfig(**gw_fields) if gw_fields else GatewayConfig()
+    gateway = from_mapping(GatewayConfig, gw_table, prefix="gateway", base=base)
+    bus = from_mapping(BusConfig, doc.get("bus", {}), prefix="bus")
+    axis = run.get("axis", 0)
+    if not isinstance(axis, int) or isinstance(axis, bool) or not 0 <= axis < 16:
+        raise ConfigError("gateway.axis", f"must be an integer in 0..15, got {axis!r}")
+    duration = run.get("duration_s")
+    if duration is not None:
+        if isinstance(duration, bool) or not isinstance(duration, int | float) or duration < 0:
+            raise ConfigError("gateway.duration_s", f"must be a number >= 0, got {duration!r}")
+        duration = float(duration) or None
+    for key in ("dbc", "log"):
+        if key in run and not isinstance(run[key], str):
+            raise ConfigError(f"gateway.{key}", f"must be a path string, got {run[key]!r}")
+    return RunSettings(gateway, bus, axis, run.get("dbc"), duration, run.get("log"))
+
+
+def load_settings(path: str | Path) -> RunSettings:
+    return settings_from_mapping(load_toml(path))
+
+
+def with_overrides(s: RunSettings, **bus: Any) -> RunSettings:
+    """Command-line bus options on top of the file's."""
+    changes = {k: v for k, v in bus.items() if v is not None}
+    if not changes:
+        return s
+    return dataclasses.replace(s, bus=dataclasses.replace(s.bus, **changes))

@@ -1,0 +1,228 @@
+"""The simulated EHA drive as a CAN node: owns the plant, speaks the DBC protocol.
+
+Like a real drive it consumes ``EHA_SPEED_CMD``, publishes ``EHA_ENCODER`` and
+``EHA_DRIVE_STATUS``, and guards itself with a command watchdog: no valid command for
+``watchdog_s`` (50 ms by default) and the motor is brought to zero speed with ``CMD_TIMEOUT``
+reported. The fault clears on a valid command with Enable = 0; Enable = 1 then re-enables.
+
+Timing of the encoder samples relative to the gateway:
+
+``free``
+    The drive samples on its own clock every ``period_s`` (at ``sample_phase_s`` + j*period).
+    The gateway uses the newest sample and its age; from sample to command the delay is the
+    age (0 to one period, drifting with the clocks) plus compute and bus time.
+``sync``
+    The command frame is the SYNC (as a CANopen drive does with synchronous PDOs): when a
+    command takes effect the drive samples its encoder in the same instant and sends it. The
+    gateway's next cycle uses that sample, so the delay from sample to the next command taking
+    effect is exactly one period, with no jitter and no extra frame on the bus.
+
+The node is clock-free: :meth:`advance_to` integrates the plant up to a time it is given, and
+:meth:`on_frame` takes each received frame with its arrival time. A lock-step runner and a
+real-time thread drive the same object; only who supplies the times differs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from eha_hil.config import ConfigError, require_choice, require_non_negative, require_positive
+from eha_hil.protocol import FrameReceiver, Protocol, Received
+from eha_hil.states import DriveFault, DriveState
+from sim_target.encoder import Encoder
+from sim_target.plant import EHAPlant, PlantConfig
+
+TIMINGS = ("free", "sync")
+POSITION_RANGE = 0.5     # the EHA_ENCODER Position signal covers +-0.5 m
+PRESSURE_RANGE = (-40.96e6, 40.94e6)
+
+
+@dataclass(frozen=True)
+class DriveConfig:
+    period_s: float = 1e-3          # encoder sample period in free timing
+    timing: str = "free"
+    sample_phase_s: float = 0.0     # free timing: samples at phase + j*period on the drive clock
+    watchdog_s: float = 0.05
+    status_period_s: float = 0.02
+    apply_latency_s: float = 0.0    # from a command's arrival to the motor acting on it
+    max_counter_delta: int = 3
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        require_positive("period_s", self.period_s)
+        require_choice("timing", self.timing, TIMINGS)
+        require_non_negative("sample_phase_s", self.sample_phase_s)
+        require_positive("watchdog_s", self.watchdog_s)
+        require_positive("status_period_s", self.status_period_s)
+        require_non_negative("apply_latency_s", self.apply_latency_s)
+        if not 1 <= self.max_counter_delta <= 14:
+            raise ConfigError("max_counter_delta", f"must lie in 1..14, got {self.max_counter_delta}")
+
+
+@dataclass
+class DriveRecord:
+    """True plant state at each encoder sample (for validation and metrics, not on the bus)."""
+
+    capacity: int
+    t: np.ndarray = field(init=False)
+    xp: np.ndarray = field(init=False)
+    xv: np.ndarray = field(init=False)
+    command: np.ndarray = field(init=False)
+    n: int = 0
+
+    def __post_init__(self) -> None:
+        self.t = np.zeros(self.capacity)
+        self.xp = np.zeros(self.capacity)
+        self.xv = np.zeros(self.capacity)
+        self.command = np.zeros(self.capacity)
+
+    def add(self, t: float, xp: float, xv: float, command: float) -> None:
+        i = self.n % self.capacity
+        self.t[i], self.xp[i], self.xv[i], self.command[i] = t, xp, xv, command
+        self.n += 1
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        if self.n <= self.capacity:
+            sl = slice(0, self.n)
+            return {k: getattr(self, k)[sl].copy() for k in ("t", "xp", "xv", "command")}
+        i = self.n % self.capacity
+        return {k: np.roll(getattr(self, k), -i) for k in ("t", "xp", "xv", "command")}
+
+
+class DriveNode:
+    def __init__(self, plant_config: PlantConfig, config: DriveConfig, protocol: Protocol,
+                 send: Callable[[can.Message], None], start_time: float = 0.0,
+                 record_capacity: int = 120_000):
+        self.config = config
+        self.plant = EHAPlant(plant_config)
+        self.encoder = Encoder(plant_config.encoder_resolution, plant_config.encoder_noise,
+                               config.seed)
+        self.protocol = protocol
+        self.receiver = FrameReceiver(protocol, ("EHA_SPEED_CMD",),
+                                      max_counter_delta=config.max_counter_delta)
+        self._send = send
+        self.t = start_time
+        self.state = self.plant.initial_state()
+        self.load = plant_config.FL
+        self.drive_state = DriveState.READY
+        self.fault = DriveFault.NONE
+        self.speed_setpoint = 0.0
+        self.enabled = False
+        self.last_valid_command: float | None = None
+        self._pending: list[tuple[float, float, bool]] = []   # (apply time, speed, enable)
+        self._seq = 0
+        self._t0 = start_time
+        self._sample_index = 0      # schedules by index, not by accumulation: no drift
+        self._status_index = 0
+        self.samples_sent = 0
+        self.send_failures = 0
+        self.record = DriveRecord(record_capacity)
+
+    # -- inputs ------------------------------------------------------------------------------
+    def on_frame(self, msg: can.Message, arrival: float) -> None:
+        """A frame from the bus, arrived at ``arrival`` on the drive clock."""
+        got = self.receiver.classify(msg)
+        if not isinstance(got, Received):
+            return
+        speed = float(got.values["MotorSpeedCmd"])
+        enable = bool(got.values["Enable"])
+        self._pending.append((max(arrival, self.t) + self.config.apply_latency_s, speed, enable))
+        self._pending.sort(key=lambda p: p[0])
+
+    # -- time --------------------------------------------------------------------------------
+    def advance_to(self, t_end: float) -> None:
+        """Integrate the plant to ``t_end``, acting on every event on the way, in time order.
+
+        An event scheduled within a nanosecond of ``t_end`` belongs to this call: a sample due
+        at the deadline a lock-step gateway reads is never lost to rounding.
+        """
+        while True:
+            t_event, kind = self._next_event()
+            if t_event > t_end + 1e-9:
+                break
+            self._integrate_to(t_event)
+            if kind == "command":
+                self._apply_command()
+            elif kind == "sample":
+                self._sample()
+                self._sample_index += 1
+            elif kind == "status":
+                self._send_status()
+                self._status_index += 1
+            else:
+                self._watchdog_trip()
+        self._integrate_to(t_end)
+
+    def _next_event(self) -> tuple[float, str]:
+        c = self.config
+        events = [(self._t0 + self._status_index * c.status_period_s, "status")]
+        if self._pending:
+            events.append((self._pending[0][0], "command"))
+        if c.timing == "free":
+            events.append((self._t0 + c.sample_phase_s + self._sample_index * c.period_s,
+                           "sample"))
+        if self.drive_state == DriveState.ENABLED and self.last_valid_command is not None:
+            events.append((self.last_valid_command + self.config.watchdog_s, "watchdog"))
+        return min(events)
+
+    def _integrate_to(self, t: float) -> None:
+        if t > self.t:
+            self.state = self.plant.advance(self.state, self.motor_command, t - self.t, self.load)
+            self.t = t
+
+    @property
+    def motor_command(self) -> float:
+        """What the drive's speed loop aims for: zero unless enabled and healthy."""
+        return self.speed_setpoint if self.drive_state == DriveState.ENABLED else 0.0
+
+    # -- events ------------------------------------------------------------------------------
+    def _apply_command(self) -> None:
+        t_apply, speed, enable = self._pending.pop(0)
+        self.last_valid_command = t_apply
+        self.speed_setpoint = speed
+        self.enabled = enable
+        if not enable:
+            self.drive_state = DriveState.READY
+            self.fault = DriveFault.NONE
+        elif self.drive_state == DriveState.READY:
+            self.drive_state = DriveState.ENABLED
+        if self.config.timing == "sync":
+            self._sample()
+
+    def _watchdog_trip(self) -> None:
+        self.drive_state = DriveState.FAULT
+        self.fault = DriveFault.CMD_TIMEOUT
+        self.speed_setpoint = 0.0
+
+    def _sample(self) -> None:
+        xp = self.state.xp
+        position = min(POSITION_RANGE, max(-POSITION_RANGE, self.encoder.read(xp)))
+        self.record.add(self.t, xp, self.state.xv, self.motor_command)
+        values = {"EncoderStatus": 0, "Position": position,
+                  "SampleTime": int(round(self.t * 1e6)) & 0xFFFF, "SampleSeq": self._seq & 0xFF}
+        self._seq += 1
+        self._emit(self.protocol.encoder.frame(values, timestamp=self.t))
+        self.samples_sent += 1
+
+    def _send_status(self) -> None:
+        s = self.state
+        lo, hi = PRESSURE_RANGE
+        values = {"DriveState": int(self.drive_state), "DriveFault": int(self.fault),
+                  "MotorSpeed": min(655.34, max(-655.36, s.wm if self.plant.realistic
+                                                else self.motor_command)),
+                  "PressureA": min(hi, max(lo, s.PA)), "PressureB": min(hi, max(lo, s.PB))}
+        self._emit(self.protocol.drive_status.frame(values, timestamp=self.t))
+
+    def _emit(self, msg: can.Message) -> None:
+        try:
+            self._send(msg)
+        except (can.CanError, OSError):
+            self.send_failures += 1
+
+    def healthy(self) -> bool:
+        return math.isfinite(self.state.xp) and abs(self.state.xp) < 2 * self.plant.config.xp_lim

@@ -1,0 +1,71 @@
+"""Shared fixtures: loopback-only python-can-remote server, SocketCAN availability."""
+
+from __future__ import annotations
+
+import errno
+import re
+import signal
+import socket
+import subprocess
+import sys
+import threading
+
+import pytest
+
+
+def socketcan_available(channel: str = "vcan0") -> tuple[bool, str]:
+    """AF_CAN exists as a constant everywhere; only creating and binding a socket tells."""
+    if not hasattr(socket, "AF_CAN"):
+        return False, "socket.AF_CAN is not defined on this platform"
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+    except OSError as err:
+        return False, (f"the kernel has no CAN support (AF_CAN socket: "
+                       f"{errno.errorcode.get(err.errno, err.errno)}); run tools/vcan-setup.sh "
+                       f"on a Linux box with the vcan module")
+    try:
+        s.bind((channel,))
+    except OSError as err:
+        return False, f"{channel} is not up ({errno.errorcode.get(err.errno, err.errno)}): run tools/vcan-setup.sh"
+    finally:
+        s.close()
+    return True, ""
+
+
+_ok, _why = socketcan_available()
+requires_vcan = pytest.mark.skipif(not _ok, reason=_why)
+
+
+@pytest.fixture
+def remote_server():
+    """A python-can-remote server on 127.0.0.1 (port chosen by the kernel), stopped after."""
+    proc = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-c", "eha",
+                             "-H", "127.0.0.1", "-p", "0"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            bufsize=1)
+    killer = threading.Timer(15.0, proc.kill)
+    killer.start()
+    port = None
+    for line in proc.stderr:
+        m = re.search(r"Connect using channel 'ws://localhost:(\d+)/'", line)
+        if m:
+            port = int(m.group(1))
+            break
+    killer.cancel()
+    if port is None:
+        proc.kill()
+        pytest.fail(f"python-can-remote did not start (exit {proc.wait()})")
+    drain = threading.Thread(target=lambda: [None for _ in proc.stderr], daemon=True)
+    drain.start()
+    socket.create_connection(("127.0.0.1", port), timeout=2.0).close()
+    try:
+        yield f"ws://127.0.0.1:{port}/"
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(5.0)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        drain.join(1.0)
+        proc.stderr.close()

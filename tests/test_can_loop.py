@@ -1,0 +1,151 @@
+"""The gateway and the simulated drive over the bus: lock-step, real time, two processes."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+import threading
+
+import can
+import numpy as np
+import pytest
+
+from conftest import requires_vcan
+from eha_hil.busio import BusConfig
+from eha_hil.gateway import GatewayConfig, SafetyConfig, TimingConfig
+from eha_hil.runner import run_gateway, run_lockstep, run_realtime_demo
+from eha_hil.simulation import SimulationConfig, simulate
+from eha_hil.states import DriveFault, DriveState, GatewayState
+from sim_target.node import DriveConfig
+from sim_target.plant import PlantConfig
+
+
+def lockstep(duration=3.0, scenario="sine", controller="eso", plant="realistic", timing="free",
+             **kw):
+    gw = GatewayConfig(scenario=scenario, controller=controller,
+                       timing=TimingConfig(drive_timing=timing))
+    return run_lockstep(gw, PlantConfig.preset(plant), DriveConfig(timing=timing), duration, **kw)
+
+
+def test_lockstep_is_deterministic():
+    a, b = lockstep(1.5), lockstep(1.5)
+    for field in ("command", "y", "x1", "d", "state"):
+        assert np.array_equal(a.rows[field], b.rows[field], equal_nan=True), field
+
+
+@pytest.mark.parametrize("scenario", ["sine", "step"])
+def test_lockstep_matches_the_offline_loop_with_the_same_transport_delay(scenario):
+    """The CAN path adds nothing but frame quantisation (0.1 um, 0.001 rad/s)."""
+    can_run = lockstep(10.0, scenario).summary()
+    offline = simulate(SimulationConfig(scenario=scenario, delay=0.0002,
+                                        plant=PlantConfig.preset("realistic"))).summary()
+    assert can_run["fault_events"] == []
+    assert can_run["rms_error_m"] == pytest.approx(offline["rms_error_m"], rel=0.05)
+
+
+@pytest.mark.parametrize("controller, bound", [("eso", 40e-6), ("pid", 10e-3)])
+def test_closed_loop_over_the_bus_on_both_controllers(controller, bound):
+    r = lockstep(3.0, controller=controller)
+    s = r.summary()
+    assert s["fault_events"] == [] and s["rms_error_m"] < bound
+    if controller == "pid":
+        assert s["rms_error_m"] > 1e-3      # the baseline, far behind the ESO
+    assert r.drive.drive_state == DriveState.READY   # disabled by the shutdown
+    rows = r.rows
+    assert set(np.unique(rows["state"])) >= {GatewayState.WAIT_FEEDBACK, GatewayState.ARMING,
+                                             GatewayState.RUNNING}
+    # arming makes no jump: the first enabled commands are small
+    first = np.flatnonzero(rows["enable"])[:5]
+    assert np.max(np.abs(rows["command"][first])) < 5.0
+
+
+def test_sync_timing_samples_when_the_command_arrives():
+    r = lockstep(2.0, timing="sync")
+    ages = r.rows["age"][~np.isnan(r.rows["age"])]
+    # sampled at arrival (deadline + 0.2 ms), read at the next deadline
+    assert np.allclose(ages[5:], 1e-3 - 2e-4, atol=2e-6)
+    assert r.summary()["rms_error_m"] < 40e-6
+
+
+def test_drive_watchdog_stops_the_motor_without_commands():
+    """The gateway goes silent (as if killed) mid-run: the drive itself must stop."""
+    silent_from = 1500
+
+    def go_silent(k, gateway, drive):
+        if k == silent_from:
+            gateway.io.bus.send = lambda *a, **kw: None
+            watch["t"] = k * 1e-3
+
+    watch = {}
+    r = lockstep(2.0, on_cycle=go_silent)
+    drive = r.drive
+    assert drive.fault == DriveFault.CMD_TIMEOUT
+    assert drive.motor_command == 0.0
+    rec = drive.record.arrays()
+    after = rec["t"] > watch["t"] + 0.05 + 2e-3
+    assert np.all(rec["command"][after] == 0.0)
+    before = (rec["t"] > 1.0) & (rec["t"] < watch["t"])
+    assert np.max(np.abs(rec["command"][before])) > 1.0
+
+
+def test_candump_log_decodes_and_reads_back_frame_for_frame(tmp_path):
+    log = tmp_path / "run.log"
+    r = lockstep(0.3, log_path=log)
+    lines = log.read_text().splitlines()
+    assert len(lines) == r.log.frames > 600
+    frames = list(can.LogReader(str(log)))
+    assert len(frames) == len(lines)
+    ids = {f.arbitration_id for f in frames}
+    assert ids == {0x100, 0x120, 0x300, 0x320}
+    out = subprocess.run([sys.executable, "-m", "cantools", "decode", "--single-line",
+                          "dbc/eha.dbc"], input=log.read_text(), capture_output=True, text=True,
+                         check=True).stdout.splitlines()
+    assert len(out) == len(lines)
+    assert all(" :: EHA_" in line and "E2E_CRC" in line and "E2E_Counter" in line for line in out)
+
+
+def test_realtime_threads_on_the_virtual_bus():
+    """Mechanics of real time (two threads, two clocks); its figures come from the benchmark.
+
+    The encoder timeout is widened: this machine is shared and a thread can stall for
+    milliseconds; the default (3 periods) is for a drive PC."""
+    gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=50))
+    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(), 2.0)
+    s = r.summary()
+    assert s["fault_events"] == []
+    assert GatewayState.RUNNING in set(r.rows["state"])
+    assert s["rms_error_m"] < 100e-6
+    ages = r.rows["age"][~np.isnan(r.rows["age"])]
+    assert 0 < np.median(ages) < 2e-3        # real ages, from the drive's stamps
+
+
+def test_two_processes_over_python_can_remote(remote_server, tmp_path):
+    cfg = tmp_path / "gateway.toml"
+    cfg.write_text(f'[bus]\ninterface = "remote"\nchannel = "{remote_server}"\n'
+                   "[safety]\nencoder_timeout_periods = 20\n")
+    drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface", "remote",
+                              "--channel", remote_server, "--duration", "4.5"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        gw = subprocess.run([sys.executable, "-m", "eha_hil.cli", "run", "--config", str(cfg),
+                             "--duration", "3", "--json"], capture_output=True, text=True,
+                            timeout=60)
+        assert gw.returncode == 0, gw.stderr
+        s = json.loads(gw.stdout)
+        d_out, _ = drive.communicate(timeout=30)
+    finally:
+        if drive.poll() is None:
+            drive.kill()
+            drive.wait()
+    assert drive.returncode == 0
+    assert s["fault_events"] == [] and s["final_state"] == "STOPPED"
+    assert s["rms_error_m"] < 60e-6
+    d = json.loads(d_out)
+    assert d["rx"]["accepted"]["EHA_SPEED_CMD"] > 2500 and d["rx"]["rejected_total"] == 0
+
+
+@requires_vcan
+def test_gateway_on_vcan0_with_kernel_filters():
+    stop = threading.Event()
+    r = run_gateway(GatewayConfig(), BusConfig(interface="socketcan", channel="vcan0"), 0.2, stop)
+    assert r.rows.size > 150
