@@ -5,10 +5,11 @@
 filters for the identifiers the node consumes. On SocketCAN the filters are installed in the
 kernel, so foreign frames never reach the process; elsewhere python-can filters in software.
 
-``BusIO`` never blocks the loop and never lets a bus error escape: a failed send is counted and
-dropped (the next cycle sends a fresh command; nothing stale is queued for replay), consecutive
-failures back off exponentially up to ``max_backoff_cycles``, and the caller reads
-``consecutive_failures`` to decide when the bus has failed.
+``BusIO`` never blocks the loop and never lets a bus error escape. A failed send is counted
+and dropped: nothing stale is queued for replay. The retry is the next cycle's fresh command,
+one attempt per period, never a burst; while sends fail, frames that are not essential (the
+heartbeat) back off and are not tried at all. The caller reads ``consecutive_failures`` to
+decide when the bus has failed (BUS_ERROR).
 """
 
 from __future__ import annotations
@@ -72,16 +73,16 @@ def open_bus(cfg: BusConfig, receive_ids: list[int], **extra: Any) -> can.BusABC
 
 
 class BusIO:
-    def __init__(self, bus: can.BusABC, max_drain: int = 256, max_backoff_cycles: int = 16):
+    def __init__(self, bus: can.BusABC, max_drain: int = 256):
         self.bus = bus
         self.max_drain = max_drain
-        self.max_backoff_cycles = max_backoff_cycles
         self.sent = 0
         self.send_failures = 0
         self.consecutive_failures = 0
         self.receive_failures = 0
+        self.consecutive_receive_failures = 0
         self.last_error: str | None = None
-        self._skip = 0
+        self.backed_off = 0
 
     def drain(self) -> list[can.Message]:
         """Everything received since the last call (at most ``max_drain`` frames)."""
@@ -94,26 +95,28 @@ class BusIO:
                 out.append(msg)
         except SEND_ERRORS as err:
             self.receive_failures += 1
+            self.consecutive_receive_failures += 1
             self.last_error = f"receive: {err}"
+        else:
+            self.consecutive_receive_failures = 0
         return out
 
-    def send(self, msg: can.Message, force: bool = False) -> bool:
-        """Try once, never block. After failures, skip 1, 2, 4, ... cycles unless ``force``."""
-        if self._skip > 0 and not force:
-            self._skip -= 1
-            self.consecutive_failures += 1
+    def send(self, msg: can.Message, essential: bool = True) -> bool:
+        """Try once, never block; a non-essential frame is not tried while sends fail."""
+        if not essential and self.consecutive_failures:
+            self.backed_off += 1
             return False
         try:
             self.bus.send(msg, timeout=0.0)
         except SEND_ERRORS as err:
             self.send_failures += 1
-            self.consecutive_failures += 1
+            if essential:
+                self.consecutive_failures += 1
             code = getattr(err, "error_code", None)
             self.last_error = (f"send: {err}" + (" (ENOBUFS: transmit queue full)"
                                                  if code == errno.ENOBUFS else ""))
-            self._skip = min(self.max_backoff_cycles, 2 ** min(self.consecutive_failures - 1, 8)) - 1
             return False
         self.sent += 1
-        self.consecutive_failures = 0
-        self._skip = 0
+        if essential:
+            self.consecutive_failures = 0
         return True

@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from eha_hil.busio import BusIO, wire_time_s
@@ -54,8 +54,12 @@ REJECTION_FAULT = {
     Rejection.NON_FINITE: FaultCode.BAD_FRAME,
     Rejection.DECODE_ERROR: FaultCode.BAD_FRAME,
     Rejection.REMOTE_FRAME: FaultCode.BAD_FRAME,
+    Rejection.IMPLAUSIBLE: FaultCode.BAD_FRAME,
+    Rejection.SAMPLE_SEQ: FaultCode.E2E_COUNTER,
     Rejection.ERROR_FRAME: FaultCode.BUS_ERROR,
 }
+# Position margin of the plausibility check beyond max_speed*dt: quantisation and noise.
+PLAUSIBLE_MARGIN_M = 50e-6
 
 
 @dataclass(frozen=True)
@@ -103,12 +107,18 @@ class SafetyConfig:
     encoder_timeout_periods: int = 3     # ENCODER_TIMEOUT after this many periods without sample
     bad_frame_limit: int = 5             # rejections of one class within the window trip it
     bad_frame_window_s: float = 0.1
-    max_counter_delta: int = 3           # alive-counter jump tolerated (frames lost)
+    # Alive-counter advance accepted (frames lost in between): the timeout plus one, so that a
+    # loss too short to trip ENCODER_TIMEOUT never trips E2E_COUNTER either.
+    max_counter_delta: int = 4
     soft_limits_m: tuple[float, float] = (-0.095, 0.095)
     brake_zone_m: float = 0.005          # commands towards a soft limit taper to 0 over this
-    tracking_error_m: float = 0.025      # beyond the 20 mm steps of the step scenario
-    tracking_error_time_s: float = 0.1
-    bus_error_cycles: int = 10           # consecutive failed sends before BUS_ERROR
+    # TRACKING_ERROR: |position - reference| beyond tracking_error_m, or the command cut by
+    # its limits, continuously for tracking_error_time_s. A 20 mm step leaves the band and
+    # rides the speed limit for about 40 ms; a stuck encoder does both for good.
+    tracking_error_m: float = 0.005
+    tracking_error_time_s: float = 0.2
+    max_speed_m_s: float = 0.5           # a sample implying a faster piston is implausible
+    bus_error_cycles: int = 10           # consecutive failed sends (or receives) before BUS_ERROR
     auto_rearm: bool = False
     rearm_delay_s: float = 1.0
 
@@ -129,6 +139,7 @@ class SafetyConfig:
             raise ConfigError("safety.brake_zone_m", "the two brake zones overlap")
         require_positive("safety.tracking_error_m", self.tracking_error_m)
         require_positive("safety.tracking_error_time_s", self.tracking_error_time_s)
+        require_positive("safety.max_speed_m_s", self.max_speed_m_s)
         if self.bus_error_cycles < 1:
             raise ConfigError("safety.bus_error_cycles", "must be >= 1")
         require_positive("safety.rearm_delay_s", self.rearm_delay_s)
@@ -241,8 +252,12 @@ class Gateway:
         self.overruns = 0
         self._missing = 0
         self._valid_streak = 0
-        self._last_seq: int | None = None
-        self._last_y: float | None = None
+        self._last_sample: tuple[int, float, float] | None = None   # (seq, y, time taken)
+        self._encoder_rejections: Counter = Counter()   # since the last valid sample
+        self._encoder_id = protocol.encoder.frame_id
+        self._max_sample_age = (cfg.safety.encoder_timeout_periods + 1) * self.ts
+        self._max_seq_delta = cfg.safety.encoder_timeout_periods + 2
+        self._saturated_since: float | None = None
         self._t_arm: float | None = None
         self._reference = None
         self._fault_since: float | None = None
@@ -309,43 +324,80 @@ class Gateway:
         """Stop: disabled zero-speed commands, sent even if the bus has been failing."""
         self.state = GatewayState.STOPPED
         for _ in range(frames):
-            self._send_command(t, 0.0, False, force=True)
-        self._send_status(t, force=True)
+            self._send_command(t, 0.0, False)
+        self._send_status(t, essential=True)
 
     # -- receive -----------------------------------------------------------------------------
     def _receive(self, t: float, bus_now: float) -> tuple[float, float] | None:
+        """Drain and classify everything; the newest valid encoder sample as (y, age).
+
+        Every frame gets the E2E checks, in the order it came. Of the encoder frames that pass,
+        only the newest is a candidate sample (a burst after a stall is superseded, not stale).
+        """
         newest: Received | None = None
         for msg in self.io.drain():
             got = self.receiver.classify(msg)
             if isinstance(got, Rejection):
-                code = REJECTION_FAULT.get(got)
-                if code is not None:
-                    n = self._rejections.add(code, t)
-                    if n >= self.cfg.safety.bad_frame_limit:
-                        self._trip(code, t, f"{n} frames rejected ({got.value}) within "
-                                            f"{self.cfg.safety.bad_frame_window_s:g} s")
+                self._count_rejection(got, t, msg.arbitration_id == self._encoder_id)
+            elif got is None:
                 continue
-            if got is None:
-                continue
-            if got.name == "EHA_ENCODER":
-                seq = int(got.values["SampleSeq"])
-                if seq == self._last_seq or got.values["EncoderStatus"] != 0:
-                    continue
+            elif got.name == "EHA_ENCODER":
                 newest = got
-                self._last_seq = seq
             elif got.name == "EHA_DRIVE_STATUS":
                 self._on_drive_status(t, got.values)
             elif got.name == "EHA_RESET_REQ" and int(got.values["Request"]) == 1:
                 self._reset_requested = True
         if newest is None:
             return None
-        y = float(newest.values["Position"])
+        sample = self._check_sample(newest, t, bus_now)
+        if isinstance(sample, Rejection):
+            self.receiver.count(newest.name, sample)
+            self._count_rejection(sample, t, True)
+            return None
+        return sample
+
+    def _count_rejection(self, reason: Rejection, t: float, encoder: bool) -> None:
+        code = REJECTION_FAULT.get(reason)
+        if encoder:
+            self._encoder_rejections[code or FaultCode.ENCODER_TIMEOUT] += 1
+        if code is None:
+            return
+        n = self._rejections.add(code, t)
+        if n >= self.cfg.safety.bad_frame_limit:
+            self._trip(code, t, f"{n} frames rejected ({reason.value}) within "
+                                f"{self.cfg.safety.bad_frame_window_s:g} s")
+
+    def _check_sample(self, got: Received, t: float, bus_now: float
+                      ) -> tuple[float, float] | Rejection:
+        """A decoded encoder frame as a sample: fresh, the next in sequence, plausible."""
+        v = got.values
+        if v["EncoderStatus"] != 0:
+            return Rejection.ENCODER_STATUS
         if self.cfg.timing.age_source == "stamp":
             now_us = int(round(t * 1e6))
-            age = (((now_us - int(newest.values["SampleTime"])) + 32768) % 65536 - 32768) / 1e6
+            age = (((now_us - int(v["SampleTime"])) + 32768) % 65536 - 32768) / 1e6
         else:
-            age = (bus_now - newest.timestamp) + self._encoder_wire_s \
-                + self.cfg.timing.drive_latency_s
+            age = (bus_now - got.timestamp) + self._encoder_wire_s + self.cfg.timing.drive_latency_s
+        if not -self.ts <= age <= self._max_sample_age:
+            return Rejection.SAMPLE_STALE
+        seq = int(v["SampleSeq"])
+        y = float(v["Position"])
+        t_sample = t - age
+        last = self._last_sample
+        # Samples must continue the last accepted one. Only while not controlling (waiting for
+        # feedback, or faulted) may a long gap start a new sequence (a drive that restarted).
+        restart = (last is not None
+                   and self.state in (GatewayState.WAIT_FEEDBACK, GatewayState.FAULT)
+                   and t_sample - last[2] > self._max_sample_age)
+        if last is not None and not restart:
+            last_seq, last_y, last_t = last
+            delta = (seq - last_seq) & 0xFF
+            if delta == 0 or delta > self._max_seq_delta:
+                return Rejection.SAMPLE_SEQ
+            reach = self.cfg.safety.max_speed_m_s * max(t_sample - last_t, self.ts)
+            if abs(y - last_y) > reach + PLAUSIBLE_MARGIN_M:
+                return Rejection.IMPLAUSIBLE
+        self._last_sample = (seq, y, t_sample)
         return y, age
 
     def _on_drive_status(self, t: float, values: dict) -> None:
@@ -362,14 +414,22 @@ class Gateway:
         else:
             self._missing = 0
             self._valid_streak += 1
-            self._last_y = sample[0]
+            self._encoder_rejections.clear()
         active = self.state in (GatewayState.ARMING, GatewayState.RUNNING)
         if active and self._missing > self.cfg.safety.encoder_timeout_periods:
-            self._trip(FaultCode.ENCODER_TIMEOUT, t,
-                       f"no valid encoder sample for {self._missing} periods")
-        if self.io.consecutive_failures >= self.cfg.safety.bus_error_cycles:
+            # Frames that came but were rejected name the cause better than the timeout.
+            cause = (self._encoder_rejections.most_common(1)[0][0] if self._encoder_rejections
+                     else FaultCode.ENCODER_TIMEOUT)
+            self._trip(cause, t, f"no valid encoder sample for {self._missing} periods"
+                       + (f" ({sum(self._encoder_rejections.values())} encoder frames rejected)"
+                          if self._encoder_rejections else ""))
+        bound = self.cfg.safety.bus_error_cycles
+        if self.io.consecutive_failures >= bound:
             self._trip(FaultCode.BUS_ERROR, t, f"{self.io.consecutive_failures} sends failed "
                                                f"in a row: {self.io.last_error}")
+        if self.io.consecutive_receive_failures >= bound:
+            self._trip(FaultCode.BUS_ERROR, t, f"{self.io.consecutive_receive_failures} "
+                                               f"receives failed in a row: {self.io.last_error}")
         if sample is not None and active:
             lo, hi = self.cfg.safety.soft_limits_m
             if not lo <= sample[0] <= hi:
@@ -393,7 +453,9 @@ class Gateway:
                 self._reset_requested = False
                 self.fault = FaultCode.NONE
                 self._rejections.clear()
+                self._encoder_rejections.clear()
                 self.receiver.resync()
+                self._last_sample = None
                 self._valid_streak = 0
                 self.state = GatewayState.WAIT_FEEDBACK
             return
@@ -408,6 +470,7 @@ class Gateway:
         self._t_arm = t
         self._reference = Blended(self.scenario, y0, self.cfg.arming.blend_s)
         self._tracking_over_since = None
+        self._saturated_since = None
         self.state = GatewayState.ARMING
 
     def scenario_time(self, t: float) -> float | None:
@@ -421,31 +484,42 @@ class Gateway:
         if not math.isfinite(u) or (est is not None and not all(map(math.isfinite, est))):
             self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"controller output {u!r}")
             return 0.0, False, ref.x
-        if sample is not None and self.state == GatewayState.RUNNING:
-            if abs(sample[0] - ref.x) > self.cfg.safety.tracking_error_m:
-                if self._tracking_over_since is None:
-                    self._tracking_over_since = t
-                elif t - self._tracking_over_since >= self.cfg.safety.tracking_error_time_s:
-                    self._trip(FaultCode.TRACKING_ERROR, t, f"|error| {abs(sample[0] - ref.x):.6f}"
-                                                            f" m beyond the bound for "
-                                                            f"{t - self._tracking_over_since:.3f} s")
-                    return 0.0, False, ref.x
-            else:
-                self._tracking_over_since = None
+        if self.state == GatewayState.RUNNING and self._tracking_lost(t, sample, ref, age):
+            return 0.0, False, ref.x
         return u, True, ref.x
 
+    def _tracking_lost(self, t: float, sample, ref: RefSample, age: float) -> bool:
+        """TRACKING_ERROR: out of the band, or cut by the limits, for too long (SafetyConfig)."""
+        limit_t = self.cfg.safety.tracking_error_time_s
+        if sample is not None:
+            r_then = ref.x if age == 0.0 else self._reference.sample(t - self._t_arm - age).x
+            if abs(sample[0] - r_then) <= self.cfg.safety.tracking_error_m:
+                self._tracking_over_since = None
+            elif self._tracking_over_since is None:
+                self._tracking_over_since = t
+        if not self.controller.saturated:
+            self._saturated_since = None
+        elif self._saturated_since is None:
+            self._saturated_since = t
+        for since, what in ((self._tracking_over_since, "position outside the tracking band"),
+                            (self._saturated_since, "command held at its limits")):
+            if since is not None and t - since >= limit_t:
+                self._trip(FaultCode.TRACKING_ERROR, t, f"{what} for {t - since:.3f} s")
+                return True
+        return False
+
     # -- send and record ---------------------------------------------------------------------
-    def _send_command(self, t: float, speed: float, enable: bool, force: bool = False) -> None:
+    def _send_command(self, t: float, speed: float, enable: bool) -> None:
         values = {"Enable": int(enable), "MotorSpeedCmd": speed if enable else 0.0,
                   "GwCycle": self.cycle_index & 0xFFFF}
-        self.io.send(self.protocol.speed_cmd.frame(values, timestamp=t), force=force)
+        self.io.send(self.protocol.speed_cmd.frame(values, timestamp=t))
 
-    def _send_status(self, t: float, force: bool = False) -> None:
+    def _send_status(self, t: float, essential: bool = False) -> None:
         values = {"GwState": int(self.state), "ActiveFault": int(self.fault),
                   "Controller": CONTROLLER_IDS[self.cfg.controller],
                   "LoopOverruns": min(self.overruns, 65535),
                   "RejectedFrames": min(self.receiver.rejected_total, 65535)}
-        self.io.send(self.protocol.gw_status.frame(values, timestamp=t), force=force)
+        self.io.send(self.protocol.gw_status.frame(values, timestamp=t), essential=essential)
 
     def _record(self, t, lateness, compute, age, y, ref, ref_sample, command, enable) -> None:
         est = self.controller.estimates() if self._t_arm is not None else None

@@ -37,6 +37,7 @@ from eha_hil.metrics import SINE_SKIP_S, rms, step_metrics
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.recorder import CycleRecorder
 from eha_hil.states import GatewayState
+from sim_target.faults import FaultInjector, FaultSpec
 from sim_target.node import DriveConfig, DriveNode
 from sim_target.plant import PlantConfig
 
@@ -191,6 +192,8 @@ class RunResult:
             out["steps"] = [step_metrics(t_scn, y, s._replace(t_end=min(s.t_end, t_scn[-1])))
                             .as_dict() for s in segs if s.t_start < t_scn[-1] - 0.25]
         if self.drive is not None:
+            inj = self.drive.injector
+            out["injected"] = dict(inj.injected) if inj is not None else {}
             out["drive"] = {"samples_sent": self.drive.samples_sent,
                             "final_state": self.drive.drive_state.name,
                             "fault": self.drive.fault.name,
@@ -211,7 +214,8 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                  duration: float, transport_delay: float | None = None,
                  log_path: str | Path | None = None, dbc: str | Path | None = None,
                  on_cycle: Callable[[int, Gateway, DriveNode], None] | None = None,
-                 stop: threading.Event | None = None) -> RunResult:
+                 stop: threading.Event | None = None,
+                 faults: list[FaultSpec] | None = None) -> RunResult:
     """Gateway and drive over the virtual bus in simulated time (see the module docstring).
 
     ``transport_delay`` (default: the gateway's model of it) is from a deadline to the command
@@ -237,7 +241,8 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
             log_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
             log = FrameLog(log_path)
             stack.callback(log.close)
-        drive = DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send, start_time=0.0)
+        drive = DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send, start_time=0.0,
+                          injector=_injector(faults, drive_cfg))
         gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16))
         stability = gateway.check_stability()
         t = 0.0
@@ -303,10 +308,14 @@ def _start_log(stack: ExitStack, bus_factory: Callable[[], can.BusABC],
     return log
 
 
+def _injector(faults: list[FaultSpec] | None, drive_cfg: DriveConfig) -> FaultInjector | None:
+    return FaultInjector(faults, drive_cfg.seed) if faults else None
+
+
 def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
                       duration: float, log_path: str | Path | None = None,
                       dbc: str | Path | None = None, stop: threading.Event | None = None,
-                      spin_s: float = 0.0) -> RunResult:
+                      spin_s: float = 0.0, faults: list[FaultSpec] | None = None) -> RunResult:
     """Gateway and simulated drive in two threads, each on its own clock, virtual bus."""
     schema = load_schema(dbc)
     channel = virtual_channel()
@@ -323,7 +332,7 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         drive_clock, gw_clock = MonotonicClock(spin_s), MonotonicClock(spin_s)
         drive_thread = _DriveThread(
             lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,
-                                 start_time=t0),
+                                 start_time=t0, injector=_injector(faults, drive_cfg)),
             drive_bus, drive_clock, drive_cfg.period_s, drive_stop)
         # The two threads share one interpreter: start the gateway's deadlines half a drive
         # period after the drive's, so that their cycles interleave instead of contending.
@@ -385,7 +394,8 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
 
 def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig,
               duration: float | None, stop: threading.Event, dbc: str | Path | None = None,
-              axis: int = 0, spin_s: float = 0.0) -> DriveNode:
+              axis: int = 0, spin_s: float = 0.0, faults: list[FaultSpec] | None = None
+              ) -> DriveNode:
     """The simulated drive alone on a bus, standing in for the hardware."""
     schema = load_schema(dbc, axis)
     protocol = Protocol(schema)
@@ -394,7 +404,8 @@ def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig
     with ExitStack() as stack:
         bus = open_bus(bus_cfg, protocol.ids_of(DRIVE_RX))
         stack.callback(bus.shutdown)
-        drive = DriveNode(plant_cfg, drive_cfg, protocol, bus.send, start_time=clock.now())
+        drive = DriveNode(plant_cfg, drive_cfg, protocol, bus.send, start_time=clock.now(),
+                          injector=_injector(faults, drive_cfg))
 
         def tick(deadline: float, late: float) -> None:
             now = clock.now()

@@ -199,36 +199,37 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
     stroke = DIVERGED_STROKE_FACTOR * cfg.plant.xp_lim
     g0 = cfg.g0
     diverged_at = None
-    k = 0
-    for k in range(n):
-        t = k * ts
-        y = encoder.read(state.xp)
-        ref = reference.sample(t)
-        u = controller.step(y, ref)
-        commands.appendleft(u)
-        early, late = commands[whole + 1], commands[whole]
-        t_rec[k], ref_rec[k], y_rec[k] = t, ref.x, y
-        xp_rec[k], xv_rec[k], pa_rec[k], pb_rec[k] = state.xp, state.xv, state.PA, state.PB
-        u_rec[k] = u
-        if xhat_rec is not None:
-            xhat_rec[k] = controller.observer.xhat
-            kd_rec[k] = controller.kd
-            w_rec[k] = controller.unlimited_command
-        else:
-            w_rec[k] = u
-        if dist_rec is not None:
-            truth = plant.diagnostics(state, early if frac_ts > 0 else late, g0=g0)
-            accel_rec[k], dist_rec[k] = truth.accel, truth.disturbance
-        if progress is not None and k % progress_every == 0:
-            progress(k / n)
-        if frac_ts > 0.0:
-            state = plant.advance(state, early, frac_ts)
-        state = plant.advance(state, late, ts - frac_ts)
-        if not (abs(state.xp) < stroke and math.isfinite(state.PA) and math.isfinite(state.PB)
-                and math.isfinite(u)):
-            diverged_at = t + ts
-            n = k + 1
-            break
+    # A run that diverges (with --no-check) overflows on its way out; it is detected below.
+    with np.errstate(over="ignore", invalid="ignore"):
+        for k in range(n):
+            t = k * ts
+            y = encoder.read(state.xp)
+            ref = reference.sample(t)
+            u = controller.step(y, ref)
+            commands.appendleft(u)
+            early, late = commands[whole + 1], commands[whole]
+            t_rec[k], ref_rec[k], y_rec[k] = t, ref.x, y
+            xp_rec[k], xv_rec[k], pa_rec[k], pb_rec[k] = state.xp, state.xv, state.PA, state.PB
+            u_rec[k] = u
+            if xhat_rec is not None:
+                xhat_rec[k] = controller.observer.xhat
+                kd_rec[k] = controller.kd
+                w_rec[k] = controller.unlimited_command
+            else:
+                w_rec[k] = u
+            if dist_rec is not None:
+                truth = plant.diagnostics(state, early if frac_ts > 0 else late, g0=g0)
+                accel_rec[k], dist_rec[k] = truth.accel, truth.disturbance
+            if progress is not None and k % progress_every == 0:
+                progress(k / n)
+            if frac_ts > 0.0:
+                state = plant.advance(state, early, frac_ts)
+            state = plant.advance(state, late, ts - frac_ts)
+            if not (abs(state.xp) < stroke and math.isfinite(state.PA) and math.isfinite(state.PB)
+                    and math.isfinite(u)):
+                diverged_at = t + ts
+                n = k + 1
+                break
 
     if progress is not None:
         progress(1.0)

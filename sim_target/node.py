@@ -1,9 +1,10 @@
 """The simulated EHA drive as a CAN node: owns the plant, speaks the DBC protocol.
 
 Like a real drive it consumes ``EHA_SPEED_CMD``, publishes ``EHA_ENCODER`` and
-``EHA_DRIVE_STATUS``, and guards itself with a command watchdog: no valid command for
-``watchdog_s`` (50 ms by default) and the motor is brought to zero speed with ``CMD_TIMEOUT``
-reported. The fault clears on a valid command with Enable = 0; Enable = 1 then re-enables.
+``EHA_DRIVE_STATUS``, and guards itself with a command watchdog: once commands have come, no
+valid command for ``watchdog_s`` (50 ms by default) brings the motor to zero speed with
+``CMD_TIMEOUT`` reported (enabled or not: a lost gateway is a fault either way). The fault
+clears on a valid command with Enable = 0; Enable = 1 then re-enables.
 
 Timing of the encoder samples relative to the gateway:
 
@@ -35,6 +36,7 @@ from eha_hil.config import ConfigError, require_choice, require_non_negative, re
 from eha_hil.protocol import FrameReceiver, Protocol, Received
 from eha_hil.states import DriveFault, DriveState
 from sim_target.encoder import Encoder
+from sim_target.faults import FaultInjector
 from sim_target.plant import EHAPlant, PlantConfig
 
 TIMINGS = ("free", "sync")
@@ -97,7 +99,7 @@ class DriveRecord:
 class DriveNode:
     def __init__(self, plant_config: PlantConfig, config: DriveConfig, protocol: Protocol,
                  send: Callable[[can.Message], None], start_time: float = 0.0,
-                 record_capacity: int = 120_000):
+                 record_capacity: int = 120_000, injector: FaultInjector | None = None):
         self.config = config
         self.plant = EHAPlant(plant_config)
         self.encoder = Encoder(plant_config.encoder_resolution, plant_config.encoder_noise,
@@ -122,6 +124,9 @@ class DriveNode:
         self.samples_sent = 0
         self.send_failures = 0
         self.record = DriveRecord(record_capacity)
+        self.injector = injector
+        self._fault_times = [start_time + t for t in injector.times()] if injector else []
+        self._delayed: list[tuple[float, can.Message]] = []   # frames held back by a fault
 
     # -- inputs ------------------------------------------------------------------------------
     def on_frame(self, msg: can.Message, arrival: float) -> None:
@@ -154,8 +159,13 @@ class DriveNode:
             elif kind == "status":
                 self._send_status()
                 self._status_index += 1
-            else:
+            elif kind == "watchdog":
                 self._watchdog_trip()
+            elif kind == "tx":
+                self._emit(self._delayed.pop(0)[1])
+            else:
+                self._fault_times.pop(0)
+            self._injected_faults()
         self._integrate_to(t_end)
 
     def _next_event(self) -> tuple[float, str]:
@@ -166,9 +176,24 @@ class DriveNode:
         if c.timing == "free":
             events.append((self._t0 + c.sample_phase_s + self._sample_index * c.period_s,
                            "sample"))
-        if self.drive_state == DriveState.ENABLED and self.last_valid_command is not None:
-            events.append((self.last_valid_command + self.config.watchdog_s, "watchdog"))
+        if self.drive_state != DriveState.FAULT and self.last_valid_command is not None:
+            events.append((self.last_valid_command + c.watchdog_s, "watchdog"))
+        if self._delayed:
+            events.append((self._delayed[0][0], "tx"))
+        if self._fault_times:
+            events.append((self._fault_times[0], "fault"))
         return min(events)
+
+    def _injected_faults(self) -> None:
+        inj = self.injector
+        if inj is None:
+            return
+        t = self.t - self._t0
+        self.load = inj.load(t, self.plant.config.FL)
+        if inj.drive_fault(t) and self.fault != DriveFault.INJECTED:
+            self.drive_state = DriveState.FAULT
+            self.fault = DriveFault.INJECTED
+            self.speed_setpoint = 0.0
 
     def _integrate_to(self, t: float) -> None:
         if t > self.t:
@@ -186,7 +211,9 @@ class DriveNode:
         self.last_valid_command = t_apply
         self.speed_setpoint = speed
         self.enabled = enable
-        if not enable:
+        if self.fault == DriveFault.INJECTED:
+            pass   # a drive's own fault is not cleared from the bus
+        elif not enable:
             self.drive_state = DriveState.READY
             self.fault = DriveFault.NONE
         elif self.drive_state == DriveState.READY:
@@ -201,13 +228,29 @@ class DriveNode:
 
     def _sample(self) -> None:
         xp = self.state.xp
-        position = min(POSITION_RANGE, max(-POSITION_RANGE, self.encoder.read(xp)))
+        reading = self.encoder.read(xp)
+        if self.injector is not None:
+            reading = self.injector.reading(self.t - self._t0, reading)
+        position = min(POSITION_RANGE, max(-POSITION_RANGE, reading))
         self.record.add(self.t, xp, self.state.xv, self.motor_command)
         values = {"EncoderStatus": 0, "Position": position,
                   "SampleTime": int(round(self.t * 1e6)) & 0xFFFF, "SampleSeq": self._seq & 0xFF}
         self._seq += 1
-        self._emit(self.protocol.encoder.frame(values, timestamp=self.t))
+        frame = self.protocol.encoder.frame(values, timestamp=self.t)
         self.samples_sent += 1
+        if self.injector is None:
+            self._emit(frame)
+            return
+        out = self.injector.encoder_frame(frame, self.t - self._t0, self.protocol.encoder.crc)
+        if out is None:
+            return
+        frame, send_rel = out
+        send_at = self._t0 + send_rel
+        if send_at > self.t:
+            self._delayed.append((send_at, frame))
+            self._delayed.sort(key=lambda d: d[0])
+        else:
+            self._emit(frame)
 
     def _send_status(self) -> None:
         s = self.state
@@ -219,6 +262,9 @@ class DriveNode:
         self._emit(self.protocol.drive_status.frame(values, timestamp=self.t))
 
     def _emit(self, msg: can.Message) -> None:
+        if self.injector is not None and self.injector.silent(self.t - self._t0):
+            return
+        msg.timestamp = self.t
         try:
             self._send(msg)
         except (can.CanError, OSError):

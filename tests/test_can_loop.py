@@ -107,10 +107,11 @@ def test_candump_log_decodes_and_reads_back_frame_for_frame(tmp_path):
 def test_realtime_threads_on_the_virtual_bus():
     """Mechanics of real time (two threads, two clocks); its figures come from the benchmark.
 
-    The encoder timeout is widened: this machine is shared and a thread can stall for
-    milliseconds; the default (3 periods) is for a drive PC."""
+    The encoder timeout and the drive's watchdog are widened: this machine is shared and the
+    process can stall for tens of milliseconds; the defaults (3 periods, 50 ms) are for a drive
+    PC. Their own tests are in test_safety.py, in lock-step."""
     gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=50))
-    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(), 2.0)
+    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 2.0)
     s = r.summary()
     assert s["fault_events"] == []
     assert GatewayState.RUNNING in set(r.rows["state"])
@@ -124,7 +125,7 @@ def test_two_processes_over_python_can_remote(remote_server, tmp_path):
     cfg.write_text(f'[bus]\ninterface = "remote"\nchannel = "{remote_server}"\n'
                    "[safety]\nencoder_timeout_periods = 20\n")
     drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface", "remote",
-                              "--channel", remote_server, "--duration", "4.5"],
+                              "--channel", remote_server, "--duration", "4.5", "--watchdog", "0.5"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         gw = subprocess.run([sys.executable, "-m", "eha_hil.cli", "run", "--config", str(cfg),
@@ -138,8 +139,10 @@ def test_two_processes_over_python_can_remote(remote_server, tmp_path):
             drive.kill()
             drive.wait()
     assert drive.returncode == 0
-    assert s["fault_events"] == [] and s["final_state"] == "STOPPED"
-    assert s["rms_error_m"] < 60e-6
+    brief = {k: s[k] for k in ("fault_events", "final_state", "rms_error_m", "missed_cycles",
+                               "timing")}
+    assert s["fault_events"] == [] and s["final_state"] == "STOPPED", brief
+    assert s["rms_error_m"] < 60e-6, brief
     d = json.loads(d_out)
     assert d["rx"]["accepted"]["EHA_SPEED_CMD"] > 2500 and d["rx"]["rejected_total"] == 0
 

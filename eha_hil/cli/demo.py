@@ -14,6 +14,8 @@ import threading
 from eha_hil.gateway import GatewayConfig
 from eha_hil.runner import RunResult, run_lockstep, run_realtime_demo
 from eha_hil.settings import load_settings
+from sim_target import faults as fault_injection
+from sim_target.faults import parse_fault
 from sim_target.node import TIMINGS, DriveConfig
 
 from .common import (add_loop_options, command_limits, install_stop_signals, plant_config,
@@ -28,7 +30,9 @@ examples:
 
 exit status: 0 ran (faults are reported, not failures), 2 bad configuration, 3 refused by the
 stability check
-"""
+
+fault injection (--inject SPEC, repeatable), in the simulated drive:
+""" + fault_injection.__doc__.split("\n\n", 1)[1]
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
@@ -49,6 +53,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--log", metavar="FILE",
                    help="raw frames; format from the suffix (.log candump, .asc, .blf, .csv)")
+    p.add_argument("--inject", action="append", default=[], metavar="SPEC",
+                   help="a fault in the simulated drive, KIND@TIME[,KEY=VALUE...] (see below)")
     p.set_defaults(func=run)
 
 
@@ -67,12 +73,15 @@ def run(args: argparse.Namespace) -> int:
     overrides = {} if args.noise is None else {"encoder_noise": args.noise}
     plant = plant_config(args, **overrides)
     drive = DriveConfig(period_s=gw.timing.period, timing=args.drive_timing, seed=args.seed)
+    faults = [parse_fault(spec) for spec in args.inject]
     stop = threading.Event()
     install_stop_signals(stop)
     if args.lockstep:
-        result = run_lockstep(gw, plant, drive, args.duration, log_path=args.log, stop=stop)
+        result = run_lockstep(gw, plant, drive, args.duration, log_path=args.log, stop=stop,
+                              faults=faults)
     else:
-        result = run_realtime_demo(gw, plant, drive, args.duration, log_path=args.log, stop=stop)
+        result = run_realtime_demo(gw, plant, drive, args.duration, log_path=args.log, stop=stop,
+                                   faults=faults)
     finish(args, result)
     return 0
 

@@ -15,6 +15,7 @@ import threading
 from eha_hil.busio import BusConfig
 from eha_hil.runner import run_drive
 from eha_hil.settings import load_settings, with_overrides
+from sim_target.faults import parse_fault
 from sim_target.node import TIMINGS, DriveConfig
 from sim_target.plant import FIDELITIES
 
@@ -35,6 +36,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--axis", type=int, default=None)
     p.add_argument("--duration", type=float, default=None, metavar="S")
+    p.add_argument("--inject", action="append", default=[], metavar="SPEC",
+                   help="a fault, KIND@TIME[,KEY=VALUE...] (eha-hil demo --help lists them)")
     p.set_defaults(func=run)
 
 
@@ -53,9 +56,11 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     install_stop_signals(stop)
     drive = run_drive(plant, drive_cfg, bus, args.duration, stop,
-                      dbc=s.dbc if s is not None else None, axis=axis)
+                      dbc=s.dbc if s is not None else None, axis=axis,
+                      faults=[parse_fault(spec) for spec in args.inject])
     json.dump({"samples_sent": drive.samples_sent, "final_state": drive.drive_state.name,
-               "fault": drive.fault.name, "rx": drive.receiver.summary(),
+               "fault": drive.fault.name, "motor_command_rad_s": drive.motor_command,
+               "motor_speed_rad_s": drive.state.wm, "rx": drive.receiver.summary(),
                "send_failures": drive.send_failures}, sys.stdout)
     sys.stdout.write("\n")
     return 0

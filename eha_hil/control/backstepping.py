@@ -92,7 +92,6 @@ class ESOBacksteppingController(PositionController):
         self.g0 = g0
         self.observer = make_observer(g0, gains.wo, ts, model_delay, gains.observer)
         self.kd = 0.0
-        self.unlimited_command = 0.0
         self._frozen_kd: float | None = None
 
     def reset(self, y0: float, u0: float = 0.0) -> None:
@@ -119,7 +118,6 @@ class ESOBacksteppingController(PositionController):
     def step(self, y: float | None, ref: RefSample, age: float = 0.0) -> float:
         xhat = self.observer.update(y, age)
         w, self.kd = self.law(xhat, ref)
-        self.unlimited_command = w
         u = self._limit(w, float(xhat[0]))
         self.observer.commit(u)
         self.last_command = u

@@ -42,6 +42,7 @@ class PositionController(ABC):
         self.ts = ts
         self.limits = limits
         self.last_command = 0.0
+        self.unlimited_command = 0.0     # this sample's command before the limits
         self._limits_on = True
 
     @abstractmethod
@@ -59,7 +60,13 @@ class PositionController(ABC):
         """Observer estimates ``(x1, x2, x3, d)``, for controllers that have them."""
         return None
 
+    @property
+    def saturated(self) -> bool:
+        """The limits cut this sample's command (speed limit, slew rate or soft-limit brake)."""
+        return abs(self.unlimited_command) > abs(self.last_command) + 1e-9
+
     def _limit(self, u: float, position: float | None) -> float:
+        self.unlimited_command = u
         if not self._limits_on:
             return u
         return self.limits.apply(u, self.last_command, self.ts, position)

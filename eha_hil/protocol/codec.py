@@ -30,6 +30,11 @@ class Rejection(str, Enum):
     OUT_OF_RANGE = "out_of_range"    # decodes, but a value lies outside the DBC min/max
     NON_FINITE = "non_finite"
     DECODE_ERROR = "decode_error"
+    # Checks of an encoder sample beyond its frame (the gateway's, eha_hil.gateway):
+    SAMPLE_SEQ = "sample_seq"        # sample number repeated, or not the next few: a replay
+    SAMPLE_STALE = "sample_stale"    # taken too long ago (or in the future) to be of use
+    IMPLAUSIBLE = "implausible"      # the position moved faster than the piston can
+    ENCODER_STATUS = "encoder_status"  # the drive flags the sample as invalid
 
 
 class MessageCodec:

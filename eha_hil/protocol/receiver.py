@@ -4,8 +4,10 @@ A node names the messages it consumes. Each received frame is classified: accept
 CRC and alive counter good), ignored (a schema message this node does not consume, e.g. another
 node's status), or rejected with a :class:`Rejection` that is counted per message and reason.
 The alive counter check follows E2E profile 2: a delta of 0 is a repeat, a delta up to
-``max_counter_delta`` is accepted (frames were lost), a larger one is a jump; the frame after a
-jump is judged against the jump's counter, so one lost burst costs one rejection.
+``max_counter_delta`` is accepted (frames were lost), a larger one is a jump. After a jump the
+next frame is accepted if it continues either the last accepted counter (the jumping frame was
+a stray one) or the jump's counter (a burst was lost): one bad frame costs one rejection, never
+the good frame after it.
 """
 
 from __future__ import annotations
@@ -16,7 +18,7 @@ from typing import NamedTuple
 
 import can
 
-from .codec import MessageCodec, Protocol, Rejection
+from .codec import Protocol, Rejection
 
 
 class Received(NamedTuple):
@@ -31,6 +33,9 @@ class FrameReceiver:
     protocol: Protocol
     consumes: tuple[str, ...]
     max_counter_delta: int = 3
+    # A message silent for this long starts a new counter sequence (E2E resynchronisation):
+    # sporadic messages such as a reset request, or a sender that was restarted.
+    resync_gap_s: float = 0.5
     rejected: Counter = field(default_factory=Counter)   # (message or "-", Rejection) -> n
     accepted: Counter = field(default_factory=Counter)
     ignored: int = 0
@@ -40,6 +45,9 @@ class FrameReceiver:
         self._consumed = {self.protocol.codecs[n].frame_id: self.protocol.codecs[n]
                           for n in self.consumes}
         self._last_counter: dict[str, int | None] = {n: None for n in self.consumes}
+        self._jump_counter: dict[str, int | None] = {n: None for n in self.consumes}
+        self._undo: dict[str, tuple[int | None, int | None]] = {}
+        self._last_time: dict[str, float] = {}
 
     @property
     def rejected_total(self) -> int:
@@ -49,6 +57,7 @@ class FrameReceiver:
         """Forget the alive counters (after a timeout, the next frame starts a new sequence)."""
         for n in ([name] if name else self._last_counter):
             self._last_counter[n] = None
+            self._jump_counter[n] = None
 
     def classify(self, msg: can.Message) -> Received | Rejection | None:
         """Accepted frame, the rejection (counted), or None for an ignored schema frame."""
@@ -66,24 +75,39 @@ class FrameReceiver:
         decoded = codec.decode(msg.data)
         if isinstance(decoded, Rejection):
             return self._reject(codec.name, decoded)
-        verdict = self._check_counter(codec, int(decoded["E2E_Counter"]))
+        last_time = self._last_time.get(codec.name)
+        if last_time is not None and msg.timestamp - last_time > self.resync_gap_s:
+            self.resync(codec.name)
+        self._last_time[codec.name] = msg.timestamp
+        self._undo[codec.name] = (self._last_counter[codec.name], self._jump_counter[codec.name])
+        verdict = self._check_counter(codec.name, int(decoded["E2E_Counter"]))
         if verdict is not None:
             return self._reject(codec.name, verdict)
         self.accepted[codec.name] += 1
         return Received(codec.name, decoded, msg.timestamp, msg)
 
-    def _check_counter(self, codec: MessageCodec, counter: int) -> Rejection | None:
-        last = self._last_counter[codec.name]
-        self._last_counter[codec.name] = counter
-        if last is None:
+    def _check_counter(self, name: str, counter: int) -> Rejection | None:
+        last, jump = self._last_counter[name], self._jump_counter[name]
+        ok = range(1, self.max_counter_delta + 1)
+        if last is None or (counter - last) & 0x0F in ok or \
+                (jump is not None and (counter - jump) & 0x0F in ok):
+            self._last_counter[name] = counter
+            self._jump_counter[name] = None
             return None
-        delta = (counter - last) & 0x0F
-        if delta == 0:
-            self._last_counter[codec.name] = last
+        if counter == last:
             return Rejection.E2E_REPEAT
-        if delta > self.max_counter_delta:
-            return Rejection.E2E_JUMP
-        return None
+        self._jump_counter[name] = counter
+        return Rejection.E2E_JUMP
+
+    def count(self, name: str, reason: Rejection) -> Rejection:
+        """The frame just accepted is rejected after all, by the node's own checks: counted,
+        and its alive counter does not become the reference for the next frame."""
+        if name in self._undo:
+            self._last_counter[name], self._jump_counter[name] = self._undo.pop(name)
+        self.accepted[name] -= 1
+        if self.accepted[name] <= 0:
+            del self.accepted[name]
+        return self._reject(name, reason)
 
     def _reject(self, name: str, reason: Rejection) -> Rejection:
         self.rejected[(name, reason)] += 1

@@ -1,0 +1,313 @@
+"""Safety: every injected fault detected, acted on and logged; resets, shutdown, bus faults."""
+
+import errno
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+
+import can
+import numpy as np
+import pytest
+
+from eha_hil.cli import main
+from eha_hil.gateway import GatewayConfig, SafetyConfig, TimingConfig
+from eha_hil.protocol import Protocol, Rejection, load_schema
+from eha_hil.runner import run_lockstep
+from eha_hil.states import DriveFault, FaultCode, GatewayState
+from sim_target.faults import parse_fault
+from sim_target.node import DriveConfig
+from sim_target.plant import PlantConfig
+
+TS = 1e-3
+T_INJECT = 1.5
+N_TIMEOUT = SafetyConfig().encoder_timeout_periods
+PROTO = Protocol(load_schema())
+
+
+def run(faults=(), duration=2.5, safety=None, on_cycle=None, log=None, scenario="sine"):
+    gw = GatewayConfig(scenario=scenario, safety=safety or SafetyConfig())
+    return run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), duration,
+                        faults=[parse_fault(f) for f in faults], on_cycle=on_cycle,
+                        log_path=log)
+
+
+def at(t0, action):
+    """An on_cycle hook doing ``action(gateway, drive)`` once, at t0."""
+    def hook(k, gateway, drive):
+        if abs(k * TS - t0) < TS / 2:
+            action(gateway, drive)
+    return hook
+
+
+def nan_in_observer(gateway, drive):
+    gateway.controller.observer._xs = (math.nan, 0.0, 0.0, 0.0)
+
+
+def bus_refuses_sends(gateway, drive):
+    def refuse(msg, timeout=None):
+        raise can.CanOperationError("Failed to transmit: No buffer space available",
+                                    error_code=errno.ENOBUFS)
+    gateway.io.bus.send = refuse
+
+
+MATRIX = [
+    # (injection, expected fault, latest detection after the injection [s])
+    ("silence@1.5", FaultCode.ENCODER_TIMEOUT, (N_TIMEOUT + 1) * TS),
+    ("drop@1.5,n=20", FaultCode.ENCODER_TIMEOUT, (N_TIMEOUT + 1) * TS),
+    ("delay@1.5,ms=20", FaultCode.ENCODER_TIMEOUT, (N_TIMEOUT + 1) * TS),
+    ("crc@1.5,n=20", FaultCode.E2E_CRC, (N_TIMEOUT + 1) * TS),
+    ("counter-freeze@1.5,n=20", FaultCode.E2E_COUNTER, (N_TIMEOUT + 1) * TS),
+    ("counter-skip@1.5,n=20", FaultCode.E2E_COUNTER, (N_TIMEOUT + 1) * TS),
+    ("dlc@1.5,len=7,n=20", FaultCode.BAD_FRAME, (N_TIMEOUT + 1) * TS),
+    ("jump@1.5,mm=5", FaultCode.BAD_FRAME, (N_TIMEOUT + 1) * TS),
+    ("stuck@1.5", FaultCode.TRACKING_ERROR, 0.3),
+    ("drive-fault@1.5", FaultCode.DRIVE_FAULT, 0.025),
+    (nan_in_observer, FaultCode.CONTROLLER_NONFINITE, TS),
+    (bus_refuses_sends, FaultCode.BUS_ERROR, 11 * TS),
+]
+
+
+@pytest.mark.parametrize("inject, expected, within", MATRIX,
+                         ids=[m[0] if isinstance(m[0], str) else m[0].__name__ for m in MATRIX])
+def test_fault_matrix(tmp_path, inject, expected, within):
+    log = tmp_path / "run.log"
+    if isinstance(inject, str):
+        r = run([inject], log=log)
+    else:
+        r = run(on_cycle=at(T_INJECT, inject), log=log)
+    s = r.summary()
+    first = r.gateway.fault_events[0]
+    assert first.code == expected, s["fault_events"]
+    assert T_INJECT <= first.t <= T_INJECT + within + 1e-9
+    # the safe command within 2 cycles of detection, and nothing but it afterwards
+    assert s["first_safe_command_after_fault_s"] <= 2 * TS
+    after = r.rows["t"] >= first.t
+    assert np.all(r.rows["command"][after] == 0.0) and np.all(r.rows["enable"][after] == 0)
+    assert s["max_abs_command_after_fault_rad_s"] == 0.0
+    assert r.gateway.state == GatewayState.STOPPED and r.rows["state"][-1] == GatewayState.FAULT
+    # the drive was commanded to stop: from one transport delay after detection on; with the
+    # bus refusing every frame its own watchdog (50 ms) is what stops it
+    rec = r.drive.record.arrays()
+    reach = 0.05 + 2 * TS if expected == FaultCode.BUS_ERROR else 2 * TS
+    stopped = rec["t"] > first.t + reach
+    assert np.all(rec["command"][stopped] == 0.0)
+    # the log is complete: every cycle's command is in it, the last ones disabled zero speed
+    frames = list(can.LogReader(str(log)))
+    cmds = [PROTO.speed_cmd.decode(f.data) for f in frames
+            if f.arbitration_id == PROTO.speed_cmd.frame_id]
+    if expected != FaultCode.BUS_ERROR:     # (on a bus refusing every frame, nothing is on it)
+        assert len(cmds) == r.rows.size + 3
+        assert all(c["Enable"] == 0 and c["MotorSpeedCmd"] == 0.0 for c in cmds[-3:])
+    assert r.rows.size == round(2.5 / TS)
+
+
+def test_encoder_timeout_from_silence_within_n_plus_one_periods():
+    r = run(["silence@1.5"])
+    assert r.gateway.fault_events[0].t - T_INJECT <= (N_TIMEOUT + 1) * TS + 1e-9
+    # ... and not a period earlier than the bound allows
+    assert r.gateway.fault_events[0].t - T_INJECT >= N_TIMEOUT * TS - 1e-9
+
+
+def test_single_dropped_frames_below_the_bound_cause_no_fault():
+    r = run(["drop@1.2,n=2", "drop@1.5,n=3", "crc@1.8,n=2", "dlc@2.0,n=1"])
+    assert r.gateway.fault_events == []
+    rej = r.gateway.receiver.rejected
+    assert rej[("EHA_ENCODER", Rejection.E2E_CRC)] == 2
+    assert rej[("EHA_ENCODER", Rejection.WRONG_DLC)] == 1
+
+
+def test_tracking_at_one_percent_random_encoder_loss():
+    nominal = run(duration=6.0).summary()["rms_error_m"]
+    lossy = run(["drop@0.0,p=0.01"], duration=6.0)
+    s = lossy.summary()
+    assert s["fault_events"] == [] and s["injected"]["drop"] > 30
+    assert s["rms_error_m"] < 2 * nominal
+
+
+def test_load_step_is_rejected_as_a_disturbance_not_a_fault():
+    s = run(["load@1.5,newtons=800"]).summary()
+    assert s["fault_events"] == [] and s["rms_error_m"] < 80e-6
+
+
+def test_reset_request_frame_clears_a_latched_fault_and_rearms():
+    def reset_frame(gateway, drive):
+        gateway._test_tool.send(PROTO.reset_req.frame({"Request": 1}, timestamp=2.0))
+
+    def bad_reset(gateway, drive):
+        data = bytearray(PROTO.reset_req.encode({"Request": 1}, 5))
+        data[0] ^= 0xFF                                 # a corrupted request must not reset
+        gateway._test_tool.send(can.Message(arbitration_id=PROTO.reset_req.frame_id,
+                                            data=data, is_extended_id=False, timestamp=1.8))
+
+    def hooks(k, gateway, drive):
+        if k == 0:
+            gateway._test_tool = can.Bus(interface="virtual", channel=gateway.io.bus.channel_id,
+                                         preserve_timestamps=True)
+        if k == 1800:
+            bad_reset(gateway, drive)
+        if k == 2000:
+            reset_frame(gateway, drive)
+        if k == 3999:
+            gateway._test_tool.shutdown()
+
+    r = run(["silence@1.5,for=0.1"], duration=4.0, on_cycle=hooks)
+    states = r.rows["state"]
+    t = r.rows["t"]
+    assert [e.code for e in r.gateway.fault_events] == [FaultCode.ENCODER_TIMEOUT]
+    assert np.all(states[(t > 1.51) & (t < 2.0)] == GatewayState.FAULT)   # latched
+    assert r.gateway.receiver.rejected[("EHA_RESET_REQ", Rejection.E2E_CRC)] == 1
+    assert states[np.searchsorted(t, 2.001)] == GatewayState.WAIT_FEEDBACK
+    assert states[-1] == GatewayState.RUNNING
+    later = t > 3.0
+    assert np.max(np.abs(r.rows["command"][later])) > 1.0      # controlling again
+
+
+def test_reset_from_the_cli_reaches_the_gateway():
+    def hook(k, gateway, drive):
+        if k == 2000:
+            assert main(["reset", "--interface", "virtual",
+                         "--channel", gateway.io.bus.channel_id]) == 0
+
+    r = run(["silence@1.5,for=0.1"], duration=3.0, on_cycle=hook)
+    assert r.rows["state"][-1] in (GatewayState.ARMING, GatewayState.RUNNING)
+
+
+def test_auto_rearm_is_opt_in():
+    latched = run(["silence@1.5,for=0.05"], duration=3.0)
+    assert latched.rows["state"][-1] == GatewayState.FAULT
+    rearmed = run(["silence@1.5,for=0.05"], duration=3.0,
+                  safety=SafetyConfig(auto_rearm=True, rearm_delay_s=0.3))
+    assert rearmed.rows["state"][-1] in (GatewayState.ARMING, GatewayState.RUNNING)
+    t, states = rearmed.rows["t"], rearmed.rows["state"]
+    assert np.all(states[(t > 1.51) & (t < 1.80)] == GatewayState.FAULT)
+
+
+def test_soft_limits_brake_instead_of_driving_through():
+    braked = run(duration=3.0, safety=SafetyConfig(soft_limits_m=(-0.010, 0.010),
+                                                   brake_zone_m=0.005))
+    rec = braked.drive.record.arrays()
+    assert rec["xp"].max() < 0.010                     # the 15 mm sine is held inside
+    assert braked.gateway.fault_events[0].code == FaultCode.TRACKING_ERROR
+    short = run(duration=3.0, safety=SafetyConfig(soft_limits_m=(-0.012, 0.012),
+                                                  brake_zone_m=0.002))
+    assert short.gateway.fault_events[0].code == FaultCode.SOFT_LIMIT
+
+
+def test_bus_failures_never_block_and_never_replay_stale_commands():
+    """Sends fail for 5 cycles (below the bound), then recover: no fault, and every command
+    the drive receives afterwards is the current cycle's."""
+    failing = {"on": False}
+
+    def hook(k, gateway, drive):
+        if k == 0:
+            real = gateway.io.bus.send
+
+            def send(msg, timeout=None):
+                if failing["on"]:
+                    raise can.CanOperationError("Transmit buffer full", error_code=errno.ENOBUFS)
+                return real(msg, timeout)
+            gateway.io.bus.send = send
+        failing["on"] = 1500 <= k < 1505
+
+    r = run(on_cycle=hook)
+    assert r.gateway.fault_events == []
+    assert r.gateway.io.send_failures == 5
+    # every cycle but the five failed ones reached the drive, and nothing more: no replay.
+    # The drive's E2E check sees the gap as one alive-counter jump (5 > its tolerance of 3).
+    rx = r.drive.receiver
+    assert rx.accepted["EHA_SPEED_CMD"] + rx.rejected_total == r.rows.size + 3 - 5
+    assert rx.rejected[("EHA_SPEED_CMD", Rejection.E2E_JUMP)] == rx.rejected_total == 1
+
+
+def test_unknown_identifiers_are_counted_and_ignored():
+    def flood(k, gateway, drive):
+        if k == 0:
+            gateway._flood = can.Bus(interface="virtual", channel=gateway.io.bus.channel_id)
+        if 1000 <= k < 1200:
+            for i in range(5):
+                gateway._flood.send(can.Message(arbitration_id=0x7A0 + i, data=b"\xff" * 8,
+                                                is_extended_id=False))
+        if k == 2499:
+            gateway._flood.shutdown()
+
+    clean, flooded = run(), run(on_cycle=flood)
+    assert flooded.gateway.fault_events == []
+    assert flooded.gateway.receiver.rejected[("-", Rejection.UNKNOWN_ID)] == 1000
+    assert np.array_equal(clean.rows["command"], flooded.rows["command"])
+
+
+def _wait_for(path, text, timeout=20.0):
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if path.exists() and text in path.read_text():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{text!r} never appeared in {path}")
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_mid_run_stops_safely_and_closes_the_log(tmp_path, sig):
+    log = tmp_path / "run.log"
+    proc = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "demo", "--duration", "60",
+                             "--log", str(log), "--json"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(2.5)                  # armed and running (real time)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    summary = json.loads(out)
+    assert summary["final_state"] == "STOPPED" and summary["cycles"] < 30_000
+    lines = log.read_text().splitlines()
+    frames = list(can.LogReader(str(log)))
+    assert len(frames) == len(lines) > 1000            # readable to its end, no torn line
+    cmds = [PROTO.speed_cmd.decode(f.data) for f in frames
+            if f.arbitration_id == PROTO.speed_cmd.frame_id]
+    assert any(c["Enable"] == 1 for c in cmds)
+    assert all(c["Enable"] == 0 and c["MotorSpeedCmd"] == 0.0 for c in cmds[-3:])
+
+
+def test_killed_gateway_is_caught_by_the_drive_watchdog(remote_server, tmp_path):
+    cfg = tmp_path / "gw.toml"     # the loopback transport's jitter (see test_can_loop)
+    cfg.write_text("[safety]\nencoder_timeout_periods = 20\n")
+    drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface",
+                              "remote", "--channel", remote_server, "--duration", "5"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    gw = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "run", "--config", str(cfg),
+                           "--interface", "remote", "--channel", remote_server, "--duration",
+                           "30"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        time.sleep(3.0)
+        gw.send_signal(signal.SIGKILL)
+        gw.wait(5)
+        out, _ = drive.communicate(timeout=30)
+    finally:
+        for p in (gw, drive):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    d = json.loads(out)
+    assert d["fault"] == DriveFault.CMD_TIMEOUT.name and d["final_state"] == "FAULT"
+    assert d["motor_command_rad_s"] == 0.0
+
+
+@pytest.mark.parametrize("toml, field", [
+    ("[timing]\nrate_hz = -1000.0\n", "timing.rate_hz"),
+    ("[safety]\nsoft_limits_m = [0.05, -0.05]\n", "safety.soft_limits_m"),
+    ('[bus]\ninterface = "can-over-carrier-pigeon"\n', "bus.interface"),
+    ("[safety]\nencoder_timeout = 3\n", "safety.encoder_timeout"),
+    ('[gateway]\ngains = "paper"\n', "gateway.gains"),
+])
+def test_bad_configuration_refuses_to_start_naming_the_field(tmp_path, capsys, toml, field):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(toml)
+    assert main(["run", "--config", str(cfg), "--duration", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert "configuration refused" in err and field in err
+
+
+def test_bad_injection_spec_is_refused(capsys):
+    assert main(["demo", "--lockstep", "--inject", "drop@1"]) == 2
+    assert "drop takes either p=PROBABILITY or n=FRAMES" in capsys.readouterr().err
