@@ -239,7 +239,8 @@ class Gateway:
                                           self.g0, self.limits, cfg.timing.transport_delay_s)
         self.receiver = FrameReceiver(protocol, ("EHA_ENCODER", "EHA_DRIVE_STATUS",
                                                  "EHA_RESET_REQ"),
-                                      max_counter_delta=cfg.safety.max_counter_delta)
+                                      max_counter_delta=cfg.safety.max_counter_delta,
+                                      node_sequenced=("EHA_ENCODER",))
         self.scenario = scenario_reference(cfg.scenario, jerk_limited=cfg.jerk_limited,
                                            jerk_limits=cfg.jerk_limits, duration=math.inf)
         self._encoder_wire_s = wire_time_s(8, bitrate)
@@ -252,11 +253,11 @@ class Gateway:
         self.overruns = 0
         self._missing = 0
         self._valid_streak = 0
-        self._last_sample: tuple[int, float, float] | None = None   # (seq, y, time taken)
+        self._last_fresh: tuple[int, float, int] | None = None   # (seq, taken, alive counter)
+        self._last_used: tuple[float, float] | None = None   # (y, time taken) of the last used
         self._encoder_rejections: Counter = Counter()   # since the last valid sample
         self._encoder_id = protocol.encoder.frame_id
         self._max_sample_age = (cfg.safety.encoder_timeout_periods + 1) * self.ts
-        self._max_seq_delta = cfg.safety.encoder_timeout_periods + 2
         self._saturated_since: float | None = None
         self._t_arm: float | None = None
         self._reference = None
@@ -293,6 +294,10 @@ class Gateway:
                 self.overruns += skipped
                 if self.state in (GatewayState.ARMING, GatewayState.RUNNING):
                     self.controller.skip_periods(skipped)
+                    if skipped > self.cfg.safety.encoder_timeout_periods:
+                        # The loop itself stood still: no sample was processed for as long.
+                        self._trip(FaultCode.ENCODER_TIMEOUT, t, f"the loop stalled for "
+                                                                 f"{skipped} periods")
         self._t_prev = t
         sample = self._receive(t, bus_now if bus_now is not None else t)
         y = age = math.nan
@@ -331,10 +336,13 @@ class Gateway:
     def _receive(self, t: float, bus_now: float) -> tuple[float, float] | None:
         """Drain and classify everything; the newest valid encoder sample as (y, age).
 
-        Every frame gets the E2E checks, in the order it came. Of the encoder frames that pass,
-        only the newest is a candidate sample (a burst after a stall is superseded, not stale).
+        Every frame gets the E2E checks in the order it came; every encoder frame that passes
+        them gets the freshness checks (the next sample numbers, not too old) at once, so that a
+        replayed frame whose alive counter happens to fit never takes the place of the real one.
+        Of the fresh samples the newest is used (a burst after a stall is superseded); it must
+        also be plausible against the last one used.
         """
-        newest: Received | None = None
+        candidate: tuple[float, float] | None = None
         for msg in self.io.drain():
             got = self.receiver.classify(msg)
             if isinstance(got, Rejection):
@@ -342,19 +350,29 @@ class Gateway:
             elif got is None:
                 continue
             elif got.name == "EHA_ENCODER":
-                newest = got
+                fresh = self._fresh_sample(got, t, bus_now)
+                if isinstance(fresh, Rejection):
+                    self.receiver.count(got.name, fresh)
+                    self._count_rejection(fresh, t, True)
+                elif fresh is not None:
+                    candidate = fresh
             elif got.name == "EHA_DRIVE_STATUS":
                 self._on_drive_status(t, got.values)
             elif got.name == "EHA_RESET_REQ" and int(got.values["Request"]) == 1:
                 self._reset_requested = True
-        if newest is None:
+        if candidate is None:
             return None
-        sample = self._check_sample(newest, t, bus_now)
-        if isinstance(sample, Rejection):
-            self.receiver.count(newest.name, sample)
-            self._count_rejection(sample, t, True)
-            return None
-        return sample
+        y, age = candidate
+        t_sample = t - age
+        last = self._last_used
+        if last is not None:
+            reach = self.cfg.safety.max_speed_m_s * max(t_sample - last[1], self.ts)
+            if abs(y - last[0]) > reach + PLAUSIBLE_MARGIN_M:
+                self.receiver.count("EHA_ENCODER", Rejection.IMPLAUSIBLE)
+                self._count_rejection(Rejection.IMPLAUSIBLE, t, True)
+                return None
+        self._last_used = (y, t_sample)
+        return y, age
 
     def _count_rejection(self, reason: Rejection, t: float, encoder: bool) -> None:
         code = REJECTION_FAULT.get(reason)
@@ -367,9 +385,17 @@ class Gateway:
             self._trip(code, t, f"{n} frames rejected ({reason.value}) within "
                                 f"{self.cfg.safety.bad_frame_window_s:g} s")
 
-    def _check_sample(self, got: Received, t: float, bus_now: float
-                      ) -> tuple[float, float] | Rejection:
-        """A decoded encoder frame as a sample: fresh, the next in sequence, plausible."""
+    def _fresh_sample(self, got: Received, t: float, bus_now: float
+                      ) -> tuple[float, float] | Rejection | None:
+        """(y, age) of an encoder frame that is recent and continues the sample sequence.
+
+        The sample is ``age`` old, within [-Ts, (timeout + 1)*Ts] (else it is stale: counted,
+        not used, no trace left). It continues the last accepted one: taken later, its sample
+        number advanced by d >= 1 but by no more than the periods elapsed (+2), and its E2E
+        alive counter by d as well. This is the E2E counter check for the encoder, made
+        stronger by the 8-bit number and the time stamp: a replayed frame whose 4-bit counter
+        happens to fit fails it, and a genuine burst after a stall passes it.
+        """
         v = got.values
         if v["EncoderStatus"] != 0:
             return Rejection.ENCODER_STATUS
@@ -379,26 +405,31 @@ class Gateway:
         else:
             age = (bus_now - got.timestamp) + self._encoder_wire_s + self.cfg.timing.drive_latency_s
         if not -self.ts <= age <= self._max_sample_age:
-            return Rejection.SAMPLE_STALE
-        seq = int(v["SampleSeq"])
-        y = float(v["Position"])
+            self.receiver.count(got.name, Rejection.SAMPLE_STALE)
+            return None
+        seq, counter = int(v["SampleSeq"]), int(v["E2E_Counter"])
         t_sample = t - age
-        last = self._last_sample
-        # Samples must continue the last accepted one. Only while not controlling (waiting for
-        # feedback, or faulted) may a long gap start a new sequence (a drive that restarted).
-        restart = (last is not None
-                   and self.state in (GatewayState.WAIT_FEEDBACK, GatewayState.FAULT)
-                   and t_sample - last[2] > self._max_sample_age)
-        if last is not None and not restart:
-            last_seq, last_y, last_t = last
-            delta = (seq - last_seq) & 0xFF
-            if delta == 0 or delta > self._max_seq_delta:
-                return Rejection.SAMPLE_SEQ
-            reach = self.cfg.safety.max_speed_m_s * max(t_sample - last_t, self.ts)
-            if abs(y - last_y) > reach + PLAUSIBLE_MARGIN_M:
-                return Rejection.IMPLAUSIBLE
-        self._last_sample = (seq, y, t_sample)
-        return y, age
+        verdict = self._sequence_verdict(seq, counter, t_sample)
+        if verdict is not None:
+            if self.state in (GatewayState.ARMING, GatewayState.RUNNING):
+                return verdict
+            # Not controlling (waiting for feedback, or faulted): the sequence starts anew
+            # here (a drive that restarted); arming still needs consecutive good samples.
+            self._valid_streak = 0
+        self._last_fresh = (seq, t_sample, counter)
+        return float(v["Position"]), age
+
+    def _sequence_verdict(self, seq: int, counter: int, t_sample: float) -> Rejection | None:
+        if self._last_fresh is None:
+            return None
+        last_seq, last_t, last_counter = self._last_fresh
+        d = (seq - last_seq) & 0xFF
+        d_max = round((t_sample - last_t) / self.ts) + 2
+        if d == 0 or d > d_max or t_sample <= last_t:
+            return Rejection.SAMPLE_SEQ
+        if (counter - last_counter) & 0x0F != d & 0x0F:
+            return Rejection.E2E_REPEAT if counter == last_counter else Rejection.E2E_JUMP
+        return None
 
     def _on_drive_status(self, t: float, values: dict) -> None:
         self.drive_state = DriveState(int(values["DriveState"]))
@@ -455,7 +486,7 @@ class Gateway:
                 self._rejections.clear()
                 self._encoder_rejections.clear()
                 self.receiver.resync()
-                self._last_sample = None
+                self._last_fresh = self._last_used = None
                 self._valid_streak = 0
                 self.state = GatewayState.WAIT_FEEDBACK
             return

@@ -378,6 +378,8 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
         gateway = Gateway(gw_cfg, protocol, BusIO(bus), CycleRecorder(capacity),
                           bitrate=bus_cfg.bitrate)
         stability = gateway.check_stability()
+        # Frames that queued while the check ran are history, not feedback.
+        flushed = len(drain(bus, limit=1_000_000))
         if on_start is not None:
             on_start(gateway)
         try:
@@ -389,7 +391,8 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
         finally:
             gateway.shutdown(clock.now())
     return RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
-                     missed_cycles=missed, wall_time_s=time.perf_counter() - wall0, log=log)
+                     missed_cycles=missed, wall_time_s=time.perf_counter() - wall0, log=log,
+                     extra={"flushed_at_start": flushed})
 
 
 def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig,

@@ -33,6 +33,9 @@ class FrameReceiver:
     protocol: Protocol
     consumes: tuple[str, ...]
     max_counter_delta: int = 3
+    # Messages whose alive counter the consuming node checks itself, against a stronger
+    # sequence of its own (the gateway: EHA_ENCODER's sample number and time).
+    node_sequenced: tuple[str, ...] = ()
     # A message silent for this long starts a new counter sequence (E2E resynchronisation):
     # sporadic messages such as a reset request, or a sender that was restarted.
     resync_gap_s: float = 0.5
@@ -46,7 +49,6 @@ class FrameReceiver:
                           for n in self.consumes}
         self._last_counter: dict[str, int | None] = {n: None for n in self.consumes}
         self._jump_counter: dict[str, int | None] = {n: None for n in self.consumes}
-        self._undo: dict[str, tuple[int | None, int | None]] = {}
         self._last_time: dict[str, float] = {}
 
     @property
@@ -75,14 +77,14 @@ class FrameReceiver:
         decoded = codec.decode(msg.data)
         if isinstance(decoded, Rejection):
             return self._reject(codec.name, decoded)
-        last_time = self._last_time.get(codec.name)
-        if last_time is not None and msg.timestamp - last_time > self.resync_gap_s:
-            self.resync(codec.name)
-        self._last_time[codec.name] = msg.timestamp
-        self._undo[codec.name] = (self._last_counter[codec.name], self._jump_counter[codec.name])
-        verdict = self._check_counter(codec.name, int(decoded["E2E_Counter"]))
-        if verdict is not None:
-            return self._reject(codec.name, verdict)
+        if codec.name not in self.node_sequenced:
+            last_time = self._last_time.get(codec.name)
+            if last_time is not None and msg.timestamp - last_time > self.resync_gap_s:
+                self.resync(codec.name)
+            self._last_time[codec.name] = msg.timestamp
+            verdict = self._check_counter(codec.name, int(decoded["E2E_Counter"]))
+            if verdict is not None:
+                return self._reject(codec.name, verdict)
         self.accepted[codec.name] += 1
         return Received(codec.name, decoded, msg.timestamp, msg)
 
@@ -100,10 +102,7 @@ class FrameReceiver:
         return Rejection.E2E_JUMP
 
     def count(self, name: str, reason: Rejection) -> Rejection:
-        """The frame just accepted is rejected after all, by the node's own checks: counted,
-        and its alive counter does not become the reference for the next frame."""
-        if name in self._undo:
-            self._last_counter[name], self._jump_counter[name] = self._undo.pop(name)
+        """A frame accepted here, rejected after all by the consuming node's own checks."""
         self.accepted[name] -= 1
         if self.accepted[name] <= 0:
             del self.accepted[name]
