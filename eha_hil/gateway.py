@@ -222,6 +222,56 @@ class RejectionWindow:
         self._events.clear()
 
 
+class SampleSequence:
+    """The encoder's sample stream: number, time taken and alive counter, checked together.
+
+    A sample continues the last accepted one if it was taken later, its number advanced by
+    d >= 1 but by no more than the periods elapsed (+2), and its alive counter by d too. While
+    the gateway is not controlling, a drive that restarted (numbers begin anew) is adopted
+    once ``restart_after`` consecutive samples agree with each other: a stray replay never is.
+    """
+
+    def __init__(self, ts: float, restart_after: int):
+        self.ts = ts
+        self.restart_after = restart_after
+        self.last: tuple[int, int, float] | None = None       # (seq, counter, taken)
+        self._candidate: tuple[tuple[int, int, float], int] | None = None
+
+    def reset(self) -> None:
+        self.last = None
+        self._candidate = None
+
+    def accept(self, seq: int, counter: int, t: float, may_restart: bool) -> Rejection | None:
+        frame = (seq, counter, t)
+        if self.last is None:
+            self.last = frame
+            return None
+        verdict = self._continues(self.last, frame)
+        if verdict is None:
+            self.last, self._candidate = frame, None
+            return None
+        if may_restart:
+            if self._candidate is not None and self._continues(self._candidate[0], frame) is None:
+                n = self._candidate[1] + 1
+                if n >= self.restart_after:
+                    self.last, self._candidate = frame, None
+                    return None
+                self._candidate = (frame, n)
+            else:
+                self._candidate = (frame, 1)
+        return verdict
+
+    def _continues(self, last: tuple[int, int, float], frame: tuple[int, int, float]
+                   ) -> Rejection | None:
+        (seq0, c0, t0), (seq, c, t) = last, frame
+        d = (seq - seq0) & 0xFF
+        if d == 0 or t <= t0 or d > round((t - t0) / self.ts) + 2:
+            return Rejection.SAMPLE_SEQ
+        if (c - c0) & 0x0F != d & 0x0F:
+            return Rejection.E2E_REPEAT if c == c0 else Rejection.E2E_JUMP
+        return None
+
+
 class Gateway:
     def __init__(self, cfg: GatewayConfig, protocol: Protocol, io: BusIO,
                  recorder: CycleRecorder | None = None, bitrate: float = 1e6):
@@ -253,7 +303,7 @@ class Gateway:
         self.overruns = 0
         self._missing = 0
         self._valid_streak = 0
-        self._last_fresh: tuple[int, float, int] | None = None   # (seq, taken, alive counter)
+        self._sequence = SampleSequence(self.ts, cfg.arming.feedback_samples)
         self._last_used: tuple[float, float] | None = None   # (y, time taken) of the last used
         self._encoder_rejections: Counter = Counter()   # since the last valid sample
         self._encoder_id = protocol.encoder.frame_id
@@ -390,11 +440,10 @@ class Gateway:
         """(y, age) of an encoder frame that is recent and continues the sample sequence.
 
         The sample is ``age`` old, within [-Ts, (timeout + 1)*Ts] (else it is stale: counted,
-        not used, no trace left). It continues the last accepted one: taken later, its sample
-        number advanced by d >= 1 but by no more than the periods elapsed (+2), and its E2E
-        alive counter by d as well. This is the E2E counter check for the encoder, made
-        stronger by the 8-bit number and the time stamp: a replayed frame whose 4-bit counter
-        happens to fit fails it, and a genuine burst after a stall passes it.
+        not used, no trace left), and continues the :class:`SampleSequence`. That is the E2E
+        alive-counter check for the encoder, made stronger by the 8-bit sample number and the
+        time stamp: a replayed frame whose 4-bit counter happens to fit fails it, and a
+        genuine burst after a stall passes it.
         """
         v = got.values
         if v["EncoderStatus"] != 0:
@@ -408,28 +457,11 @@ class Gateway:
             self.receiver.count(got.name, Rejection.SAMPLE_STALE)
             return None
         seq, counter = int(v["SampleSeq"]), int(v["E2E_Counter"])
-        t_sample = t - age
-        verdict = self._sequence_verdict(seq, counter, t_sample)
+        controlling = self.state in (GatewayState.ARMING, GatewayState.RUNNING)
+        verdict = self._sequence.accept(seq, counter, t - age, may_restart=not controlling)
         if verdict is not None:
-            if self.state in (GatewayState.ARMING, GatewayState.RUNNING):
-                return verdict
-            # Not controlling (waiting for feedback, or faulted): the sequence starts anew
-            # here (a drive that restarted); arming still needs consecutive good samples.
-            self._valid_streak = 0
-        self._last_fresh = (seq, t_sample, counter)
+            return verdict
         return float(v["Position"]), age
-
-    def _sequence_verdict(self, seq: int, counter: int, t_sample: float) -> Rejection | None:
-        if self._last_fresh is None:
-            return None
-        last_seq, last_t, last_counter = self._last_fresh
-        d = (seq - last_seq) & 0xFF
-        d_max = round((t_sample - last_t) / self.ts) + 2
-        if d == 0 or d > d_max or t_sample <= last_t:
-            return Rejection.SAMPLE_SEQ
-        if (counter - last_counter) & 0x0F != d & 0x0F:
-            return Rejection.E2E_REPEAT if counter == last_counter else Rejection.E2E_JUMP
-        return None
 
     def _on_drive_status(self, t: float, values: dict) -> None:
         self.drive_state = DriveState(int(values["DriveState"]))
@@ -486,7 +518,8 @@ class Gateway:
                 self._rejections.clear()
                 self._encoder_rejections.clear()
                 self.receiver.resync()
-                self._last_fresh = self._last_used = None
+                self._sequence.reset()
+                self._last_used = None
                 self._valid_streak = 0
                 self.state = GatewayState.WAIT_FEEDBACK
             return

@@ -73,7 +73,7 @@ def test_speed_command_frame_byte_for_byte(proto):
     ("EHA_ENCODER", {"EncoderStatus": 0, "Position": 0.5, "SampleTime": 65535, "SampleSeq": 255}),
     ("EHA_ENCODER", {"EncoderStatus": 1, "Position": -0.5, "SampleTime": 0, "SampleSeq": 0}),
     ("EHA_ENCODER", {"EncoderStatus": 0, "Position": 1.23456e-3, "SampleTime": 7, "SampleSeq": 9}),
-    ("EHA_DRIVE_STATUS", {"DriveState": 3, "DriveFault": 255, "MotorSpeed": -655.36,
+    ("EHA_DRIVE_STATUS", {"DriveState": 3, "DriveFault": 3, "MotorSpeed": -655.36,
                           "PressureA": -40960000.0, "PressureB": 40940000.0}),
     ("EHA_GW_STATUS", {"GwState": 5, "ActiveFault": 9, "Controller": 1, "LoopOverruns": 65535,
                        "RejectedFrames": 0}),
@@ -155,6 +155,17 @@ def test_out_of_range_value_with_a_valid_crc_is_rejected(proto):
     data[2:5] = raw.to_bytes(3, "little", signed=True)
     data[0] = proto.encoder.crc(data, 0)
     assert proto.encoder.decode(bytes(data)) == Rejection.OUT_OF_RANGE
+
+
+def test_a_value_outside_the_value_table_is_rejected(proto):
+    """DriveState has four named states; 9 fits the 4-bit signal but names nothing."""
+    values = {"DriveState": 9, "DriveFault": 0, "MotorSpeed": 0.0, "PressureA": 0.0,
+              "PressureB": 0.0}
+    data = proto.drive_status.message.encode({**values, "E2E_CRC": 0, "E2E_Counter": 0},
+                                             strict=False)
+    data = bytearray(data)
+    data[0] = proto.drive_status.crc(data, 0)
+    assert proto.drive_status.decode(bytes(data)) == Rejection.OUT_OF_RANGE
 
 
 def test_axis_offsets_identifiers():

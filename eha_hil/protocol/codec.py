@@ -53,6 +53,9 @@ class MessageCodec:
                         for s in spec.message.signals
                         if s.minimum is not None and s.maximum is not None]
         self._floats = [s.name for s in spec.message.signals if s.is_float]
+        # A signal with a value table takes only the values it names.
+        self._choices = [(s.name, frozenset(int(k) for k in s.choices))
+                         for s in spec.message.signals if s.choices]
         self._tx_counter = 0
 
     def crc(self, payload: bytes | bytearray, counter: int) -> int:
@@ -90,6 +93,9 @@ class MessageCodec:
         for name, lo, hi in self._ranges:
             v = values[name]
             if v < lo or v > hi:
+                return Rejection.OUT_OF_RANGE
+        for name, allowed in self._choices:
+            if values[name] not in allowed:
                 return Rejection.OUT_OF_RANGE
         return values
 

@@ -1,0 +1,70 @@
+"""Random and mutated frames for fuzzing a node's receive path (tests and tools/fuzz_receive.py).
+
+Five kinds, mixed: random frames (identifier from the schema or anywhere in 11 bits, any length,
+random bytes), bit flips of genuine frames (1 to 8 bits), replays of genuine frames seen
+earlier, genuine frames cut or padded to another length, and oddities (remote frames, error
+frames, extended identifiers carrying a schema number). Seeded: a run is repeatable.
+Wrong lengths are cuts: a classic CAN frame cannot carry more than 8 bytes.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import can
+import numpy as np
+
+from .codec import Protocol
+
+KINDS = ("random", "bitflip", "replay", "dlc", "odd")
+WEIGHTS = (0.3, 0.3, 0.2, 0.1, 0.1)
+
+
+class FrameFuzzer:
+    def __init__(self, protocol: Protocol, seed: int = 0, history: int = 5000):
+        self.rng = np.random.Generator(np.random.PCG64(seed))
+        self.ids = [c.frame_id for c in protocol.codecs.values()]
+        self.history: deque[can.Message] = deque(maxlen=history)
+        self.made = {k: 0 for k in KINDS}
+
+    def observe(self, msg: can.Message) -> None:
+        """A genuine frame from the bus, material for mutations and replays."""
+        if not msg.is_error_frame and not msg.is_remote_frame:
+            self.history.append(msg)
+
+    def frames(self, n: int, timestamp: float) -> list[can.Message]:
+        kinds = self.rng.choice(len(KINDS), size=n, p=WEIGHTS)
+        return [self._make(KINDS[k], timestamp) for k in kinds]
+
+    def _make(self, kind: str, ts: float) -> can.Message:
+        rng = self.rng
+        if kind in ("bitflip", "replay", "dlc") and len(self.history) < 2:
+            kind = "random"
+        self.made[kind] += 1
+        if kind == "random":
+            ident = (int(rng.choice(self.ids)) if rng.random() < 0.5
+                     else int(rng.integers(0, 0x800)))
+            dlc = int(rng.integers(0, 9))
+            return can.Message(arbitration_id=ident, data=rng.bytes(dlc), is_extended_id=False,
+                               timestamp=ts)
+        if kind == "odd":
+            which = rng.integers(0, 3)
+            ident = int(rng.choice(self.ids))
+            if which == 0:
+                return can.Message(arbitration_id=ident, is_remote_frame=True, dlc=8,
+                                   is_extended_id=False, timestamp=ts)
+            if which == 1:
+                return can.Message(arbitration_id=0x20000000 | int(rng.integers(0, 0x1FF)),
+                                   is_error_frame=True, timestamp=ts)
+            return can.Message(arbitration_id=ident, data=rng.bytes(8), is_extended_id=True,
+                               timestamp=ts)
+        # pick from all but the newest frame: a replay is of the past
+        src = self.history[int(rng.integers(0, len(self.history) - 1))]
+        data = bytearray(src.data)
+        if kind == "bitflip":
+            for bit in rng.choice(len(data) * 8, size=int(rng.integers(1, 9)), replace=False):
+                data[bit // 8] ^= 1 << (bit % 8)
+        elif kind == "dlc":
+            data = data[: int(rng.integers(0, len(data)))]   # classic CAN: at most 8 bytes
+        return can.Message(arbitration_id=src.arbitration_id, data=bytes(data),
+                           is_extended_id=False, timestamp=ts)

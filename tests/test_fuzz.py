@@ -1,0 +1,104 @@
+"""Fuzzing the gateway's receive path: 100 000 random and mutated frames, seeded."""
+
+import numpy as np
+
+from eha_hil.gateway import GatewayConfig, SafetyConfig
+from eha_hil.protocol import FrameReceiver, Protocol, Rejection, load_schema
+from eha_hil.protocol.fuzz import FrameFuzzer
+from eha_hil.runner import run_lockstep
+from sim_target.node import DriveConfig
+from sim_target.plant import PlantConfig
+
+PER_CYCLE = 50
+DURATION = 2.0
+# Faults from rejections off: this test is about what a bad frame can do to the command.
+NO_TRIP = SafetyConfig(bad_frame_limit=10**9)
+
+
+def run(fuzz_seed=None):
+    state = {"drained": 0}
+
+    def hook(k, gateway, drive):
+        if k == 0:
+            real_drain = gateway.io.drain
+            fuzzer = FrameFuzzer(gateway.protocol, seed=fuzz_seed) if fuzz_seed is not None \
+                else None
+            state["fuzzer"] = fuzzer
+
+            def drain():
+                frames = real_drain()
+                if fuzzer is not None:
+                    for f in frames:
+                        fuzzer.observe(f)
+                    bad = fuzzer.frames(PER_CYCLE, timestamp=frames[0].timestamp if frames
+                                        else k * 1e-3)
+                    # genuine frames at random places among the bad ones
+                    order = fuzzer.rng.permutation(len(frames) + len(bad))
+                    pool = frames + bad
+                    frames = [pool[i] for i in order]
+                state["drained"] += len(frames)
+                return frames
+            gateway.io.drain = drain
+
+    gw = GatewayConfig(safety=NO_TRIP)
+    r = run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), DURATION, on_cycle=hook)
+    return r, state
+
+
+def test_no_bad_frame_changes_the_command_and_the_counters_add_up():
+    clean, _ = run()
+    fuzzed, state = run(fuzz_seed=2026)
+    n_fuzz = sum(state["fuzzer"].made.values())
+    assert n_fuzz == PER_CYCLE * round(DURATION * 1000) >= 100_000
+    assert all(v > 5_000 for v in state["fuzzer"].made.values())     # every kind, plenty
+    # no exception escaped (the run completed every cycle) and the command is untouched
+    assert fuzzed.rows.size == clean.rows.size
+    assert np.array_equal(clean.rows["command"], fuzzed.rows["command"])
+    assert np.array_equal(clean.rows["y"], fuzzed.rows["y"], equal_nan=True)
+    assert fuzzed.gateway.fault_events == []
+    rx = fuzzed.gateway.receiver
+    # every drained frame is accounted for exactly once
+    assert sum(rx.accepted.values()) + rx.ignored + rx.rejected_total == state["drained"]
+    clean_rx = clean.gateway.receiver
+    # only the genuine encoder samples got through. A replayed EHA_DRIVE_STATUS can pass E2E
+    # profile 2 when its 4-bit counter happens to fit (the status has no sample number): it
+    # can only ever stop the loop (a FAULT state latches, nothing else is acted on).
+    assert rx.accepted["EHA_ENCODER"] == clean_rx.accepted["EHA_ENCODER"]
+    assert rx.accepted["EHA_DRIVE_STATUS"] >= clean_rx.accepted["EHA_DRIVE_STATUS"]
+    assert rx.rejected_total >= 0.75 * n_fuzz      # the rest: ignored (other nodes' IDs)
+    for reason in (Rejection.E2E_CRC, Rejection.WRONG_DLC, Rejection.UNKNOWN_ID,
+                   Rejection.REMOTE_FRAME, Rejection.ERROR_FRAME, Rejection.SAMPLE_SEQ):
+        assert sum(c for (_, r), c in rx.rejected.items() if r == reason) > 0, reason
+
+
+def test_with_the_default_limits_a_flood_of_bad_frames_is_a_fault_with_a_safe_stop():
+    def hook(k, gateway, drive):
+        if k == 1500:
+            real_drain = gateway.io.drain
+            fuzzer = FrameFuzzer(gateway.protocol, seed=7)
+
+            def drain():
+                frames = real_drain()
+                for f in frames:
+                    fuzzer.observe(f)
+                return frames + fuzzer.frames(PER_CYCLE, frames[0].timestamp if frames else 0.0)
+            gateway.io.drain = drain
+
+    r = run_lockstep(GatewayConfig(), PlantConfig.preset("realistic"), DriveConfig(), 2.0,
+                     on_cycle=hook)
+    first = r.gateway.fault_events[0]
+    assert 1.5 <= first.t <= 1.502
+    assert np.all(r.rows["command"][r.rows["t"] >= first.t] == 0.0)
+
+
+def test_receiver_alone_never_raises_on_any_frame():
+    proto = Protocol(load_schema())
+    rx = FrameReceiver(proto, ("EHA_ENCODER", "EHA_DRIVE_STATUS", "EHA_RESET_REQ"))
+    fuzzer = FrameFuzzer(proto, seed=11)
+    for _ in range(200):
+        fuzzer.observe(proto.encoder.frame({"EncoderStatus": 0, "Position": 0.001,
+                                            "SampleTime": 1, "SampleSeq": 1}))
+    frames = fuzzer.frames(100_000, timestamp=0.0)
+    for f in frames:
+        rx.classify(f)
+    assert sum(rx.accepted.values()) + rx.ignored + rx.rejected_total == len(frames)
