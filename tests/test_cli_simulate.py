@@ -50,7 +50,8 @@ def test_refused_run_exits_nonzero_with_the_reason_on_stderr(capsys):
 
 
 def test_no_check_runs_the_refused_configuration(capsys):
-    s = _json(capsys, "--gains", "paper", "--no-check", "--duration", "0.3", "--w-max", "inf")
+    s = _json(capsys, "--gains", "paper", "--no-check", "--duration", "0.3", "--w-max", "inf",
+              "--slew-max", "inf")
     assert s["stable"] is False and s["diverged"] is True and s["rms_error_m"] is None
 
 

@@ -36,6 +36,8 @@ def add_loop_options(p: argparse.ArgumentParser) -> None:
                    help="steps as time-optimal jerk-limited moves instead of jumps")
     p.add_argument("--w-max", type=float, default=300.0, metavar="RAD_S",
                    help="command saturation (inf: none)")
+    p.add_argument("--slew-max", type=float, default=1e5, metavar="RAD_S2",
+                   help="command slew-rate limit (inf: none)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--plot", metavar="FILE.png", help="write a figure of the run")
 
@@ -56,7 +58,7 @@ def plant_config(args: argparse.Namespace, **overrides: Any) -> PlantConfig:
 
 def command_limits(args: argparse.Namespace) -> CommandLimits:
     try:
-        return CommandLimits(w_max=args.w_max)
+        return CommandLimits(w_max=args.w_max, slew_max=args.slew_max)
     except ConfigError as err:
         raise ConfigError("--w-max", err.reason) from None
 

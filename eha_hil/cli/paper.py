@@ -31,6 +31,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--duration", type=float, default=10.0, metavar="S")
     p.add_argument("--w-max", type=float, default=300.0, metavar="RAD_S",
                    help="motor speed limit; with none, the raw 10 mm step drives kd*Ts past 1")
+    p.add_argument("--slew-max", type=float, default=float("inf"), metavar="RAD_S2",
+                   help="command slew-rate limit (default none, as in the paper)")
     p.set_defaults(func=run)
 
 

@@ -22,7 +22,9 @@ class CommandLimits:
     """
 
     w_max: float = 300.0          # |command| bound [rad/s]: the drive's speed limit
-    slew_max: float = math.inf    # |d command/dt| bound [rad/s^2]
+    # |d command/dt| bound [rad/s^2]: standstill to full speed in 3 ms, the drive's own speed
+    # loop (1 ms) being the faster; it costs the step scenario under 2 % in RMS error.
+    slew_max: float = 1e5
     soft_min: float = -math.inf   # soft position limits [m]
     soft_max: float = math.inf
     brake_zone: float = 0.0       # [m]
@@ -64,4 +66,4 @@ class CommandLimits:
         return self.w_max * distance / self.brake_zone
 
 
-UNLIMITED = CommandLimits(w_max=math.inf)
+UNLIMITED = CommandLimits(w_max=math.inf, slew_max=math.inf)

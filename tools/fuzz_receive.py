@@ -1,0 +1,96 @@
+#!/usr/bin/env python3
+"""Long fuzz run of the gateway's receive path (issue 4), beside the seeded test in tests/.
+
+Runs the gateway in lock-step against the simulated drive and mixes FRAMES_PER_CYCLE random
+and mutated frames into every cycle's receive queue (tests/test_fuzz.py does the same with
+100 000 frames). Reports per-kind and per-reason counts, frames per second, whether any
+exception escaped, whether the command differed from the clean run, and whether the counters
+add up.
+
+    python tools/fuzz_receive.py --frames 1000000 --seed 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from eha_hil.gateway import GatewayConfig, SafetyConfig
+from eha_hil.protocol.fuzz import FrameFuzzer
+from eha_hil.runner import run_lockstep
+from sim_target.node import DriveConfig
+from sim_target.plant import PlantConfig
+
+PER_CYCLE = 50
+
+
+def run(duration: float, seed: int | None):
+    state = {"drained": 0, "fuzzer": None}
+
+    def hook(k, gateway, drive):
+        if k:
+            return
+        real = gateway.io.drain
+        fuzzer = FrameFuzzer(gateway.protocol, seed=seed) if seed is not None else None
+        state["fuzzer"] = fuzzer
+
+        def drain():
+            frames = real()
+            if fuzzer is not None:
+                for f in frames:
+                    fuzzer.observe(f)
+                pool = frames + fuzzer.frames(PER_CYCLE, frames[0].timestamp if frames else 0.0)
+                frames = [pool[i] for i in fuzzer.rng.permutation(len(pool))]
+            state["drained"] += len(frames)
+            return frames
+        gateway.io.drain = drain
+
+    gw = GatewayConfig(safety=SafetyConfig(bad_frame_limit=10**9))
+    return run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), duration,
+                        on_cycle=hook), state
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--frames", type=int, default=1_000_000)
+    ap.add_argument("--seed", type=int, default=1)
+    args = ap.parse_args()
+    duration = args.frames / PER_CYCLE / 1000.0
+    clean, _ = run(duration, None)
+    t0 = time.perf_counter()
+    error = None
+    try:
+        fuzzed, state = run(duration, args.seed)
+    except Exception as err:          # reported, not hidden: an escape is a finding
+        error = repr(err)
+    wall = time.perf_counter() - t0
+    if error is not None:
+        print(json.dumps({"exception": error}))
+        return 1
+    rx = fuzzed.gateway.receiver
+    n = sum(state["fuzzer"].made.values())
+    out = {
+        "fuzz_frames": n, "made": state["fuzzer"].made, "wall_s": wall,
+        "frames_per_s": state["drained"] / wall,
+        "command_identical": bool(np.array_equal(clean.rows["command"], fuzzed.rows["command"])),
+        "encoder_accepted_fuzzed_vs_clean": [rx.accepted["EHA_ENCODER"],
+                                             clean.gateway.receiver.accepted["EHA_ENCODER"]],
+        "status_accepted_fuzzed_vs_clean": [rx.accepted["EHA_DRIVE_STATUS"],
+                                            clean.gateway.receiver.accepted["EHA_DRIVE_STATUS"]],
+        "counters_add_up": sum(rx.accepted.values()) + rx.ignored + rx.rejected_total
+        == state["drained"],
+        "ignored": rx.ignored, "rejected": rx.summary()["rejected"],
+        "faults": [e.as_dict() for e in fuzzed.gateway.fault_events],
+    }
+    json.dump(out, sys.stdout, indent=2)
+    print()
+    return 0 if out["command_identical"] and out["counters_add_up"] else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
