@@ -132,6 +132,12 @@ class PlantConfig:
         return math.sqrt((k_oil + self.k) / self.m)
 
 
+def friction(c: PlantConfig, xv: float) -> float:
+    """Ff(v) = (a0 + a1*exp(-(v/v0)^2)) * sgn(v) + a2*v, sgn smoothed as tanh(v/v_sign)."""
+    u = xv / c.v0
+    return (c.a0 + c.a1 * math.exp(-u * u)) * math.tanh(xv / c.v_sign) + c.a2 * xv
+
+
 class PlantState(NamedTuple):
     xp: float
     xv: float
@@ -198,9 +204,7 @@ class EHAPlant:
         c = self.config
         va = c.VA0 + c.SA * xp
         vb = c.VB0 - c.SB * xp
-        u = xv / c.v0
-        ff = (c.a0 + c.a1 * math.exp(-u * u)) * math.tanh(xv / c.v_sign) + c.a2 * xv
-        acc = (-c.k * xp - c.b * xv + c.SA * pa - c.SB * pb - fl - ff) / c.m
+        acc = (-c.k * xp - c.b * xv + c.SA * pa - c.SB * pb - fl - friction(c, xv)) / c.m
         q = c.Dp * w
         leak = c.Cp * (pa - pb)
         dpa = c.beta / va * (q - c.SA * xv - leak)
@@ -211,10 +215,8 @@ class EHAPlant:
         c = self.config
         va = c.VA0 + c.SA * xp
         vb = c.VB0 - c.SB * xp
-        u = xv / c.v0
-        ff = (c.a0 + c.a1 * math.exp(-u * u)) * math.tanh(xv / c.v_sign) + c.a2 * xv
         fs = self._stop_force(xp, xv)
-        acc = (-c.k * xp - c.b * xv + c.SA * pa - c.SB * pb - fl - ff + fs) / c.m
+        acc = (-c.k * xp - c.b * xv + c.SA * pa - c.SB * pb - fl - friction(c, xv) + fs) / c.m
         if c.tau_w > 0.0:
             dwm = (w - wm) / c.tau_w
         else:
@@ -330,10 +332,12 @@ class EHAPlant:
         w_pump = wm if (self.realistic and c.tau_w > 0) else w
         va = c.VA0 + c.SA * xp
         vb = c.VB0 - c.SB * xp
+        ff = friction(c, xv)
+        # d Ff/dv of friction(): the Coulomb-Stribeck level times the slope of the smoothed
+        # sign, the Stribeck decay times the sign, the viscous part.
         u = xv / c.v0
         th = math.tanh(xv / c.v_sign)
         stribeck = c.a1 * math.exp(-u * u)
-        ff = (c.a0 + stribeck) * th + c.a2 * xv
         dff_dv = ((c.a0 + stribeck) * (1.0 - th * th) / c.v_sign
                   - 2.0 * u / c.v0 * stribeck * th + c.a2)
         fs = self._stop_force(xp, xv) if self.realistic else 0.0

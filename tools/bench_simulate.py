@@ -45,6 +45,8 @@ def main() -> int:
     rows = []
     for name, cfg in CASES.items():
         n = args.paper_repeat if cfg.rate_hz > 10_000 else args.repeat
+        if n <= 0:
+            continue
         walls = []
         for _ in range(n):
             t0 = time.perf_counter()
