@@ -82,7 +82,7 @@ class BusIO:
         self.receive_failures = 0
         self.consecutive_receive_failures = 0
         self.last_error: str | None = None
-        self.backed_off = 0
+        self.backed_off = 0             # non-essential frames not tried while sends failed
 
     def drain(self) -> list[can.Message]:
         """Everything received since the last call (at most ``max_drain`` frames)."""

@@ -50,11 +50,6 @@ def require_choice(field: str, value: str, choices: Iterable[str]) -> None:
         raise ConfigError(field, f"must be one of {', '.join(choices)}; got {value!r}")
 
 
-def require_range(field: str, value: float, low: float, high: float) -> None:
-    if not (low <= value <= high):
-        raise ConfigError(field, f"must lie in [{low:g}, {high:g}], got {value!r}")
-
-
 def _coerce(field: str, value: Any, annotation: Any) -> Any:
     """Check a TOML value against a dataclass field annotation (float, int, str, bool, tuples)."""
     origin = typing.get_origin(annotation)

@@ -31,6 +31,8 @@ import time
 from collections import Counter, deque
 from dataclasses import dataclass, field
 
+from cantools.database.errors import EncodeError
+
 from eha_hil.busio import BusIO, wire_time_s
 from eha_hil.config import ConfigError, require_choice, require_non_negative, require_positive
 from eha_hil.control.factory import CONTROLLERS, make_controller, require_stable
@@ -107,8 +109,8 @@ class SafetyConfig:
     encoder_timeout_periods: int = 3     # ENCODER_TIMEOUT after this many periods without sample
     bad_frame_limit: int = 5             # rejections of one class within the window trip it
     bad_frame_window_s: float = 0.1
-    # Alive-counter advance accepted (frames lost in between): the timeout plus one, so that a
-    # loss too short to trip ENCODER_TIMEOUT never trips E2E_COUNTER either.
+    # Alive-counter advance accepted (frames lost in between) for EHA_DRIVE_STATUS and
+    # EHA_RESET_REQ; the encoder's counter is checked against its sample sequence instead.
     max_counter_delta: int = 4
     soft_limits_m: tuple[float, float] = (-0.095, 0.095)
     brake_zone_m: float = 0.005          # commands towards a soft limit taper to 0 over this
@@ -153,7 +155,8 @@ class ArmingConfig:
     def __post_init__(self) -> None:
         if self.feedback_samples < 1:
             raise ConfigError("arming.feedback_samples", "must be >= 1")
-        require_non_negative("arming.blend_s", self.blend_s)
+        # > 0: the reference must join the scenario from rest, not jump to it.
+        require_positive("arming.blend_s", self.blend_s)
 
 
 @dataclass(frozen=True)
@@ -181,6 +184,12 @@ class GatewayConfig:
             preset = preset_for(self.gains, self.timing.rate_hz)
         except ValueError as err:
             raise ConfigError("gains", str(err)) from None
+        if (self.safety.encoder_timeout_periods + 1) * self.timing.period > 0.03:
+            raise ConfigError("safety.encoder_timeout_periods",
+                              f"(timeout + 1) periods = "
+                              f"{(self.safety.encoder_timeout_periods + 1) * self.timing.period:g}"
+                              f" s: sample ages beyond 30 ms are ambiguous (EHA_ENCODER's "
+                              f"16-bit microsecond stamp wraps every 65.5 ms)")
         if self.controller == "eso" and preset.eso.observer == "continuous":
             raise ConfigError("gains", f"preset {preset.name!r} uses the continuous observer, "
                                        f"which needs update rates near 100 kHz and fresh "
@@ -285,6 +294,10 @@ class Gateway:
         self._hydraulic = hydraulic_plant(*nominal.linearise(0.0))
         self.preset = preset_for(cfg.gains, cfg.timing.rate_hz)
         self.limits = cfg.command_limits()
+        speed_max = protocol.speed_cmd.message.get_signal_by_name("MotorSpeedCmd").maximum
+        if not self.limits.w_max <= speed_max:
+            raise ConfigError("limits.w_max", f"{self.limits.w_max:g} rad/s is beyond the "
+                                              f"schema's MotorSpeedCmd range (+-{speed_max:g})")
         self.controller = make_controller(cfg.controller, self.preset, cfg.timing.rate_hz,
                                           self.g0, self.limits, cfg.timing.transport_delay_s)
         self.receiver = FrameReceiver(protocol, ("EHA_ENCODER", "EHA_DRIVE_STATUS",
@@ -315,6 +328,7 @@ class Gateway:
         self._tracking_over_since: float | None = None
         self._rejections = RejectionWindow(cfg.safety.bad_frame_window_s)
         self._reset_requested = False
+        self._faulted_at_entry = False
         self._t_prev: float | None = None
         self.drive_state: DriveState | None = None
 
@@ -328,18 +342,17 @@ class Gateway:
                                   sample_age=age) for age in c.timing.sample_ages()]
         return max(reports, key=lambda r: r.spectral_radius)
 
-    def request_reset(self) -> None:
-        """A local fault reset (the CLI's); the bus path is EHA_RESET_REQ."""
-        self._reset_requested = True
-
     # -- the cycle ---------------------------------------------------------------------------
     def cycle(self, t: float, lateness: float = 0.0, bus_now: float | None = None) -> None:
-        """One period at deadline ``t`` (gateway clock); ``bus_now`` for receive-time ages."""
+        """One period at deadline ``t`` (gateway clock), woken ``lateness`` after it;
+        ``bus_now`` is the bus clock at the wake-up (for ages from receive timestamps)."""
         t_start = time.perf_counter()
         if self.state == GatewayState.START:
             self.state = GatewayState.WAIT_FEEDBACK
+        self._faulted_at_entry = self.state == GatewayState.FAULT
+        skipped = 0
         if self._t_prev is not None:
-            skipped = round((t - self._t_prev) / self.ts) - 1
+            skipped = max(0, round((t - self._t_prev) / self.ts) - 1)
             if skipped > 0:
                 self.overruns += skipped
                 if self.state in (GatewayState.ARMING, GatewayState.RUNNING):
@@ -349,24 +362,23 @@ class Gateway:
                         self._trip(FaultCode.ENCODER_TIMEOUT, t, f"the loop stalled for "
                                                                  f"{skipped} periods")
         self._t_prev = t
-        sample = self._receive(t, bus_now if bus_now is not None else t)
+        bus_deadline = (bus_now - lateness) if bus_now is not None else t
+        sample = self._receive(t, bus_deadline)
         y = age = math.nan
         if sample is not None:
             y, age = sample
-        self._detect_feedback(t, sample)
+        self._detect_feedback(t, sample, 1 + skipped)
         self._advance_state(t, sample)
 
         command, enable, ref, ref_sample = 0.0, False, math.nan, math.nan
         if self.state in (GatewayState.ARMING, GatewayState.RUNNING):
-            command, enable, ref = self._control(t, sample)
-            if sample is not None:
-                ref_sample = ref if age == 0.0 else self._reference.sample(
-                    t - self._t_arm - age).x
+            command, enable, ref, ref_sample = self._control(t, sample)
         if not enable:
             command = 0.0
-            if self.fault != FaultCode.NONE and self.first_safe_command_t is None:
-                self.first_safe_command_t = t
-        self._send_command(t, command, enable)
+        sent = self._send_command(t, command, enable)
+        if (sent and not enable and self.fault != FaultCode.NONE
+                and self.first_safe_command_t is None):
+            self.first_safe_command_t = t
         # Half a heartbeat out of phase with the drive's status (both start at t = 0): the two
         # extra frames never land in one cycle.
         if self.cycle_index % self._status_every == self._status_every // 2:
@@ -409,7 +421,9 @@ class Gateway:
             elif got.name == "EHA_DRIVE_STATUS":
                 self._on_drive_status(t, got.values)
             elif got.name == "EHA_RESET_REQ" and int(got.values["Request"]) == 1:
-                self._reset_requested = True
+                # Only a fault that was already latched when this cycle began is reset: a
+                # request can never clear a fault detected in the same cycle.
+                self._reset_requested = self._faulted_at_entry
         if candidate is None:
             return None
         y, age = candidate
@@ -470,9 +484,11 @@ class Gateway:
             self._trip(FaultCode.DRIVE_FAULT, t, f"drive reports fault {int(values['DriveFault'])}")
 
     # -- detection and states ----------------------------------------------------------------
-    def _detect_feedback(self, t: float, sample: tuple[float, float] | None) -> None:
+    def _detect_feedback(self, t: float, sample: tuple[float, float] | None,
+                         periods: int) -> None:
+        """``periods``: deadlines since the last cycle (more than 1 after an overrun)."""
         if sample is None:
-            self._missing += 1
+            self._missing += periods
             self._valid_streak = 0
         else:
             self._missing = 0
@@ -525,7 +541,10 @@ class Gateway:
             return
         self._reset_requested = False
         if s == GatewayState.WAIT_FEEDBACK and self._valid_streak >= self.cfg.arming.feedback_samples:
-            self._arm(t, sample[0])
+            lo, hi = self.cfg.safety.soft_limits_m
+            # Never arm into a known fault: a drive that reports one, or a piston off limits.
+            if self.drive_state != DriveState.FAULT and lo <= sample[0] <= hi:
+                self._arm(t, sample[0])
         elif s == GatewayState.ARMING and t - self._t_arm >= self.cfg.arming.blend_s:
             self.state = GatewayState.RUNNING
 
@@ -537,26 +556,27 @@ class Gateway:
         self._saturated_since = None
         self.state = GatewayState.ARMING
 
-    def scenario_time(self, t: float) -> float | None:
-        return None if self._t_arm is None else t - self._t_arm
-
-    def _control(self, t: float, sample: tuple[float, float] | None) -> tuple[float, bool, float]:
+    def _control(self, t: float, sample: tuple[float, float] | None
+                 ) -> tuple[float, bool, float, float]:
+        """(command, enable, reference now, reference when the sample was taken)."""
         ref: RefSample = self._reference.sample(t - self._t_arm)
         y, age = (None, 0.0) if sample is None else sample
-        u = self.controller.step(y, ref, age)
+        r_then = math.nan if sample is None else (
+            ref.x if age == 0.0 else self._reference.sample(t - self._t_arm - age).x)
+        # A sample taken after the deadline (the cycle woke late) counts as taken at it.
+        u = self.controller.step(y, ref, max(age, 0.0))
         est = self.controller.estimates()
         if not math.isfinite(u) or (est is not None and not all(map(math.isfinite, est))):
             self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"controller output {u!r}")
-            return 0.0, False, ref.x
-        if self.state == GatewayState.RUNNING and self._tracking_lost(t, sample, ref, age):
-            return 0.0, False, ref.x
-        return u, True, ref.x
+            return 0.0, False, ref.x, r_then
+        if self.state == GatewayState.RUNNING and self._tracking_lost(t, sample, r_then):
+            return 0.0, False, ref.x, r_then
+        return u, True, ref.x, r_then
 
-    def _tracking_lost(self, t: float, sample, ref: RefSample, age: float) -> bool:
+    def _tracking_lost(self, t: float, sample, r_then: float) -> bool:
         """TRACKING_ERROR: out of the band, or cut by the limits, for too long (SafetyConfig)."""
         limit_t = self.cfg.safety.tracking_error_time_s
         if sample is not None:
-            r_then = ref.x if age == 0.0 else self._reference.sample(t - self._t_arm - age).x
             if abs(sample[0] - r_then) <= self.cfg.safety.tracking_error_m:
                 self._tracking_over_since = None
             elif self._tracking_over_since is None:
@@ -573,10 +593,18 @@ class Gateway:
         return False
 
     # -- send and record ---------------------------------------------------------------------
-    def _send_command(self, t: float, speed: float, enable: bool) -> None:
+    def _send_command(self, t: float, speed: float, enable: bool) -> bool:
+        """Send this cycle's command; True if the bus took it."""
         values = {"Enable": int(enable), "MotorSpeedCmd": speed if enable else 0.0,
                   "GwCycle": self.cycle_index & 0xFFFF}
-        self.io.send(self.protocol.speed_cmd.frame(values, timestamp=t))
+        try:
+            frame = self.protocol.speed_cmd.frame(values, timestamp=t)
+        except (EncodeError, OverflowError, ValueError) as err:
+            # The limits keep commands inside the schema; should one still not encode, stop.
+            self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"command does not encode: {err}")
+            values.update(Enable=0, MotorSpeedCmd=0.0)
+            frame = self.protocol.speed_cmd.frame(values, timestamp=t)
+        return self.io.send(frame)
 
     def _send_status(self, t: float, essential: bool = False) -> None:
         values = {"GwState": int(self.state), "ActiveFault": int(self.fault),

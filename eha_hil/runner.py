@@ -42,6 +42,9 @@ from sim_target.node import DriveConfig, DriveNode
 from sim_target.plant import PlantConfig
 
 GATEWAY_RX = ("EHA_ENCODER", "EHA_DRIVE_STATUS", "EHA_RESET_REQ")
+# A log's reader thread (python-can Notifier) polls every 50 ms: wait that long after the
+# shutdown frames before stopping it, so that they are in the log.
+LOG_SETTLE_S = 0.1
 DRIVE_RX = ("EHA_SPEED_CMD",)
 
 
@@ -54,7 +57,7 @@ class FrameLog:
         self.path = Path(path)
         try:
             self.writer = can.Logger(str(self.path))
-        except ValueError as err:
+        except (ValueError, OSError) as err:
             raise ConfigError("--log", f"{self.path}: {err}") from None
         self.frames = 0
 
@@ -95,13 +98,15 @@ def run_fixed_rate(clock: MonotonicClock, period: float,
 
 
 @contextlib.contextmanager
-def realtime_gc():
-    """No garbage-collector pause inside the loop: what exists at start is frozen out of the
-    collector's reach and collection is off until the run ends (per-cycle garbage is freed by
-    reference counting)."""
+def realtime_gc(bounded: bool = True):
+    """Short garbage-collector pauses in the loop: what exists at start is frozen out of the
+    collector's reach, and for a run of bounded length collection is off until it ends
+    (per-cycle garbage is freed by reference counting). An unbounded run (the service) keeps
+    collecting, over the few objects it makes."""
     gc.collect()
     gc.freeze()
-    gc.disable()
+    if bounded:
+        gc.disable()
     try:
         yield
     finally:
@@ -177,7 +182,8 @@ class RunResult:
                 "encoder_age_p50_s": _pct(rows["age"][~np.isnan(rows["age"])], 50),
             },
             "frames": {"gateway_rx": gw.receiver.summary(), "sent": gw.io.sent,
-                       "send_failures": gw.io.send_failures},
+                       "send_failures": gw.io.send_failures,
+                       "heartbeats_backed_off": gw.io.backed_off},
             "wall_time_s": self.wall_time_s,
         }
         if faults:
@@ -246,28 +252,30 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
         gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16))
         stability = gateway.check_stability()
         t = 0.0
-        for k in range(n):
-            if stop is not None and stop.is_set():
-                break
-            t = k * ts
-            clock.sleep_until(t)
+        try:
+            for k in range(n):
+                if stop is not None and stop.is_set():
+                    break
+                t = k * ts
+                clock.sleep_until(t)
+                for msg in drain(drive_bus):
+                    drive.on_frame(msg, msg.timestamp + delay)
+                drive.advance_to(t)
+                if on_cycle is not None:
+                    on_cycle(k, gateway, drive)
+                gateway.cycle(t, 0.0, clock.bus_time())
+                if log is not None:
+                    for msg in drain(log_bus):
+                        log.write(msg)
+        finally:
+            t_end = t + ts
+            gateway.shutdown(t_end)
             for msg in drain(drive_bus):
                 drive.on_frame(msg, msg.timestamp + delay)
-            drive.advance_to(t)
-            if on_cycle is not None:
-                on_cycle(k, gateway, drive)
-            gateway.cycle(t, 0.0, clock.bus_time())
+            drive.advance_to(t_end + ts)
             if log is not None:
                 for msg in drain(log_bus):
                     log.write(msg)
-        t_end = t + ts
-        gateway.shutdown(t_end)
-        for msg in drain(drive_bus):
-            drive.on_frame(msg, msg.timestamp + delay)
-        drive.advance_to(t_end + ts)
-        if log is not None:
-            for msg in drain(log_bus):
-                log.write(msg)
     return RunResult(gateway, gateway.recorder.rows(), stability, "lockstep",
                      wall_time_s=time.perf_counter() - wall0, drive=drive, log=log,
                      extra={"transport_delay_s": delay, "drive_timing": drive_cfg.timing})
@@ -303,7 +311,7 @@ def _start_log(stack: ExitStack, bus_factory: Callable[[], can.BusABC],
     stack.callback(log.close)
     bus = bus_factory()
     stack.callback(bus.shutdown)
-    notifier = can.Notifier(bus, [log.write], timeout=0.05)
+    notifier = can.Notifier(bus, [log.write], timeout=LOG_SETTLE_S / 2)
     stack.callback(notifier.stop)      # runs before bus.shutdown: the thread must stop first
     return log
 
@@ -337,23 +345,23 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         # The two threads share one interpreter: start the gateway's deadlines half a drive
         # period after the drive's, so that their cycles interleave instead of contending.
         t0 = drive_thread.drive.t + 0.5 * drive_cfg.period_s + 0.01
-        missed = 0
         with realtime_gc():
             drive_thread.start()
             stack.callback(drive_thread.join, 2.0)
             stack.callback(drive_stop.set)
             try:
-                missed = run_fixed_rate(
+                run_fixed_rate(
                     gw_clock, gw_cfg.timing.period,
                     lambda deadline, late: gateway.cycle(deadline, late, gw_clock.bus_time()),
                     stop, cycles=n, t0=t0)
             finally:
                 gateway.shutdown(gw_clock.now())
-                time.sleep(max(0.01, 3 * drive_cfg.period_s))   # let the drive act on the stop
+                # let the drive act on the stop and the log see the last frames
+                time.sleep(max(LOG_SETTLE_S, 3 * drive_cfg.period_s))
         if drive_thread.error is not None:
             raise drive_thread.error
     return RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
-                     missed_cycles=missed, wall_time_s=time.perf_counter() - wall0,
+                     missed_cycles=gateway.overruns, wall_time_s=time.perf_counter() - wall0,
                      drive=drive_thread.drive, log=log,
                      extra={"drive_timing": drive_cfg.timing})
 
@@ -370,7 +378,6 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
     capacity = n + 16 if n is not None else int(600 * gw_cfg.timing.rate_hz)
     clock = MonotonicClock(gw_cfg.timing.spin_s)
     wall0 = time.perf_counter()
-    missed = 0
     with ExitStack() as stack:
         log = _start_log(stack, lambda: open_bus(bus_cfg, []), log_path)
         bus = open_bus(bus_cfg, rx_ids)
@@ -383,16 +390,18 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
         if on_start is not None:
             on_start(gateway)
         try:
-            with realtime_gc():
-                missed = run_fixed_rate(
+            with realtime_gc(bounded=n is not None):
+                run_fixed_rate(
                     clock, gw_cfg.timing.period,
                     lambda deadline, late: gateway.cycle(deadline, late, clock.bus_time()),
                     stop, cycles=n)
         finally:
             gateway.shutdown(clock.now())
+            if log is not None:
+                time.sleep(LOG_SETTLE_S)     # the log's reader thread sees the last frames
     return RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
-                     missed_cycles=missed, wall_time_s=time.perf_counter() - wall0, log=log,
-                     extra={"flushed_at_start": flushed})
+                     missed_cycles=gateway.overruns, wall_time_s=time.perf_counter() - wall0,
+                     log=log, extra={"flushed_at_start": flushed})
 
 
 def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig,
@@ -416,6 +425,6 @@ def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig
                 drive.on_frame(msg, clock.to_local(msg.timestamp))
             drive.advance_to(now)
 
-        with realtime_gc():
+        with realtime_gc(bounded=cycles is not None):
             run_fixed_rate(clock, drive_cfg.period_s, tick, stop, cycles=cycles, t0=drive.t)
     return drive

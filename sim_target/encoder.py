@@ -20,12 +20,6 @@ class Encoder:
         self.noise = noise
         self._rng = np.random.Generator(np.random.PCG64(seed))
 
-    def counts(self, xp: float) -> int:
-        """The position in encoder counts (what goes on the wire)."""
-        if self.resolution <= 0:
-            raise ValueError("an encoder without resolution has no counts")
-        return int(round(self._noisy(xp) / self.resolution))
-
     def read(self, xp: float) -> float:
         """The position as measured [m]."""
         x = self._noisy(xp)

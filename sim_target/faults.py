@@ -96,8 +96,8 @@ def parse_fault(spec: str) -> FaultSpec:
         raise ConfigError(field_name, "drop takes either p=PROBABILITY or n=FRAMES")
     if kind == "drop" and not params.get("p", 0.0) <= 1.0:
         raise ConfigError(field_name, "p is a probability in [0, 1]")
-    if kind == "dlc" and not 0 <= params.get("len", 7) <= 8:
-        raise ConfigError(field_name, "len must lie in 0..8")
+    if kind == "dlc" and not 0 <= params.get("len", 7) <= 7:
+        raise ConfigError(field_name, "len must lie in 0..7 (8 is the right length)")
     if kind in ("crc", "counter-freeze", "counter-skip", "dlc"):
         params.setdefault("n", 1.0)
     if kind == "counter-skip":
@@ -184,7 +184,6 @@ class FaultInjector:
             elif k == "counter-freeze" and self._last_counter is not None and self._take(f):
                 msg = _with_counter(msg, self._last_counter, crc)
                 self._count(k)
-                return msg, send_at
             elif k == "counter-skip" and self._last_counter is not None and self._take(f):
                 msg = _with_counter(msg, self._last_counter + int(f.params["by"]), crc)
                 self._count(k)
@@ -194,7 +193,8 @@ class FaultInjector:
                 msg = can.Message(arbitration_id=msg.arbitration_id, data=data,
                                   is_extended_id=False, timestamp=msg.timestamp)
                 self._count(k)
-        if len(msg.data) >= 2:
+        if len(msg.data) >= 2 and not any(f.kind == "counter-freeze" and f.t <= t
+                                          and self._left[id(f)] > 0 for f in self.faults):
             self._last_counter = msg.data[1] & 0x0F
         return msg, send_at
 

@@ -25,7 +25,6 @@ real-time thread drive the same object; only who supplies the times differs.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -269,6 +268,3 @@ class DriveNode:
             self._send(msg)
         except (can.CanError, OSError):
             self.send_failures += 1
-
-    def healthy(self) -> bool:
-        return math.isfinite(self.state.xp) and abs(self.state.xp) < 2 * self.plant.config.xp_lim

@@ -110,7 +110,7 @@ def test_realtime_threads_on_the_virtual_bus():
     The encoder timeout and the drive's watchdog are widened: this machine is shared and the
     process can stall for tens of milliseconds; the defaults (3 periods, 50 ms) are for a drive
     PC. Their own tests are in test_safety.py, in lock-step."""
-    gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=50))
+    gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=25))
     r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 2.0)
     s = r.summary()
     assert s["fault_events"] == []

@@ -102,3 +102,61 @@ def test_receiver_alone_never_raises_on_any_frame():
     for f in frames:
         rx.classify(f)
     assert sum(rx.accepted.values()) + rx.ignored + rx.rejected_total == len(frames)
+
+
+def test_corrupted_live_samples_that_pass_the_crc_move_the_position_by_a_bounded_amount():
+    """CRC-8 misses about 1 in 256 multi-bit corruptions. A corrupted copy of the genuine
+    sample, arriving in its place, is then caught by the sequence and plausibility checks
+    unless the position it carries lies within what the piston could have moved."""
+    from eha_hil.gateway import Gateway, PLAUSIBLE_MARGIN_M
+    from eha_hil.busio import BusIO
+
+    proto = Protocol(load_schema())
+    rng = np.random.Generator(np.random.PCG64(5))
+    passed_crc = used = 0
+    worst = 0.0
+    gw = Gateway(GatewayConfig(), proto, BusIO(None))
+    for trial in range(20_000):
+        gw._sequence.reset()
+        y0 = 0.004
+        for k in range(3):          # three genuine samples: the sequence and the last position
+            gw._fresh_sample(_received(proto, k, y0), k * 1e-3, 0.0)
+        gw._last_used = (y0, 2e-3)
+        genuine = proto.encoder.encode({"EncoderStatus": 0, "Position": y0 + 1e-5,
+                                        "SampleTime": 3000, "SampleSeq": 3}, 3)
+        data = bytearray(genuine)
+        for bit in rng.choice(64, size=int(rng.integers(2, 9)), replace=False):
+            data[bit // 8] ^= 1 << (bit % 8)
+        values = proto.encoder.decode(bytes(data))
+        if isinstance(values, Rejection):
+            continue
+        passed_crc += 1
+        got = gw.receiver.classify(_msg(proto, data, 3e-3))
+        if isinstance(got, Rejection) or got is None:
+            continue
+        fresh = gw._fresh_sample(got, 3e-3, 0.0)
+        if fresh is None or isinstance(fresh, Rejection):
+            continue
+        reach = gw.cfg.safety.max_speed_m_s * 1e-3 + PLAUSIBLE_MARGIN_M
+        if abs(fresh[0] - y0) > reach:
+            continue                # the plausibility check of _receive rejects it
+        used += 1
+        worst = max(worst, abs(fresh[0] - (y0 + 1e-5)))
+    assert 20 < passed_crc < 250          # about 1/256 of 20 000
+    assert used <= passed_crc
+    assert worst <= 0.5 * 1e-3 + PLAUSIBLE_MARGIN_M + 1e-5
+
+
+def _received(proto, k, y):
+    from eha_hil.protocol import Received
+
+    data = proto.encoder.encode({"EncoderStatus": 0, "Position": y, "SampleTime": k * 1000,
+                                 "SampleSeq": k}, k)
+    return Received("EHA_ENCODER", proto.encoder.decode(data), k * 1e-3, _msg(proto, data, k))
+
+
+def _msg(proto, data, t):
+    import can
+
+    return can.Message(arbitration_id=proto.encoder.frame_id, data=bytes(data),
+                       is_extended_id=False, timestamp=t)

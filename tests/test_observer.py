@@ -91,16 +91,27 @@ def test_continuous_observer_shows_the_closed_form_ramp_lag():
 
 
 def test_missing_sample_is_a_pure_prediction():
+    """From a moving estimate, a cycle without a sample follows the model exactly."""
     ts = 1e-3
     obs = DiscreteESO(G0, 450.0, ts, 0.0)
     obs.reset(0.001, u=3.0)
     obs.update(0.001)
     obs.commit(3.0)
+    obs.update(0.00102)        # a sample off the prediction: the estimate starts to move
+    obs.commit(5.0)
     before = np.array(obs.xhat)
-    predicted = obs.phi @ before + obs.gamma[:, 0] * 3.0
-    assert np.allclose(obs.update(None), predicted)
-    # at rest under the holding command nothing moves: d = -g0*u exactly cancels the input
-    assert np.allclose(predicted, before)
+    assert abs(before[1]) > 1e-3 and abs(before[2]) > 0.1
+    predicted = obs.phi @ before + obs.gamma[:, 0] * 5.0
+    after = np.array(obs.update(None))
+    assert np.allclose(after, predicted, rtol=1e-12, atol=1e-15)
+    # ... which a correction with any sample would not have given
+    other = DiscreteESO(G0, 450.0, ts, 0.0)
+    other.reset(0.001, u=3.0)
+    other.update(0.001)
+    other.commit(3.0)
+    other.update(0.00102)
+    other.commit(5.0)
+    assert not np.allclose(np.array(other.update(predicted[0] + 1e-6)), predicted)
 
 
 def test_an_aged_sample_is_corrected_where_it_was_taken():

@@ -82,8 +82,12 @@ def test_fault_matrix(tmp_path, inject, expected, within):
     first = r.gateway.fault_events[0]
     assert first.code == expected, s["fault_events"]
     assert T_INJECT <= first.t <= T_INJECT + within + 1e-9
-    # the safe command within 2 cycles of detection, and nothing but it afterwards
-    assert s["first_safe_command_after_fault_s"] <= 2 * TS
+    # the safe command on the bus within 2 cycles of detection, and nothing but it afterwards
+    # (on a bus that refuses every frame nothing gets out: the drive's watchdog takes over)
+    if expected == FaultCode.BUS_ERROR:
+        assert s["first_safe_command_after_fault_s"] is None
+    else:
+        assert s["first_safe_command_after_fault_s"] <= 2 * TS
     after = r.rows["t"] >= first.t
     assert np.all(r.rows["command"][after] == 0.0) and np.all(r.rows["enable"][after] == 0)
     assert s["max_abs_command_after_fault_rad_s"] == 0.0
@@ -98,9 +102,13 @@ def test_fault_matrix(tmp_path, inject, expected, within):
     frames = list(can.LogReader(str(log)))
     cmds = [PROTO.speed_cmd.decode(f.data) for f in frames
             if f.arbitration_id == PROTO.speed_cmd.frame_id]
+    fault_cycle = int(np.searchsorted(r.rows["t"], first.t))
+    on_bus_after = [c for i, c in enumerate(cmds) if i >= fault_cycle]
+    assert all(c["Enable"] == 0 and c["MotorSpeedCmd"] == 0.0 for c in on_bus_after)
     if expected != FaultCode.BUS_ERROR:     # (on a bus refusing every frame, nothing is on it)
         assert len(cmds) == r.rows.size + 3
-        assert all(c["Enable"] == 0 and c["MotorSpeedCmd"] == 0.0 for c in cmds[-3:])
+        assert [c["GwCycle"] for c in cmds[:fault_cycle + 1]] == list(range(fault_cycle + 1))
+        assert len(on_bus_after) == r.rows.size + 3 - fault_cycle
     assert r.rows.size == round(2.5 / TS)
 
 
@@ -163,6 +171,32 @@ def test_reset_request_frame_clears_a_latched_fault_and_rearms():
     assert states[-1] == GatewayState.RUNNING
     later = t > 3.0
     assert np.max(np.abs(r.rows["command"][later])) > 1.0      # controlling again
+
+
+def test_a_reset_never_clears_the_fault_detected_in_its_own_cycle():
+    detect = round((T_INJECT + N_TIMEOUT * TS) / TS)        # the cycle the timeout trips
+
+    def hook(k, gateway, drive):
+        if k == 0:
+            gateway._tool = can.Bus(interface="virtual", channel=gateway.io.bus.channel_id,
+                                    preserve_timestamps=True)
+        if k == detect:
+            gateway._tool.send(PROTO.reset_req.frame({"Request": 1}, timestamp=k * TS))
+        if k == 2499:
+            gateway._tool.shutdown()
+
+    r = run(["silence@1.5,for=0.1"], on_cycle=hook)
+    assert r.gateway.fault_events[0].t == pytest.approx(detect * TS)
+    assert r.rows["state"][-1] == GatewayState.FAULT
+
+
+def test_no_arming_into_a_drive_that_reports_a_fault():
+    r = run(["drive-fault@1.5"], duration=3.5,
+            safety=SafetyConfig(auto_rearm=True, rearm_delay_s=0.3))
+    assert r.gateway.fault_events[0].code == FaultCode.DRIVE_FAULT
+    after = r.rows["t"] >= r.gateway.fault_events[0].t
+    assert np.all(r.rows["enable"][after] == 0)          # re-armed never, the drive is faulted
+    assert GatewayState.WAIT_FEEDBACK in set(r.rows["state"][after])
 
 
 def test_reset_from_the_cli_reaches_the_gateway():
@@ -269,6 +303,37 @@ def test_signal_mid_run_stops_safely_and_closes_the_log(tmp_path, sig):
     assert all(c["Enable"] == 0 and c["MotorSpeedCmd"] == 0.0 for c in cmds[-3:])
 
 
+def test_sigterm_to_the_service_leaves_a_complete_log(remote_server, tmp_path):
+    """`eha-hil run` (the systemd path) against a drive process; SIGTERM; read the log."""
+    cfg = tmp_path / "gw.toml"
+    cfg.write_text("[safety]\nencoder_timeout_periods = 20\n")
+    log = tmp_path / "frames.log"
+    drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface",
+                              "remote", "--channel", remote_server, "--duration", "6",
+                              "--watchdog", "0.5"], stdout=subprocess.PIPE, text=True)
+    gw = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "run", "--config", str(cfg),
+                           "--interface", "remote", "--channel", remote_server, "--log",
+                           str(log), "--json"], stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True)
+    try:
+        time.sleep(3.0)
+        gw.send_signal(signal.SIGTERM)
+        out, err = gw.communicate(timeout=20)
+        drive.communicate(timeout=30)
+    finally:
+        for p in (gw, drive):
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    assert gw.returncode == 0, err
+    assert json.loads(out)["final_state"] == "STOPPED"
+    frames = list(can.LogReader(str(log)))
+    assert len(frames) == len(log.read_text().splitlines()) > 1000
+    cmds = [PROTO.speed_cmd.decode(f.data) for f in frames
+            if f.arbitration_id == PROTO.speed_cmd.frame_id]
+    assert all(c["Enable"] == 0 and c["MotorSpeedCmd"] == 0.0 for c in cmds[-3:])
+
+
 def test_killed_gateway_is_caught_by_the_drive_watchdog(remote_server, tmp_path):
     cfg = tmp_path / "gw.toml"     # the loopback transport's jitter (see test_can_loop)
     cfg.write_text("[safety]\nencoder_timeout_periods = 20\n")
@@ -299,6 +364,8 @@ def test_killed_gateway_is_caught_by_the_drive_watchdog(remote_server, tmp_path)
     ('[bus]\ninterface = "can-over-carrier-pigeon"\n', "bus.interface"),
     ("[safety]\nencoder_timeout = 3\n", "safety.encoder_timeout"),
     ('[gateway]\ngains = "paper"\n', "gateway.gains"),
+    ("[limits]\nw_max = 600.0\n", "limits.w_max"),
+    ("[arming]\nblend_s = 0.0\n", "arming.blend_s"),
 ])
 def test_bad_configuration_refuses_to_start_naming_the_field(tmp_path, capsys, toml, field):
     cfg = tmp_path / "bad.toml"

@@ -18,8 +18,10 @@ from sim_target import faults as fault_injection
 from sim_target.faults import parse_fault
 from sim_target.node import TIMINGS, DriveConfig
 
-from .common import (add_loop_options, command_limits, install_stop_signals, plant_config,
-                     print_json, print_run_summary)
+from eha_hil.config import ConfigError
+
+from .common import (add_loop_options, install_stop_signals, plant_config, print_json,
+                     print_run_summary)
 
 EPILOG = """\
 examples:
@@ -43,8 +45,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep", action="store_true", help="simulated time, deterministic")
     p.add_argument("--config", metavar="FILE.toml",
                    help="gateway settings (timing, safety, limits, ...) as for 'eha-hil run'")
-    p.add_argument("--drive-timing", choices=TIMINGS, default="free",
-                   help="free: the drive samples on its own clock; sync: when a command arrives")
+    p.add_argument("--drive-timing", choices=TIMINGS, default=None,
+                   help="free (default): the drive samples on its own clock; sync: when a "
+                        "command arrives")
     p.add_argument("--transport-delay", type=float, default=None, metavar="S",
                    help="deadline to command acting; lock-step models it, the gateway's "
                         "observer assumes it (default 0.2 ms)")
@@ -55,24 +58,41 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="raw frames; format from the suffix (.log candump, .asc, .blf, .csv)")
     p.add_argument("--inject", action="append", default=[], metavar="SPEC",
                    help="a fault in the simulated drive, KIND@TIME[,KEY=VALUE...] (see below)")
-    p.set_defaults(func=run)
+    # Unset unless given, so that a --config file's values stand (defaults: GatewayConfig's).
+    p.set_defaults(func=run, controller=None, scenario=None, rate=None, gains=None, w_max=None,
+                   slew_max=None, jerk_limited=None)
 
 
 def gateway_config(args: argparse.Namespace) -> GatewayConfig:
+    """The --config file's settings (or the defaults), then what the command line gives."""
     base = load_settings(args.config).gateway if args.config else GatewayConfig()
-    timing = dataclasses.replace(base.timing, rate_hz=args.rate, drive_timing=args.drive_timing)
-    if args.transport_delay is not None:
-        timing = dataclasses.replace(timing, transport_delay_s=args.transport_delay)
-    return dataclasses.replace(base, controller=args.controller, gains=args.gains,
-                               scenario=args.scenario, jerk_limited=args.jerk_limited,
-                               limits=command_limits(args), timing=timing)
+    timing = {"rate_hz": args.rate, "transport_delay_s": args.transport_delay,
+              "drive_timing": args.drive_timing}
+    limits = {"w_max": args.w_max, "slew_max": args.slew_max}
+    top = {"controller": args.controller, "gains": args.gains, "scenario": args.scenario,
+           "jerk_limited": args.jerk_limited}
+    try:
+        return dataclasses.replace(
+            base, timing=dataclasses.replace(base.timing, **_given(timing)),
+            limits=dataclasses.replace(base.limits, **_given(limits)), **_given(top))
+    except ConfigError as err:
+        name = err.field.rsplit(".", 1)[-1]
+        raise ConfigError(OPTION_OF.get(name, name), err.reason) from None
+
+
+OPTION_OF = {"rate_hz": "--rate", "transport_delay_s": "--transport-delay", "w_max": "--w-max",
+             "slew_max": "--slew-max"}
+
+
+def _given(values: dict) -> dict:
+    return {k: v for k, v in values.items() if v is not None}
 
 
 def run(args: argparse.Namespace) -> int:
     gw = gateway_config(args)
     overrides = {} if args.noise is None else {"encoder_noise": args.noise}
     plant = plant_config(args, **overrides)
-    drive = DriveConfig(period_s=gw.timing.period, timing=args.drive_timing, seed=args.seed)
+    drive = DriveConfig(period_s=gw.timing.period, timing=gw.timing.drive_timing, seed=args.seed)
     faults = [parse_fault(spec) for spec in args.inject]
     stop = threading.Event()
     install_stop_signals(stop)
@@ -81,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
                               faults=faults)
     else:
         result = run_realtime_demo(gw, plant, drive, args.duration, log_path=args.log, stop=stop,
-                                   faults=faults)
+                                   faults=faults, spin_s=gw.timing.spin_s)
     finish(args, result)
     return 0
 

@@ -13,6 +13,7 @@ step is then linear in (internal state, y), and one call per basis vector gives 
 from __future__ import annotations
 
 import contextlib
+import copy
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from typing import NamedTuple
@@ -92,25 +93,25 @@ class PositionController(ABC):
             self._limits_on, self.last_command = saved
 
     def linear_models(self, age: float = 0.0) -> list[DiscreteLinearModel]:
-        """One linear model per operating point, for measurements ``age`` seconds old."""
-        saved = self.state_vector().copy()
+        """One linear model per operating point, for measurements ``age`` seconds old.
+
+        Probes a copy: the controller itself is left exactly as it was.
+        """
+        probe = copy.deepcopy(self)
+        n = probe.state_vector().size
         models = []
-        try:
-            for label, frozen in self.linearisation_points():
-                with frozen, self._without_limits():
-                    n = saved.size
-                    a = np.zeros((n, n))
-                    c = np.zeros(n)
-                    for i in range(n):
-                        basis = np.zeros(n)
-                        basis[i] = 1.0
-                        self.load_state_vector(basis)
-                        c[i] = self.step(0.0, ZERO_REF, age)
-                        a[:, i] = self.state_vector()
-                    self.load_state_vector(np.zeros(n))
-                    d = self.step(1.0, ZERO_REF, age)
-                    b = self.state_vector().copy()
-                models.append(DiscreteLinearModel(a, b, c, d, label))
-        finally:
-            self.load_state_vector(saved)
+        for label, frozen in probe.linearisation_points():
+            with frozen, probe._without_limits():
+                a = np.zeros((n, n))
+                c = np.zeros(n)
+                for i in range(n):
+                    basis = np.zeros(n)
+                    basis[i] = 1.0
+                    probe.load_state_vector(basis)
+                    c[i] = probe.step(0.0, ZERO_REF, age)
+                    a[:, i] = probe.state_vector()
+                probe.load_state_vector(np.zeros(n))
+                d = probe.step(1.0, ZERO_REF, age)
+                b = probe.state_vector().copy()
+            models.append(DiscreteLinearModel(a, b, c, d, label))
         return models

@@ -13,7 +13,8 @@ the loop's transport delay: a command committed at step k acts from ``k*Ts + del
     the instant the last sample was *taken*: a sample ``age`` seconds old is corrected where it
     belongs, and the state handed to the controller is that estimate predicted to now along the
     known commands (a Smith predictor for the sample's age). Ages may vary from cycle to cycle
-    (a drive on its own clock) without touching the observer's error dynamics.
+    (a drive on its own clock); the error dynamics are the designed ones while samples come one
+    period apart, and stay stable (with other poles) when one is lost and the next is two apart.
 ``continuous`` (:class:`ContinuousESO`)
     The paper's observer, eq. 21 with ``L = [4wo, 6wo^2, 4wo^3, wo^4]``, integrated exactly over
     each period with u held (and delayed) and y interpolated linearly between its last two
@@ -168,9 +169,8 @@ class DiscreteESO:
         return x1, x2, x3, d
 
     def _forget_before(self, t: float) -> None:
-        while len(self._schedule) > 1 and self._schedule[1][0] <= t:
-            self._u_before = self._schedule.popleft()[1]
-        if self._schedule and self._schedule[0][0] <= t:
+        """Commands acting by ``t`` are history: the last of them is the one in force."""
+        while self._schedule and self._schedule[0][0] <= t:
             self._u_before = self._schedule.popleft()[1]
 
     def error_poles(self) -> np.ndarray:
@@ -262,9 +262,6 @@ class ContinuousESO:
         self.xhat = np.array(v[:4], dtype=float)
         self.u_hist = np.array(v[4:-1], dtype=float)
         self.y_prev = float(v[-1])
-
-
-ExtendedStateObserver = DiscreteESO | ContinuousESO
 
 
 def make_observer(g0: float, wo: float, ts: float, delay: float = 0.0,

@@ -34,7 +34,8 @@ PAPER = GainPreset(
 
 # Design rule of the rate presets. The observer and backstepping bandwidths are bounded by the
 # plant, not by the rate: above about 450 rad/s, 2 um of encoder noise and a bulk modulus at half
-# its nominal value (the 12 Hz hydraulic mode it gives) cost more than the bandwidth gains
+# its nominal value (the hydraulic mode it gives: 16 Hz, 12 Hz with chamber B held by the
+# charge circuit) cost more than the bandwidth gains
 # (tools/robustness.py measures both). The rate bounds them from above (wo*Ts <= 0.45, where the
 # sampled observer still has margin) and sets how far the nonlinear damping may go.
 OBSERVER_WO_MAX = 450.0       # rad/s
@@ -57,9 +58,7 @@ def design_for_rate(rate_hz: float) -> GainPreset:
     fs = rate_hz
     wo = min(OBSERVER_WO_MAX, OBSERVER_WO_TS_MAX * fs)
     k = wo / BACKSTEPPING_WO_OVER_K
-    kd_max = DAMPING_CAP_TS * fs - k
-    if kd_max <= 0:
-        raise ValueError(f"loop rate {rate_hz:g} Hz is too low for the design rule")
+    kd_max = DAMPING_CAP_TS * fs - k      # > 0 at every rate: k <= 0.08*fs
     eso = ESOGains(observer="discrete", wo=wo, k1=k, k2=k, k3=k,
                    kd1=DAMPING_KD1, nu1=DAMPING_NU1, kd2=kd_max / DAMPING_D_AT_CAP, nu2=1.0,
                    kd_max=kd_max, damping="sqrt")
