@@ -107,6 +107,9 @@ class TimingConfig:
 @dataclass(frozen=True)
 class SafetyConfig:
     encoder_timeout_periods: int = 3     # ENCODER_TIMEOUT after this many periods without sample
+    # ... and after the loop itself misses this many deadlines in a row (its host stalled);
+    # shorter stalls only count as overruns. Below the drive's 50 ms command watchdog.
+    max_stall_periods: int = 20
     bad_frame_limit: int = 5             # rejections of one class within the window trip it
     bad_frame_window_s: float = 0.1
     # Alive-counter advance accepted (frames lost in between) for EHA_DRIVE_STATUS and
@@ -127,6 +130,8 @@ class SafetyConfig:
     def __post_init__(self) -> None:
         if self.encoder_timeout_periods < 1:
             raise ConfigError("safety.encoder_timeout_periods", "must be >= 1")
+        if self.max_stall_periods < 1:
+            raise ConfigError("safety.max_stall_periods", "must be >= 1")
         if self.bad_frame_limit < 1:
             raise ConfigError("safety.bad_frame_limit", "must be >= 1")
         require_positive("safety.bad_frame_window_s", self.bad_frame_window_s)
@@ -357,8 +362,8 @@ class Gateway:
                 self.overruns += skipped
                 if self.state in (GatewayState.ARMING, GatewayState.RUNNING):
                     self.controller.skip_periods(skipped)
-                    if skipped > self.cfg.safety.encoder_timeout_periods:
-                        # The loop itself stood still: no sample was processed for as long.
+                    if skipped > self.cfg.safety.max_stall_periods:
+                        # The loop itself stood still: no feedback was acted on for as long.
                         self._trip(FaultCode.ENCODER_TIMEOUT, t, f"the loop stalled for "
                                                                  f"{skipped} periods")
         self._t_prev = t
@@ -367,7 +372,7 @@ class Gateway:
         y = age = math.nan
         if sample is not None:
             y, age = sample
-        self._detect_feedback(t, sample, 1 + skipped)
+        self._detect_feedback(t, sample)
         self._advance_state(t, sample)
 
         command, enable, ref, ref_sample = 0.0, False, math.nan, math.nan
@@ -484,11 +489,12 @@ class Gateway:
             self._trip(FaultCode.DRIVE_FAULT, t, f"drive reports fault {int(values['DriveFault'])}")
 
     # -- detection and states ----------------------------------------------------------------
-    def _detect_feedback(self, t: float, sample: tuple[float, float] | None,
-                         periods: int) -> None:
-        """``periods``: deadlines since the last cycle (more than 1 after an overrun)."""
+    def _detect_feedback(self, t: float, sample: tuple[float, float] | None) -> None:
+        """Feedback lost: cycles run without a new sample. (Deadlines the loop itself missed
+        are not counted here: the samples kept coming and wait in the queue; a stall has its
+        own bound, ``max_stall_periods``.)"""
         if sample is None:
-            self._missing += periods
+            self._missing += 1
             self._valid_streak = 0
         else:
             self._missing = 0

@@ -95,7 +95,7 @@ def main() -> int:
            "realtime_virtual": {"rms_error_m": rt["rms_error_m"],
                                 "ratio_to_lockstep": (rt["rms_error_m"] or np.inf)
                                 / ls["rms_error_m"],
-                                "faults": [e["code"] for e in rt["fault_events"]],
+                                "faults": [(e["code"], e["detail"]) for e in rt["fault_events"]],
                                 "missed_cycles": rt["missed_cycles"], "timing": rt["timing"]},
            "two_processes_remote": remote}
     for r in remote:
@@ -112,7 +112,8 @@ def main() -> int:
     print(f"lock-step 10 s: {ls['wall_s_median']:.2f} s wall (median of {args.repeat}), "
           f"x{ls['real_time_factor']:.1f} real time, rms {ls['rms_error_m'] * us:.2f} um")
     rv = out["realtime_virtual"]
-    print(f"real time, virtual bus, 10 s: rms {rv['rms_error_m'] * us:.2f} um "
+    rms_rt = "n/a" if rv["rms_error_m"] is None else f"{rv['rms_error_m'] * us:.2f} um"
+    print(f"real time, virtual bus, 10 s: rms {rms_rt} "
           f"(x{rv['ratio_to_lockstep']:.2f} lock-step), faults {rv['faults'] or 'none'}, "
           f"missed {rv['missed_cycles']}, lateness p50/p99/max "
           f"{rv['timing']['lateness_p50_s'] * us:.0f}/{rv['timing']['lateness_p99_s'] * us:.0f}/"
