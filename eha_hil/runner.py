@@ -190,9 +190,13 @@ class RunResult:
             t_fault = gw.fault_events[0].t
             if gw.first_safe_command_t is not None:
                 out["first_safe_command_after_fault_s"] = gw.first_safe_command_t - t_fault
+            # from the fault until it is reset (a re-armed axis commands again, rightly)
             after = rows["t"] >= t_fault
+            latched = np.isin(rows["state"], (GatewayState.FAULT, GatewayState.STOPPED))
+            cleared = np.flatnonzero(after & ~latched)
+            window = after & (rows["t"] < rows["t"][cleared[0]] if cleared.size else True)
             out["max_abs_command_after_fault_rad_s"] = (
-                float(np.max(np.abs(rows["command"][after]))) if after.any() else 0.0)
+                float(np.max(np.abs(rows["command"][window]))) if window.any() else 0.0)
         if cfg.scenario == "step" and t_scn.size:
             segs = gw.scenario.steps(float(t_scn[-1]))
             out["steps"] = [step_metrics(t_scn, y, s._replace(t_end=min(s.t_end, t_scn[-1])))

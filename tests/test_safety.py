@@ -217,6 +217,10 @@ def test_auto_rearm_is_opt_in():
     assert rearmed.rows["state"][-1] in (GatewayState.ARMING, GatewayState.RUNNING)
     t, states = rearmed.rows["t"], rearmed.rows["state"]
     assert np.all(states[(t > 1.51) & (t < 1.80)] == GatewayState.FAULT)
+    # the safety figures speak of the time the fault was latched, not of the re-armed run
+    s = rearmed.summary()
+    assert s["max_abs_command_after_fault_rad_s"] == 0.0
+    assert np.max(np.abs(rearmed.rows["command"][t > 2.5])) > 1.0
 
 
 def test_soft_limits_brake_instead_of_driving_through():
