@@ -4,7 +4,7 @@ import numpy as np
 
 from eha_hil.gateway import GatewayConfig, SafetyConfig
 from eha_hil.protocol import FrameReceiver, Protocol, Rejection, load_schema
-from eha_hil.protocol.fuzz import FrameFuzzer
+from eha_hil.protocol.fuzz import FrameFuzzer, FuzzedDrain
 from eha_hil.runner import run_lockstep
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
@@ -16,32 +16,17 @@ NO_TRIP = SafetyConfig(bad_frame_limit=10**9)
 
 
 def run(fuzz_seed=None):
-    state = {"drained": 0}
+    state = {}
 
     def hook(k, gateway, drive):
         if k == 0:
-            real_drain = gateway.io.drain
-            fuzzer = FrameFuzzer(gateway.protocol, seed=fuzz_seed) if fuzz_seed is not None \
-                else None
+            fuzzer = None if fuzz_seed is None else FrameFuzzer(gateway.protocol, seed=fuzz_seed)
+            state["drain"] = gateway.io.drain = FuzzedDrain(gateway.io.drain, fuzzer, PER_CYCLE)
             state["fuzzer"] = fuzzer
-
-            def drain():
-                frames = real_drain()
-                if fuzzer is not None:
-                    for f in frames:
-                        fuzzer.observe(f)
-                    bad = fuzzer.frames(PER_CYCLE, timestamp=frames[0].timestamp if frames
-                                        else k * 1e-3)
-                    # genuine frames at random places among the bad ones
-                    order = fuzzer.rng.permutation(len(frames) + len(bad))
-                    pool = frames + bad
-                    frames = [pool[i] for i in order]
-                state["drained"] += len(frames)
-                return frames
-            gateway.io.drain = drain
 
     gw = GatewayConfig(safety=NO_TRIP)
     r = run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), DURATION, on_cycle=hook)
+    state["drained"] = state["drain"].drained
     return r, state
 
 
@@ -74,15 +59,8 @@ def test_no_bad_frame_changes_the_command_and_the_counters_add_up():
 def test_with_the_default_limits_a_flood_of_bad_frames_is_a_fault_with_a_safe_stop():
     def hook(k, gateway, drive):
         if k == 1500:
-            real_drain = gateway.io.drain
-            fuzzer = FrameFuzzer(gateway.protocol, seed=7)
-
-            def drain():
-                frames = real_drain()
-                for f in frames:
-                    fuzzer.observe(f)
-                return frames + fuzzer.frames(PER_CYCLE, frames[0].timestamp if frames else 0.0)
-            gateway.io.drain = drain
+            gateway.io.drain = FuzzedDrain(gateway.io.drain, FrameFuzzer(gateway.protocol, 7),
+                                           PER_CYCLE)
 
     r = run_lockstep(GatewayConfig(), PlantConfig.preset("realistic"), DriveConfig(), 2.0,
                      on_cycle=hook)

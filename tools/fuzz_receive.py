@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from eha_hil.gateway import GatewayConfig, SafetyConfig
-from eha_hil.protocol.fuzz import FrameFuzzer
+from eha_hil.protocol.fuzz import FrameFuzzer, FuzzedDrain
 from eha_hil.runner import run_lockstep
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
@@ -29,29 +29,18 @@ PER_CYCLE = 50
 
 
 def run(duration: float, seed: int | None):
-    state = {"drained": 0, "fuzzer": None}
+    state = {}
 
     def hook(k, gateway, drive):
-        if k:
-            return
-        real = gateway.io.drain
-        fuzzer = FrameFuzzer(gateway.protocol, seed=seed) if seed is not None else None
-        state["fuzzer"] = fuzzer
-
-        def drain():
-            frames = real()
-            if fuzzer is not None:
-                for f in frames:
-                    fuzzer.observe(f)
-                pool = frames + fuzzer.frames(PER_CYCLE, frames[0].timestamp if frames else 0.0)
-                frames = [pool[i] for i in fuzzer.rng.permutation(len(pool))]
-            state["drained"] += len(frames)
-            return frames
-        gateway.io.drain = drain
+        if k == 0:
+            fuzzer = None if seed is None else FrameFuzzer(gateway.protocol, seed=seed)
+            state["drain"] = gateway.io.drain = FuzzedDrain(gateway.io.drain, fuzzer, PER_CYCLE)
+            state["fuzzer"] = fuzzer
 
     gw = GatewayConfig(safety=SafetyConfig(bad_frame_limit=10**9))
-    return run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), duration,
-                        on_cycle=hook), state
+    r = run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), duration, on_cycle=hook)
+    state["drained"] = state["drain"].drained
+    return r, state
 
 
 def main() -> int:

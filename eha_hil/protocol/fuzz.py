@@ -68,3 +68,26 @@ class FrameFuzzer:
             data = data[: int(rng.integers(0, len(data)))]   # classic CAN: at most 8 bytes
         return can.Message(arbitration_id=src.arbitration_id, data=bytes(data),
                            is_extended_id=False, timestamp=ts)
+
+
+class FuzzedDrain:
+    """A node's ``drain`` with ``per_cycle`` fuzz frames mixed in at random places among the
+    genuine ones (which also feed the fuzzer's history). ``fuzzer=None``: the genuine frames
+    only, counted the same way, for the clean run to compare with."""
+
+    def __init__(self, drain, fuzzer: FrameFuzzer | None, per_cycle: int):
+        self._drain = drain
+        self.fuzzer = fuzzer
+        self.per_cycle = per_cycle
+        self.drained = 0
+
+    def __call__(self) -> list[can.Message]:
+        frames = self._drain()
+        if self.fuzzer is not None:
+            for f in frames:
+                self.fuzzer.observe(f)
+            pool = frames + self.fuzzer.frames(self.per_cycle,
+                                               frames[0].timestamp if frames else 0.0)
+            frames = [pool[i] for i in self.fuzzer.rng.permutation(len(pool))]
+        self.drained += len(frames)
+        return frames
