@@ -113,7 +113,6 @@ class DriveNode:
         self.drive_state = DriveState.READY
         self.fault = DriveFault.NONE
         self.speed_setpoint = 0.0
-        self.enabled = False
         self.last_valid_command: float | None = None
         self._pending: list[tuple[float, float, bool]] = []   # (apply time, speed, enable)
         self._seq = 0
@@ -209,7 +208,6 @@ class DriveNode:
         t_apply, speed, enable = self._pending.pop(0)
         self.last_valid_command = t_apply
         self.speed_setpoint = speed
-        self.enabled = enable
         if self.fault == DriveFault.INJECTED:
             pass   # a drive's own fault is not cleared from the bus
         elif not enable:

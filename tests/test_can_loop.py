@@ -1,6 +1,5 @@
 """The gateway and the simulated drive over the bus: lock-step, real time, two processes."""
 
-import dataclasses
 import json
 import subprocess
 import sys

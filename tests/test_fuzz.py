@@ -4,7 +4,7 @@ import numpy as np
 
 from eha_hil.gateway import GatewayConfig, SafetyConfig
 from eha_hil.protocol import FrameReceiver, Protocol, Rejection, load_schema
-from eha_hil.protocol.fuzz import FrameFuzzer, FuzzedDrain
+from eha_hil.protocol.fuzz import FrameFuzzer, FuzzedDrain, run_fuzzed_lockstep
 from eha_hil.runner import run_lockstep
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
@@ -16,18 +16,9 @@ NO_TRIP = SafetyConfig(bad_frame_limit=10**9)
 
 
 def run(fuzz_seed=None):
-    state = {}
-
-    def hook(k, gateway, drive):
-        if k == 0:
-            fuzzer = None if fuzz_seed is None else FrameFuzzer(gateway.protocol, seed=fuzz_seed)
-            state["drain"] = gateway.io.drain = FuzzedDrain(gateway.io.drain, fuzzer, PER_CYCLE)
-            state["fuzzer"] = fuzzer
-
-    gw = GatewayConfig(safety=NO_TRIP)
-    r = run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), DURATION, on_cycle=hook)
-    state["drained"] = state["drain"].drained
-    return r, state
+    r, fuzzer, drained = run_fuzzed_lockstep(DURATION, fuzz_seed, PER_CYCLE,
+                                             GatewayConfig(safety=NO_TRIP))
+    return r, {"fuzzer": fuzzer, "drained": drained}
 
 
 def test_no_bad_frame_changes_the_command_and_the_counters_add_up():

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from eha_hil.cli import main
-from eha_hil.gateway import GatewayConfig, SafetyConfig, TimingConfig
+from eha_hil.gateway import GatewayConfig, SafetyConfig
 from eha_hil.protocol import Protocol, Rejection, load_schema
 from eha_hil.runner import run_lockstep
 from eha_hil.states import DriveFault, FaultCode, GatewayState

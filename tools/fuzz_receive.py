@@ -20,27 +20,15 @@ import time
 import numpy as np
 
 from eha_hil.gateway import GatewayConfig, SafetyConfig
-from eha_hil.protocol.fuzz import FrameFuzzer, FuzzedDrain
-from eha_hil.runner import run_lockstep
-from sim_target.node import DriveConfig
-from sim_target.plant import PlantConfig
+from eha_hil.protocol.fuzz import run_fuzzed_lockstep
 
 PER_CYCLE = 50
 
 
 def run(duration: float, seed: int | None):
-    state = {}
-
-    def hook(k, gateway, drive):
-        if k == 0:
-            fuzzer = None if seed is None else FrameFuzzer(gateway.protocol, seed=seed)
-            state["drain"] = gateway.io.drain = FuzzedDrain(gateway.io.drain, fuzzer, PER_CYCLE)
-            state["fuzzer"] = fuzzer
-
-    gw = GatewayConfig(safety=SafetyConfig(bad_frame_limit=10**9))
-    r = run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), duration, on_cycle=hook)
-    state["drained"] = state["drain"].drained
-    return r, state
+    r, fuzzer, drained = run_fuzzed_lockstep(
+        duration, seed, PER_CYCLE, GatewayConfig(safety=SafetyConfig(bad_frame_limit=10**9)))
+    return r, {"fuzzer": fuzzer, "drained": drained}
 
 
 def main() -> int:

@@ -12,8 +12,7 @@ from eha_hil.control.factory import UnstableLoopError
 from . import demo, paper, reset, run, sim, simulate
 
 # Exit codes shared by every subcommand.
-EXIT_OK = 0
-EXIT_FAILURE = 1
+EXIT_OK = 0                # (an error of ours escaping as a traceback exits 1)
 EXIT_BAD_CONFIG = 2      # also argparse's code for a bad command line
 EXIT_UNSTABLE = 3        # refused by the stability check
 

@@ -12,9 +12,8 @@ import json
 import sys
 import threading
 
-from eha_hil.busio import BusConfig
 from eha_hil.runner import run_drive
-from eha_hil.settings import load_settings, with_overrides
+from eha_hil.settings import RunSettings, load_settings, with_overrides
 from sim_target.faults import parse_fault
 from sim_target.node import TIMINGS, DriveConfig
 from sim_target.plant import FIDELITIES
@@ -42,21 +41,15 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    s = load_settings(args.config) if args.config else None
-    bus = s.bus if s is not None else BusConfig()
-    if s is not None or any(v is not None for v in (args.interface, args.channel, args.bitrate)):
-        from eha_hil.settings import RunSettings
-
-        bus = with_overrides(RunSettings(bus=bus), interface=args.interface,
-                             channel=args.channel, bitrate=args.bitrate).bus
-    axis = args.axis if args.axis is not None else (s.axis if s is not None else 0)
+    s = load_settings(args.config) if args.config else RunSettings()
+    s = with_overrides(s, interface=args.interface, channel=args.channel, bitrate=args.bitrate)
+    axis = args.axis if args.axis is not None else s.axis
     plant = plant_config(args, **({} if args.noise is None else {"encoder_noise": args.noise}))
     drive_cfg = DriveConfig(period_s=1.0 / args.rate, timing=args.timing,
                             watchdog_s=args.watchdog, seed=args.seed)
     stop = threading.Event()
     install_stop_signals(stop)
-    drive = run_drive(plant, drive_cfg, bus, args.duration, stop,
-                      dbc=s.dbc if s is not None else None, axis=axis,
+    drive = run_drive(plant, drive_cfg, s.bus, args.duration, stop, dbc=s.dbc, axis=axis,
                       faults=[parse_fault(spec) for spec in args.inject])
     json.dump({"samples_sent": drive.samples_sent, "final_state": drive.drive_state.name,
                "fault": drive.fault.name, "motor_command_rad_s": drive.motor_command,

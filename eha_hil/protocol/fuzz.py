@@ -91,3 +91,25 @@ class FuzzedDrain:
             frames = [pool[i] for i in self.fuzzer.rng.permutation(len(pool))]
         self.drained += len(frames)
         return frames
+
+
+def run_fuzzed_lockstep(duration: float, seed: int | None, per_cycle: int = 50,
+                        gateway_config=None):
+    """Gateway and simulated drive in lock-step with ``per_cycle`` fuzz frames mixed into
+    every cycle's receive queue (``seed=None``: none, the clean run to compare with).
+    Returns (run result, the fuzzer, frames drained)."""
+    from eha_hil.gateway import GatewayConfig
+    from eha_hil.runner import run_lockstep
+    from sim_target.node import DriveConfig
+    from sim_target.plant import PlantConfig
+
+    state = {}
+
+    def hook(k, gateway, drive):
+        if k == 0:
+            fuzzer = None if seed is None else FrameFuzzer(gateway.protocol, seed=seed)
+            state["drain"] = gateway.io.drain = FuzzedDrain(gateway.io.drain, fuzzer, per_cycle)
+
+    r = run_lockstep(gateway_config or GatewayConfig(), PlantConfig.preset("realistic"),
+                     DriveConfig(), duration, on_cycle=hook)
+    return r, state["drain"].fuzzer, state["drain"].drained

@@ -42,7 +42,6 @@ class FrameReceiver:
     rejected: Counter = field(default_factory=Counter)   # (message or "-", Rejection) -> n
     accepted: Counter = field(default_factory=Counter)
     ignored: int = 0
-    error_frames: int = 0
 
     def __post_init__(self) -> None:
         self._consumed = {self.protocol.codecs[n].frame_id: self.protocol.codecs[n]
@@ -64,7 +63,6 @@ class FrameReceiver:
     def classify(self, msg: can.Message) -> Received | Rejection | None:
         """Accepted frame, the rejection (counted), or None for an ignored schema frame."""
         if msg.is_error_frame:
-            self.error_frames += 1
             return self._reject("-", Rejection.ERROR_FRAME)
         codec = self._consumed.get(msg.arbitration_id) if not msg.is_extended_id else None
         if codec is None:
