@@ -126,3 +126,45 @@ def load_toml(path: str | Path) -> dict[str, Any]:
         raise ConfigError(str(path), "file not found") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(str(path), f"not valid TOML: {err}") from None
+
+
+def table_errors(cls: type, values: Any, *, prefix: str, base: Any = None) -> list[ConfigError]:
+    """Every problem of a TOML table for dataclass ``cls``, not just the first (check-config).
+
+    Each key is checked on its own (on top of ``base`` or the defaults), nested tables key by
+    key as well; a key refused on its own is tried again together with the keys that passed,
+    since a value may be refused only against a default its neighbour changes (a brake zone
+    against the default soft limits). When every key passes, the whole table is checked for
+    what only the combination decides.
+    """
+    if not isinstance(values, Mapping):
+        return [ConfigError(prefix, f"must be a table, got {type(values).__name__}")]
+    hints = typing.get_type_hints(cls)
+    dotted = f"{prefix}."
+    suspects: dict[str, ConfigError] = {}
+    nested: list[ConfigError] = []
+    for key, raw in values.items():
+        annotation = hints.get(key)
+        if dataclasses.is_dataclass(annotation) and isinstance(raw, Mapping):
+            errs = table_errors(annotation, raw, prefix=dotted + key,
+                                base=getattr(base, key) if base is not None else None)
+            if errs:
+                nested += errs
+                continue
+        try:
+            from_mapping(cls, {key: raw}, prefix=prefix, base=base)
+        except ConfigError as err:
+            suspects[key] = err
+    passed = {k: v for k, v in values.items() if k not in suspects}
+    errors = list(nested)
+    for key, err in suspects.items():
+        try:
+            from_mapping(cls, {**passed, key: values[key]}, prefix=prefix, base=base)
+        except ConfigError as again:
+            errors.append(again if again.field == err.field else err)
+    if not errors:
+        try:
+            from_mapping(cls, values, prefix=prefix, base=base)
+        except ConfigError as err:
+            errors.append(err)
+    return errors

@@ -41,6 +41,7 @@ from eha_hil.control.limits import CommandLimits
 from eha_hil.control.references import SCENARIOS, Blended, JerkLimits, RefSample, scenario_reference
 from eha_hil.control.stability import StabilityReport, hydraulic_plant
 from eha_hil.protocol import FrameReceiver, Protocol, Received, Rejection
+from eha_hil.realtime import REALTIME_MODES
 from eha_hil.recorder import CycleRecorder
 from eha_hil.states import CONTROLLER_IDS, DriveState, FaultCode, GatewayState
 from sim_target.plant import EHAPlant, PlantConfig
@@ -81,6 +82,13 @@ class TimingConfig:
     # Real time only: the last part of each wait is spent polling the clock instead of
     # sleeping. Sharper deadlines on a core of its own; on a shared machine it starves others.
     spin_s: float = 0.0
+    # Real time by request (eha_hil.realtime): "off"; "auto" asks for SCHED_FIFO at
+    # ``priority``, the loop pinned to ``cpu`` (None: any) and, with ``lock_memory``, mlockall,
+    # and logs what it got; "required" refuses to start unless all of it is granted.
+    realtime: str = "off"
+    priority: int = 50
+    cpu: int | None = None
+    lock_memory: bool = True
 
     def __post_init__(self) -> None:
         require_positive("timing.rate_hz", self.rate_hz)
@@ -92,6 +100,12 @@ class TimingConfig:
         require_non_negative("timing.transport_delay_s", self.transport_delay_s)
         require_choice("timing.age_source", self.age_source, AGE_SOURCES)
         require_non_negative("timing.drive_latency_s", self.drive_latency_s)
+        require_choice("timing.realtime", self.realtime, REALTIME_MODES)
+        if not 1 <= self.priority <= 99:
+            raise ConfigError("timing.priority", f"SCHED_FIFO priorities are 1..99, got "
+                                                 f"{self.priority!r}")
+        if self.cpu is not None and not 0 <= self.cpu < 1024:
+            raise ConfigError("timing.cpu", f"must be a CPU number >= 0, got {self.cpu!r}")
 
     @property
     def period(self) -> float:

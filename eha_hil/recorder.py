@@ -47,3 +47,11 @@ class CycleRecorder:
             return self._buf[: self.count].copy()
         i = self.count % self.capacity
         return np.concatenate([self._buf[i:], self._buf[:i]])
+
+    def latest(self, n: int) -> np.ndarray:
+        """The last ``n`` cycles (fewer at the start), oldest first: a copy of n rows only."""
+        n = min(n, self.count, self.capacity)
+        end = self.count % self.capacity
+        if n <= end:
+            return self._buf[end - n:end].copy()
+        return np.concatenate([self._buf[self.capacity - (n - end):], self._buf[:end]])

@@ -35,6 +35,7 @@ from eha_hil.control.stability import StabilityReport
 from eha_hil.gateway import Gateway, GatewayConfig
 from eha_hil.metrics import SINE_SKIP_S, rms, step_metrics
 from eha_hil.protocol import Protocol, load_schema
+from eha_hil.realtime import realtime_thread
 from eha_hil.recorder import CycleRecorder
 from eha_hil.states import GatewayState
 from sim_target.faults import FaultInjector, FaultSpec
@@ -225,11 +226,13 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                  log_path: str | Path | None = None, dbc: str | Path | None = None,
                  on_cycle: Callable[[int, Gateway, DriveNode], None] | None = None,
                  stop: threading.Event | None = None,
-                 faults: list[FaultSpec] | None = None) -> RunResult:
+                 faults: list[FaultSpec] | None = None,
+                 after_cycle: Callable[[Gateway], None] | None = None) -> RunResult:
     """Gateway and drive over the virtual bus in simulated time (see the module docstring).
 
     ``transport_delay`` (default: the gateway's model of it) is from a deadline to the command
-    acting in the drive. ``on_cycle`` is called before each gateway cycle (fault injection).
+    acting in the drive. ``on_cycle`` is called before each gateway cycle (fault injection),
+    ``after_cycle`` after it (event log).
     """
     ts = gw_cfg.timing.period
     delay = gw_cfg.timing.transport_delay_s if transport_delay is None else transport_delay
@@ -268,6 +271,8 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                 if on_cycle is not None:
                     on_cycle(k, gateway, drive)
                 gateway.cycle(t, 0.0, clock.bus_time())
+                if after_cycle is not None:
+                    after_cycle(gateway)
                 if log is not None:
                     for msg in drain(log_bus):
                         log.write(msg)
@@ -327,8 +332,10 @@ def _injector(faults: list[FaultSpec] | None, drive_cfg: DriveConfig) -> FaultIn
 def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
                       duration: float, log_path: str | Path | None = None,
                       dbc: str | Path | None = None, stop: threading.Event | None = None,
-                      spin_s: float = 0.0, faults: list[FaultSpec] | None = None) -> RunResult:
-    """Gateway and simulated drive in two threads, each on its own clock, virtual bus."""
+                      spin_s: float = 0.0, faults: list[FaultSpec] | None = None,
+                      after_cycle: Callable[[Gateway], None] | None = None) -> RunResult:
+    """Gateway and simulated drive in two threads, each on its own clock, virtual bus;
+    ``after_cycle(gateway)`` after each gateway cycle (event log)."""
     schema = load_schema(dbc)
     channel = virtual_channel()
     stop = stop or threading.Event()
@@ -354,10 +361,9 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
             stack.callback(drive_thread.join, 2.0)
             stack.callback(drive_stop.set)
             try:
-                run_fixed_rate(
-                    gw_clock, gw_cfg.timing.period,
-                    lambda deadline, late: gateway.cycle(deadline, late, gw_clock.bus_time()),
-                    stop, cycles=n, t0=t0)
+                run_fixed_rate(gw_clock, gw_cfg.timing.period,
+                               _gateway_cycle(gateway, gw_clock, after_cycle), stop, cycles=n,
+                               t0=t0)
             finally:
                 gateway.shutdown(gw_clock.now())
                 # let the drive act on the stop and the log see the last frames
@@ -373,8 +379,16 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
 def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | None,
                 stop: threading.Event, log_path: str | Path | None = None,
                 dbc: str | Path | None = None, axis: int = 0,
-                on_start: Callable[[Gateway], None] | None = None) -> RunResult:
-    """The gateway against whatever drive is on the configured bus, until ``stop``."""
+                on_start: Callable[[Gateway], None] | None = None,
+                after_cycle: Callable[[Gateway], None] | None = None,
+                before_shutdown: Callable[[Gateway], None] | None = None) -> RunResult:
+    """The gateway against whatever drive is on the configured bus, until ``stop``.
+
+    The loop's thread gets the real time ``gw_cfg.timing`` asks for (:mod:`eha_hil.realtime`;
+    a ``required`` request refused raises ConfigError before the first cycle).
+    ``after_cycle(gateway)`` runs after each cycle in the loop's thread (watchdog, status,
+    event log: eha_hil.service), ``before_shutdown(gateway)`` before the shutdown frames.
+    """
     schema = load_schema(dbc, axis)
     protocol = Protocol(schema)
     rx_ids = protocol.ids_of(GATEWAY_RX)
@@ -393,19 +407,35 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
         flushed = len(drain(bus, limit=1_000_000))
         if on_start is not None:
             on_start(gateway)
+        tm = gw_cfg.timing
+        rt = stack.enter_context(realtime_thread(tm.realtime, tm.priority, tm.cpu,
+                                                 tm.lock_memory))
         try:
             with realtime_gc(bounded=n is not None):
-                run_fixed_rate(
-                    clock, gw_cfg.timing.period,
-                    lambda deadline, late: gateway.cycle(deadline, late, clock.bus_time()),
-                    stop, cycles=n)
+                run_fixed_rate(clock, tm.period, _gateway_cycle(gateway, clock, after_cycle),
+                               stop, cycles=n)
         finally:
+            if before_shutdown is not None:
+                before_shutdown(gateway)
             gateway.shutdown(clock.now())
             if log is not None:
                 time.sleep(LOG_SETTLE_S)     # the log's reader thread sees the last frames
     return RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
                      missed_cycles=gateway.overruns, wall_time_s=time.perf_counter() - wall0,
-                     log=log, extra={"flushed_at_start": flushed})
+                     log=log, extra={"flushed_at_start": flushed, "realtime": rt.as_dict()})
+
+
+def _gateway_cycle(gateway: Gateway, clock: MonotonicClock,
+                   after_cycle: Callable[[Gateway], None] | None
+                   ) -> Callable[[float, float], None]:
+    if after_cycle is None:
+        return lambda deadline, late: gateway.cycle(deadline, late, clock.bus_time())
+
+    def cycle(deadline: float, late: float) -> None:
+        gateway.cycle(deadline, late, clock.bus_time())
+        after_cycle(gateway)
+
+    return cycle
 
 
 def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig,

@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from eha_hil.busio import BusConfig
-from eha_hil.config import ConfigError, from_mapping, load_toml
+from eha_hil.config import ConfigError, from_mapping, load_toml, table_errors
 from eha_hil.control.limits import CommandLimits
 from eha_hil.gateway import ArmingConfig, GatewayConfig, SafetyConfig, TimingConfig
 from sim_target.plant import PlantConfig
@@ -56,18 +56,59 @@ def settings_from_mapping(doc: dict[str, Any]) -> RunSettings:
     base = GatewayConfig(**gw_fields) if gw_fields else GatewayConfig()
     gateway = from_mapping(GatewayConfig, gw_table, prefix="gateway", base=base)
     bus = from_mapping(BusConfig, doc.get("bus", {}), prefix="bus")
-    axis = run.get("axis", 0)
-    if not isinstance(axis, int) or isinstance(axis, bool) or not 0 <= axis < 16:
-        raise ConfigError("gateway.axis", f"must be an integer in 0..15, got {axis!r}")
+    for key, value in run.items():
+        _check_run_key(key, value)
     duration = run.get("duration_s")
-    if duration is not None:
-        if isinstance(duration, bool) or not isinstance(duration, int | float) or duration < 0:
-            raise ConfigError("gateway.duration_s", f"must be a number >= 0, got {duration!r}")
-        duration = float(duration) or None
-    for key in ("dbc", "log"):
-        if key in run and not isinstance(run[key], str):
-            raise ConfigError(f"gateway.{key}", f"must be a path string, got {run[key]!r}")
-    return RunSettings(gateway, bus, axis, run.get("dbc"), duration, run.get("log"))
+    duration = None if duration is None else float(duration) or None
+    return RunSettings(gateway, bus, run.get("axis", 0), run.get("dbc"), duration, run.get("log"))
+
+
+def _check_run_key(key: str, value: Any) -> None:
+    if key == "axis":
+        if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value < 16:
+            raise ConfigError("gateway.axis", f"must be an integer in 0..15, got {value!r}")
+    elif key == "duration_s":
+        if isinstance(value, bool) or not isinstance(value, int | float) or not value >= 0:
+            raise ConfigError("gateway.duration_s", f"must be a number >= 0, got {value!r}")
+    elif not isinstance(value, str):
+        raise ConfigError(f"gateway.{key}", f"must be a path string, got {value!r}")
+
+
+def settings_errors(doc: dict[str, Any]) -> list[ConfigError]:
+    """Every problem of a configuration document, one per key (``eha-hil check-config``);
+    empty if :func:`settings_from_mapping` accepts it."""
+    errors = [ConfigError(key, f"unknown section (known: {', '.join(SECTIONS)})")
+              for key in doc if key not in SECTIONS]
+    for name, cls in (("timing", TimingConfig), ("safety", SafetyConfig),
+                      ("arming", ArmingConfig), ("limits", CommandLimits), ("bus", BusConfig)):
+        if name in doc:
+            errors += table_errors(cls, doc[name], prefix=name)
+    if "plant" in doc:
+        table = doc["plant"]
+        try:
+            base = PlantConfig.from_mapping({"fidelity": table.get("fidelity", "realistic")}
+                                            if isinstance(table, dict) else {})
+        except ConfigError as err:
+            errors.append(err)
+        else:
+            errors += table_errors(PlantConfig, table, prefix="plant", base=base)
+    gw_table = dict(doc.get("gateway", {})) if isinstance(doc.get("gateway", {}), dict) else None
+    if gw_table is None:
+        errors.append(ConfigError("gateway", "must be a table"))
+    else:
+        for key in RUN_KEYS:
+            if key in gw_table:
+                try:
+                    _check_run_key(key, gw_table.pop(key))
+                except ConfigError as err:
+                    errors.append(err)
+        errors += table_errors(GatewayConfig, gw_table, prefix="gateway")
+    if not errors:
+        try:      # what only the sections together decide (gains for the rate, ...)
+            settings_from_mapping(doc)
+        except ConfigError as err:
+            errors.append(err)
+    return errors
 
 
 def load_settings(path: str | Path) -> RunSettings:

@@ -55,9 +55,9 @@ def test_no_check_runs_the_refused_configuration(capsys):
     assert s["stable"] is False and s["diverged"] is True and s["rms_error_m"] is None
 
 
-@pytest.mark.parametrize("argv, field", [(["--rate", "-5"], "rate_hz"),
+@pytest.mark.parametrize("argv, field", [(["--rate", "-5"], "--rate"),
                                          (["--w-max", "-1"], "--w-max"),
-                                         (["--noise=-1e-6"], "plant.encoder_noise")])
+                                         (["--noise=-1e-6"], "--noise")])
 def test_bad_values_refuse_to_start_naming_the_field(capsys, argv, field):
     assert main(["simulate", *argv]) == 2
     assert field in capsys.readouterr().err

@@ -8,15 +8,16 @@ from collections.abc import Sequence
 
 from eha_hil.config import ConfigError
 from eha_hil.control.factory import UnstableLoopError
+from eha_hil.eventlog import logging_to_stderr
 
-from . import demo, paper, reset, run, sim, simulate
+from . import check_config, demo, paper, reset, run, sim, simulate
 
 # Exit codes shared by every subcommand.
 EXIT_OK = 0                # (an error of ours escaping as a traceback exits 1)
 EXIT_BAD_CONFIG = 2      # also argparse's code for a bad command line
 EXIT_UNSTABLE = 3        # refused by the stability check
 
-SUBCOMMANDS = (demo, run, sim, reset, simulate, paper)
+SUBCOMMANDS = (demo, run, sim, reset, simulate, paper, check_config)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -30,9 +31,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
     try:
-        return int(args.func(args) or EXIT_OK)
+        args = build_parser().parse_args(argv)
+    except SystemExit as done:    # --help (0), or a bad command line: the message is out (2)
+        return done.code if isinstance(done.code, int) else EXIT_BAD_CONFIG
+    try:
+        # events of the run on stderr as they happen (queue and writer thread, drained on exit)
+        with logging_to_stderr(getattr(args, "log_level", "warning")):
+            return int(args.func(args) or EXIT_OK)
     except ConfigError as err:
         print(f"eha-hil: configuration refused: {err}", file=sys.stderr)
         return EXIT_BAD_CONFIG

@@ -1,4 +1,11 @@
-"""Options shared by the subcommands that run a closed loop, and what they build."""
+"""Options shared by the subcommands, their validation, and what they build.
+
+Every option that takes a number or names a thing checks its value as the command line is
+parsed, with one of the validators below as its ``type=``: a bad value exits 2 with
+``argument --rate: ...`` naming the option and the reason, before any work and without a
+traceback. Each validator carries ``bad_examples``, values it must refuse, which
+tests/test_cli_validation.py feeds to every option of every subcommand that uses it.
+"""
 
 from __future__ import annotations
 
@@ -6,40 +13,210 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import signal
 import sys
 import threading
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
+
+import can
 
 from eha_hil.config import ConfigError, load_toml
 from eha_hil.control.factory import CONTROLLERS
 from eha_hil.control.gains import PRESETS
 from eha_hil.control.limits import CommandLimits
 from eha_hil.control.references import SCENARIOS
+from eha_hil.eventlog import LOG_LEVELS
 from sim_target.plant import FIDELITIES, PlantConfig
 
+# What a CAN loop carries (TimingConfig refuses more), and what the offline loop integrates.
+CAN_RATE_MAX_HZ = 10_000.0
+OFFLINE_RATE_MAX_HZ = 1_000_000.0
 
-def add_loop_options(p: argparse.ArgumentParser) -> None:
+
+# -- validators (argparse ``type=``) ---------------------------------------------------------
+def validator(*bad_examples: str) -> Callable[[Callable[[str], Any]], Callable[[str], Any]]:
+    """Mark a ``type=`` function with values it must refuse (for the table-driven test)."""
+    def mark(fn: Callable[[str], Any]) -> Callable[[str], Any]:
+        fn.bad_examples = bad_examples
+        return fn
+    return mark
+
+
+def _number(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+
+
+def _integer(text: str) -> int:
+    try:
+        return int(text, 0)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+
+
+@validator("xyz", "nan", "inf", "0", "-1")
+def positive_float(text: str) -> float:
+    x = _number(text)
+    if not (math.isfinite(x) and x > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text!r}")
+    return x
+
+
+@validator("xyz", "nan", "inf", "-1")
+def non_negative_float(text: str) -> float:
+    x = _number(text)
+    if not (math.isfinite(x) and x >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
+    return x
+
+
+@validator("xyz", "nan", "inf", "-inf")
+def finite_float(text: str) -> float:
+    x = _number(text)
+    if not math.isfinite(x):
+        raise argparse.ArgumentTypeError(f"must be a finite number, got {text!r}")
+    return x
+
+
+@validator("xyz", "nan", "0", "-1")
+def limit_float(text: str) -> float:
+    """A limit: a number > 0, or inf for none."""
+    x = _number(text)
+    if not x > 0:
+        raise argparse.ArgumentTypeError(f"must be a number > 0 (inf: no limit), got {text!r}")
+    return x
+
+
+@validator("xyz", "nan", "inf", "-1")
+def duration_s(text: str) -> float:
+    """Seconds >= 0, where 0 means "until stopped" (run)."""
+    return non_negative_float(text)
+
+
+def _rate(max_hz: float, what: str) -> Callable[[str], float]:
+    @validator("xyz", "nan", "inf", "0", "-1000", "1e9")
+    def rate(text: str) -> float:
+        x = _number(text)
+        if not (math.isfinite(x) and 0 < x <= max_hz):
+            raise argparse.ArgumentTypeError(f"must be a rate in Hz, > 0 and <= {max_hz:g} "
+                                             f"({what}), got {text!r}")
+        return x
+    return rate
+
+
+rate_hz = _rate(CAN_RATE_MAX_HZ, "what a CAN loop carries")
+rate_hz.__name__ = "rate_hz"
+offline_rate_hz = _rate(OFFLINE_RATE_MAX_HZ, "the offline loop")
+offline_rate_hz.__name__ = "offline_rate_hz"
+
+
+@validator("xyz", "1.5", "-1")
+def non_negative_int(text: str) -> int:
+    n = _integer(text)
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}")
+    return n
+
+
+@validator("xyz", "1.5", "-1", "16")
+def axis_number(text: str) -> int:
+    n = _integer(text)
+    if not 0 <= n <= 15:
+        raise argparse.ArgumentTypeError(f"must be an axis number in 0..15, got {text!r}")
+    return n
+
+
+@validator("xyz", "0", "-500000", "2.5")
+def bitrate(text: str) -> int:
+    n = _integer(text)
+    if not 0 < n <= 10_000_000:
+        raise argparse.ArgumentTypeError(f"must be a bit rate in bit/s, 1..10000000, got {text!r}")
+    return n
+
+
+@validator("xyz", "1khz ")
+def gain_preset(text: str) -> str:
+    if text != "auto" and text not in PRESETS:
+        raise argparse.ArgumentTypeError(f"unknown gain preset {text!r}; known: auto, "
+                                         f"{', '.join(PRESETS)}")
+    return text
+
+
+@validator("xyz", "")
+def can_interface(text: str) -> str:
+    if text not in can.interfaces.VALID_INTERFACES:
+        raise argparse.ArgumentTypeError(
+            f"unknown python-can interface {text!r}; known: "
+            f"{', '.join(sorted(can.interfaces.VALID_INTERFACES))}")
+    return text
+
+
+@validator("/nonexistent/eha-hil.toml", ".")
+def existing_file(text: str) -> str:
+    path = Path(text)
+    if not path.is_file():
+        raise argparse.ArgumentTypeError(f"{text!r}: " + ("is not a file" if path.exists()
+                                                          else "no such file"))
+    if not os.access(path, os.R_OK):
+        raise argparse.ArgumentTypeError(f"{text!r}: not readable")
+    return text
+
+
+@validator("/nonexistent/dir/out.png")
+def output_file(text: str) -> str:
+    """A file to write: its directory must exist (the run must not end in a lost result)."""
+    parent = Path(text).parent
+    if not text or Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory, not a file")
+    if not parent.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r}: directory {str(parent)!r} does not exist")
+    return text
+
+
+@validator("xyz@1", "drop", "drop@-1,n=2", "crc@1,n=x")
+def fault_spec(text: str):
+    from sim_target.faults import parse_fault
+
+    try:
+        return parse_fault(text)
+    except ConfigError as err:
+        raise argparse.ArgumentTypeError(err.reason) from None
+
+
+# -- option groups ---------------------------------------------------------------------------
+def add_log_level_option(p: argparse.ArgumentParser, default: str = "info") -> None:
+    p.add_argument("--log-level", choices=LOG_LEVELS, default=default,
+                   help=f"events on stderr (state changes, faults, resets, missed deadlines); "
+                        f"default {default}")
+
+
+def add_loop_options(p: argparse.ArgumentParser, rate_type: Callable[[str], float] = rate_hz
+                     ) -> None:
     p.add_argument("--controller", choices=CONTROLLERS, default="eso",
                    help="eso: the paper's ESO + backstepping; pid: the eq. 37 baseline")
     p.add_argument("--scenario", choices=SCENARIOS, default="sine",
                    help="sine: 15 mm at 0.25 Hz; step: +-10 mm steps at 1, 4, 7 s")
-    p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="loop rate")
+    p.add_argument("--rate", type=rate_type, default=1000.0, metavar="HZ", help="loop rate")
     p.add_argument("--plant", choices=FIDELITIES, default="realistic",
                    help="fidelity of the simulated EHA (plant-spec.md)")
-    p.add_argument("--plant-config", metavar="FILE.toml",
+    p.add_argument("--plant-config", type=existing_file, metavar="FILE.toml",
                    help="TOML file with a [plant] table overriding the fidelity's defaults")
-    p.add_argument("--duration", type=float, default=10.0, metavar="S")
-    p.add_argument("--gains", default="auto", metavar="PRESET",
+    p.add_argument("--duration", type=positive_float, default=10.0, metavar="S")
+    p.add_argument("--gains", type=gain_preset, default="auto", metavar="PRESET",
                    help=f"gain preset: auto (designed for --rate), {', '.join(PRESETS)}")
     p.add_argument("--jerk-limited", action="store_true",
                    help="steps as time-optimal jerk-limited moves instead of jumps")
-    p.add_argument("--w-max", type=float, default=300.0, metavar="RAD_S",
+    p.add_argument("--w-max", type=limit_float, default=300.0, metavar="RAD_S",
                    help="command saturation (inf: none)")
-    p.add_argument("--slew-max", type=float, default=1e5, metavar="RAD_S2",
+    p.add_argument("--slew-max", type=limit_float, default=1e5, metavar="RAD_S2",
                    help="command slew-rate limit (inf: none)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    p.add_argument("--plot", metavar="FILE.png", help="write a figure of the run")
+    p.add_argument("--plot", type=output_file, metavar="FILE.png", help="write a figure of the run")
 
 
 def plant_config(args: argparse.Namespace, **overrides: Any) -> PlantConfig:
@@ -95,12 +272,12 @@ def install_stop_signals(stop: threading.Event) -> None:
 
 
 def add_bus_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--interface", default=None,
+    p.add_argument("--interface", type=can_interface, default=None,
                    help="python-can interface: socketcan, virtual, remote, pcan, ... "
                         "(default: the config file's, else virtual)")
     p.add_argument("--channel", default=None,
                    help="can0, vcan0, ws://127.0.0.1:PORT/ for remote, ...")
-    p.add_argument("--bitrate", type=int, default=None)
+    p.add_argument("--bitrate", type=bitrate, default=None, metavar="BIT_S")
 
 
 def print_run_summary(s: dict) -> None:
@@ -125,5 +302,10 @@ def print_run_summary(s: dict) -> None:
         out.write(f"  step at {st['t_start']:g} s: overshoot {st['overshoot_pct']:.1f} %, "
                   f"settling {settle}, steady-state error "
                   f"{format_um(st['steady_state_error_m'])}\n")
+    if "realtime" in s:
+        rt = s["realtime"]
+        out.write(f"  real time ({rt['mode']}): policy {rt['policy']} priority {rt['priority']}, "
+                  f"CPU {','.join(map(str, rt['cpu']))}, memory "
+                  f"{'locked' if rt['memory_locked'] else 'not locked'}\n")
     if "log" in s:
         out.write(f"  log: {s['log']['frames']} frames in {s['log']['path']}\n")

@@ -11,17 +11,18 @@ import argparse
 import dataclasses
 import threading
 
+from eha_hil.eventlog import EventLog
 from eha_hil.gateway import GatewayConfig
 from eha_hil.runner import RunResult, run_lockstep, run_realtime_demo
 from eha_hil.settings import load_settings
 from sim_target import faults as fault_injection
-from sim_target.faults import parse_fault
 from sim_target.node import TIMINGS, DriveConfig
 
 from eha_hil.config import ConfigError
 
-from .common import (add_loop_options, install_stop_signals, plant_config, print_json,
-                     print_run_summary)
+from .common import (add_log_level_option, add_loop_options, existing_file, fault_spec,
+                     install_stop_signals, non_negative_float, non_negative_int, output_file,
+                     plant_config, print_json, print_run_summary)
 
 EPILOG = """\
 examples:
@@ -43,21 +44,22 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     add_loop_options(p)
     p.add_argument("--lockstep", action="store_true", help="simulated time, deterministic")
-    p.add_argument("--config", metavar="FILE.toml",
+    p.add_argument("--config", type=existing_file, metavar="FILE.toml",
                    help="gateway settings (timing, safety, limits, ...) as for 'eha-hil run'")
     p.add_argument("--drive-timing", choices=TIMINGS, default=None,
                    help="free (default): the drive samples on its own clock; sync: when a "
                         "command arrives")
-    p.add_argument("--transport-delay", type=float, default=None, metavar="S",
+    p.add_argument("--transport-delay", type=non_negative_float, default=None, metavar="S",
                    help="deadline to command acting; lock-step models it, the gateway's "
                         "observer assumes it (default 0.2 ms)")
-    p.add_argument("--noise", type=float, default=None, metavar="M",
+    p.add_argument("--noise", type=non_negative_float, default=None, metavar="M",
                    help="encoder noise, standard deviation [m]")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--log", metavar="FILE",
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--log", type=output_file, metavar="FILE",
                    help="raw frames; format from the suffix (.log candump, .asc, .blf, .csv)")
-    p.add_argument("--inject", action="append", default=[], metavar="SPEC",
+    p.add_argument("--inject", type=fault_spec, action="append", default=[], metavar="SPEC",
                    help="a fault in the simulated drive, KIND@TIME[,KEY=VALUE...] (see below)")
+    add_log_level_option(p)
     # Unset unless given, so that a --config file's values stand (defaults: GatewayConfig's).
     p.set_defaults(func=run, controller=None, scenario=None, rate=None, gains=None, w_max=None,
                    slew_max=None, jerk_limited=None)
@@ -93,15 +95,18 @@ def run(args: argparse.Namespace) -> int:
     overrides = {} if args.noise is None else {"encoder_noise": args.noise}
     plant = plant_config(args, **overrides)
     drive = DriveConfig(period_s=gw.timing.period, timing=gw.timing.drive_timing, seed=args.seed)
-    faults = [parse_fault(spec) for spec in args.inject]
+    faults = list(args.inject)
     stop = threading.Event()
     install_stop_signals(stop)
+    events = EventLog()
     if args.lockstep:
         result = run_lockstep(gw, plant, drive, args.duration, log_path=args.log, stop=stop,
-                              faults=faults)
+                              faults=faults, after_cycle=events.observe)
     else:
         result = run_realtime_demo(gw, plant, drive, args.duration, log_path=args.log, stop=stop,
-                                   faults=faults, spin_s=gw.timing.spin_s)
+                                   faults=faults, spin_s=gw.timing.spin_s,
+                                   after_cycle=events.observe)
+    events.close(result.gateway)
     finish(args, result)
     return 0
 

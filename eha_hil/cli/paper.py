@@ -17,7 +17,7 @@ from eha_hil.control import gains as gain_presets
 from eha_hil.simulation import SimulationConfig, SimulationResult, simulate
 from sim_target.plant import PlantConfig
 
-from .common import command_limits, format_um
+from .common import command_limits, format_um, limit_float, offline_rate_hz, positive_float
 
 NO_DAMPING = "paper-kd0"
 
@@ -26,12 +26,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("paper", help="reproduce the paper's section 4 and write its figures",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="paper-out", metavar="DIR", help="where figures and tables go")
-    p.add_argument("--rate", type=float, default=100_000.0, metavar="HZ",
+    p.add_argument("--rate", type=offline_rate_hz, default=100_000.0, metavar="HZ",
                    help="update rate of controller and plant (default 100 kHz)")
-    p.add_argument("--duration", type=float, default=10.0, metavar="S")
-    p.add_argument("--w-max", type=float, default=300.0, metavar="RAD_S",
+    p.add_argument("--duration", type=positive_float, default=10.0, metavar="S")
+    p.add_argument("--w-max", type=limit_float, default=300.0, metavar="RAD_S",
                    help="motor speed limit; with none, the raw 10 mm step drives kd*Ts past 1")
-    p.add_argument("--slew-max", type=float, default=float("inf"), metavar="RAD_S2",
+    p.add_argument("--slew-max", type=limit_float, default=float("inf"), metavar="RAD_S2",
                    help="command slew-rate limit (default none, as in the paper)")
     p.set_defaults(func=run)
 

@@ -12,15 +12,16 @@ from eha_hil.busio import BusConfig, open_bus
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.settings import RunSettings, load_settings, with_overrides
 
-from .common import add_bus_options
+from .common import add_bus_options, axis_number, existing_file
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reset", help="clear the gateway's latched fault (EHA_RESET_REQ)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", metavar="FILE.toml", help="bus settings as for 'eha-hil run'")
+    p.add_argument("--config", type=existing_file, metavar="FILE.toml",
+                   help="bus settings as for 'eha-hil run'")
     add_bus_options(p)
-    p.add_argument("--axis", type=int, default=None)
+    p.add_argument("--axis", type=axis_number, default=None)
     p.set_defaults(func=run)
 
 

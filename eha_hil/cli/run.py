@@ -2,7 +2,10 @@
 
 Real time, at absolute deadlines, until ``duration_s`` passes or SIGTERM/SIGINT: then the
 disabled zero-speed commands go out, the log is flushed and closed, and the exit status is 0.
-This is what the systemd unit runs (``tools/eha-hil.service``).
+This is what the systemd unit runs (``contrib/systemd/eha-hil.service``): under systemd it
+reports readiness, feeds the watchdog from the loop and keeps a status line (eha_hil.service);
+events (state changes, faults, resets, missed deadlines, the real-time grant) are logged as
+they happen, at ``--log-level``.
 """
 
 from __future__ import annotations
@@ -11,21 +14,30 @@ import argparse
 import dataclasses
 import threading
 
+from eha_hil.config import ConfigError
+from eha_hil.control.factory import UnstableLoopError
+from eha_hil.eventlog import EventLog
+from eha_hil.notify import Notifier
 from eha_hil.runner import run_gateway
+from eha_hil.service import ServiceMonitor
 from eha_hil.settings import RunSettings, load_settings, with_overrides
 
-from .common import add_bus_options, install_stop_signals, print_json, print_run_summary
+from .common import (add_bus_options, add_log_level_option, duration_s, existing_file,
+                     install_stop_signals, output_file, print_json, print_run_summary)
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("run", help="the gateway on a real bus (SocketCAN, remote, ...)",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", metavar="FILE.toml", help="settings (see tools/gateway.toml)")
+    p.add_argument("--config", type=existing_file, metavar="FILE.toml",
+                   help="settings (see tools/gateway.toml)")
     add_bus_options(p)
-    p.add_argument("--duration", type=float, default=None, metavar="S",
+    p.add_argument("--duration", type=duration_s, default=None, metavar="S",
                    help="stop after S seconds (default: the file's duration_s, else run on)")
-    p.add_argument("--log", metavar="FILE", help="raw frames (suffix picks the format)")
+    p.add_argument("--log", type=output_file, metavar="FILE",
+                   help="raw frames (suffix picks the format)")
     p.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    add_log_level_option(p)
     p.set_defaults(func=run)
 
 
@@ -40,11 +52,20 @@ def settings_from_args(args: argparse.Namespace) -> RunSettings:
 
 
 def run(args: argparse.Namespace) -> int:
-    s = settings_from_args(args)
     stop = threading.Event()
     install_stop_signals(stop)
-    result = run_gateway(s.gateway, s.bus, s.duration_s, stop, log_path=s.log, dbc=s.dbc,
-                         axis=s.axis)
+    notifier = Notifier.from_environment()
+    monitor = ServiceMonitor(notifier, EventLog())
+    try:
+        s = settings_from_args(args)
+        result = run_gateway(s.gateway, s.bus, s.duration_s, stop, log_path=s.log, dbc=s.dbc,
+                             axis=s.axis, after_cycle=monitor.after_cycle,
+                             before_shutdown=monitor.stopping)
+    except (ConfigError, UnstableLoopError) as err:
+        monitor.refused(str(err))
+        raise
+    finally:
+        notifier.close()
     if args.json:
         print_json(result.summary())
     else:

@@ -14,28 +14,31 @@ import threading
 
 from eha_hil.runner import run_drive
 from eha_hil.settings import RunSettings, load_settings, with_overrides
-from sim_target.faults import parse_fault
 from sim_target.node import TIMINGS, DriveConfig
 from sim_target.plant import FIDELITIES
 
-from .common import add_bus_options, install_stop_signals, plant_config
+from .common import (add_bus_options, axis_number, existing_file, fault_spec,
+                     install_stop_signals, non_negative_float, non_negative_int, plant_config,
+                     positive_float, rate_hz)
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim", help="the simulated drive alone on a bus",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", metavar="FILE.toml", help="bus settings as for 'eha-hil run'")
+    p.add_argument("--config", type=existing_file, metavar="FILE.toml",
+                   help="bus settings as for 'eha-hil run'")
     add_bus_options(p)
     p.add_argument("--plant", choices=FIDELITIES, default="realistic")
-    p.add_argument("--plant-config", metavar="FILE.toml")
-    p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="sample rate")
+    p.add_argument("--plant-config", type=existing_file, metavar="FILE.toml")
+    p.add_argument("--rate", type=rate_hz, default=1000.0, metavar="HZ", help="sample rate")
     p.add_argument("--timing", choices=TIMINGS, default="free")
-    p.add_argument("--watchdog", type=float, default=0.05, metavar="S")
-    p.add_argument("--noise", type=float, default=None, metavar="M")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--axis", type=int, default=None)
-    p.add_argument("--duration", type=float, default=None, metavar="S")
-    p.add_argument("--inject", action="append", default=[], metavar="SPEC",
+    p.add_argument("--watchdog", type=positive_float, default=0.05, metavar="S",
+                   help="command watchdog: no valid command for S and the motor stops")
+    p.add_argument("--noise", type=non_negative_float, default=None, metavar="M")
+    p.add_argument("--seed", type=non_negative_int, default=0)
+    p.add_argument("--axis", type=axis_number, default=None)
+    p.add_argument("--duration", type=positive_float, default=None, metavar="S")
+    p.add_argument("--inject", type=fault_spec, action="append", default=[], metavar="SPEC",
                    help="a fault, KIND@TIME[,KEY=VALUE...] (eha-hil demo --help lists them)")
     p.set_defaults(func=run)
 
@@ -50,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     install_stop_signals(stop)
     drive = run_drive(plant, drive_cfg, s.bus, args.duration, stop, dbc=s.dbc, axis=axis,
-                      faults=[parse_fault(spec) for spec in args.inject])
+                      faults=list(args.inject))
     json.dump({"samples_sent": drive.samples_sent, "final_state": drive.drive_state.name,
                "fault": drive.fault.name, "motor_command_rad_s": drive.motor_command,
                "motor_speed_rad_s": drive.state.wm, "rx": drive.receiver.summary(),

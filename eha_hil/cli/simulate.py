@@ -9,7 +9,9 @@ import numpy as np
 
 from eha_hil.simulation import SimulationConfig, SimulationResult, simulate
 
-from .common import add_loop_options, command_limits, format_um, plant_config, print_json
+from .common import (add_loop_options, command_limits, finite_float, format_um,
+                     non_negative_float, non_negative_int, offline_rate_hz, output_file,
+                     plant_config, positive_float, print_json)
 
 EPILOG = """\
 examples:
@@ -26,22 +28,22 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="offline closed loop: controller sampled, plant integrated",
                        description=__doc__, epilog=EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_loop_options(p)
-    p.add_argument("--delay", type=float, default=0.0, metavar="S",
+    add_loop_options(p, rate_type=offline_rate_hz)
+    p.add_argument("--delay", type=non_negative_float, default=0.0, metavar="S",
                    help="transport delay from sampling to the command acting (default 0)")
-    p.add_argument("--model-delay", type=float, default=None, metavar="S",
+    p.add_argument("--model-delay", type=non_negative_float, default=None, metavar="S",
                    help="delay the observer assumes (default: --delay)")
-    p.add_argument("--beta-scale", type=float, default=1.0, metavar="X",
+    p.add_argument("--beta-scale", type=positive_float, default=1.0, metavar="X",
                    help="true bulk modulus over nominal (the controller keeps the nominal g0)")
-    p.add_argument("--load", type=float, default=None, metavar="N", help="load force FL")
-    p.add_argument("--noise", type=float, default=None, metavar="M",
+    p.add_argument("--load", type=finite_float, default=None, metavar="N", help="load force FL")
+    p.add_argument("--noise", type=non_negative_float, default=None, metavar="M",
                    help="encoder noise, standard deviation [m] (default: the plant's, 0)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the encoder noise")
-    p.add_argument("--plant-rate", type=float, default=None, metavar="HZ",
+    p.add_argument("--seed", type=non_negative_int, default=0, help="seed of the encoder noise")
+    p.add_argument("--plant-rate", type=offline_rate_hz, default=None, metavar="HZ",
                    help="RK4 integration rate (default 10 kHz, at least the loop rate)")
     p.add_argument("--no-check", dest="check", action="store_false",
                    help="run even if the stability check refuses the configuration")
-    p.add_argument("--csv", metavar="FILE", help="write the per-sample record as CSV")
+    p.add_argument("--csv", type=output_file, metavar="FILE", help="write the per-sample record as CSV")
     p.set_defaults(func=run)
 
 

@@ -1,0 +1,46 @@
+"""``eha-hil check-config FILE``: everything ``run`` would check before opening the bus.
+
+The keys and values (every problem, one line each, with its dotted key), the DBC and its value
+tables, the stability check for the configured rate and timing, and a ``required`` real-time
+request. Exit status as for ``run``: 0 fine, 2 configuration refused, 3 refused by the stability
+check. The systemd unit runs it as ``ExecStartPre=``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from eha_hil.preflight import STABILITY, check_file
+
+from .common import existing_file, print_json
+
+EXIT_OK, EXIT_BAD_CONFIG, EXIT_UNSTABLE = 0, 2, 3   # those of eha_hil.cli (no import cycle)
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("check-config", help="check a configuration file as 'run' would",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("file", type=existing_file, metavar="FILE.toml", help="settings as for 'eha-hil run --config'")
+    p.add_argument("--json", action="store_true",
+                   help='one JSON object: {"file", "ok", "exit", "problems": [{"key", "reason"}]}')
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    problems = check_file(args.file)
+    if not problems:
+        code = EXIT_OK
+    elif all(p.key == STABILITY for p in problems):
+        code = EXIT_UNSTABLE
+    else:
+        code = EXIT_BAD_CONFIG
+    if args.json:
+        print_json({"file": args.file, "ok": not problems, "exit": code,
+                    "problems": [p.as_dict() for p in problems]})
+    else:
+        for p in problems:
+            print(f"{args.file}: {p.key}: {p.reason}", file=sys.stderr)
+        if not problems:
+            print(f"{args.file}: ok")
+    return code
