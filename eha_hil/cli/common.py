@@ -219,6 +219,13 @@ def add_loop_options(p: argparse.ArgumentParser, rate_type: Callable[[str], floa
     p.add_argument("--plot", type=output_file, metavar="FILE.png", help="write a figure of the run")
 
 
+def require_a_period(duration: float, rate: float) -> None:
+    """A run shorter than one period has no sample to report on."""
+    if duration * rate < 1:
+        raise ConfigError("--duration", f"{duration:g} s is shorter than one period at "
+                                        f"{rate:g} Hz")
+
+
 def plant_config(args: argparse.Namespace, **overrides: Any) -> PlantConfig:
     """The fidelity's defaults, then the TOML file, then the command-line overrides."""
     if args.plant_config:

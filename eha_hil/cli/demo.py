@@ -22,7 +22,7 @@ from eha_hil.config import ConfigError
 
 from .common import (add_log_level_option, add_loop_options, existing_file, fault_spec,
                      install_stop_signals, non_negative_float, non_negative_int, output_file,
-                     plant_config, print_json, print_run_summary)
+                     plant_config, print_json, print_run_summary, require_a_period)
 
 EPILOG = """\
 examples:
@@ -92,6 +92,7 @@ def _given(values: dict) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     gw = gateway_config(args)
+    require_a_period(args.duration, gw.timing.rate_hz)
     overrides = {} if args.noise is None else {"encoder_noise": args.noise}
     plant = plant_config(args, **overrides)
     drive = DriveConfig(period_s=gw.timing.period, timing=gw.timing.drive_timing, seed=args.seed)

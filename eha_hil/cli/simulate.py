@@ -11,7 +11,7 @@ from eha_hil.simulation import SimulationConfig, SimulationResult, simulate
 
 from .common import (add_loop_options, command_limits, finite_float, format_um,
                      non_negative_float, non_negative_int, offline_rate_hz, output_file,
-                     plant_config, positive_float, print_json)
+                     plant_config, positive_float, print_json, require_a_period)
 
 EPILOG = """\
 examples:
@@ -48,6 +48,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> SimulationConfig:
+    require_a_period(args.duration, args.rate)
     nominal = plant_config(args)
     overrides = {"beta": args.beta_scale * nominal.beta}
     if args.noise is not None:
