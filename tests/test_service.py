@@ -7,6 +7,7 @@ import io
 import json
 import logging
 import os
+import re
 import resource
 import shutil
 import signal
@@ -27,7 +28,7 @@ from eha_hil import realtime
 from eha_hil.busio import BusConfig
 from eha_hil.cli import main
 from eha_hil.eventlog import EventLog, _JournalFormatter, logging_to_stderr
-from eha_hil.gateway import GatewayConfig, SafetyConfig
+from eha_hil.gateway import GatewayConfig, SafetyConfig, TimingConfig
 from eha_hil.notify import Notifier
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.runner import run_drive, run_gateway, run_lockstep
@@ -38,24 +39,43 @@ from sim_target.faults import parse_fault
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
 
-TOOLS = Path(__file__).resolve().parents[1] / "tools"
+ROOT = Path(__file__).resolve().parents[1]
+TOOLS = ROOT / "tools"
+UNIT = ROOT / "contrib" / "systemd" / "eha-hil.service"
+needs_systemd_analyze = pytest.mark.skipif(shutil.which("systemd-analyze") is None,
+                                           reason="systemd-analyze not installed")
 
 
 def _unit() -> configparser.ConfigParser:
     unit = configparser.ConfigParser(strict=False, interpolation=None)
     unit.optionxform = str
-    unit.read(TOOLS / "eha-hil.service")
+    unit.read(UNIT)
     return unit
 
 
-@pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed")
-def test_unit_verifies_without_a_warning(tmp_path):
+def _unit_here(tmp_path) -> Path:
+    """The unit with its executable paths pointing at this venv (verify checks they exist)."""
     exe = Path(sys.executable).with_name("eha-hil")
-    text = (TOOLS / "eha-hil.service").read_text().replace("/opt/eha-hil/bin/eha-hil", str(exe))
     unit = tmp_path / "eha-hil.service"
-    unit.write_text(text)
-    out = subprocess.run(["systemd-analyze", "verify", str(unit)], capture_output=True, text=True)
+    unit.write_text(UNIT.read_text().replace("/opt/eha-hil/bin/eha-hil", str(exe)))
+    return unit
+
+
+@needs_systemd_analyze
+def test_unit_verifies_without_a_warning(tmp_path):
+    out = subprocess.run(["systemd-analyze", "verify", str(_unit_here(tmp_path))],
+                         capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout == "" and out.stderr == "", out.stderr
+
+
+@needs_systemd_analyze
+def test_unit_exposure_is_at_most_2_5(tmp_path):
+    out = subprocess.run(["systemd-analyze", "security", "--offline=yes",
+                          str(_unit_here(tmp_path))], capture_output=True, text=True)
+    exposure = float(re.search(r"Overall exposure level for \S+: (\d+\.\d)", out.stdout)[1])
+    assert exposure <= 2.5, out.stdout
+    # ... without losing what the gateway needs
+    assert re.search(r"✗ RestrictRealtime=", out.stdout)      # SCHED_FIFO stays allowed
 
 
 def test_service_runs_unprivileged_and_stops_on_sigterm():
@@ -63,8 +83,19 @@ def test_service_runs_unprivileged_and_stops_on_sigterm():
     assert svc["User"] not in ("", "root") and svc["NoNewPrivileges"] == "yes"
     assert svc["CapabilityBoundingSet"] == "" and svc["AmbientCapabilities"] == ""
     assert svc["KillSignal"] == "SIGTERM" and svc["Restart"] == "no"
-    assert "AF_CAN" in svc["RestrictAddressFamilies"]
+    assert "AF_CAN" in svc["RestrictAddressFamilies"].split()
+    assert svc["LogsDirectory"] == "eha-hil" and "RestrictRealtime" not in svc
     assert svc["ExecStart"].split()[1:3] == ["run", "--config"]
+
+
+def test_service_is_supervised_and_checked_before_it_runs():
+    svc = _unit()["Service"]
+    assert (svc["Type"], svc["NotifyAccess"]) == ("notify", "main")
+    assert svc["WatchdogSec"] == "1s"
+    assert svc["LimitMEMLOCK"] == "infinity"
+    assert int(svc["LimitRTPRIO"]) >= TimingConfig().priority
+    config = svc["ExecStart"].split()[3]
+    assert svc["ExecStartPre"].split()[1:] == ["check-config", config]
 
 
 def test_example_configuration_is_the_defaults():

@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# Install the eha-hil gateway as a systemd service on the drive PC: the user, the venv, the
+# configuration and the unit. Run as root from a source tree; run it again at will (an update
+# reinstalls the package and the unit, and keeps the configuration an operator has edited).
+#
+#   sudo tools/install-service.sh
+#   sudoedit /etc/eha-hil/gateway.toml      # bus, axis, timing; check: eha-hil check-config FILE
+#   sudo systemctl enable --now eha-hil     # starting the gateway arms the axis: your decision
+#
+# Overrides (environment): PREFIX (/opt/eha-hil), CONFIG_DIR (/etc/eha-hil),
+# UNIT_DIR (/etc/systemd/system), SERVICE_USER (eha-hil), PYTHON (python3).
+set -euo pipefail
+
+SRC=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+PREFIX=${PREFIX:-/opt/eha-hil}
+CONFIG_DIR=${CONFIG_DIR:-/etc/eha-hil}
+UNIT_DIR=${UNIT_DIR:-/etc/systemd/system}
+SERVICE_USER=${SERVICE_USER:-eha-hil}
+PYTHON=${PYTHON:-python3}
+CONFIG=$CONFIG_DIR/gateway.toml
+UNIT=$UNIT_DIR/eha-hil.service
+
+say() { printf 'install-service: %s\n' "$*"; }
+
+# 1. An unprivileged system user and group of its own: raw CAN sockets need no capability.
+if getent passwd "$SERVICE_USER" >/dev/null; then
+    say "user $SERVICE_USER exists"
+else
+    useradd --system --user-group --no-create-home --home-dir /nonexistent \
+        --shell /usr/sbin/nologin "$SERVICE_USER"
+    say "created user $SERVICE_USER"
+fi
+
+# 2. The venv, and the package (re)installed into it.
+if [ ! -x "$PREFIX/bin/python" ]; then
+    "$PYTHON" -m venv "$PREFIX"
+    say "created venv $PREFIX"
+fi
+"$PREFIX/bin/pip" install --quiet --disable-pip-version-check "$SRC"
+say "installed $("$PREFIX/bin/pip" show eha-hil 2>/dev/null | sed -n 's/^Version: /eha-hil /p') into $PREFIX"
+
+# 3. The configuration: the documented defaults with real time required, never overwritten.
+if [ -e "$CONFIG" ]; then
+    say "kept $CONFIG"
+else
+    install -d -m 0755 "$CONFIG_DIR"
+    tmp=$(mktemp)
+    sed 's/^realtime = "off"/realtime = "required"/' "$SRC/tools/gateway.toml" >"$tmp"
+    install -m 0644 "$tmp" "$CONFIG"
+    rm -f "$tmp"
+    say "wrote $CONFIG (edit bus, axis, timing)"
+fi
+"$PREFIX/bin/eha-hil" check-config "$CONFIG" ||
+    say "WARNING: $CONFIG has problems (above); the service refuses to start until fixed"
+
+# 4. The unit, pointing at this prefix and configuration.
+install -d -m 0755 "$UNIT_DIR"
+tmp=$(mktemp)
+sed -e "s#/opt/eha-hil/bin/eha-hil#$PREFIX/bin/eha-hil#g" -e "s#/etc/eha-hil/gateway.toml#$CONFIG#g" \
+    -e "s#^User=eha-hil#User=$SERVICE_USER#" -e "s#^Group=eha-hil#Group=$SERVICE_USER#" \
+    "$SRC/contrib/systemd/eha-hil.service" >"$tmp"
+install -m 0644 "$tmp" "$UNIT"
+rm -f "$tmp"
+say "installed $UNIT"
+
+if [ -d /run/systemd/system ] && [ "$UNIT_DIR" = /etc/systemd/system ]; then
+    systemctl daemon-reload
+    say "systemd reloaded; start with: systemctl enable --now eha-hil"
+else
+    say "systemd is not running here: the unit is installed, not loaded"
+fi
