@@ -279,20 +279,19 @@ def _config(tmp_path, text: str) -> Path:
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="no SCHED_FIFO on this OS")
-def test_realtime_required_is_granted_here_and_reported(tmp_path):
-    if realtime.current().policy != "other" or os.geteuid() != 0 and \
-            resource.getrlimit(resource.RLIMIT_RTPRIO)[0] < 10:
+def test_realtime_required_is_granted_here_and_reported(tmp_path, capsys):
+    if os.geteuid() != 0 and resource.getrlimit(resource.RLIMIT_RTPRIO)[0] < 10:
         pytest.skip("needs root or RLIMIT_RTPRIO >= 10 to be granted SCHED_FIFO")
     cfg = _config(tmp_path, '[timing]\nrealtime = "required"\npriority = 10\ncpu = 0\n')
-    exe = Path(sys.executable).with_name("eha-hil")
-    out = subprocess.run([str(exe), "run", "--config", str(cfg), "--interface", "virtual",
-                          "--channel", f"eha-{uuid.uuid4().hex}", "--duration", "0.3", "--json"],
-                         capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    rt = json.loads(out.stdout)["realtime"]
+    before = realtime.current()
+    assert main(["run", "--config", str(cfg), "--interface", "virtual", "--channel",
+                 f"eha-{uuid.uuid4().hex}", "--duration", "0.3", "--json"]) == 0
+    out = capsys.readouterr()
+    rt = json.loads(out.out)["realtime"]
     assert rt == {"mode": "required", "policy": "fifo", "priority": 10, "cpu": [0],
                   "memory_locked": True, "refused": []}
-    assert "real time granted: policy fifo priority 10" in out.stderr
+    assert "real time granted: policy fifo priority 10" in out.err
+    assert realtime.current() == before          # given back when the run ends
 
 
 def _deny(*args):
@@ -362,7 +361,7 @@ def test_a_fault_is_logged_in_the_cycle_it_happens(caplog):
     with its code and detail, and the reset is logged as one."""
     events = EventLog()
     gw_cfg = GatewayConfig()
-    faults = [parse_fault("crc@1.5,n=8")]
+    faults = [parse_fault("crc@1.0,n=8")]
     logged_at = {}
 
     def after_cycle(gw):
@@ -372,7 +371,7 @@ def test_a_fault_is_logged_in_the_cycle_it_happens(caplog):
             logged_at[rec.getMessage()] = gw.cycle_index - 1
 
     with caplog.at_level(logging.INFO, logger="eha_hil"):
-        result = run_lockstep(gw_cfg, PlantConfig(), DriveConfig(), 2.0, faults=faults,
+        result = run_lockstep(gw_cfg, PlantConfig(), DriveConfig(), 1.2, faults=faults,
                               after_cycle=after_cycle)
     rows = result.rows
     fault_cycle = int(np.flatnonzero(rows["state"] == GatewayState.FAULT)[0])
