@@ -415,9 +415,11 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
                 run_fixed_rate(clock, tm.period, _gateway_cycle(gateway, clock, after_cycle),
                                stop, cycles=n)
         finally:
-            if before_shutdown is not None:
-                before_shutdown(gateway)
-            gateway.shutdown(clock.now())
+            try:
+                if before_shutdown is not None:
+                    before_shutdown(gateway)
+            finally:                         # the stop frames go out whatever the hook did
+                gateway.shutdown(clock.now())
             if log is not None:
                 time.sleep(LOG_SETTLE_S)     # the log's reader thread sees the last frames
     return RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
