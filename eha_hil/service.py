@@ -33,8 +33,12 @@ STATUS_PERIOD_S = 1.0
 _CONTROLLED = (GatewayState.ARMING, GatewayState.RUNNING)
 
 
+def _fault(gw) -> str:
+    return FaultCode(gw.fault).name if gw.fault != FaultCode.NONE else "none"
+
+
 def status_line(gw, rms_error_m: float | None) -> str:
-    fault = FaultCode(gw.fault).name if gw.fault != FaultCode.NONE else "none"
+    fault = _fault(gw)
     rms = "n/a" if rms_error_m is None else f"{rms_error_m * 1e6:.1f} um"
     return (f"{gw.state.name}, fault {fault}, rms error {rms} (last 1 s), overruns "
             f"{gw.overruns}, rejected frames {gw.receiver.rejected_total}")
@@ -87,8 +91,7 @@ class ServiceMonitor:
         """Before the shutdown frames."""
         if self.events is not None:
             self.events.close(gw)
-        self.notifier.send("STOPPING=1", f"STATUS=stopping: {gw.state.name}, fault "
-                                         f"{FaultCode(gw.fault).name}")
+        self.notifier.send("STOPPING=1", f"STATUS=stopping: {gw.state.name}, fault {_fault(gw)}")
 
     def refused(self, reason: str) -> None:
         """The run refused to start: say why where ``systemctl status`` shows it."""

@@ -54,7 +54,7 @@ def _number(text: str) -> float:
 
 def _integer(text: str) -> int:
     try:
-        return int(text, 0)
+        return int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
 
