@@ -28,7 +28,7 @@ class Notifier:
         self.dropped = 0
         self._sock: socket.socket | None = None
         if address:
-            self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM | socket.SOCK_CLOEXEC)
+            self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
             self._sock.setblocking(False)
             self._target = "\0" + address[1:] if address.startswith("@") else address
 
