@@ -406,3 +406,24 @@ def test_journal_lines_carry_the_syslog_priority(monkeypatch, tmp_path):
     formatter = _JournalFormatter("%(name)s: %(message)s")
     record = logging.LogRecord("eha_hil.events", logging.ERROR, "", 0, "fault X", None, None)
     assert formatter.format(record) == "<3>eha_hil.events: fault X"
+
+
+def test_demo_logs_the_injected_fault_on_stderr_and_keeps_the_summary(capsys):
+    assert main(["demo", "--lockstep", "--duration", "1.2", "--inject", "crc@1.0,n=8"]) == 0
+    out = capsys.readouterr()
+    (line,) = [x for x in out.err.splitlines() if "fault E2E_CRC" in x]
+    assert " ERROR eha_hil.events: fault E2E_CRC at t = 1.0" in line
+    assert "state RUNNING -> FAULT (E2E_CRC)" in out.err
+    assert "FAULT E2E_CRC at t = 1.0" in out.out          # the human summary at the end
+
+
+def test_a_refused_run_says_why_in_the_service_status(notify_socket, tmp_path, monkeypatch):
+    address, fake = notify_socket
+    monkeypatch.setenv("NOTIFY_SOCKET", address)
+    cfg = _config(tmp_path, "[timing]\nrate_hz = 500.0\n[gateway]\ngains = \"2khz\"\n")
+    assert main(["run", "--config", str(cfg), "--interface", "virtual", "--channel",
+                 f"eha-{uuid.uuid4().hex}", "--duration", "0.1"]) == 3
+    time.sleep(0.2)
+    (status,) = fake.values_of("STATUS")
+    assert status.startswith("refused: ") and "spectral radius" in status
+    assert not fake.times_of("READY=1")
