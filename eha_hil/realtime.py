@@ -27,8 +27,9 @@ from eha_hil.config import ConfigError
 
 REALTIME_MODES = ("off", "auto", "required")
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
-_POLICY_NAMES = {getattr(os, f"SCHED_{n.upper()}"): n for n in ("other", "fifo", "rr", "batch",
-                                                               "idle") if hasattr(os, f"SCHED_{n.upper()}")}
+_POLICY_NAMES = {getattr(os, f"SCHED_{name.upper()}"): name
+                 for name in ("other", "fifo", "rr", "batch", "idle")
+                 if hasattr(os, f"SCHED_{name.upper()}")}
 
 log = logging.getLogger("eha_hil.realtime")
 
@@ -91,10 +92,11 @@ def _memory_locked() -> bool:
 
 
 def current(mode: str = "off", refused: tuple[str, ...] = ()) -> RealtimeGrant:
+    """What the calling thread has now."""
     policy = os.sched_getscheduler(0)
     return RealtimeGrant(mode, _POLICY_NAMES.get(policy, str(policy)),
-                         os.sched_getparam(0).sched_priority, tuple(sorted(os.sched_getaffinity(0))),
-                         _memory_locked(), refused)
+                         os.sched_getparam(0).sched_priority,
+                         tuple(sorted(os.sched_getaffinity(0))), _memory_locked(), refused)
 
 
 # -- the request ---------------------------------------------------------------------------
@@ -108,7 +110,8 @@ def request(mode: str, priority: int, cpu: int | None, lock_memory: bool) -> Rea
     except OSError as err:
         refused.append(f"SCHED_FIFO at priority {priority} ({err.strerror}): raise RLIMIT_RTPRIO "
                        f"to >= {priority} (LimitRTPRIO= in the unit, rtprio in limits.conf) or "
-                       f"grant CAP_SYS_NICE")
+                       f"grant CAP_SYS_NICE; with RT group scheduling, the cgroup needs "
+                       f"cpu.rt_runtime_us > 0")
     if cpu is not None:
         try:
             _set_affinity(cpu)

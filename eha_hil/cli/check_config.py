@@ -21,7 +21,8 @@ EXIT_OK, EXIT_BAD_CONFIG, EXIT_UNSTABLE = 0, 2, 3   # those of eha_hil.cli (no i
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("check-config", help="check a configuration file as 'run' would",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("file", type=existing_file, metavar="FILE.toml", help="settings as for 'eha-hil run --config'")
+    p.add_argument("file", type=existing_file, metavar="FILE.toml",
+                   help="settings as for 'eha-hil run --config'")
     p.add_argument("--json", action="store_true",
                    help='one JSON object: {"file", "ok", "exit", "problems": [{"key", "reason"}]}')
     p.set_defaults(func=run)

@@ -43,7 +43,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="RK4 integration rate (default 10 kHz, at least the loop rate)")
     p.add_argument("--no-check", dest="check", action="store_false",
                    help="run even if the stability check refuses the configuration")
-    p.add_argument("--csv", type=output_file, metavar="FILE", help="write the per-sample record as CSV")
+    p.add_argument("--csv", type=output_file, metavar="FILE",
+                   help="write the per-sample record as CSV")
     p.set_defaults(func=run)
 
 
