@@ -427,3 +427,25 @@ def test_a_refused_run_says_why_in_the_service_status(notify_socket, tmp_path, m
     (status,) = fake.values_of("STATUS")
     assert status.startswith("refused: ") and "spectral radius" in status
     assert not fake.times_of("READY=1")
+
+
+@pytest.mark.slow
+def test_install_script_is_idempotent(tmp_path):
+    """Two runs into a scratch prefix (a venv and the package from PyPI: slow, needs network)."""
+    env = {**os.environ, "PREFIX": str(tmp_path / "opt"), "CONFIG_DIR": str(tmp_path / "etc"),
+           "UNIT_DIR": str(tmp_path / "units"), "SERVICE_USER": "nobody",
+           "PYTHON": sys.executable}
+    script = str(TOOLS / "install-service.sh")
+    first = subprocess.run(["bash", script], env=env, capture_output=True, text=True, timeout=900)
+    assert first.returncode == 0, first.stderr
+    config = tmp_path / "etc" / "gateway.toml"
+    assert 'realtime = "required"' in config.read_text()
+    config.write_text(config.read_text() + "# edited by the operator\n")
+    second = subprocess.run(["bash", script], env=env, capture_output=True, text=True,
+                            timeout=900)
+    assert second.returncode == 0, second.stderr
+    assert f"kept {config}" in second.stdout and "user nobody exists" in second.stdout
+    assert config.read_text().endswith("# edited by the operator\n")
+    unit = (tmp_path / "units" / "eha-hil.service").read_text()
+    assert f"ExecStartPre={tmp_path}/opt/bin/eha-hil check-config {config}" in unit
+    assert "User=nobody" in unit
