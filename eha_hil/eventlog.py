@@ -52,9 +52,11 @@ class EventLog:
         if gw.overruns != self._overruns:
             self._pending_overruns += gw.overruns - self._overruns
             self._overruns = gw.overruns
-            now = self.clock()
             if self._pending_since is None:
-                self._pending_since = now
+                self._pending_since = self.clock()
+        if self._pending_overruns:
+            # held back by the rate limit until the interval has passed, burst or not
+            now = self.clock()
             if now - self._last_overrun_log >= self.overrun_interval_s:
                 self._log_overruns(gw, now)
 

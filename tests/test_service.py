@@ -449,3 +449,18 @@ def test_install_script_is_idempotent(tmp_path):
     unit = (tmp_path / "units" / "eha-hil.service").read_text()
     assert f"ExecStartPre={tmp_path}/opt/bin/eha-hil check-config {config}" in unit
     assert "User=nobody" in unit
+
+
+def test_a_held_back_overrun_burst_is_logged_when_the_interval_has_passed(caplog):
+    now = {"t": 0.0}
+    events = EventLog(overrun_interval_s=1.0, clock=lambda: now["t"])
+    gw = types.SimpleNamespace(state=GatewayState.RUNNING, fault_events=[], overruns=0,
+                               cycle_index=1, fault=0)
+    with caplog.at_level(logging.WARNING, logger="eha_hil"):
+        for t, overruns in ((0.0, 2), (0.5, 5), (0.9, 5), (1.1, 5)):
+            now["t"] = t
+            gw.overruns = overruns
+            events.observe(gw)
+    lines = [r.getMessage() for r in caplog.records if "deadline" in r.getMessage()]
+    assert lines == ["2 deadline(s) missed (2 in all)",
+                     "3 deadline(s) missed over the last 0.6 s (5 in all)"]
