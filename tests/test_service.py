@@ -41,7 +41,7 @@ from sim_target.plant import PlantConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOLS = ROOT / "tools"
-UNIT = ROOT / "contrib" / "systemd" / "eha-hil.service"
+UNIT = TOOLS / "systemd" / "eha-hil.service"
 needs_systemd_analyze = pytest.mark.skipif(shutil.which("systemd-analyze") is None,
                                            reason="systemd-analyze not installed")
 

@@ -58,7 +58,7 @@ install -d -m 0755 "$UNIT_DIR"
 tmp=$(mktemp)
 sed -e "s#/opt/eha-hil/bin/eha-hil#$PREFIX/bin/eha-hil#g" -e "s#/etc/eha-hil/gateway.toml#$CONFIG#g" \
     -e "s#^User=eha-hil#User=$SERVICE_USER#" -e "s#^Group=eha-hil#Group=$SERVICE_USER#" \
-    "$SRC/contrib/systemd/eha-hil.service" >"$tmp"
+    "$SRC/tools/systemd/eha-hil.service" >"$tmp"
 install -m 0644 "$tmp" "$UNIT"
 rm -f "$tmp"
 say "installed $UNIT"
