@@ -4,6 +4,10 @@ Encoding is strict (cantools refuses out-of-range values, naming signal, bound a
 AUTOSAR E2E profile 2 protection: ``cantools.autosar.compute_profile2_crc`` over bytes 1..7 and
 the data ID that the alive counter selects. Decoding never raises: a frame that fails any check
 comes back as a :class:`Rejection`, which the caller counts.
+
+Messages of plain little-endian integer signals (both per-cycle ones) run on a layout compiled
+from the DBC at load, and every CRC on a table (:mod:`.fastpath`); cantools remains the
+reference the tests compare them with, and the path of every value the layout does not take.
 """
 
 from __future__ import annotations
@@ -13,8 +17,9 @@ from enum import Enum
 from typing import Any
 
 import can
-from cantools.autosar import compute_profile2_crc
 from cantools.database.errors import DecodeError
+
+from .fastpath import PackedLayout, profile2_crc
 
 from .schema import MESSAGES, MessageSpec, Schema
 
@@ -48,29 +53,44 @@ class MessageCodec:
         self.length = spec.message.length
         # Bounds widened by a rounding tolerance, computed once: the per-frame check is plain
         # comparisons. Integer-coded signals always decode finite; only float ones are checked.
+        # A signal whose every raw value decodes inside its bounds (or its value table) cannot
+        # fail the check and is left out of it.
         self._ranges = [(s.name, s.minimum - 1e-9 * max(1.0, abs(s.minimum)),
                          s.maximum + 1e-9 * max(1.0, abs(s.maximum)))
                         for s in spec.message.signals
-                        if s.minimum is not None and s.maximum is not None]
+                        if s.minimum is not None and s.maximum is not None
+                        and not _always_within(s, s.minimum, s.maximum)]
         self._floats = [s.name for s in spec.message.signals if s.is_float]
         # A signal with a value table takes only the values it names.
         self._choices = [(s.name, frozenset(int(k) for k in s.choices))
-                         for s in spec.message.signals if s.choices]
+                         for s in spec.message.signals if s.choices
+                         and not _always_named(s)]
+        self._data_ids = spec.data_ids
+        self._layout = (PackedLayout(spec.message) if self.length == 8
+                        and PackedLayout.eligible(spec.message) else None)
         self._tx_counter = 0
 
     def crc(self, payload: bytes | bytearray, counter: int) -> int:
-        return compute_profile2_crc(payload, self.spec.data_ids[counter & 0x0F])
+        """``cantools.autosar.compute_profile2_crc`` with the data ID of ``counter``."""
+        return profile2_crc(payload, self._data_ids[counter & 0x0F])
+
+    def _payload(self, values: dict[str, Any], counter: int) -> bytearray:
+        values = {**values, "E2E_CRC": 0, "E2E_Counter": counter}
+        packed = self._layout.encode(values) if self._layout is not None else None
+        if packed is None:   # cantools: every value the layout does not take, and the errors
+            payload = bytearray(self.message.encode(values, strict=True))
+        else:
+            payload = bytearray(packed.to_bytes(8, "little"))
+        payload[0] = profile2_crc(payload, self._data_ids[counter & 0x0F])
+        return payload
 
     def encode(self, values: dict[str, Any], counter: int) -> bytes:
         """Payload with counter and CRC; raises cantools' EncodeError on a bad value."""
-        payload = bytearray(self.message.encode({**values, "E2E_CRC": 0, "E2E_Counter": counter},
-                                                strict=True))
-        payload[0] = self.crc(payload, counter)
-        return bytes(payload)
+        return bytes(self._payload(values, counter))
 
     def frame(self, values: dict[str, Any], timestamp: float = 0.0) -> can.Message:
         """The next frame of this sender: the alive counter advances by one per frame."""
-        data = self.encode(values, self._tx_counter)
+        data = self._payload(values, self._tx_counter)   # a bytearray: can.Message keeps it
         self._tx_counter = (self._tx_counter + 1) & 0x0F
         return can.Message(arbitration_id=self.frame_id, data=data, is_extended_id=False,
                            timestamp=timestamp)
@@ -79,14 +99,16 @@ class MessageCodec:
         """Signal values of a protected payload, or the reason it is rejected."""
         if len(data) != self.length:
             return Rejection.WRONG_DLC
-        counter = data[1] & 0x0F
-        if self.crc(data, counter) != data[0]:
+        if profile2_crc(data, self._data_ids[data[1] & 0x0F]) != data[0]:
             return Rejection.E2E_CRC
-        try:
-            values = self.message.decode(data, decode_choices=False, allow_truncated=False,
-                                         allow_excess=False)
-        except (DecodeError, ValueError):
-            return Rejection.DECODE_ERROR
+        if self._layout is not None:
+            values = self._layout.decode(data)
+        else:
+            try:
+                values = self.message.decode(data, decode_choices=False, allow_truncated=False,
+                                             allow_excess=False)
+            except (DecodeError, ValueError):
+                return Rejection.DECODE_ERROR
         for name in self._floats:
             if not math.isfinite(values[name]):
                 return Rejection.NON_FINITE
@@ -98,6 +120,27 @@ class MessageCodec:
             if values[name] not in allowed:
                 return Rejection.OUT_OF_RANGE
         return values
+
+
+def _raw_extent(signal) -> tuple[int, int]:
+    n = signal.length
+    return (-(1 << (n - 1)), (1 << (n - 1)) - 1) if signal.is_signed else (0, (1 << n) - 1)
+
+
+def _always_within(signal, lo: float, hi: float) -> bool:
+    """Every raw value of an integer signal decodes inside [lo, hi]."""
+    if signal.is_float:
+        return False
+    ends = [r * signal.conversion.scale + signal.conversion.offset for r in _raw_extent(signal)]
+    return lo <= min(ends) and max(ends) <= hi
+
+
+def _always_named(signal) -> bool:
+    """Every raw value of the signal is in its value table."""
+    if signal.is_float or signal.conversion.scale != 1 or signal.conversion.offset != 0:
+        return False
+    lo, hi = _raw_extent(signal)
+    return {int(k) for k in signal.choices} >= set(range(lo, hi + 1))
 
 
 class Protocol:

@@ -1,0 +1,164 @@
+"""The precompiled codec and the table CRC against cantools, the reference, bit for bit."""
+
+import math
+
+import numpy as np
+import pytest
+from cantools.autosar import compute_profile2_crc
+from cantools.database.errors import DecodeError, EncodeError
+
+from eha_hil.protocol import Protocol, Rejection, load_schema
+from eha_hil.protocol.codec import MessageCodec
+from eha_hil.protocol.fastpath import CRC8_TABLE, PackedLayout, profile2_crc
+from eha_hil.protocol.schema import MESSAGES
+
+RNG = np.random.Generator(np.random.PCG64(11))
+
+
+@pytest.fixture(scope="module")
+def proto():
+    return Protocol(load_schema())
+
+
+def _random_payloads(n):
+    return [bytes(RNG.integers(0, 256, size=8, dtype=np.uint8)) for _ in range(n)]
+
+
+def test_crc_table_is_the_autosar_crc8_polynomial():
+    # The table lookup of a register value equals eight shifts with polynomial 0x2F.
+    for j in (0, 1, 0x80, 0xFF, 0x5A):
+        c = j
+        for _ in range(8):
+            c = ((c << 1) ^ 0x2F) & 0xFF if c & 0x80 else (c << 1) & 0xFF
+        assert CRC8_TABLE[j] == c
+    assert len(set(CRC8_TABLE)) == 256
+
+
+@pytest.mark.parametrize("name", MESSAGES)
+def test_table_crc_equals_cantools_on_every_counter(proto, name):
+    codec = proto.codecs[name]
+    payloads = _random_payloads(40) + [bytes(8), bytes([0xFF] * 8)]
+    for counter in range(16):
+        data_id = codec.spec.data_ids[counter]
+        for p in payloads:
+            p = bytes([p[0], (p[1] & 0xF0) | counter]) + p[2:]
+            assert codec.crc(p, counter) == compute_profile2_crc(p, data_id), (name, counter, p)
+            assert profile2_crc(p, data_id) == compute_profile2_crc(p, data_id)
+    # shorter payloads protect what they carry, as cantools does
+    for p in (b"\x00\x01", b"\x00\x01\x02\x03"):
+        assert profile2_crc(p, 7) == compute_profile2_crc(p, 7)
+
+
+def _sweep(signal, n=25):
+    """Values across the signal's DBC range: its ends, zero, rounding halves, random ones,
+    the edges of cantools' tolerance, and its value table."""
+    lo, hi, scale = signal.minimum, signal.maximum, signal.scale
+    vals = [lo, hi, 0.0 if lo <= 0.0 <= hi else lo, lo + 0.5 * scale, hi - 0.5 * scale,
+            lo - 0.5e-6 * scale, hi + 0.5e-6 * scale]
+    vals += list(RNG.uniform(lo, hi, size=n))
+    vals += [round(float(v) / scale + 0.5) * scale for v in RNG.uniform(lo, hi, size=5)]
+    if scale == 1 and signal.offset == 0:
+        vals = [int(round(v)) for v in vals if lo <= round(v) <= hi] + [int(lo), int(hi)]
+    if signal.choices:
+        vals += [int(k) for k in signal.choices]
+    return vals
+
+
+@pytest.mark.parametrize("name", MESSAGES)
+def test_layout_encodes_bit_for_bit_as_cantools_strict(proto, name):
+    msg = proto.codecs[name].message
+    assert PackedLayout.eligible(msg)
+    layout = PackedLayout(msg)
+    base = {s.name: (s.minimum if s.minimum > 0 else 0) for s in msg.signals}
+    checked = 0
+    for s in msg.signals:
+        for v in _sweep(s):
+            values = {**base, s.name: v}
+            packed = layout.encode(values)
+            try:
+                ref = msg.encode(values, strict=True)
+            except EncodeError:
+                assert packed is None, (s.name, v)    # the codec then raises cantools' error
+                continue
+            assert packed is not None, (s.name, v)
+            assert packed.to_bytes(8, "little") == ref, (s.name, v)
+            checked += 1
+    assert checked > 20 * len(msg.signals)
+
+
+@pytest.mark.parametrize("name", MESSAGES)
+def test_layout_decodes_as_cantools(proto, name):
+    msg = proto.codecs[name].message
+    layout = PackedLayout(msg)
+    for p in _random_payloads(2000) + [bytes(8), bytes([0xFF] * 8), bytes([0x80] * 8)]:
+        got = layout.decode(p)
+        ref = msg.decode(p, decode_choices=False, allow_truncated=False, allow_excess=False)
+        assert got == ref
+        assert {k: type(v) for k, v in got.items()} == {k: type(v) for k, v in ref.items()}
+
+
+def _reference_decode(codec, data):
+    """The verdict of a payload by cantools alone, with every range and table check."""
+    if len(data) != codec.length:
+        return Rejection.WRONG_DLC
+    if compute_profile2_crc(data, codec.spec.data_ids[data[1] & 0x0F]) != data[0]:
+        return Rejection.E2E_CRC
+    try:
+        values = codec.message.decode(data, decode_choices=False)
+    except DecodeError:
+        return Rejection.DECODE_ERROR
+    for s in codec.message.signals:
+        v = values[s.name]
+        if s.is_float and not math.isfinite(v):
+            return Rejection.NON_FINITE
+        if not (s.minimum - 1e-9 * max(1.0, abs(s.minimum)) <= v
+                <= s.maximum + 1e-9 * max(1.0, abs(s.maximum))):
+            return Rejection.OUT_OF_RANGE
+        if s.choices and v not in {int(k) for k in s.choices}:
+            return Rejection.OUT_OF_RANGE
+    return values
+
+
+@pytest.mark.parametrize("name", MESSAGES)
+def test_codec_verdicts_equal_the_cantools_reference(proto, name):
+    codec = proto.codecs[name]
+    verdicts = set()
+    for p in _random_payloads(3000):
+        p = bytearray(p)
+        p[0] = compute_profile2_crc(p, codec.spec.data_ids[p[1] & 0x0F])   # most pass the CRC
+        for data in (bytes(p), bytes(p[:7])):
+            got, ref = codec.decode(data), _reference_decode(codec, data)
+            assert got == ref
+            verdicts.add(got if isinstance(got, Rejection) else "accepted")
+    assert {"accepted", Rejection.WRONG_DLC} <= verdicts
+    if codec._ranges or codec._choices:
+        assert Rejection.OUT_OF_RANGE in verdicts
+
+
+def test_encode_errors_are_cantools_errors(proto):
+    cmd = proto.speed_cmd
+    for bad, match in ((500.5, "MotorSpeedCmd.*500"), (-1e9, "MotorSpeedCmd")):
+        with pytest.raises(EncodeError, match=match):
+            cmd.encode({"Enable": 1, "MotorSpeedCmd": bad, "GwCycle": 0}, 0)
+    with pytest.raises(ValueError):
+        cmd.encode({"Enable": 1, "MotorSpeedCmd": math.nan, "GwCycle": 0}, 0)
+    with pytest.raises(OverflowError):
+        cmd.encode({"Enable": 1, "MotorSpeedCmd": math.inf, "GwCycle": 0}, 0)
+    with pytest.raises((EncodeError, KeyError)):
+        cmd.encode({"Enable": 1, "MotorSpeedCmd": 1.0}, 0)                 # a signal missing
+    with pytest.raises(EncodeError):
+        cmd.encode({"Enable": 1, "MotorSpeedCmd": 1.0, "GwCycle": 0, "Typo": 1}, 0)
+    # a choice name goes the cantools way, and encodes as its number
+    named = cmd.encode({"Enable": "ENABLED", "MotorSpeedCmd": 1.0, "GwCycle": 3}, 5)
+    assert named == cmd.encode({"Enable": 1, "MotorSpeedCmd": 1.0, "GwCycle": 3}, 5)
+
+
+def test_frames_carry_the_counter_and_a_crc_cantools_accepts(proto):
+    codec = MessageCodec(proto.schema["EHA_ENCODER"])
+    for k in range(20):
+        frame = codec.frame({"EncoderStatus": 0, "Position": 1e-4 * k, "SampleTime": k,
+                             "SampleSeq": k})
+        assert frame.data[1] & 0x0F == k % 16
+        assert frame.data[0] == compute_profile2_crc(bytes(frame.data),
+                                                     codec.spec.data_ids[k % 16])
+        assert codec.decode(frame.data)["Position"] == pytest.approx(1e-4 * k, abs=1e-7)
