@@ -36,6 +36,7 @@ from eha_hil.gateway import Gateway, GatewayConfig
 from eha_hil.metrics import SINE_SKIP_S, rms, step_metrics
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.recorder import CycleRecorder
+from eha_hil.scheduler import run_fixed_rate  # noqa: F401  (re-exported)
 from eha_hil.states import GatewayState
 from sim_target.faults import FaultInjector, FaultSpec
 from sim_target.node import DriveConfig, DriveNode
@@ -69,34 +70,7 @@ class FrameLog:
         self.writer.stop()
 
 
-# -- fixed-rate loop ---------------------------------------------------------------------------
-def run_fixed_rate(clock: MonotonicClock, period: float,
-                   cycle: Callable[[float, float], None], stop: threading.Event,
-                   cycles: int | None = None, t0: float | None = None) -> int:
-    """Call ``cycle(deadline, lateness)`` at absolute deadlines ``t0 + k*period``.
-
-    Never ``sleep(period)``: each wait is towards an absolute deadline, so lateness does not
-    accumulate. A cycle that wakes more than a period late skips the deadlines already passed
-    rather than bursting to catch up; the skipped deadlines are counted and returned.
-    """
-    t0 = clock.now() if t0 is None else t0
-    k = 0
-    missed = 0
-    while not stop.is_set() and (cycles is None or k < cycles):
-        deadline = t0 + k * period
-        woke = clock.sleep_until(deadline)
-        late = woke - deadline
-        if late >= period:
-            skipped = int(late // period)
-            missed += skipped
-            k += skipped
-            deadline = t0 + k * period
-            late = woke - deadline
-        cycle(deadline, late)
-        k += 1
-    return missed
-
-
+# -- fixed-rate loop: eha_hil.scheduler.run_fixed_rate ------------------------------------
 @contextlib.contextmanager
 def realtime_gc(bounded: bool = True):
     """Short garbage-collector pauses in the loop: what exists at start is frozen out of the

@@ -90,10 +90,14 @@ class MessageCodec:
 
     def frame(self, values: dict[str, Any], timestamp: float = 0.0) -> can.Message:
         """The next frame of this sender: the alive counter advances by one per frame."""
-        data = self._payload(values, self._tx_counter)   # a bytearray: can.Message keeps it
+        data = bytes(self._payload(values, self._tx_counter))
         self._tx_counter = (self._tx_counter + 1) & 0x0F
-        return can.Message(arbitration_id=self.frame_id, data=data, is_extended_id=False,
-                           timestamp=timestamp)
+        msg = can.Message(arbitration_id=self.frame_id, dlc=len(data), is_extended_id=False,
+                          timestamp=timestamp)
+        # Immutable data: a sent frame cannot change afterwards, and the copy that python-can's
+        # virtual bus makes for every receiver is a reference instead of a deepcopy (3 us).
+        msg.data = data
+        return msg
 
     def decode(self, data: bytes | bytearray) -> dict[str, float] | Rejection:
         """Signal values of a protected payload, or the reason it is rejected."""
