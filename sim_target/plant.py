@@ -174,6 +174,7 @@ class EHAPlant:
         self.realistic = config.fidelity == "realistic"
         self.h_max = 1.0 / config.step_hz
         self._derivative = self._derivative_realistic if self.realistic else self._derivative_paper
+        self._kernel = _realistic_kernel(config) if self.realistic else _paper_kernel(config)
 
     # -- states -------------------------------------------------------------------------------
     def initial_state(self) -> PlantState:
@@ -260,8 +261,16 @@ class EHAPlant:
         The check and relief valves make the chamber pressure relax at beta*K/V, tens of
         thousands per second in a small chamber; RK4 is stable only for h*rate below 2.78. The
         step is split where that bound would be passed, so the count depends on the state alone
-        and the integration stays deterministic.
+        and the integration stays deterministic. (:meth:`step_reference` in plain terms.)
         """
+        fl = self.config.FL if load is None else load
+        return PlantState(*self._kernel(*state, self.motor_command(w_cmd), fl, h, 1))
+
+    def step_reference(self, state: PlantState, w_cmd: float, h: float,
+                       load: float | None = None) -> PlantState:
+        """:meth:`step` written as the equations read: the readable definition that the
+        compiled kernels (:func:`_realistic_kernel`, :func:`_paper_kernel`) must equal bit for
+        bit (tests/test_plant.py)."""
         fl = self.config.FL if load is None else load
         w = self.motor_command(w_cmd)
         n = self._stiff_substeps(state, h) if self.realistic else 1
@@ -310,10 +319,8 @@ class EHAPlant:
         if duration <= 0.0:
             return state
         n = max(1, math.ceil(duration / self.h_max - 1e-9))
-        h = duration / n
-        for _ in range(n):
-            state = self.step(state, w_cmd, h, load)
-        return state
+        fl = self.config.FL if load is None else load
+        return PlantState(*self._kernel(*state, self.motor_command(w_cmd), fl, duration / n, n))
 
     # -- validation ---------------------------------------------------------------------------
     def diagnostics(self, state: PlantState, w_cmd: float, load: float | None = None,
@@ -374,3 +381,146 @@ class EHAPlant:
         cm = np.array([[1.0, 0.0, 0.0, 0.0]])
         return a, b, cm
 
+
+
+# -- compiled kernels --------------------------------------------------------------------------
+# The integration is most of the time of a simulation or a lock-step run, and in CPython most of
+# that is calls. The kernels are step() repeated as one function made at plant construction:
+# every parameter a constant of its namespace, the derivative written out in each RK4 stage, no
+# state tuple between steps. The stage below is _derivative_* with the same operations in the
+# same order, and the loop is _stiff_substeps and _rk4, so the numbers are the same to the last
+# bit (tests/test_plant.py compares them with step_reference). A change to the model goes into
+# the readable methods first, then here.
+_REALISTIC_STAGE = """
+            va = VA0 + SA * {x}
+            vb = VB0 - SB * {x}
+            if {x} > xp_lim:
+                fs = min(0.0, -stop_k * ({x} - xp_lim) - stop_c * {v})
+            elif {x} < -xp_lim:
+                fs = max(0.0, -stop_k * ({x} + xp_lim) - stop_c * {v})
+            else:
+                fs = 0.0
+            u = {v} / v0
+            ff = (a0 + a1 * exp(-u * u)) * tanh({v} / v_sign) + a2 * {v}
+            dv{k} = (nk * {x} - b * {v} + SA * {pa} - SB * {pb} - fl - ff + fs) / m
+            {motor}
+            leak = Cp * ({pa} - {pb})
+            share_a = 0.5 * (1.0 - tanh(({pa} - {pb}) / cv_band))
+            qa_cv = Kcv * share_a * (Pc - {pa})
+            qb_cv = Kcv * (1.0 - share_a) * (Pc - {pb})
+            ra = K_relief * ({pa} - P_relief) if {pa} > P_relief else 0.0
+            rb = K_relief * ({pb} - P_relief) if {pb} > P_relief else 0.0
+            da{k} = beta / va * (q - SA * {v} - leak + qa_cv - ra)
+            db{k} = beta / vb * (-q + SB * {v} + leak + qb_cv - rb)
+            if {pa} <= 0.0 and da{k} < 0.0:
+                da{k} = 0.0
+            if {pb} <= 0.0 and db{k} < 0.0:
+                db{k} = 0.0
+"""
+_LAGGED_MOTOR = "dw{k} = (w - {wm}) / tau_w; q = Dp * {wm}"
+_IDEAL_MOTOR = "dw{k} = 0.0; q = Dp * w"
+
+_REALISTIC_LOOP = """
+def kernel(x, v, pa, pb, wm, w, fl, h, steps):
+    for _ in range(steps):
+        v_small = min(VA0 + SA * x, VB0 - SB * x)
+        if v_small <= 0.0:
+            n = 1
+        else:
+            conductance = Kcv
+            if max(pa, pb) > relief_check:
+                conductance += K_relief
+            n = max(1, ceil(h * (beta * conductance / v_small) / RK4_SAFE_STEP))
+        hs = h if n == 1 else h / n
+        hh = 0.5 * hs
+        h6 = hs / 6.0
+        for _ in range(n):
+{stage1}
+            x2 = x + hh * v; v2 = v + hh * dv1; pa2 = pa + hh * da1; pb2 = pb + hh * db1
+            wm2 = wm + hh * dw1
+{stage2}
+            x3 = x + hh * v2; v3 = v + hh * dv2; pa3 = pa + hh * da2; pb3 = pb + hh * db2
+            wm3 = wm + hh * dw2
+{stage3}
+            x4 = x + hs * v3; v4 = v + hs * dv3; pa4 = pa + hs * da3; pb4 = pb + hs * db3
+            wm4 = wm + hs * dw3
+{stage4}
+            x = x + h6 * (v + 2.0 * (v2 + v3) + v4)
+            v = v + h6 * (dv1 + 2.0 * (dv2 + dv3) + dv4)
+            pa = pa + h6 * (da1 + 2.0 * (da2 + da3) + da4)
+            pb = pb + h6 * (db1 + 2.0 * (db2 + db3) + db4)
+            wm = {wm_update}
+            pa = pa if pa > 0.0 else 0.0
+            pb = pb if pb > 0.0 else 0.0
+    return x, v, pa, pb, wm
+"""
+
+_PAPER_STAGE = """
+        va = VA0 + SA * {x}
+        vb = VB0 - SB * {x}
+        u = {v} / v0
+        ff = (a0 + a1 * exp(-u * u)) * tanh({v} / v_sign) + a2 * {v}
+        dv{k} = (nk * {x} - b * {v} + SA * {pa} - SB * {pb} - fl - ff) / m
+        q = Dp * w
+        leak = Cp * ({pa} - {pb})
+        da{k} = beta / va * (q - SA * {v} - leak)
+        db{k} = beta / vb * (-q + SB * {v} + leak)
+"""
+
+_PAPER_LOOP = """
+def kernel(x, v, pa, pb, wm, w, fl, h, steps):
+    hh = 0.5 * h
+    h6 = h / 6.0
+    for _ in range(steps):
+{stage1}
+        x2 = x + hh * v; v2 = v + hh * dv1; pa2 = pa + hh * da1; pb2 = pb + hh * db1
+{stage2}
+        x3 = x + hh * v2; v3 = v + hh * dv2; pa3 = pa + hh * da2; pb3 = pb + hh * db2
+{stage3}
+        x4 = x + h * v3; v4 = v + h * dv3; pa4 = pa + h * da3; pb4 = pb + h * db3
+{stage4}
+        x = x + h6 * (v + 2.0 * (v2 + v3) + v4)
+        v = v + h6 * (dv1 + 2.0 * (dv2 + dv3) + dv4)
+        pa = pa + h6 * (da1 + 2.0 * (da2 + da3) + da4)
+        pb = pb + h6 * (db1 + 2.0 * (db2 + db3) + db4)
+    return x, v, pa, pb, w
+"""
+# the state a stage is evaluated at: k1 at the start, k2..k4 at the predictions
+_STAGE_AT = {1: ("x", "v", "pa", "pb", "wm"), 2: ("x2", "v2", "pa2", "pb2", "wm2"),
+             3: ("x3", "v3", "pa3", "pb3", "wm3"), 4: ("x4", "v4", "pa4", "pb4", "wm4")}
+
+
+def _constants(c: PlantConfig) -> dict:
+    return {"nk": -c.k, "b": c.b, "m": c.m, "SA": c.SA, "SB": c.SB, "VA0": c.VA0, "VB0": c.VB0,
+            "Dp": c.Dp, "Cp": c.Cp, "beta": c.beta, "tau_w": c.tau_w, "a0": c.a0, "a1": c.a1,
+            "v0": c.v0, "a2": c.a2, "v_sign": c.v_sign, "Pc": c.Pc, "Kcv": c.Kcv,
+            "cv_band": c.cv_band, "P_relief": c.P_relief, "K_relief": c.K_relief,
+            "xp_lim": c.xp_lim, "stop_k": c.stop_k, "stop_c": c.stop_c,
+            "relief_check": 0.9 * c.P_relief, "RK4_SAFE_STEP": RK4_SAFE_STEP,
+            "exp": math.exp, "tanh": math.tanh, "ceil": math.ceil}
+
+
+def _stages(template: str, motor: str = "") -> dict:
+    out = {}
+    for k, (x, v, pa, pb, wm) in _STAGE_AT.items():
+        m = motor.format(k=k, wm=wm)
+        out[f"stage{k}"] = template.format(k=k, x=x, v=v, pa=pa, pb=pb, motor=m)
+    return out
+
+
+def _compile(source: str, c: PlantConfig, name: str):
+    namespace = _constants(c)
+    exec(compile(source, f"<{name} kernel>", "exec"), namespace)   # noqa: S102 (our own text)
+    return namespace["kernel"]
+
+
+def _realistic_kernel(c: PlantConfig):
+    lagged = c.tau_w > 0.0
+    source = _REALISTIC_LOOP.format(
+        **_stages(_REALISTIC_STAGE, _LAGGED_MOTOR if lagged else _IDEAL_MOTOR),
+        wm_update="wm + h6 * (dw1 + 2.0 * (dw2 + dw3) + dw4)" if lagged else "w")
+    return _compile(source, c, "realistic plant")
+
+
+def _paper_kernel(c: PlantConfig):
+    return _compile(_PAPER_LOOP.format(**_stages(_PAPER_STAGE)), c, "paper plant")

@@ -172,3 +172,35 @@ def test_config_refuses_bad_values_by_name():
         PlantConfig.from_mapping({"m": "heavy"})
     cfg = PlantConfig.from_mapping({"fidelity": "paper", "beta": 1.5e9})
     assert cfg.beta == 1.5e9 and cfg.encoder_resolution == 0.0
+
+
+def _reference_advance(plant, state, w, duration, load=None):
+    n = max(1, math.ceil(duration / plant.h_max - 1e-9))
+    for _ in range(n):
+        state = plant.step_reference(state, w, duration / n, load)
+    return state
+
+
+@pytest.mark.parametrize("fidelity", ["realistic", "paper"])
+def test_compiled_kernel_equals_the_readable_rk4_to_the_last_bit(fidelity):
+    """Random states across the stroke, pressures from cavitation to relief, end stops, loads:
+    the kernel behind step/advance gives exactly the numbers of _derivative_*/_rk4."""
+    rng = np.random.Generator(np.random.PCG64(7))
+    variants = [PlantConfig.preset(fidelity)]
+    if fidelity == "realistic":
+        variants.append(PlantConfig.preset(fidelity, tau_w=0.0))
+    compared = 0
+    for cfg in variants:
+        plant = EHAPlant(cfg)
+        for _ in range(150):
+            state = PlantState(rng.uniform(-0.104, 0.104), rng.uniform(-0.3, 0.3),
+                               rng.uniform(-1e5, 27e6), rng.uniform(-1e5, 27e6),
+                               rng.uniform(-300, 300))
+            w = float(rng.uniform(-400, 400))
+            load = None if rng.random() < 0.5 else float(rng.uniform(-2000, 2000))
+            h = float(rng.choice([1e-5, 1e-4, 3.3e-4]))
+            assert plant.step(state, w, h, load) == plant.step_reference(state, w, h, load)
+            assert plant.advance(state, w, 1e-3, load) == _reference_advance(plant, state, w,
+                                                                             1e-3, load)
+            compared += 1
+    assert compared == 150 * len(variants)
