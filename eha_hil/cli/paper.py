@@ -2,7 +2,8 @@
 
 Runs the paper's Table 1 gains with the continuous observer on the ``paper`` plant at an update
 rate high enough for the continuous design (100 kHz by default), writes figures like the paper's
-Figs. 4-7 and 9, and a table of the metrics (Markdown and JSON).
+Figs. 4-7 and 9, and a table of the metrics (Markdown and JSON). The five runs are independent
+and run in parallel processes, one per core (``--jobs``).
 """
 
 from __future__ import annotations
@@ -10,7 +11,10 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import sys
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 from eha_hil.control import gains as gain_presets
@@ -33,6 +37,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="motor speed limit; with none, the raw 10 mm step drives kd*Ts past 1")
     p.add_argument("--slew-max", type=float, default=float("inf"), metavar="RAD_S2",
                    help="command slew-rate limit (default none, as in the paper)")
+    p.add_argument("--jobs", type=int, default=None, metavar="N",
+                   help="parallel processes (default: one per usable core, at most 5; 1: one "
+                        "after the other in this process)")
     p.set_defaults(func=run)
 
 
@@ -55,16 +62,18 @@ def _runs(args: argparse.Namespace) -> list[tuple[str, SimulationConfig]]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from eha_hil.config import ConfigError
+
+    if args.jobs is not None and args.jobs < 1:
+        raise ConfigError("--jobs", f"must be >= 1, got {args.jobs}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     runs = _runs(args)
-    results: dict[str, SimulationResult] = {}
-    for i, (name, cfg) in enumerate(runs, 1):
-        label = f"[{i}/{len(runs)}] {name}"
-
-        progress = progress_printer(label)
-        results[name] = simulate(cfg, progress=progress)
-        sys.stderr.write(f"\r{label}: done in {results[name].wall_time_s:.1f} s\n")
+    jobs = min(len(runs), args.jobs or _usable_cores())
+    wall0 = time.perf_counter()
+    results = _run_all(args, runs, jobs)
+    sys.stderr.write(f"{len(runs)} runs in {time.perf_counter() - wall0:.1f} s wall "
+                     f"({jobs} process{'es' if jobs > 1 else ''})\n")
     write_figures(out, results)
     table = metrics_table(results)
     (out / "metrics.json").write_text(json.dumps(table, indent=2) + "\n")
@@ -72,6 +81,42 @@ def run(args: argparse.Namespace) -> int:
     sys.stdout.write(markdown(table, args.rate))
     sys.stdout.write(f"\nfigures and tables in {out}/\n")
     return 0
+
+
+def _usable_cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _run_all(args: argparse.Namespace, runs: list[tuple[str, SimulationConfig]], jobs: int
+             ) -> dict[str, SimulationResult]:
+    """Every run, in ``jobs`` processes; the results in the order of ``runs``."""
+    if jobs == 1:
+        results = {}
+        for i, (name, cfg) in enumerate(runs, 1):
+            label = f"[{i}/{len(runs)}] {name}"
+            results[name] = simulate(cfg, progress=progress_printer(label))
+            sys.stderr.write(f"\r{label}: done in {results[name].wall_time_s:.1f} s\n")
+        return results
+    for _, cfg in runs:
+        cfg.stability()    # a refusal is reported here, as in the serial run, not by a worker
+    done: dict[str, SimulationResult] = {}
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        futures = {pool.submit(_simulate_named, args, name): name for name, _ in runs}
+        for future in as_completed(futures):
+            name = futures[future]
+            done[name] = future.result()
+            sys.stderr.write(f"[{len(done)}/{len(runs)}] {name}: done in "
+                             f"{done[name].wall_time_s:.1f} s\n")
+    return {name: done[name] for name, _ in runs}
+
+
+def _simulate_named(args: argparse.Namespace, name: str) -> SimulationResult:
+    """One run in a worker process: the configurations are rebuilt there (the kd = 0 preset
+    is registered by _runs, and a spawned worker starts without it)."""
+    return simulate(dict(_runs(args))[name])
 
 
 def progress_printer(label: str):
