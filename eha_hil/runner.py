@@ -6,8 +6,9 @@ what differs is who supplies the time:
 - :func:`run_lockstep`: one thread, simulated time. Each period the drive takes the commands
   that arrived (sent at the previous deadline, arriving ``transport_delay`` later), integrates
   to the deadline and publishes its sample; then the gateway runs its cycle. Deterministic.
-- :func:`run_realtime_demo`: gateway and drive each in a thread on its own
-  :class:`~eha_hil.clock.MonotonicClock`, over python-can's virtual bus.
+- :func:`run_realtime_demo` (:mod:`eha_hil.realtime_demo`): gateway and drive each in a thread
+  on its own :class:`~eha_hil.clock.MonotonicClock`, over python-can's virtual bus; the drive
+  measures its own lateness, so that a fault a drive stall caused says so.
 - :func:`run_gateway` and :func:`run_drive`: one node on a real bus (SocketCAN, remote, ...)
   until a duration passes or ``stop`` is set; the other node is whatever is on the bus.
 """
@@ -259,28 +260,7 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                      extra={"transport_delay_s": delay, "drive_timing": drive_cfg.timing})
 
 
-# -- real time -------------------------------------------------------------------------------
-class _DriveThread(threading.Thread):
-    def __init__(self, drive_factory: Callable[[float], DriveNode], bus: can.BusABC,
-                 clock: MonotonicClock, period: float, stop: threading.Event):
-        super().__init__(name="eha-drive", daemon=True)
-        self.bus, self.clock, self.period, self.stop_event = bus, clock, period, stop
-        self.drive = drive_factory(clock.now())
-        self.error: BaseException | None = None
-
-    def run(self) -> None:
-        def tick(deadline: float, late: float) -> None:
-            now = self.clock.now()
-            for msg in drain(self.bus):
-                self.drive.on_frame(msg, self.clock.to_local(msg.timestamp))
-            self.drive.advance_to(now)
-
-        try:
-            run_fixed_rate(self.clock, self.period, tick, self.stop_event, t0=self.drive.t)
-        except BaseException as err:  # reported by the caller, never lost with the thread
-            self.error = err
-
-
+# -- real time (the demo's two threads: eha_hil.realtime_demo) -------------------------------
 def _start_log(stack: ExitStack, bus_factory: Callable[[], can.BusABC],
                log_path: str | Path | None) -> FrameLog | None:
     if log_path is None:
@@ -296,52 +276,6 @@ def _start_log(stack: ExitStack, bus_factory: Callable[[], can.BusABC],
 
 def _injector(faults: list[FaultSpec] | None, drive_cfg: DriveConfig) -> FaultInjector | None:
     return FaultInjector(faults, drive_cfg.seed) if faults else None
-
-
-def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
-                      duration: float, log_path: str | Path | None = None,
-                      dbc: str | Path | None = None, stop: threading.Event | None = None,
-                      spin_s: float = 0.0, faults: list[FaultSpec] | None = None) -> RunResult:
-    """Gateway and simulated drive in two threads, each on its own clock, virtual bus."""
-    schema = load_schema(dbc)
-    channel = virtual_channel()
-    stop = stop or threading.Event()
-    drive_stop = threading.Event()
-    n = int(round(duration * gw_cfg.timing.rate_hz))
-    wall0 = time.perf_counter()
-    with ExitStack() as stack:
-        log = _start_log(stack, lambda: can.Bus(interface="virtual", channel=channel), log_path)
-        gw_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
-        drive_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
-        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16))
-        stability = gateway.check_stability()
-        drive_clock, gw_clock = MonotonicClock(spin_s), MonotonicClock(spin_s)
-        drive_thread = _DriveThread(
-            lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,
-                                 start_time=t0, injector=_injector(faults, drive_cfg)),
-            drive_bus, drive_clock, drive_cfg.period_s, drive_stop)
-        # The two threads share one interpreter: start the gateway's deadlines half a drive
-        # period after the drive's, so that their cycles interleave instead of contending.
-        t0 = drive_thread.drive.t + 0.5 * drive_cfg.period_s + 0.01
-        with realtime_gc():
-            drive_thread.start()
-            stack.callback(drive_thread.join, 2.0)
-            stack.callback(drive_stop.set)
-            try:
-                run_fixed_rate(
-                    gw_clock, gw_cfg.timing.period,
-                    lambda deadline, late: gateway.cycle(deadline, late, gw_clock.bus_time()),
-                    stop, cycles=n, t0=t0)
-            finally:
-                gateway.shutdown(gw_clock.now())
-                # let the drive act on the stop and the log see the last frames
-                time.sleep(max(LOG_SETTLE_S, 3 * drive_cfg.period_s))
-        if drive_thread.error is not None:
-            raise drive_thread.error
-    return RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
-                     missed_cycles=gateway.overruns, wall_time_s=time.perf_counter() - wall0,
-                     drive=drive_thread.drive, log=log,
-                     extra={"drive_timing": drive_cfg.timing})
 
 
 def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | None,
@@ -406,3 +340,11 @@ def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig
         with realtime_gc(bounded=cycles is not None):
             run_fixed_rate(clock, drive_cfg.period_s, tick, stop, cycles=cycles, t0=drive.t)
     return drive
+
+
+def run_realtime_demo(*args, **kwargs):
+    """:func:`eha_hil.realtime_demo.run_realtime_demo` (its own module, which uses the helpers
+    above)."""
+    from eha_hil.realtime_demo import run_realtime_demo as run
+
+    return run(*args, **kwargs)

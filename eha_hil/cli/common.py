@@ -120,6 +120,8 @@ def print_run_summary(s: dict) -> None:
                   f"{tm['lateness_p99_s'] * 1e6:.0f} us, max {tm['lateness_max_s'] * 1e6:.0f} us\n")
     for ev in s["fault_events"]:
         out.write(f"  FAULT {ev['code']} at t = {ev['t']:.4f} s: {ev['detail']}\n")
+        if ev.get("cause"):
+            out.write(f"    cause: {ev['cause']}\n")
     for st in s.get("steps", []):
         settle = "never" if st["settling_time_s"] is None else f"{st['settling_time_s']:.3f} s"
         out.write(f"  step at {st['t_start']:g} s: overshoot {st['overshoot_pct']:.1f} %, "

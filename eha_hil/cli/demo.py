@@ -58,6 +58,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="raw frames; format from the suffix (.log candump, .asc, .blf, .csv)")
     p.add_argument("--inject", action="append", default=[], metavar="SPEC",
                    help="a fault in the simulated drive, KIND@TIME[,KEY=VALUE...] (see below)")
+    p.add_argument("--normal-priority", action="store_true",
+                   help="real time: keep both threads at normal priority (by default they run "
+                        "SCHED_FIFO where the kernel grants it, as the drive's own processor "
+                        "and a drive PC would)")
     # Unset unless given, so that a --config file's values stand (defaults: GatewayConfig's).
     p.set_defaults(func=run, controller=None, scenario=None, rate=None, gains=None, w_max=None,
                    slew_max=None, jerk_limited=None)
@@ -101,7 +105,8 @@ def run(args: argparse.Namespace) -> int:
                               faults=faults)
     else:
         result = run_realtime_demo(gw, plant, drive, args.duration, log_path=args.log, stop=stop,
-                                   faults=faults, spin_s=gw.timing.spin_s)
+                                   faults=faults, spin_s=gw.timing.spin_s,
+                                   real_time=not args.normal_priority)
     finish(args, result)
     return 0
 
@@ -109,10 +114,17 @@ def run(args: argparse.Namespace) -> int:
 def finish(args: argparse.Namespace, result: RunResult) -> None:
     if args.plot:
         plot(args.plot, result)
+    summary = result.summary()
     if args.json:
-        print_json(result.summary())
-    else:
-        print_run_summary(result.summary())
+        print_json(summary)
+        return
+    print_run_summary(summary)
+    own = summary.get("drive", {}).get("own_timing")
+    if own and own.get("ticks"):
+        longest = own["longest_stall_s"]
+        print(f"  simulated drive: {own['priority']}, its own lateness p99 "
+              f"{own['lateness_p99_s'] * 1e6:.0f} us, {own['stalls']} stalls beyond a period"
+              + (f" (longest {longest * 1e3:.1f} ms)" if longest else ""))
 
 
 def plot(path: str, r: RunResult) -> None:

@@ -1,0 +1,266 @@
+"""The real-time demo: gateway and simulated drive in one process, each on its own clock.
+
+On hardware the drive has a processor of its own; here it is a thread of the gateway's process,
+and on a shared host it can be kept from running for milliseconds, by other processes or by the
+gateway holding the interpreter. Then the gateway rightly sees no feedback and stops the axis,
+and a newcomer reads "the product failed". So the demo
+
+- gives the drive's thread what its hardware would have: SCHED_FIFO at a low real-time priority
+  where the kernel grants it (``RT_PRIORITY``; the thread sleeps between its 1 ms ticks, a few
+  percent of a core, and the kernel's real-time throttling bounds it anyway), else normal
+  priority. The gateway's thread gets the same for the run, as the README asks of a drive PC:
+  the two share the interpreter lock, and a gateway preempted while holding it stalls the drive
+  too (measured: 18 ms stalls of a SCHED_FIFO drive behind a normal-priority gateway);
+- and, granted or not, lets the drive measure its own lateness: every tick knows how long after
+  its deadline it ran. A gateway fault that a drive stall explains gets a ``cause`` in the
+  summary and the JSON: ``"simulated drive not scheduled for 4.6 ms"``. On hardware such a
+  fault is real; in the demo it is the host.
+
+Why not a second process: python-can has no loopback transport with sub-millisecond latency
+here. The kernel has no AF_CAN (no vcan), ``udp_multicast`` is ruled out by the project, and
+python-can-remote (websockets) shows 4-5 ms bursts, worse than the stalls it would avoid;
+socketcand needs SocketCAN behind it. A process of its own would not escape the host's
+scheduler either: only priority does that.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import threading
+import time
+from collections.abc import Callable
+from contextlib import ExitStack
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+
+from eha_hil.clock import MonotonicClock
+from eha_hil.gateway import FaultEvent, GatewayConfig
+from eha_hil.protocol import Protocol, load_schema
+from eha_hil.recorder import CycleRecorder
+from eha_hil.runner import (LOG_SETTLE_S, RunResult, _injector, _start_log, drain,
+                            realtime_gc, virtual_channel)
+from eha_hil.scheduler import run_fixed_rate
+from eha_hil.states import FaultCode
+from sim_target.faults import FaultSpec
+from sim_target.node import DriveConfig, DriveNode
+from sim_target.plant import PlantConfig
+
+RT_PRIORITY = 10
+# A tick later than this many periods is a stall worth naming (shorter ones the gateway's
+# sample-age handling absorbs).
+STALL_PERIODS = 1.0
+
+
+@dataclass(frozen=True)
+class Stall:
+    """The drive's tick due at ``due`` ran at ``ran`` (drive clock = gateway clock here)."""
+
+    due: float
+    ran: float
+
+    @property
+    def late_s(self) -> float:
+        return self.ran - self.due
+
+
+class DriveLateness:
+    """How late each tick of the simulated drive ran, and the stalls among them.
+
+    Lateness is measured from the tick's deadline on the drive's own schedule: a tick that
+    skipped deadlines (woke more than a period late) counts from the first one it missed.
+    """
+
+    def __init__(self, period: float, capacity: int):
+        self.period = period
+        self.late = np.zeros(capacity)   # preallocated: ring of the last ``capacity`` ticks
+        self.count = 0
+        self.stalls: list[Stall] = []
+        self._next_due: float | None = None
+
+    def tick(self, deadline: float, now: float) -> None:
+        due = deadline if self._next_due is None else min(deadline, self._next_due)
+        late = now - due
+        self.late[self.count % self.late.size] = late
+        self.count += 1
+        if late > STALL_PERIODS * self.period:
+            self.stalls.append(Stall(due, now))
+        self._next_due = deadline + self.period
+
+    def summary(self) -> dict:
+        late = self.late[: min(self.count, self.late.size)]
+        if not late.size:
+            return {"ticks": 0}
+        longest = max(self.stalls, key=lambda s: s.late_s, default=None)
+        return {"ticks": self.count,
+                "lateness_p50_s": float(np.percentile(late, 50)),
+                "lateness_p99_s": float(np.percentile(late, 99)),
+                "lateness_max_s": float(np.max(late)),
+                "stalls": len(self.stalls),
+                "longest_stall_s": None if longest is None else longest.late_s}
+
+
+# Faults that missing or out-of-sequence samples raise: what a stalled drive looks like.
+SAMPLE_FAULTS = (FaultCode.ENCODER_TIMEOUT, FaultCode.E2E_COUNTER)
+
+
+def fault_cause(event: FaultEvent, stalls: list[Stall], period: float, timeout_periods: int,
+                history_s: float) -> str:
+    """Why the gateway faulted, as far as the timing of the demo tells.
+
+    A sample fault (timeout, sample sequence) whose detection window a drive stall covers is
+    the host's doing: the drive was not running, so no sample was taken in time. A loop stall
+    is the gateway's own host. Another fault gets the drive's timing of the ``history_s``
+    before it, for what it is worth; with the drive on time the detection's detail stands.
+    """
+    if event.code == FaultCode.ENCODER_TIMEOUT and "loop stalled" in event.detail:
+        return "gateway loop not scheduled (host stall), not a drive fault"
+    bound = timeout_periods * period
+
+    def worst(since: float) -> Stall | None:
+        return max((s for s in stalls if s.due < event.t and s.ran > since and s.late_s >= bound),
+                   key=lambda s: s.late_s, default=None)
+
+    recent = worst(event.t - (timeout_periods + 2) * period)
+    if event.code in SAMPLE_FAULTS and recent is not None:
+        return f"simulated drive not scheduled for {recent.late_s * 1e3:.1f} ms"
+    before = worst(event.t - history_s)
+    if before is not None:
+        return (f"host load: the simulated drive was not scheduled for up to "
+                f"{before.late_s * 1e3:.1f} ms in the {history_s:g} s before")
+    return "the simulated drive ran on time"
+
+
+def _real_time_thread(priority: int) -> str:
+    """SCHED_FIFO for the calling thread, where granted; what was granted, in words."""
+    if not hasattr(os, "sched_setscheduler"):
+        return "normal priority (no SCHED_FIFO on this platform)"
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as err:
+        return f"normal priority (SCHED_FIFO refused: {err.strerror})"
+    return f"SCHED_FIFO priority {priority}"
+
+
+@contextlib.contextmanager
+def _real_time_for_the_run(wanted: bool):
+    """The calling thread at SCHED_FIFO while the run lasts, its own policy restored after."""
+    if not wanted or not hasattr(os, "sched_getscheduler"):
+        yield "normal priority (not asked)" if not wanted else _real_time_thread(RT_PRIORITY)
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield _real_time_thread(RT_PRIORITY)
+    finally:
+        try:
+            os.sched_setscheduler(0, policy, param)
+        except OSError:
+            pass
+
+
+class _DriveThread(threading.Thread):
+    def __init__(self, drive_factory: Callable[[float], DriveNode], bus: can.BusABC,
+                 clock: MonotonicClock, period: float, stop: threading.Event,
+                 lateness: DriveLateness, real_time: bool):
+        super().__init__(name="eha-drive", daemon=True)
+        self.bus, self.clock, self.period, self.stop_event = bus, clock, period, stop
+        self.drive = drive_factory(clock.now())
+        self.lateness = lateness
+        self.real_time = real_time
+        self.priority = "normal priority (not asked)"
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        if self.real_time:
+            self.priority = _real_time_thread(RT_PRIORITY)
+
+        def tick(deadline: float, late: float) -> None:
+            now = self.clock.now()
+            self.lateness.tick(deadline, now)
+            for msg in drain(self.bus):
+                self.drive.on_frame(msg, self.clock.to_local(msg.timestamp))
+            self.drive.advance_to(now)
+
+        try:
+            run_fixed_rate(self.clock, self.period, tick, self.stop_event, t0=self.drive.t)
+        except BaseException as err:  # reported by the caller, never lost with the thread
+            self.error = err
+
+
+@dataclass
+class RealtimeDemoResult(RunResult):
+    drive_lateness: DriveLateness | None = None
+    drive_priority: str = ""
+    gateway_priority: str = ""
+
+    def summary(self) -> dict:
+        out = super().summary()
+        cfg = self.gateway.cfg
+        lateness = self.drive_lateness
+        for event, row in zip(self.gateway.fault_events, out["fault_events"]):
+            row["cause"] = fault_cause(event, lateness.stalls, cfg.timing.period,
+                                       cfg.safety.encoder_timeout_periods,
+                                       cfg.safety.tracking_error_time_s)
+        out["timing"]["gateway_priority"] = self.gateway_priority
+        if "drive" in out:
+            out["drive"]["own_timing"] = {"priority": self.drive_priority,
+                                          **lateness.summary()}
+        return out
+
+
+def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
+                      duration: float, log_path: str | Path | None = None,
+                      dbc: str | Path | None = None, stop: threading.Event | None = None,
+                      spin_s: float = 0.0, faults: list[FaultSpec] | None = None,
+                      real_time: bool = True) -> RealtimeDemoResult:
+    """Gateway and simulated drive in two threads, each on its own clock, virtual bus;
+    ``real_time``: both threads SCHED_FIFO where granted (see the module docstring)."""
+    from eha_hil.busio import BusIO
+    from eha_hil.gateway import Gateway
+
+    schema = load_schema(dbc)
+    channel = virtual_channel()
+    stop = stop or threading.Event()
+    drive_stop = threading.Event()
+    n = int(round(duration * gw_cfg.timing.rate_hz))
+    wall0 = time.perf_counter()
+    lateness = DriveLateness(drive_cfg.period_s, int(duration / drive_cfg.period_s) + 1024)
+    with ExitStack() as stack:
+        log = _start_log(stack, lambda: can.Bus(interface="virtual", channel=channel), log_path)
+        gw_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
+        drive_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
+        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16))
+        stability = gateway.check_stability()
+        drive_clock, gw_clock = MonotonicClock(spin_s), MonotonicClock(spin_s)
+        drive_thread = _DriveThread(
+            lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,
+                                 start_time=t0, injector=_injector(faults, drive_cfg)),
+            drive_bus, drive_clock, drive_cfg.period_s, drive_stop, lateness, real_time)
+        # The two threads share one interpreter: start the gateway's deadlines half a drive
+        # period after the drive's, so that their cycles interleave instead of contending.
+        t0 = drive_thread.drive.t + 0.5 * drive_cfg.period_s + 0.01
+        with realtime_gc(), _real_time_for_the_run(real_time) as gateway_priority:
+            drive_thread.start()
+            stack.callback(drive_thread.join, 2.0)
+            stack.callback(drive_stop.set)
+            try:
+                run_fixed_rate(
+                    gw_clock, gw_cfg.timing.period,
+                    lambda deadline, late: gateway.cycle(deadline, late, gw_clock.bus_time()),
+                    stop, cycles=n, t0=t0)
+            finally:
+                gateway.shutdown(gw_clock.now())
+                # let the drive act on the stop and the log see the last frames
+                time.sleep(max(LOG_SETTLE_S, 3 * drive_cfg.period_s))
+        if drive_thread.error is not None:
+            raise drive_thread.error
+    return RealtimeDemoResult(gateway, gateway.recorder.rows(), stability, "realtime",
+                              missed_cycles=gateway.overruns,
+                              wall_time_s=time.perf_counter() - wall0,
+                              drive=drive_thread.drive, log=log,
+                              extra={"drive_timing": drive_cfg.timing},
+                              drive_lateness=lateness, drive_priority=drive_thread.priority,
+                              gateway_priority=gateway_priority)

@@ -1,0 +1,75 @@
+"""The real-time demo tells a drive stall from a fault: its drive measures its own lateness."""
+
+import time
+
+import pytest
+
+from eha_hil.gateway import FaultEvent, GatewayConfig, SafetyConfig
+from eha_hil.realtime_demo import DriveLateness, Stall, fault_cause, run_realtime_demo
+from eha_hil.states import FaultCode
+from sim_target.node import DriveConfig, DriveNode
+from sim_target.plant import PlantConfig
+
+TS = 1e-3
+
+
+def test_lateness_counts_from_the_first_deadline_missed():
+    lat = DriveLateness(TS, 16)
+    lat.tick(10.000, 10.0001)          # on time
+    lat.tick(10.001, 10.0012)
+    lat.tick(10.006, 10.0066)          # woke 4.6 ms after its deadline 10.002 (skipped 4)
+    lat.tick(10.007, 10.0071)
+    assert [round(s.late_s * 1e3, 1) for s in lat.stalls] == [4.6]
+    assert lat.stalls[0].due == pytest.approx(10.002)
+    s = lat.summary()
+    assert s["ticks"] == 4 and s["stalls"] == 1
+    assert s["longest_stall_s"] == pytest.approx(4.6e-3)
+    assert s["lateness_max_s"] == pytest.approx(4.6e-3)
+
+
+def test_a_timeout_that_a_drive_stall_covers_is_named_as_such():
+    stall = [Stall(due=20.002, ran=20.0066)]
+    timeout = FaultEvent(FaultCode.ENCODER_TIMEOUT, 20.006, "no valid encoder sample for 4 periods")
+    assert fault_cause(timeout, stall, TS, 3, 0.2) == "simulated drive not scheduled for 4.6 ms"
+    # the same timeout with the drive on time (samples lost on the way): not the host
+    assert fault_cause(timeout, [], TS, 3, 0.2) == "the simulated drive ran on time"
+    # a stall long before the fault, or one shorter than the timeout, explains nothing
+    assert fault_cause(timeout, [Stall(10.0, 10.01)], TS, 3, 0.2).endswith("on time")
+    assert fault_cause(timeout, [Stall(20.004, 20.0055)], TS, 3, 0.2).endswith("on time")
+    loop = FaultEvent(FaultCode.ENCODER_TIMEOUT, 20.0, "the loop stalled for 26 periods")
+    assert fault_cause(loop, stall, TS, 3, 0.2).startswith("gateway loop not scheduled")
+    tracking = FaultEvent(FaultCode.TRACKING_ERROR, 20.1, "position outside the tracking band")
+    assert fault_cause(tracking, stall, TS, 3, 0.2).startswith(
+        "host load: the simulated drive was not scheduled for up to 4.6 ms")
+
+
+def _stalled_once(at_s: float, for_s: float):
+    """DriveNode.advance_to that sleeps ``for_s`` once, ``at_s`` into the run: the drive's
+    thread not running, as the host's scheduler does it."""
+    original = DriveNode.advance_to
+    state = {}
+
+    def advance_to(self, t_end):
+        state.setdefault("t0", t_end)
+        if "done" not in state and t_end - state["t0"] >= at_s:
+            state["done"] = True
+            time.sleep(for_s)
+        return original(self, t_end)
+
+    return advance_to
+
+
+def test_a_stalled_drive_is_reported_as_the_cause_of_its_timeout(monkeypatch):
+    monkeypatch.setattr(DriveNode, "advance_to", _stalled_once(1.0, 0.012))
+    gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=3))
+    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 1.5)
+    s = r.summary()
+    timeouts = [e for e in s["fault_events"] if e["code"] == "ENCODER_TIMEOUT"]
+    assert timeouts, s["fault_events"]
+    assert timeouts[0]["cause"].startswith("simulated drive not scheduled for ")
+    # the 12 ms it slept, or a stall the host made before it: longer than the timeout either way
+    assert float(timeouts[0]["cause"].split()[-2]) >= 3.0
+    own = s["drive"]["own_timing"]
+    assert own["stalls"] >= 1 and own["longest_stall_s"] >= 0.011
+    # the motor was commanded to stop from the cycle the fault was detected
+    assert s["max_abs_command_after_fault_rad_s"] == 0.0
