@@ -164,16 +164,26 @@ def _naive_loop(period: float, n: int, t0: float) -> np.ndarray:
 
 
 def _ours_loop(period: float, n: int, t0: float, spin_s: float) -> np.ndarray:
+    """The project's scheduler. Lateness per deadline, as for the naive loop: a deadline the
+    scheduler skipped (it woke more than a period late and did not burst) counts as late as
+    the wake-up that superseded it."""
     late = np.empty(n)
-    i = {"k": 0}
+    i = {"k": 0, "next": t0}
 
     def cycle(deadline, lateness):
-        late[i["k"]] = lateness
-        i["k"] += 1
+        woke = deadline + lateness
+        due, k = i["next"], i["k"]
+        while due < deadline - 0.5 * period and k < n:      # the skipped ones
+            late[k] = woke - due
+            k += 1
+            due += period
+        if k < n:
+            late[k] = lateness
+            k += 1
+        i["k"], i["next"] = k, deadline + period
 
     clock = MonotonicClock(spin_s)
     run_fixed_rate(clock, period, cycle, threading.Event(), cycles=n, t0=t0)
-    # deadlines the loop skipped (woke more than a period late) are as late as the wake-up
     return late[: i["k"]]
 
 
