@@ -66,31 +66,30 @@ class MessageCodec:
                          for s in spec.message.signals if s.choices
                          and not _always_named(s)]
         self._data_ids = spec.data_ids
-        self._layout = (PackedLayout(spec.message) if self.length == 8
-                        and PackedLayout.eligible(spec.message) else None)
+        self._layout = (PackedLayout(spec.message, self._ranges, self._choices)
+                        if self.length == 8 and PackedLayout.eligible(spec.message) else None)
         self._tx_counter = 0
 
     def crc(self, payload: bytes | bytearray, counter: int) -> int:
         """``cantools.autosar.compute_profile2_crc`` with the data ID of ``counter``."""
         return profile2_crc(payload, self._data_ids[counter & 0x0F])
 
-    def _payload(self, values: dict[str, Any], counter: int) -> bytearray:
+    def encode(self, values: dict[str, Any], counter: int) -> bytes:
+        """Payload with counter and CRC; raises cantools' EncodeError on a bad value."""
         values = {**values, "E2E_CRC": 0, "E2E_Counter": counter}
+        data_id = self._data_ids[counter & 0x0F]
         packed = self._layout.encode(values) if self._layout is not None else None
         if packed is None:   # cantools: every value the layout does not take, and the errors
             payload = bytearray(self.message.encode(values, strict=True))
-        else:
-            payload = bytearray(packed.to_bytes(8, "little"))
-        payload[0] = profile2_crc(payload, self._data_ids[counter & 0x0F])
-        return payload
-
-    def encode(self, values: dict[str, Any], counter: int) -> bytes:
-        """Payload with counter and CRC; raises cantools' EncodeError on a bad value."""
-        return bytes(self._payload(values, counter))
+            payload[0] = profile2_crc(payload, data_id)
+            return bytes(payload)
+        # byte 0 (E2E_CRC) is packed as 0: the CRC of bytes 1..7 goes in as an integer
+        return (packed | profile2_crc(packed.to_bytes(8, "little"), data_id)).to_bytes(
+            8, "little")
 
     def frame(self, values: dict[str, Any], timestamp: float = 0.0) -> can.Message:
         """The next frame of this sender: the alive counter advances by one per frame."""
-        data = bytes(self._payload(values, self._tx_counter))
+        data = self.encode(values, self._tx_counter)
         self._tx_counter = (self._tx_counter + 1) & 0x0F
         msg = can.Message(arbitration_id=self.frame_id, dlc=len(data), is_extended_id=False,
                           timestamp=timestamp)
@@ -105,14 +104,14 @@ class MessageCodec:
             return Rejection.WRONG_DLC
         if profile2_crc(data, self._data_ids[data[1] & 0x0F]) != data[0]:
             return Rejection.E2E_CRC
-        if self._layout is not None:
-            values = self._layout.decode(data)
-        else:
-            try:
-                values = self.message.decode(data, decode_choices=False, allow_truncated=False,
-                                             allow_excess=False)
-            except (DecodeError, ValueError):
-                return Rejection.DECODE_ERROR
+        if self._layout is not None:   # the checks below compiled into it
+            values = self._layout.decode_checked(data)
+            return Rejection.OUT_OF_RANGE if values is None else values
+        try:
+            values = self.message.decode(data, decode_choices=False, allow_truncated=False,
+                                         allow_excess=False)
+        except (DecodeError, ValueError):
+            return Rejection.DECODE_ERROR
         for name in self._floats:
             if not math.isfinite(values[name]):
                 return Rejection.NON_FINITE

@@ -21,6 +21,7 @@ from __future__ import annotations
 from typing import Any
 
 from cantools.database.can import Message
+from cantools.database.conversion import IdentityConversion, LinearConversion
 from crccheck.crc import Crc8Autosar
 
 
@@ -44,33 +45,101 @@ def profile2_crc(payload: bytes | bytearray, data_id: int) -> int:
     return t[c ^ data_id] ^ 0xFF
 
 
-class PackedLayout:
-    """Encode/decode of one message as shifts and masks of its payload taken as an integer."""
+def _scaled_to_raw(conv, i: int) -> str:
+    """cantools' ``numeric_scaled_to_raw`` of the conversion, written out where it is one of
+    the two plain ones (identity, linear, as cantools.database.conversion writes them), else
+    the call of the method itself."""
+    inner = getattr(conv, "_conversion", conv)     # a conversion with choices wraps one
+    if type(inner) is IdentityConversion and not inner.is_float:
+        return f"round(v{i})"
+    if type(inner) is LinearConversion and not inner.is_float:
+        return f"round((v{i} - offset{i}) / scale{i})"
+    return f"to_raw{i}(v{i})"
 
-    def __init__(self, message: Message):
+
+class PackedLayout:
+    """Encode/decode of one message as shifts and masks of its payload taken as an integer.
+
+    The two functions are generated at load for the message's signals (as ``namedtuple`` and
+    ``dataclasses`` generate theirs): no loop over signals, no per-signal tuple unpacking.
+    Decode checks (``ranges``: (name, lo, hi) that a decoded value must lie within; ``choices``:
+    (name, allowed raw values)) are compiled into :meth:`decode_checked`.
+    """
+
+    def __init__(self, message: Message, ranges=(), choices=()):
         self.message = message
         self.length = message.length
         self.names = frozenset(s.name for s in message.signals)
-        fields = []
-        for s in message.signals:
+        ns: dict[str, Any] = {"NUMBER": (int, float)}
+        gets, numeric, to_raw, checks, packs = [], [], [], [], []
+        unpack, fields = [], []
+        for i, s in enumerate(message.signals):
             conv = s.conversion
             mask = (1 << s.length) - 1
             lo_raw, hi_raw = ((-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed
                               else (0, mask))
+            ns[f"to_raw{i}"] = conv.numeric_scaled_to_raw   # cantools' own rounding
+            ns[f"scale{i}"], ns[f"offset{i}"] = conv.scale, conv.offset
+            gets.append(f"        v{i} = values[{s.name!r}]")
+            numeric.append(f"isinstance(v{i}, NUMBER)")
+            to_raw.append(f"        r{i} = {_scaled_to_raw(conv, i)}")
             # cantools' strict rule (Message._assert_signal_values_valid): the scaled value
-            # within [min, max] widened by |scale|*1e-6, unless the raw value is a choice.
+            # within [min, max] widened by |scale|*1e-6, unless the raw value is a choice;
+            # then the raw value must fit its bits (bitstruct would refuse it).
             tol = abs(conv.scale) * 1e-6
-            lo = None if s.minimum is None else s.minimum - tol
-            hi = None if s.maximum is None else s.maximum + tol
-            choices = frozenset(int(k) for k in conv.choices) if conv.choices else frozenset()
-            fields.append((s.name, s.start, mask, s.is_signed, 1 << (s.length - 1),
-                           conv.numeric_scaled_to_raw, conv.scale, conv.offset,
-                           lo, hi, choices, lo_raw, hi_raw))
-        self._fields = tuple(fields)
-        # Decoding: (name, start, mask, sign bit or 0, scale, offset), the cantools
-        # raw_to_scaled of every conversion being raw * scale + offset (choices not decoded).
-        self._decode_fields = tuple((f[0], f[1], f[2], f[4] if f[3] else 0, f[6], f[7])
-                                    for f in fields)
+            out = []
+            if s.minimum is not None:
+                ns[f"lo{i}"] = s.minimum - tol
+                out.append(f"v{i} < lo{i}")
+            if s.maximum is not None:
+                ns[f"hi{i}"] = s.maximum + tol
+                out.append(f"v{i} > hi{i}")
+            if out:
+                cond = " or ".join(out)
+                if conv.choices:
+                    ns[f"named{i}"] = frozenset(int(k) for k in conv.choices)
+                    cond = f"r{i} not in named{i} and ({cond})"
+                checks.append(f"    if {cond}:\n        return None")
+            checks.append(f"    if not {lo_raw} <= r{i} <= {hi_raw}:\n        return None")
+            packs.append(f"(r{i} & {mask:#x}) << {s.start}")
+            # decoding: cantools' raw_to_scaled is raw * scale + offset (choices not decoded);
+            # an identity conversion leaves the integer as it is
+            shifted = f"(r >> {s.start}) & {mask:#x}" if s.start else f"r & {mask:#x}"
+            unpack.append(f"    x{i} = {shifted}")
+            if s.is_signed:
+                unpack.append(f"    if x{i} & {1 << (s.length - 1):#x}:\n"
+                              f"        x{i} -= {1 << s.length:#x}")
+            identity = (type(conv.scale) is int and conv.scale == 1
+                        and type(conv.offset) is int and conv.offset == 0)
+            if not identity:
+                unpack.append(f"    x{i} = x{i} * scale{i} + offset{i}")
+            fields.append(f"{s.name!r}: x{i}")
+        n = len(message.signals)
+        encode_src = "\n".join(
+            ["def encode(values):", f"    if len(values) != {n}:", "        return None",
+             "    try:", *gets, "    except KeyError:", "        return None",
+             f"    if not ({' and '.join(numeric)}):", "        return None",
+             "    try:", *to_raw, "    except (ValueError, OverflowError, TypeError):",
+             "        return None", *checks, f"    return {' | '.join(packs)}"])
+        index = {s.name: i for i, s in enumerate(message.signals)}
+        decode_checks = []
+        for name, lo, hi in ranges:
+            i = index[name]
+            ns[f"dlo{i}"], ns[f"dhi{i}"] = lo, hi
+            decode_checks.append(f"    if x{i} < dlo{i} or x{i} > dhi{i}:\n        return None")
+        for name, allowed in choices:
+            i = index[name]
+            ns[f"allowed{i}"] = frozenset(allowed)
+            decode_checks.append(f"    if x{i} not in allowed{i}:\n        return None")
+        body = ["    r = int.from_bytes(data, 'little')", *unpack]
+        result = "    return {" + ", ".join(fields) + "}"
+        decode_src = "\n".join(["def decode(data):", *body, result, "",
+                                "def decode_checked(data):", *body, *decode_checks, result])
+        exec(compile(encode_src + "\n\n" + decode_src + "\n",   # noqa: S102 (our own text)
+                     f"<{message.name} layout>", "exec"), ns)
+        self.source = encode_src + "\n\n" + decode_src
+        self._encode, self.decode, self.decode_checked = (ns["encode"], ns["decode"],
+                                                          ns["decode_checked"])
 
     @staticmethod
     def eligible(message: Message) -> bool:
@@ -82,35 +151,8 @@ class PackedLayout:
 
     def encode(self, values: dict[str, Any]) -> int | None:
         """The payload as an integer (little-endian), or None: let cantools do it (and raise).
-
         ``values`` must name every signal exactly, numbers only."""
-        if values.keys() != self.names:
-            return None
-        r = 0
-        try:
-            for (name, start, mask, signed, _sign, to_raw, _scale, _offset, lo, hi, choices,
-                 lo_raw, hi_raw) in self._fields:
-                v = values[name]
-                if not isinstance(v, (int, float)):    # a choice name: cantools' path
-                    return None
-                raw = to_raw(v)
-                if raw not in choices and ((lo is not None and v < lo) or
-                                           (hi is not None and v > hi)):
-                    return None
-                if not lo_raw <= raw <= hi_raw:
-                    return None
-                r |= (raw & mask) << start
-        except (ValueError, OverflowError, TypeError):
-            return None
-        return r
+        return self._encode(values)
 
-    def decode(self, data: bytes | bytearray) -> dict[str, int | float]:
-        """Signal values as ``Message.decode(data, decode_choices=False)`` gives them."""
-        r = int.from_bytes(data, "little")
-        out = {}
-        for name, start, mask, sign, scale, offset in self._decode_fields:
-            raw = (r >> start) & mask
-            if sign and raw & sign:
-                raw -= sign << 1
-            out[name] = raw * scale + offset
-        return out
+    # decode(data) -> {signal: value}, as Message.decode(data, decode_choices=False) gives it
+    # decode_checked(data) -> the same, or None if a value fails the checks given
