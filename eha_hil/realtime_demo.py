@@ -10,7 +10,12 @@ and a newcomer reads "the product failed". So the demo
   percent of a core, and the kernel's real-time throttling bounds it anyway), else normal
   priority. The gateway's thread gets the same for the run, as the README asks of a drive PC:
   the two share the interpreter lock, and a gateway preempted while holding it stalls the drive
-  too (measured: 18 ms stalls of a SCHED_FIFO drive behind a normal-priority gateway);
+  too (measured: 18 ms stalls of a SCHED_FIFO drive behind a normal-priority gateway). Both run
+  on one core: on a virtual machine whose virtual CPUs the hypervisor takes away for a few
+  milliseconds (measured on the development VM: 5-9 ms, several a second under load, whatever
+  the priority), a stall then stops the gateway with its drive, and the gateway counts it as a
+  stall of its own loop (overruns; beyond ``max_stall_periods`` a fault that says so) instead
+  of taking it for lost feedback;
 - and, granted or not, lets the drive measure its own lateness: every tick knows how long after
   its deadline it ran. A gateway fault that a drive stall explains gets a ``cause`` in the
   summary and the JSON: ``"simulated drive not scheduled for 4.6 ms"``. On hardware such a
@@ -134,29 +139,48 @@ def fault_cause(event: FaultEvent, stalls: list[Stall], period: float, timeout_p
     return "the simulated drive ran on time"
 
 
-def _real_time_thread(priority: int) -> str:
-    """SCHED_FIFO for the calling thread, where granted; what was granted, in words."""
+def _shared_core() -> int | None:
+    """The core both threads of the demo run on: the last one this process may use."""
+    try:
+        return max(os.sched_getaffinity(0))
+    except (AttributeError, OSError, ValueError):
+        return None
+
+
+def _real_time_thread(priority: int, core: int | None) -> str:
+    """SCHED_FIFO for the calling thread, and ``core``, where granted; what was, in words."""
+    pinned = ""
+    if core is not None:
+        try:
+            os.sched_setaffinity(0, {core})
+            pinned = f", on CPU {core}"
+        except OSError:
+            pass
     if not hasattr(os, "sched_setscheduler"):
-        return "normal priority (no SCHED_FIFO on this platform)"
+        return f"normal priority (no SCHED_FIFO on this platform){pinned}"
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     except OSError as err:
-        return f"normal priority (SCHED_FIFO refused: {err.strerror})"
-    return f"SCHED_FIFO priority {priority}"
+        return f"normal priority (SCHED_FIFO refused: {err.strerror}){pinned}"
+    return f"SCHED_FIFO priority {priority}{pinned}"
 
 
 @contextlib.contextmanager
-def _real_time_for_the_run(wanted: bool):
-    """The calling thread at SCHED_FIFO while the run lasts, its own policy restored after."""
+def _real_time_for_the_run(wanted: bool, core: int | None):
+    """The calling thread at SCHED_FIFO on ``core`` while the run lasts; its own policy and
+    cores restored after."""
     if not wanted or not hasattr(os, "sched_getscheduler"):
-        yield "normal priority (not asked)" if not wanted else _real_time_thread(RT_PRIORITY)
+        yield "normal priority (not asked)" if not wanted else _real_time_thread(RT_PRIORITY,
+                                                                                core)
         return
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    cores = os.sched_getaffinity(0)
     try:
-        yield _real_time_thread(RT_PRIORITY)
+        yield _real_time_thread(RT_PRIORITY, core)
     finally:
         try:
             os.sched_setscheduler(0, policy, param)
+            os.sched_setaffinity(0, cores)
         except OSError:
             pass
 
@@ -170,12 +194,13 @@ class _DriveThread(threading.Thread):
         self.drive = drive_factory(clock.now())
         self.lateness = lateness
         self.real_time = real_time
+        self.core = _shared_core() if real_time else None
         self.priority = "normal priority (not asked)"
         self.error: BaseException | None = None
 
     def run(self) -> None:
         if self.real_time:
-            self.priority = _real_time_thread(RT_PRIORITY)
+            self.priority = _real_time_thread(RT_PRIORITY, self.core)
 
         def tick(deadline: float, late: float) -> None:
             now = self.clock.now()
@@ -242,7 +267,8 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         # The two threads share one interpreter: start the gateway's deadlines half a drive
         # period after the drive's, so that their cycles interleave instead of contending.
         t0 = drive_thread.drive.t + 0.5 * drive_cfg.period_s + 0.01
-        with realtime_gc(), _real_time_for_the_run(real_time) as gateway_priority:
+        with realtime_gc(), _real_time_for_the_run(real_time, drive_thread.core) as \
+                gateway_priority:
             drive_thread.start()
             stack.callback(drive_thread.join, 2.0)
             stack.callback(drive_stop.set)
