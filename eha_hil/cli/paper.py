@@ -3,7 +3,7 @@
 Runs the paper's Table 1 gains with the continuous observer on the ``paper`` plant at an update
 rate high enough for the continuous design (100 kHz by default), writes figures like the paper's
 Figs. 4-7 and 9, and a table of the metrics (Markdown and JSON). The five runs are independent
-and run in parallel processes, one per core (``--jobs``).
+and run in parallel processes (``--jobs``).
 """
 
 from __future__ import annotations
@@ -11,7 +11,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -38,8 +37,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--slew-max", type=float, default=float("inf"), metavar="RAD_S2",
                    help="command slew-rate limit (default none, as in the paper)")
     p.add_argument("--jobs", type=int, default=None, metavar="N",
-                   help="parallel processes (default: one per usable core, at most 5; 1: one "
-                        "after the other in this process)")
+                   help="parallel processes (default: one per run, and the operating system "
+                        "shares the cores among them: five runs on two cores end after 2.5 "
+                        "runs' time, not the 3 of two at a time; 1: one after the other in "
+                        "this process)")
     p.set_defaults(func=run)
 
 
@@ -69,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     runs = _runs(args)
-    jobs = min(len(runs), args.jobs or _usable_cores())
+    jobs = min(len(runs), args.jobs or len(runs))
     wall0 = time.perf_counter()
     results = _run_all(args, runs, jobs)
     sys.stderr.write(f"{len(runs)} runs in {time.perf_counter() - wall0:.1f} s wall "
@@ -81,13 +82,6 @@ def run(args: argparse.Namespace) -> int:
     sys.stdout.write(markdown(table, args.rate))
     sys.stdout.write(f"\nfigures and tables in {out}/\n")
     return 0
-
-
-def _usable_cores() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
 
 
 def _run_all(args: argparse.Namespace, runs: list[tuple[str, SimulationConfig]], jobs: int
