@@ -255,17 +255,19 @@ def simulate_speed(duration: float) -> dict:
             "simulate_rms_error_m": r.summary()["rms_error_m"]}
 
 
-def run_bench(gw_cfg: GatewayConfig, quick: bool, progress: Callable[[str], None]) -> dict:
+def run_bench(gw_cfg: GatewayConfig, quick: bool, progress: Callable[[str], None],
+              scale: float = 1.0) -> dict:
+    """Every figure; ``scale`` shortens every run (the tests' 0.05)."""
     out: dict = {"quick": quick, "machine": machine()}
     wall0 = time.perf_counter()
     progress("gateway cycle, lock-step on the virtual bus")
-    out.update(lockstep(gw_cfg, 5.0 if quick else 10.0))
+    out.update(lockstep(gw_cfg, (5.0 if quick else 10.0) * scale))
     progress("pieces of the cycle alone")
-    out["cycle_parts_us"] = cycle_parts(gw_cfg, 5000 if quick else 20000)
+    out["cycle_parts_us"] = cycle_parts(gw_cfg, max(20, int((5000 if quick else 20000) * scale)))
     progress("1 kHz loop lateness: naive, ours, ours_rt")
-    out["lateness_us"] = lateness(gw_cfg, 3.0 if quick else 10.0)
+    out["lateness_us"] = lateness(gw_cfg, (3.0 if quick else 10.0) * scale)
     progress("offline simulation")
-    out.update(simulate_speed(5.0 if quick else 10.0))
+    out.update(simulate_speed((5.0 if quick else 10.0) * scale))
     try:
         out["machine"]["load_average_at_end"] = list(os.getloadavg())
     except OSError:

@@ -1,0 +1,45 @@
+"""``eha-hil bench``: every figure present and consistent, on runs shortened twenty-fold.
+
+Its speed figures are the benchmark's business, not the tests': nothing here is timed."""
+
+import json
+
+from eha_hil.bench import report, run_bench
+from eha_hil.cli import main
+from eha_hil.gateway import GatewayConfig
+
+
+def test_every_figure_is_measured_and_reported():
+    seen = []
+    r = run_bench(GatewayConfig(), quick=True, progress=seen.append, scale=0.05)
+    assert len(seen) == 4
+    c = r["cycle_us"]
+    assert c["n"] == 250 and 0 < c["p50"] <= c["p99"]
+    assert r["lockstep_faults"] == 0 and r["lockstep_x_realtime"] > 0
+    assert r["simulate_x_realtime"] > 0 and "simulate_rms_error_m" in r
+    parts = r["cycle_parts_us"]
+    assert {"crc_table", "crc_cantools", "encode_command", "encode_command_cantools_strict",
+            "decode_encoder", "decode_encoder_cantools", "virtual_bus_send_and_drain",
+            "control_step_eso"} == set(parts)
+    assert all(v > 0 for v in parts.values())
+    lat = r["lateness_us"]
+    for kind in ("naive", "ours"):
+        assert lat[kind]["n"] == 150                 # every deadline, skipped ones included
+        assert lat[kind]["p50"] <= lat[kind]["p99"] <= lat[kind]["max"]
+    assert lat["ours_rt"] is None or lat["ours_rt"]["n"] == 150
+    assert lat["settings"]["ours_rt"]                # what was granted, or why not
+    q = r["ratios"]
+    assert q["lateness_p99_ours_over_naive"] == lat["ours"]["p99"] / lat["naive"]["p99"]
+    m = r["machine"]
+    assert m["cores"] >= 1 and m["python"].startswith("3.")
+    json.dumps(r)                                     # --json prints it as it is
+    text = report(r)
+    for words in ("gateway cycle", "naive", "ours_rt", "lock-step", "simulate", "load average"):
+        assert words in text
+
+
+def test_a_bad_config_is_refused_with_exit_2(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[timing]\nspin_s = -1\n")
+    assert main(["bench", "--quick", "--config", str(bad)]) == 2
+    assert "spin_s" in capsys.readouterr().err
