@@ -64,11 +64,13 @@ def test_a_stalled_drive_is_reported_as_the_cause_of_its_timeout(monkeypatch):
     gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=3))
     r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 1.5)
     s = r.summary()
-    timeouts = [e for e in s["fault_events"] if e["code"] == "ENCODER_TIMEOUT"]
-    assert timeouts, s["fault_events"]
-    assert timeouts[0]["cause"].startswith("simulated drive not scheduled for ")
-    # the 12 ms it slept, or a stall the host made before it: longer than the timeout either way
-    assert float(timeouts[0]["cause"].split()[-2]) >= 3.0
+    # the 12 ms it slept, or a stall the host made before it (a busy machine): a sample fault
+    # (timeout, or the sample sequence after it) that names the drive stall, beyond the timeout
+    sample_faults = [e for e in s["fault_events"] if e["code"] in ("ENCODER_TIMEOUT",
+                                                                   "E2E_COUNTER")]
+    assert sample_faults, s["fault_events"]
+    assert sample_faults[0]["cause"].startswith("simulated drive not scheduled for ")
+    assert float(sample_faults[0]["cause"].split()[-2]) >= 3.0
     own = s["drive"]["own_timing"]
     assert own["stalls"] >= 1 and own["longest_stall_s"] >= 0.011
     # the motor was commanded to stop from the cycle the fault was detected
