@@ -255,6 +255,24 @@ def simulate_speed(duration: float) -> dict:
             "simulate_rms_error_m": r.summary()["rms_error_m"]}
 
 
+ABOUT = {
+    "cycle_us": "gateway cycle as the gateway times it (drain .. record), lock-step run on the "
+                "virtual bus; p50/p99 over n cycles",
+    "cycle_parts_us": "median time of one call of each piece alone, next to the cantools call "
+                      "it replaces; control_step_*: the observer and control law alone",
+    "lateness_us": "1 kHz loop doing nothing, wake-up minus deadline per deadline: naive = "
+                   "time.sleep to absolute deadlines; ours = eha_hil.scheduler with the "
+                   "settings run uses; ours_rt = the same with SCHED_FIFO, one core and spin "
+                   "(null where refused); a deadline ours skipped counts as late as the wake-up",
+    "lockstep_x_realtime": "simulated seconds per wall second of a lock-step run, start-up "
+                           "(schema, stability check) included",
+    "simulate_x_realtime": "simulated seconds per wall second of eha-hil simulate (see "
+                           "simulate_case)",
+    "ratios": "the comparisons side by side, from the figures of this run",
+    "machine": "where and under what load this ran: absolute figures move with the load",
+}
+
+
 def run_bench(gw_cfg: GatewayConfig, quick: bool, progress: Callable[[str], None],
               scale: float = 1.0) -> dict:
     """Every figure; ``scale`` shortens every run (the tests' 0.05)."""
@@ -274,6 +292,7 @@ def run_bench(gw_cfg: GatewayConfig, quick: bool, progress: Callable[[str], None
         pass
     out["wall_time_s"] = time.perf_counter() - wall0
     out["ratios"] = ratios(out)
+    out["about"] = ABOUT
     return out
 
 

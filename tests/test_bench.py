@@ -33,6 +33,7 @@ def test_every_figure_is_measured_and_reported():
     m = r["machine"]
     assert m["cores"] >= 1 and m["python"].startswith("3.")
     json.dumps(r)                                     # --json prints it as it is
+    assert set(r["about"]) <= set(r)                  # every key it explains is there
     text = report(r)
     for words in ("gateway cycle", "naive", "ours_rt", "lock-step", "simulate", "load average"):
         assert words in text
