@@ -10,6 +10,10 @@
    once with the default encoder timeout (3 periods) and once widened to 20.
 
     python tools/bench_can.py [--repeat 3] [--json]
+
+``eha-hil bench`` is the reference for 1 and 2 (and the loop lateness); this tool adds the real
+-time and two-process runs against lock-step (3 and 4). ``tools/bench_demo.py`` repeats the
+real-time demo as a user runs it.
 """
 
 from __future__ import annotations
