@@ -25,7 +25,8 @@ Why not a second process: python-can has no loopback transport with sub-millisec
 here. The kernel has no AF_CAN (no vcan), ``udp_multicast`` is ruled out by the project, and
 python-can-remote (websockets) shows 4-5 ms bursts, worse than the stalls it would avoid;
 socketcand needs SocketCAN behind it. A process of its own would not escape the host's
-scheduler either: only priority does that.
+scheduler either, and on a virtual machine the stall of one virtual CPU would stop one process
+and not the other: the false alarm again.
 """
 
 from __future__ import annotations
