@@ -6,8 +6,9 @@ what differs is who supplies the time:
 - :func:`run_lockstep`: one thread, simulated time. Each period the drive takes the commands
   that arrived (sent at the previous deadline, arriving ``transport_delay`` later), integrates
   to the deadline and publishes its sample; then the gateway runs its cycle. Deterministic.
-- :func:`run_realtime_demo`: gateway and drive each in a thread on its own
-  :class:`~eha_hil.clock.MonotonicClock`, over python-can's virtual bus.
+- :func:`run_realtime_demo` (:mod:`eha_hil.realtime_demo`): gateway and drive each in a thread
+  on its own :class:`~eha_hil.clock.MonotonicClock`, over python-can's virtual bus; the drive
+  measures its own lateness, so that a fault a drive stall caused says so.
 - :func:`run_gateway` and :func:`run_drive`: one node on a real bus (SocketCAN, remote, ...)
   until a duration passes or ``stop`` is set; the other node is whatever is on the bus.
 """
@@ -37,6 +38,7 @@ from eha_hil.metrics import SINE_SKIP_S, rms, step_metrics
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.realtime import realtime_thread
 from eha_hil.recorder import CycleRecorder
+from eha_hil.scheduler import run_fixed_rate  # noqa: F401  (re-exported)
 from eha_hil.states import GatewayState
 from sim_target.faults import FaultInjector, FaultSpec
 from sim_target.node import DriveConfig, DriveNode
@@ -70,34 +72,7 @@ class FrameLog:
         self.writer.stop()
 
 
-# -- fixed-rate loop ---------------------------------------------------------------------------
-def run_fixed_rate(clock: MonotonicClock, period: float,
-                   cycle: Callable[[float, float], None], stop: threading.Event,
-                   cycles: int | None = None, t0: float | None = None) -> int:
-    """Call ``cycle(deadline, lateness)`` at absolute deadlines ``t0 + k*period``.
-
-    Never ``sleep(period)``: each wait is towards an absolute deadline, so lateness does not
-    accumulate. A cycle that wakes more than a period late skips the deadlines already passed
-    rather than bursting to catch up; the skipped deadlines are counted and returned.
-    """
-    t0 = clock.now() if t0 is None else t0
-    k = 0
-    missed = 0
-    while not stop.is_set() and (cycles is None or k < cycles):
-        deadline = t0 + k * period
-        woke = clock.sleep_until(deadline)
-        late = woke - deadline
-        if late >= period:
-            skipped = int(late // period)
-            missed += skipped
-            k += skipped
-            deadline = t0 + k * period
-            late = woke - deadline
-        cycle(deadline, late)
-        k += 1
-    return missed
-
-
+# -- fixed-rate loop: eha_hil.scheduler.run_fixed_rate ------------------------------------
 @contextlib.contextmanager
 def realtime_gc(bounded: bool = True):
     """Short garbage-collector pauses in the loop: what exists at start is frozen out of the
@@ -290,28 +265,7 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                      extra={"transport_delay_s": delay, "drive_timing": drive_cfg.timing})
 
 
-# -- real time -------------------------------------------------------------------------------
-class _DriveThread(threading.Thread):
-    def __init__(self, drive_factory: Callable[[float], DriveNode], bus: can.BusABC,
-                 clock: MonotonicClock, period: float, stop: threading.Event):
-        super().__init__(name="eha-drive", daemon=True)
-        self.bus, self.clock, self.period, self.stop_event = bus, clock, period, stop
-        self.drive = drive_factory(clock.now())
-        self.error: BaseException | None = None
-
-    def run(self) -> None:
-        def tick(deadline: float, late: float) -> None:
-            now = self.clock.now()
-            for msg in drain(self.bus):
-                self.drive.on_frame(msg, self.clock.to_local(msg.timestamp))
-            self.drive.advance_to(now)
-
-        try:
-            run_fixed_rate(self.clock, self.period, tick, self.stop_event, t0=self.drive.t)
-        except BaseException as err:  # reported by the caller, never lost with the thread
-            self.error = err
-
-
+# -- real time (the demo's two threads: eha_hil.realtime_demo) -------------------------------
 def _start_log(stack: ExitStack, bus_factory: Callable[[], can.BusABC],
                log_path: str | Path | None) -> FrameLog | None:
     if log_path is None:
@@ -327,53 +281,6 @@ def _start_log(stack: ExitStack, bus_factory: Callable[[], can.BusABC],
 
 def _injector(faults: list[FaultSpec] | None, drive_cfg: DriveConfig) -> FaultInjector | None:
     return FaultInjector(faults, drive_cfg.seed) if faults else None
-
-
-def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
-                      duration: float, log_path: str | Path | None = None,
-                      dbc: str | Path | None = None, stop: threading.Event | None = None,
-                      spin_s: float = 0.0, faults: list[FaultSpec] | None = None,
-                      after_cycle: Callable[[Gateway], None] | None = None) -> RunResult:
-    """Gateway and simulated drive in two threads, each on its own clock, virtual bus;
-    ``after_cycle(gateway)`` after each gateway cycle (event log)."""
-    schema = load_schema(dbc)
-    channel = virtual_channel()
-    stop = stop or threading.Event()
-    drive_stop = threading.Event()
-    n = int(round(duration * gw_cfg.timing.rate_hz))
-    wall0 = time.perf_counter()
-    with ExitStack() as stack:
-        log = _start_log(stack, lambda: can.Bus(interface="virtual", channel=channel), log_path)
-        gw_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
-        drive_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
-        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16))
-        stability = gateway.check_stability()
-        drive_clock, gw_clock = MonotonicClock(spin_s), MonotonicClock(spin_s)
-        drive_thread = _DriveThread(
-            lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,
-                                 start_time=t0, injector=_injector(faults, drive_cfg)),
-            drive_bus, drive_clock, drive_cfg.period_s, drive_stop)
-        # The two threads share one interpreter: start the gateway's deadlines half a drive
-        # period after the drive's, so that their cycles interleave instead of contending.
-        t0 = drive_thread.drive.t + 0.5 * drive_cfg.period_s + 0.01
-        with realtime_gc():
-            drive_thread.start()
-            stack.callback(drive_thread.join, 2.0)
-            stack.callback(drive_stop.set)
-            try:
-                run_fixed_rate(gw_clock, gw_cfg.timing.period,
-                               _gateway_cycle(gateway, gw_clock, after_cycle), stop, cycles=n,
-                               t0=t0)
-            finally:
-                gateway.shutdown(gw_clock.now())
-                # let the drive act on the stop and the log see the last frames
-                time.sleep(max(LOG_SETTLE_S, 3 * drive_cfg.period_s))
-        if drive_thread.error is not None:
-            raise drive_thread.error
-    return RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
-                     missed_cycles=gateway.overruns, wall_time_s=time.perf_counter() - wall0,
-                     drive=drive_thread.drive, log=log,
-                     extra={"drive_timing": drive_cfg.timing})
 
 
 def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | None,
@@ -412,7 +319,7 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
                                                  tm.lock_memory))
         try:
             with realtime_gc(bounded=n is not None):
-                run_fixed_rate(clock, tm.period, _gateway_cycle(gateway, clock, after_cycle),
+                run_fixed_rate(clock, tm.period, gateway_cycle(gateway, clock, after_cycle),
                                stop, cycles=n)
         finally:
             try:
@@ -427,7 +334,7 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
                      log=log, extra={"flushed_at_start": flushed, "realtime": rt.as_dict()})
 
 
-def _gateway_cycle(gateway: Gateway, clock: MonotonicClock,
+def gateway_cycle(gateway: Gateway, clock: MonotonicClock,
                    after_cycle: Callable[[Gateway], None] | None
                    ) -> Callable[[float, float], None]:
     if after_cycle is None:
@@ -464,3 +371,11 @@ def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig
         with realtime_gc(bounded=cycles is not None):
             run_fixed_rate(clock, drive_cfg.period_s, tick, stop, cycles=cycles, t0=drive.t)
     return drive
+
+
+def run_realtime_demo(*args, **kwargs):
+    """:func:`eha_hil.realtime_demo.run_realtime_demo` (its own module, which uses the helpers
+    above)."""
+    from eha_hil.realtime_demo import run_realtime_demo as run
+
+    return run(*args, **kwargs)

@@ -10,14 +10,14 @@ from eha_hil.config import ConfigError
 from eha_hil.control.factory import UnstableLoopError
 from eha_hil.eventlog import logging_to_stderr
 
-from . import check_config, demo, paper, reset, run, sim, simulate
+from . import bench, check_config, demo, paper, reset, run, sim, simulate
 
 # Exit codes shared by every subcommand.
 EXIT_OK = 0                # (an error of ours escaping as a traceback exits 1)
 EXIT_BAD_CONFIG = 2      # also argparse's code for a bad command line
 EXIT_UNSTABLE = 3        # refused by the stability check
 
-SUBCOMMANDS = (demo, run, sim, reset, simulate, paper, check_config)
+SUBCOMMANDS = (demo, run, sim, reset, simulate, paper, check_config, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

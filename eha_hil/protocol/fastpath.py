@@ -1,0 +1,158 @@
+"""The per-cycle codec, precompiled from the DBC at load: a table CRC and a bit layout.
+
+cantools stays the source of truth. What is compiled here is derived from it once and only
+replays what cantools does, for the messages it can replay exactly:
+
+- :data:`CRC8_TABLE`, the 256-entry table of the AUTOSAR CRC-8 (polynomial 0x2F), filled at
+  import from ``crccheck.crc.Crc8Autosar``, the very routine behind
+  ``cantools.autosar.compute_profile2_crc``: one table lookup per byte instead of eight shifts.
+- :class:`PackedLayout`, a message whose signals are all little-endian integers in at most 8
+  bytes (both per-cycle messages): the payload as one integer, each signal a shift and a mask,
+  scaled with the signal's own cantools conversion, range-checked by cantools' own rule.
+  Anything it is not sure to encode exactly as cantools does (a value outside the DBC range, a
+  choice name, a missing or unknown signal, NaN) it hands back to cantools, which raises its
+  usual error: the checks are cantools', the fast path only skips its bookkeeping.
+
+The tests cross-check both against cantools bit for bit over the signal ranges.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from cantools.database.can import Message
+from cantools.database.conversion import IdentityConversion, LinearConversion
+from crccheck.crc import Crc8Autosar
+
+
+def _crc8_table() -> tuple[int, ...]:
+    # Crc8Autosar starts from 0xFF and ends with xor 0xFF; over one byte b the register goes
+    # 0xFF -> T[0xFF ^ b]: so T[j] = calc([j ^ 0xFF]) ^ 0xFF.
+    calc = Crc8Autosar.calc
+    return tuple(calc(bytes([j ^ 0xFF])) ^ 0xFF for j in range(256))
+
+
+CRC8_TABLE = _crc8_table()
+
+
+def profile2_crc(payload: bytes | bytearray, data_id: int) -> int:
+    """``cantools.autosar.compute_profile2_crc(payload, data_id)`` of a payload of 2 bytes or
+    more: CRC-8 over bytes 1.., then the data ID."""
+    t = CRC8_TABLE
+    c = 0xFF
+    for b in payload[1:]:
+        c = t[c ^ b]
+    return t[c ^ data_id] ^ 0xFF
+
+
+def _scaled_to_raw(conv, i: int) -> str:
+    """cantools' ``numeric_scaled_to_raw`` of the conversion, written out where it is one of
+    the two plain ones (identity, linear, as cantools.database.conversion writes them), else
+    the call of the method itself."""
+    inner = getattr(conv, "_conversion", conv)     # a conversion with choices wraps one
+    if type(inner) is IdentityConversion and not inner.is_float:
+        return f"round(v{i})"
+    if type(inner) is LinearConversion and not inner.is_float:
+        return f"round((v{i} - offset{i}) / scale{i})"
+    return f"to_raw{i}(v{i})"
+
+
+class PackedLayout:
+    """Encode/decode of one message as shifts and masks of its payload taken as an integer.
+
+    The two functions are generated at load for the message's signals (as ``namedtuple`` and
+    ``dataclasses`` generate theirs): no loop over signals, no per-signal tuple unpacking.
+    Decode checks (``ranges``: (name, lo, hi) that a decoded value must lie within; ``choices``:
+    (name, allowed raw values)) are compiled into :meth:`decode_checked`.
+    """
+
+    def __init__(self, message: Message, ranges=(), choices=()):
+        self.message = message
+        self.length = message.length
+        self.names = frozenset(s.name for s in message.signals)
+        ns: dict[str, Any] = {"NUMBER": (int, float)}
+        gets, numeric, to_raw, checks, packs = [], [], [], [], []
+        unpack, fields = [], []
+        for i, s in enumerate(message.signals):
+            conv = s.conversion
+            mask = (1 << s.length) - 1
+            lo_raw, hi_raw = ((-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed
+                              else (0, mask))
+            ns[f"to_raw{i}"] = conv.numeric_scaled_to_raw   # cantools' own rounding
+            ns[f"scale{i}"], ns[f"offset{i}"] = conv.scale, conv.offset
+            gets.append(f"        v{i} = values[{s.name!r}]")
+            numeric.append(f"isinstance(v{i}, NUMBER)")
+            to_raw.append(f"        r{i} = {_scaled_to_raw(conv, i)}")
+            # cantools' strict rule (Message._assert_signal_values_valid): the scaled value
+            # within [min, max] widened by |scale|*1e-6, unless the raw value is a choice;
+            # then the raw value must fit its bits (bitstruct would refuse it).
+            tol = abs(conv.scale) * 1e-6
+            out = []
+            if s.minimum is not None:
+                ns[f"lo{i}"] = s.minimum - tol
+                out.append(f"v{i} < lo{i}")
+            if s.maximum is not None:
+                ns[f"hi{i}"] = s.maximum + tol
+                out.append(f"v{i} > hi{i}")
+            if out:
+                cond = " or ".join(out)
+                if conv.choices:
+                    ns[f"named{i}"] = frozenset(int(k) for k in conv.choices)
+                    cond = f"r{i} not in named{i} and ({cond})"
+                checks.append(f"    if {cond}:\n        return None")
+            checks.append(f"    if not {lo_raw} <= r{i} <= {hi_raw}:\n        return None")
+            packs.append(f"(r{i} & {mask:#x}) << {s.start}")
+            # decoding: cantools' raw_to_scaled is raw * scale + offset (choices not decoded);
+            # an identity conversion leaves the integer as it is
+            shifted = f"(r >> {s.start}) & {mask:#x}" if s.start else f"r & {mask:#x}"
+            unpack.append(f"    x{i} = {shifted}")
+            if s.is_signed:
+                unpack.append(f"    if x{i} & {1 << (s.length - 1):#x}:\n"
+                              f"        x{i} -= {1 << s.length:#x}")
+            identity = (type(conv.scale) is int and conv.scale == 1
+                        and type(conv.offset) is int and conv.offset == 0)
+            if not identity:
+                unpack.append(f"    x{i} = x{i} * scale{i} + offset{i}")
+            fields.append(f"{s.name!r}: x{i}")
+        n = len(message.signals)
+        encode_src = "\n".join(
+            ["def encode(values):", f"    if len(values) != {n}:", "        return None",
+             "    try:", *gets, "    except KeyError:", "        return None",
+             f"    if not ({' and '.join(numeric)}):", "        return None",
+             "    try:", *to_raw, "    except (ValueError, OverflowError, TypeError):",
+             "        return None", *checks, f"    return {' | '.join(packs)}"])
+        index = {s.name: i for i, s in enumerate(message.signals)}
+        decode_checks = []
+        for name, lo, hi in ranges:
+            i = index[name]
+            ns[f"dlo{i}"], ns[f"dhi{i}"] = lo, hi
+            decode_checks.append(f"    if x{i} < dlo{i} or x{i} > dhi{i}:\n        return None")
+        for name, allowed in choices:
+            i = index[name]
+            ns[f"allowed{i}"] = frozenset(allowed)
+            decode_checks.append(f"    if x{i} not in allowed{i}:\n        return None")
+        body = ["    r = int.from_bytes(data, 'little')", *unpack]
+        result = "    return {" + ", ".join(fields) + "}"
+        decode_src = "\n".join(["def decode(data):", *body, result, "",
+                                "def decode_checked(data):", *body, *decode_checks, result])
+        exec(compile(encode_src + "\n\n" + decode_src + "\n",   # noqa: S102 (our own text)
+                     f"<{message.name} layout>", "exec"), ns)
+        self.source = encode_src + "\n\n" + decode_src
+        self._encode, self.decode, self.decode_checked = (ns["encode"], ns["decode"],
+                                                          ns["decode_checked"])
+
+    @staticmethod
+    def eligible(message: Message) -> bool:
+        """What this layout replays exactly: plain little-endian integer signals, <= 8 bytes."""
+        if message.is_container or message.is_multiplexed() or message.length > 8:
+            return False
+        return all(s.byte_order == "little_endian" and not s.is_float and not s.is_multiplexer
+                   and s.multiplexer_ids is None for s in message.signals)
+
+    def encode(self, values: dict[str, Any]) -> int | None:
+        """The payload as an integer (little-endian), or None: let cantools do it (and raise).
+        ``values`` must name every signal exactly, numbers only."""
+        return self._encode(values)
+
+    # decode(data) -> {signal: value}, as Message.decode(data, decode_choices=False) gives it
+    # decode_checked(data) -> the same, or None if a value fails the checks given
