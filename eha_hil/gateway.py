@@ -38,7 +38,8 @@ from eha_hil.config import ConfigError, require_choice, require_non_negative, re
 from eha_hil.control.factory import CONTROLLERS, make_controller, require_stable
 from eha_hil.control.gains import preset_for
 from eha_hil.control.limits import CommandLimits
-from eha_hil.control.references import SCENARIOS, Blended, JerkLimits, RefSample, scenario_reference
+from eha_hil.control.references import (SCENARIOS, Blended, JerkLimits, RefSample, Reference,
+                                        scenario_reference)
 from eha_hil.control.stability import StabilityReport, hydraulic_plant
 from eha_hil.protocol import FrameReceiver, Protocol, Received, Rejection
 from eha_hil.recorder import CycleRecorder
@@ -288,7 +289,10 @@ class SampleSequence:
 
 class Gateway:
     def __init__(self, cfg: GatewayConfig, protocol: Protocol, io: BusIO,
-                 recorder: CycleRecorder | None = None, bitrate: float = 1e6):
+                 recorder: CycleRecorder | None = None, bitrate: float = 1e6,
+                 reference: Reference | None = None):
+        """``reference``, when given, is followed in place of ``cfg.scenario`` (the
+        commissioning tests' excitations), through the same arming blend and safety."""
         self.cfg = cfg
         self.protocol = protocol
         self.io = io
@@ -309,8 +313,9 @@ class Gateway:
                                                  "EHA_RESET_REQ"),
                                       max_counter_delta=cfg.safety.max_counter_delta,
                                       node_sequenced=("EHA_ENCODER",))
-        self.scenario = scenario_reference(cfg.scenario, jerk_limited=cfg.jerk_limited,
-                                           jerk_limits=cfg.jerk_limits, duration=math.inf)
+        self.scenario = reference if reference is not None else scenario_reference(
+            cfg.scenario, jerk_limited=cfg.jerk_limited, jerk_limits=cfg.jerk_limits,
+            duration=math.inf)
         self._encoder_wire_s = wire_time_s(8, bitrate)
         self._status_every = max(1, round(cfg.status_period_s * cfg.timing.rate_hz))
         self.state = GatewayState.START

@@ -31,6 +31,7 @@ import numpy as np
 from eha_hil.busio import BusConfig, BusIO, open_bus
 from eha_hil.clock import MonotonicClock, SimClock
 from eha_hil.config import ConfigError
+from eha_hil.control.references import Reference
 from eha_hil.control.stability import StabilityReport
 from eha_hil.gateway import Gateway, GatewayConfig
 from eha_hil.metrics import SINE_SKIP_S, rms, step_metrics
@@ -225,11 +226,13 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                  log_path: str | Path | None = None, dbc: str | Path | None = None,
                  on_cycle: Callable[[int, Gateway, DriveNode], None] | None = None,
                  stop: threading.Event | None = None,
-                 faults: list[FaultSpec] | None = None) -> RunResult:
+                 faults: list[FaultSpec] | None = None,
+                 reference: Reference | None = None) -> RunResult:
     """Gateway and drive over the virtual bus in simulated time (see the module docstring).
 
     ``transport_delay`` (default: the gateway's model of it) is from a deadline to the command
     acting in the drive. ``on_cycle`` is called before each gateway cycle (fault injection).
+    ``reference`` replaces the configured scenario (:class:`~eha_hil.gateway.Gateway`).
     """
     ts = gw_cfg.timing.period
     delay = gw_cfg.timing.transport_delay_s if transport_delay is None else transport_delay
@@ -253,7 +256,8 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
             stack.callback(log.close)
         drive = DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send, start_time=0.0,
                           injector=_injector(faults, drive_cfg))
-        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16))
+        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
+                          reference=reference)
         stability = gateway.check_stability()
         t = 0.0
         try:
@@ -327,7 +331,9 @@ def _injector(faults: list[FaultSpec] | None, drive_cfg: DriveConfig) -> FaultIn
 def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
                       duration: float, log_path: str | Path | None = None,
                       dbc: str | Path | None = None, stop: threading.Event | None = None,
-                      spin_s: float = 0.0, faults: list[FaultSpec] | None = None) -> RunResult:
+                      spin_s: float = 0.0, faults: list[FaultSpec] | None = None,
+                      reference: Reference | None = None,
+                      on_start: Callable[[Gateway], None] | None = None) -> RunResult:
     """Gateway and simulated drive in two threads, each on its own clock, virtual bus."""
     schema = load_schema(dbc)
     channel = virtual_channel()
@@ -339,8 +345,11 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         log = _start_log(stack, lambda: can.Bus(interface="virtual", channel=channel), log_path)
         gw_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
         drive_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
-        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16))
+        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
+                          reference=reference)
         stability = gateway.check_stability()
+        if on_start is not None:
+            on_start(gateway)
         drive_clock, gw_clock = MonotonicClock(spin_s), MonotonicClock(spin_s)
         drive_thread = _DriveThread(
             lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,
@@ -373,7 +382,8 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
 def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | None,
                 stop: threading.Event, log_path: str | Path | None = None,
                 dbc: str | Path | None = None, axis: int = 0,
-                on_start: Callable[[Gateway], None] | None = None) -> RunResult:
+                on_start: Callable[[Gateway], None] | None = None,
+                reference: Reference | None = None) -> RunResult:
     """The gateway against whatever drive is on the configured bus, until ``stop``."""
     schema = load_schema(dbc, axis)
     protocol = Protocol(schema)
@@ -387,7 +397,7 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
         bus = open_bus(bus_cfg, rx_ids)
         stack.callback(bus.shutdown)
         gateway = Gateway(gw_cfg, protocol, BusIO(bus), CycleRecorder(capacity),
-                          bitrate=bus_cfg.bitrate)
+                          bitrate=bus_cfg.bitrate, reference=reference)
         stability = gateway.check_stability()
         # Frames that queued while the check ran are history, not feedback.
         flushed = len(drain(bus, limit=1_000_000))

@@ -1,0 +1,165 @@
+"""Closed-loop frequency response: measured by correlation, predicted by the sampled loop.
+
+Measurement (:func:`fundamental`): over whole periods of a stepped sine, each signal is fitted
+by least squares with ``c0 + c1*t + a*cos(wt) + b*sin(wt)`` (the linear term takes the slow
+drift of friction stick-slip off the fundamental). The response is the ratio of the complex
+amplitudes of position and reference at the same instants (the sample instants); the plant's
+response, command to position, is the ratio of the position's to the command's, both driven
+by the reference, which no loop noise is correlated with (the indirect closed-loop estimate:
+``P = T_yr / T_ur``; a plain ratio of spectra of loop signals would be biased by the feedback
+of noise). ``coherence`` is the part of the response's variance at the fundamental (1: a
+pure sine; the rest is harmonics, noise and quantisation).
+
+Model (:func:`closed_loop_response`): the loop the stability check builds
+(:func:`eha_hil.control.stability.closed_loop_matrix`: nominal plant with zero-order hold and
+delay, the controller probed as a linear system) with the reference as its input, the
+controller's reference path probed the same way (a deep copy of the controller stepped with
+unit reference samples, limits off, the damping gain frozen).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from eha_hil.control.backstepping import ESOBacksteppingController
+from eha_hil.control.base import DiscreteLinearModel, PositionController
+from eha_hil.control.references import ZERO_REF, RefSample
+from eha_hil.control.stability import LinearPlant, closed_loop_matrix
+from eha_hil.control.discretise import zoh_delayed
+
+
+def fundamental(t: np.ndarray, x: np.ndarray, omega: float) -> tuple[complex, float]:
+    """(complex amplitude ``b + j a`` of ``a*cos + b*sin``, share of the AC variance in it).
+
+    With this convention ``X = |X| e^{j phi}`` for ``x = |X| sin(w t + phi)``.
+    """
+    tc = t - t.mean()
+    basis = np.column_stack([np.ones_like(t), tc, np.cos(omega * t), np.sin(omega * t)])
+    coef, *_ = np.linalg.lstsq(basis, x, rcond=None)
+    a, b = coef[2], coef[3]
+    ac = x - coef[0] - coef[1] * tc
+    power = float(np.mean(ac * ac))
+    share = (0.5 * (a * a + b * b) / power) if power > 0 else 0.0
+    return complex(b, a), min(1.0, share)
+
+
+def db(x: complex | float) -> float:
+    return 20.0 * math.log10(abs(x)) if abs(x) > 0 else -math.inf
+
+
+def deg(x: complex) -> float:
+    return math.degrees(math.atan2(x.imag, x.real))
+
+
+def unwrap_deg(phases: list[float]) -> list[float]:
+    return list(np.degrees(np.unwrap(np.radians(phases))))
+
+
+@dataclass(frozen=True)
+class ReferenceModel:
+    """``xi[k] = A xi[k-1] + B y[k] + E r[k];  u[k] = C xi[k-1] + D y[k] + F r[k]`` with
+    ``r = (x, dx, ddx, dddx)`` of the reference at the deadline."""
+
+    a: np.ndarray
+    b: np.ndarray
+    c: np.ndarray
+    d: float
+    e: np.ndarray
+    f: np.ndarray
+
+
+def reference_model(controller: PositionController, age: float, disturbance: float = 0.0
+                    ) -> ReferenceModel:
+    """The controller as a linear system, its reference path included.
+
+    Probes a deep copy as :meth:`PositionController.linear_models` does, with unit reference
+    samples besides the unit states and measurement. The ESO controller's damping gain is
+    frozen where a lumped disturbance of ``disturbance`` puts it (at zero error): the median
+    estimate of a run gives the median gain it ran with, the gain being monotonic in |d|.
+    """
+    probe = copy.deepcopy(controller)
+    n = probe.state_vector().size
+    if isinstance(probe, ESOBacksteppingController):
+        _, frozen = probe.linearisation_points(0.0, abs(disturbance), 2)[-1]
+    else:
+        _, frozen = probe.linearisation_points()[0]
+    with frozen, probe._without_limits():
+        a, c = np.zeros((n, n)), np.zeros(n)
+        for i in range(n):
+            basis = np.zeros(n)
+            basis[i] = 1.0
+            probe.load_state_vector(basis)
+            c[i] = probe.step(0.0, ZERO_REF, age)
+            a[:, i] = probe.state_vector()
+        probe.load_state_vector(np.zeros(n))
+        d = probe.step(1.0, ZERO_REF, age)
+        b = probe.state_vector().copy()
+        e, f = np.zeros((n, 4)), np.zeros(4)
+        for j in range(4):
+            unit = [0.0] * 4
+            unit[j] = 1.0
+            probe.load_state_vector(np.zeros(n))
+            f[j] = probe.step(0.0, RefSample(*unit), age)
+            e[:, j] = probe.state_vector()
+    return ReferenceModel(a, b, c, d, e, f)
+
+
+def closed_loop_response(plant: LinearPlant, ctrl: ReferenceModel, ts: float, delay: float,
+                         age: float, freqs_hz) -> np.ndarray:
+    """Reference to position at the sample instants, at each frequency (complex).
+
+    The loop is ``closed_loop_matrix`` (whose state is the plant at the sample instant, the
+    controller, the commands in flight); the reference enters where the controller takes it,
+    at the deadline, ``age`` after the sample: so the ratio is taken against the reference
+    at the sample instant, as measured, by the factor ``exp(j w age)``.
+    """
+    linear = DiscreteLinearModel(ctrl.a, ctrl.b, ctrl.c, ctrl.d, "reference")
+    m = closed_loop_matrix(plant, linear, ts, delay + age)
+    _, gammas = zoh_delayed(plant.a, plant.b, ts, delay + age)
+    n_p, n_c = plant.a.shape[0], ctrl.b.size
+    n = m.shape[0]
+    # The reference's column: u[k] = F r[k] acts as the newest command, xi moves by E r[k].
+    inputs = np.zeros((n, 4))
+    inputs[:n_p] = np.outer(gammas[0][:, 0], ctrl.f)
+    inputs[n_p:n_p + n_c] = ctrl.e
+    if n > n_p + n_c:
+        inputs[n_p + n_c] = ctrl.f
+    out = np.zeros(n)
+    out[:n_p] = plant.c[0]
+    result = []
+    for f_hz in np.atleast_1d(freqs_hz):
+        w = 2 * math.pi * f_hz
+        z = np.exp(1j * w * ts)
+        r = np.array([1.0, 1j * w, -(w * w), -1j * w**3])
+        x = np.linalg.solve(z * np.eye(n) - m, inputs @ r)
+        # x is the state at k for r[k] = e^{jwkTs}: position at k against r at k (z^0), plus
+        # the age between the sample and the deadline at which r was taken.
+        result.append(complex(out @ x) * np.exp(1j * w * age))
+    return np.array(result)
+
+
+def plant_response(plant: LinearPlant, ts: float, delay: float, freqs_hz) -> np.ndarray:
+    """Command (held from ``delay`` after the deadline) to position at the deadline."""
+    phi, gammas = zoh_delayed(plant.a, plant.b, ts, delay)
+    n = phi.shape[0]
+    out = []
+    for f_hz in np.atleast_1d(freqs_hz):
+        z = np.exp(2j * math.pi * f_hz * ts)
+        g = sum(gm[:, 0] * z ** (-j) for j, gm in enumerate(gammas))
+        out.append(complex(plant.c[0] @ np.linalg.solve(z * np.eye(n) - phi, g)))
+    return np.array(out)
+
+
+def bandwidth(freqs: list[float], gains_db: list[float], level_db: float = -3.0
+              ) -> float | None:
+    """First frequency where the gain falls below ``level_db``, interpolated in log f."""
+    for i in range(1, len(freqs)):
+        g0, g1 = gains_db[i - 1], gains_db[i]
+        if g0 >= level_db > g1:
+            u = (g0 - level_db) / (g0 - g1)
+            return float(math.exp(math.log(freqs[i - 1]) + u * math.log(freqs[i] / freqs[i - 1])))
+    return None
