@@ -163,3 +163,54 @@ def bandwidth(freqs: list[float], gains_db: list[float], level_db: float = -3.0
             u = (g0 - level_db) / (g0 - g1)
             return float(math.exp(math.log(freqs[i - 1]) + u * math.log(freqs[i] / freqs[i - 1])))
     return None
+
+
+# -- the sweep's result ------------------------------------------------------------------------
+def analyse_sweep(rows: np.ndarray, plan, controller: PositionController, plant: LinearPlant,
+                  transport_delay: float) -> dict:
+    """Measured points, model, plant estimate, bandwidth and peak, from the gateway's rows.
+
+    ``rows``: the controlled cycles (encoder sample, its age, the reference at its instant,
+    the command sent, the observer's disturbance estimate). Frequencies whose measurement
+    window was not reached (a stopped run) are left out. The model is evaluated at each
+    measured frequency with the damping gain frozen where the run's median disturbance
+    estimate put it, at the run's median sample age.
+    """
+    sampled = rows[np.isfinite(rows["y"])]
+    t_s = sampled["t_scn"] - sampled["age"]
+    t_c = rows["t_scn"]
+    age = float(np.median(sampled["age"])) if sampled.size else 0.0
+    ts = controller.ts
+    points, model, plant_points = [], [], []
+    for f, t0, t1 in zip(plan.freqs, plan.t_measure, plan.t_end):
+        in_s = (t_s >= t0) & (t_s < t1)
+        in_c = (t_c >= t0) & (t_c < t1)
+        if t_s.size == 0 or t_s[-1] < t1 - 2 * ts or in_s.sum() < 8:
+            continue
+        w = 2 * math.pi * f
+        y, coherence = fundamental(t_s[in_s], sampled["y"][in_s], w)
+        r, _ = fundamental(t_s[in_s], sampled["ref_sample"][in_s], w)
+        u, _ = fundamental(t_c[in_c], rows["command"][in_c], w)
+        g = y / r
+        d_op = float(np.median(np.abs(sampled["d"][in_s]))) if np.isfinite(
+            sampled["d"][in_s]).any() else 0.0
+        ctrl = reference_model(controller, age, d_op)
+        g_model = closed_loop_response(plant, ctrl, ts, transport_delay, age, [f])[0]
+        # y at the sample instants, u at the deadlines: their own time bases above
+        p = y / u
+        p_model = plant_response(plant, ts, transport_delay, [f])[0]
+        points.append({"f_hz": f, "gain_db": db(g), "phase_deg": deg(g),
+                       "coherence": coherence, "amplitude_m": abs(r)})
+        model.append({"f_hz": f, "gain_db": db(g_model), "phase_deg": deg(g_model)})
+        plant_points.append({"f_hz": f, "gain_db": db(p), "phase_deg": deg(p),
+                             "model_gain_db": db(p_model), "model_phase_deg": deg(p_model)})
+    for series in (points, model):
+        for pt, ph in zip(series, unwrap_deg([pt["phase_deg"] for pt in series])):
+            pt["phase_deg"] = ph
+    freqs = [pt["f_hz"] for pt in points]
+    return {"points": points, "model": model,
+            "bandwidth_hz": bandwidth(freqs, [pt["gain_db"] for pt in points]),
+            "peak_db": max((pt["gain_db"] for pt in points), default=None),
+            "model_bandwidth_hz": bandwidth(freqs, [pt["gain_db"] for pt in model]),
+            "model_peak_db": max((pt["gain_db"] for pt in model), default=None),
+            "plant": plant_points, "sample_age_s": age}

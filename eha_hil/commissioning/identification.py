@@ -29,11 +29,12 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from eha_hil.config import ConfigError
-from eha_hil.control.discretise import zoh_delayed
+from eha_hil.control.factory import check_loop
+from eha_hil.control.gains import PRESETS, preset_for
 from eha_hil.control.references import Reference
-from eha_hil.control.stability import LinearPlant
+from eha_hil.control.stability import LinearPlant, StabilityReport, hydraulic_plant
 from eha_hil.gateway import GatewayConfig
-from sim_target.plant import PlantConfig
+from sim_target.plant import EHAPlant, PlantConfig
 
 from .excitation import Glide, Hold, Multisine, Schedule, Sum, Windowed, require_inside
 from .frequency import plant_response
@@ -332,3 +333,113 @@ def effective_plant(nominal: PlantConfig, g0: float, wh: float) -> PlantConfig:
     r = min(max(r, c.SB / (1000 * c.VB0)), r_max)
     beta = g0 * c.m / (c.Dp * (sa_va + r))
     return dataclasses.replace(c, beta=beta, VB0=c.SB / r)
+
+
+def _verdict(cfg: GatewayConfig) -> tuple[str, StabilityReport]:
+    """The preset of the design rule for this rate, checked as the gateway will check it; if
+    refused, the first preset that passes (as the refusal message would suggest)."""
+    hydraulic = hydraulic_plant(*EHAPlant(cfg.plant).linearise(0.0))
+    limits = cfg.command_limits()
+
+    def check(preset_name: str) -> StabilityReport:
+        preset = preset_for(preset_name, cfg.timing.rate_hz)
+        reports = [check_loop(cfg.controller, preset, cfg.timing.rate_hz, cfg.plant.g0,
+                              cfg.timing.transport_delay_s, limits, hydraulic, sample_age=age)
+                   for age in cfg.timing.sample_ages()]
+        return max(reports, key=lambda r: r.spectral_radius)
+
+    designed = preset_for("auto", cfg.timing.rate_hz).name
+    designed = designed if designed in PRESETS else "auto"
+    first = check(designed)
+    if first.stable:
+        return designed, first
+    for name, preset in PRESETS.items():
+        if preset.eso.observer == "discrete":
+            report = check(name)
+            if report.stable:
+                return name, report
+    return designed, first
+
+
+@dataclass(frozen=True)
+class Identification:
+    dynamics: DynamicsFit
+    friction: FrictionFit | None
+    frf: PlantFRF
+    plant: PlantConfig               # the nominal plant the fragment writes
+    gains: str
+    stability: StabilityReport
+    rate_hz: float
+
+    def summary(self) -> dict:
+        d, f = self.dynamics, self.friction
+        out = {
+            "g0": d.g0.as_dict(),
+            "hydraulic_hz": d.hydraulic_hz.as_dict(),
+            "damping": d.zeta.as_dict(),
+            "transport_delay_s": d.delay_s.as_dict(),
+            "coulomb_n": f.coulomb_n.as_dict() if f else None,
+            "viscous_n_s_m": f.viscous_n_s_m.as_dict() if f else None,
+            "load_n": f.load_n.as_dict() if f else None,
+            "spring_n_m": f.spring_n_m.as_dict() if f else None,
+            "fit": {"dynamics_rms_db": d.rms_db, "dynamics_rms_deg": d.rms_deg,
+                    "dynamics_lines": int(self.frf.f_hz.size),
+                    "friction_rms_n": f.rms_n if f else None,
+                    "friction_points": f.points if f else 0},
+            "configuration": {
+                "gains": self.gains, "stable": self.stability.stable,
+                "spectral_radius": self.stability.spectral_radius,
+                "plant": {"beta": self.plant.beta, "VB0": self.plant.VB0,
+                          "g0": self.plant.g0,
+                          "hydraulic_hz": self.plant.hydraulic_natural_frequency() / (2 * math.pi)},
+            },
+            "plant_frf": self.frf.as_list(),
+        }
+        return out
+
+    def fragment(self, source: str) -> str:
+        """The TOML that ``run --config``, ``demo --config`` and ``simulate --plant-config``
+        take: the nominal plant (controller g0, stability-check model) and the gain preset."""
+        p, d, s = self.plant, self.dynamics, self.stability
+        lines = [
+            f"# eha-hil identify: {source}",
+            f"# g0 = {d.g0.value:.4g} 1/s^3 per rad/s (+-{d.g0.std:.2g}), hydraulic mode "
+            f"{d.hydraulic_hz.value:.4g} Hz (+-{d.hydraulic_hz.std:.2g}), damping "
+            f"{d.zeta.value:.3g}, delay command to encoder {d.delay_s.value * 1e3:.3g} ms",
+            f"# stability check ({self.rate_hz:g} Hz, gains {self.gains}): {s.summary()}",
+            "",
+            "[gateway]",
+            'controller = "eso"',
+            f'gains = "{self.gains}"',
+            "",
+            "[plant]",
+            "# g0 = beta*Dp*(SA/VA0 + SB/VB0)/m and the hydraulic frequency of eq. 1: beta and",
+            "# VB0 are the effective values that give the identified ones with this geometry",
+            f"beta = {p.beta:.6g}",
+            f"VB0 = {p.VB0:.6g}",
+        ]
+        if self.friction is not None:
+            lines += [f"a0 = {p.a0:.6g}          # Coulomb friction [N]",
+                      f"a2 = {p.a2:.6g}          # viscous friction on top of b [N s/m]",
+                      f"FL = {p.FL:.6g}          # load force [N]",
+                      f"k = {p.k:.6g}           # load spring [N/m]"]
+        return "\n".join(lines) + "\n"
+
+
+def identify(samples, commands, status: dict[str, np.ndarray], rows: np.ndarray,
+             plan: IdentificationPlan, cfg: GatewayConfig) -> Identification:
+    """Everything from one run's bus data (see the module docstring)."""
+    frf = measure_plant(samples, commands, plan)
+    dynamics = fit_dynamics(frf, cfg.timing.period)
+    nominal = cfg.plant
+    friction = None
+    force, position, velocity = cruising_force(status, rows, plan, nominal)
+    if force.size >= 6:
+        friction = fit_friction(force, position, velocity)
+        nominal = dataclasses.replace(
+            nominal, a0=max(0.0, friction.coulomb_n.value),
+            a2=max(0.0, friction.viscous_n_s_m.value - nominal.b),
+            FL=friction.load_n.value, k=max(0.0, friction.spring_n_m.value))
+    plant = effective_plant(nominal, dynamics.g0.value, dynamics.wh.value)
+    gains, report = _verdict(dataclasses.replace(cfg, controller="eso", plant=plant))
+    return Identification(dynamics, friction, frf, plant, gains, report, cfg.timing.rate_hz)

@@ -1,0 +1,160 @@
+"""``eha-hil identify``: measure the numbers the controller and the stability check need.
+
+A closed-loop test through the gateway (the configured loop, the ESO controller with the
+nominal g0; every safety check on): two glides at ``--speed`` with a multisine on top, then
+glides at 25, 50 and 100 mm/s for the force map. It reports, each with its standard deviation
+(one sigma) and the residual of its fit:
+
+- g0, the input gain as the ESO sees it: jerk per rad/s of command, at high frequency;
+- the hydraulic natural frequency and its damping;
+- Coulomb and viscous friction (and load and spring), from the chamber pressures;
+- the delay from a command leaving the gateway to the encoder responding.
+
+``--out FILE.toml`` writes a fragment that ``run --config``, ``demo --config`` and
+``simulate --plant-config`` accept: the nominal plant with these values and the gain preset
+of the design rule, with the stability check's verdict.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+import numpy as np
+
+from eha_hil.commissioning import session
+from eha_hil.commissioning.identification import (identification_plan, identify,
+                                                  model_response)
+from eha_hil.config import ConfigError
+
+from . import commission
+from .common import print_json
+
+EPILOG = """\
+examples:
+  eha-hil identify --demo --lockstep --out rig.toml && eha-hil demo --lockstep --config rig.toml
+  eha-hil identify --demo --lockstep --plant paper --plant-config beta06.toml --json
+  eha-hil identify --config rig.toml --out identified.toml
+
+JSON: {"complete", "fault_events", "g0", "hydraulic_hz", "damping", "transport_delay_s",
+       "coulomb_n", "viscous_n_s_m", "load_n", "spring_n_m"  (each {"value", "std", "rel_std"}),
+       "fit": {"dynamics_rms_db", "dynamics_rms_deg", "dynamics_lines", "friction_rms_n",
+               "friction_points"},
+       "configuration": {"gains", "stable", "spectral_radius", "plant": {...}},
+       "plant_frf": [{"f_hz", "gain_db", "phase_deg", "spread"}]}
+
+""" + commission.TARGETS_EPILOG
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("identify", help="identify g0, hydraulic mode, friction and delay",
+                       description=__doc__, epilog=EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", metavar="FILE.toml", help="write the configuration fragment")
+    p.add_argument("--speed", type=float, default=0.05, metavar="M_S",
+                   help="speed of the glides carrying the multisine (default 0.05 m/s)")
+    p.add_argument("--line-accel", type=float, default=0.3, metavar="M_S2",
+                   help="acceleration amplitude of each multisine line (default 0.3 m/s^2)")
+    p.add_argument("--center-mm", type=float, default=0.0, metavar="MM")
+    commission.add_target_options(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    s = commission.settings(args)
+    target = commission.target(args, s)
+    cfg = commission.with_controller(s.gateway, "eso")
+    plan = identification_plan(cfg, centre=args.center_mm * 1e-3, speed=args.speed,
+                               line_accel=args.line_accel)
+    if args.out:
+        _writable(args.out)
+    stop = commission.stop_event()
+    progress = commission.progress(args, "identify", cfg, plan.reference.duration)
+    ex = session.run(target, cfg, plan.reference, stop, progress, log_path=args.log)
+    progress.done("complete" if ex.complete else "INCOMPLETE")
+    result = {"complete": ex.complete, "fault_events": ex.fault_events()}
+    rows = ex.result.rows
+    controlled = np.isfinite(rows["t_scn"])
+    sampled = controlled & np.isfinite(rows["y"])
+    ident = None
+    if ex.complete:
+        try:
+            ident = identify((rows["t_scn"][sampled] - rows["age"][sampled], rows["y"][sampled]),
+                             (rows["t_scn"][controlled], rows["command"][controlled]),
+                             ex.status, rows, plan, cfg)
+        except ValueError as err:
+            result["error"] = str(err)
+    else:
+        result["error"] = "the test did not run to its end: nothing identified"
+    if ident is not None:
+        result.update(ident.summary())
+        if args.out:
+            source = (f"{target.mode} run, {cfg.timing.rate_hz:g} Hz"
+                      + (f", {args.plant} plant" if target.mode != "bus" else ""))
+            with open(args.out, "w") as fh:
+                fh.write(ident.fragment(source))
+            result["out"] = args.out
+        if args.plot:
+            from eha_hil.commissioning.figures import plot_identification
+
+            frf = ident.frf
+            d = ident.dynamics
+            params = np.array([math.log(d.g0.value), math.log(d.wh.value),
+                               math.log(d.zeta.value), d.delay_s.value])
+            plot_identification(args.plot, frf.f_hz, frf.response,
+                                model_response(params, frf.f_hz, cfg.timing.period),
+                                "plant, command to position: measured and identified")
+        if args.csv:
+            commission.write_csv(args.csv, ["f_hz", "gain_db", "phase_deg", "spread"],
+                                 [[p["f_hz"], p["gain_db"], p["phase_deg"], p["spread"]]
+                                  for p in result["plant_frf"]])
+    if args.json:
+        print_json(result)
+    else:
+        print_table(result)
+    return 0
+
+
+def _writable(path: str) -> None:
+    try:
+        with open(path, "a"):
+            pass
+    except OSError as err:
+        raise ConfigError("--out", f"{path}: {err.strerror}") from None
+
+
+ROWS = (("g0", "g0 (as the ESO sees it)", 1.0, "1/s^3 per rad/s"),
+        ("hydraulic_hz", "hydraulic natural frequency", 1.0, "Hz"),
+        ("damping", "hydraulic damping", 1.0, ""),
+        ("transport_delay_s", "delay command -> encoder", 1e3, "ms"),
+        ("coulomb_n", "Coulomb friction", 1.0, "N"),
+        ("viscous_n_s_m", "viscous friction", 1.0, "N s/m"),
+        ("load_n", "load force", 1.0, "N"),
+        ("spring_n_m", "load spring", 1.0, "N/m"))
+
+
+def print_table(r: dict) -> None:
+    out = sys.stdout
+    out.write(f"identify: {'complete' if r['complete'] else 'INCOMPLETE'}\n")
+    for ev in r["fault_events"]:
+        out.write(f"  FAULT {ev['code']} at t = {ev['t']:.4f} s: {ev['detail']}\n")
+    if "error" in r:
+        out.write(f"  {r['error']}\n")
+        return
+    for key, label, scale, unit in ROWS:
+        e = r.get(key)
+        if e is None:
+            out.write(f"  {label:30} n/a\n")
+            continue
+        out.write(f"  {label:30} {e['value'] * scale:10.4g} {unit:16} +- {e['std'] * scale:.2g}\n")
+    fit = r["fit"]
+    out.write(f"  fit: dynamics {fit['dynamics_rms_db']:.2f} dB / {fit['dynamics_rms_deg']:.1f} deg "
+              f"rms over {fit['dynamics_lines']} lines; force map "
+              f"{commission.fmt(fit['friction_rms_n'], '.2f', ' N')} rms over "
+              f"{fit['friction_points']} pressure frames\n")
+    c = r["configuration"]
+    out.write(f"  configuration: gains {c['gains']}, stability check "
+              f"{'stable' if c['stable'] else 'UNSTABLE'} (spectral radius "
+              f"{c['spectral_radius']:.4f})" + (f", written to {r['out']}" if "out" in r else "")
+              + "\n")
