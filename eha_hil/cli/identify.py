@@ -1,7 +1,7 @@
 """``eha-hil identify``: measure the numbers the controller and the stability check need.
 
-A closed-loop test through the gateway (the configured loop, the ESO controller with the
-nominal g0; every safety check on): two glides at ``--speed`` with a multisine on top, then
+A closed-loop test through the gateway (the ESO controller with the nominal g0, and if its
+fit is poor once more with half of it; every safety check on): two glides at ``--speed`` with a multisine on top, then
 glides at 25, 50 and 100 mm/s for the force map. It reports, each with its standard deviation
 (one sigma) and the residual of its fit:
 
@@ -18,8 +18,11 @@ of the design rule, with the stability check's verdict.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
+import os
 import sys
+from pathlib import Path
 
 import numpy as np
 
@@ -61,6 +64,13 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+# The test loop's g0, as factors of the nominal, tried in turn while the fit is poor: the
+# nominal, then half of it (an EHA whose chamber B is held by its charge circuit has about
+# half the nominal gain, and the ESO loop misbehaves when its g0 is several times too high).
+TEST_G0_FACTORS = (1.0, 0.5)
+GOOD_FIT_DB = 2.0
+
+
 def run(args: argparse.Namespace) -> int:
     s = commission.settings(args)
     target = commission.target(args, s)
@@ -70,24 +80,39 @@ def run(args: argparse.Namespace) -> int:
     if args.out:
         _writable(args.out)
     stop = commission.stop_event()
-    progress = commission.progress(args, "identify", cfg, plan.reference.duration)
-    ex = session.run(target, cfg, plan.reference, stop, progress, log_path=args.log)
-    progress.done("complete" if ex.complete else "INCOMPLETE")
-    result = {"complete": ex.complete, "fault_events": ex.fault_events()}
-    rows = ex.result.rows
-    controlled = np.isfinite(rows["t_scn"])
-    sampled = controlled & np.isfinite(rows["y"])
-    ident = None
-    if ex.complete:
-        try:
-            ident = identify((rows["t_scn"][sampled] - rows["age"][sampled], rows["y"][sampled]),
-                             (rows["t_scn"][controlled], rows["command"][controlled]),
-                             ex.status, rows, plan, cfg)
-        except ValueError as err:
-            result["error"] = str(err)
+    passes, best = [], None
+    for factor in TEST_G0_FACTORS:
+        test_cfg = dataclasses.replace(cfg, plant=dataclasses.replace(
+            cfg.plant, beta=cfg.plant.beta * factor))
+        progress = commission.progress(args, f"identify (test g0 {test_cfg.plant.g0:.3g})",
+                                       test_cfg, plan.reference.duration)
+        ex = session.run(target, test_cfg, plan.reference, stop, progress,
+                         log_path=args.log if factor == TEST_G0_FACTORS[0] else None)
+        progress.done("complete" if ex.complete else "INCOMPLETE")
+        record = {"test_g0": test_cfg.plant.g0, "complete": ex.complete,
+                  "fault_events": ex.fault_events()}
+        ident = None
+        if ex.complete:
+            try:
+                ident = _identify(ex, plan, cfg)
+                record["fit_rms_db"] = ident.dynamics.rms_db
+            except ValueError as err:
+                record["error"] = str(err)
+        else:
+            record["error"] = "the test did not run to its end"
+        passes.append(record)
+        if ident is not None and (best is None or ident.dynamics.rms_db < best[0].dynamics.rms_db):
+            best = (ident, record)
+        if stop.is_set() or (best is not None and best[0].dynamics.rms_db <= GOOD_FIT_DB):
+            break
+    result = {"complete": best is not None and not stop.is_set(),
+              "fault_events": [ev for p in passes for ev in p["fault_events"]],
+              "passes": passes}
+    if best is None:
+        result["error"] = passes[-1].get("error", "nothing identified")
     else:
-        result["error"] = "the test did not run to its end: nothing identified"
-    if ident is not None:
+        ident = best[0]
+        result["test_g0"] = best[1]["test_g0"]
         result.update(ident.summary())
         if args.out:
             source = (f"{target.mode} run, {cfg.timing.rate_hz:g} Hz"
@@ -98,8 +123,7 @@ def run(args: argparse.Namespace) -> int:
         if args.plot:
             from eha_hil.commissioning.figures import plot_identification
 
-            frf = ident.frf
-            d = ident.dynamics
+            frf, d = ident.frf, ident.dynamics
             params = np.array([math.log(d.g0.value), math.log(d.wh.value),
                                math.log(d.zeta.value), d.delay_s.value])
             plot_identification(args.plot, frf.f_hz, frf.response,
@@ -116,12 +140,23 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _identify(ex: session.Excitation, plan, cfg):
+    """The bus data of one run into :func:`identify` (the nominal ``cfg`` for the geometry)."""
+    rows = ex.result.rows
+    controlled = np.isfinite(rows["t_scn"])
+    sampled = controlled & np.isfinite(rows["y"])
+    return identify((rows["t_scn"][sampled] - rows["age"][sampled], rows["y"][sampled]),
+                    (rows["t_scn"][controlled], rows["command"][controlled]),
+                    ex.status, rows, plan, cfg)
+
+
 def _writable(path: str) -> None:
-    try:
-        with open(path, "a"):
-            pass
-    except OSError as err:
-        raise ConfigError("--out", f"{path}: {err.strerror}") from None
+    """Refuse before the test an --out that cannot be written (nothing is created)."""
+    target = Path(path)
+    folder = target.parent if str(target.parent) else Path(".")
+    if target.is_dir() or not folder.is_dir() or not os.access(folder, os.W_OK) or (
+            target.exists() and not os.access(target, os.W_OK)):
+        raise ConfigError("--out", f"{path}: cannot be written")
 
 
 ROWS = (("g0", "g0 (as the ESO sees it)", 1.0, "1/s^3 per rad/s"),
@@ -137,6 +172,10 @@ ROWS = (("g0", "g0 (as the ESO sees it)", 1.0, "1/s^3 per rad/s"),
 def print_table(r: dict) -> None:
     out = sys.stdout
     out.write(f"identify: {'complete' if r['complete'] else 'INCOMPLETE'}\n")
+    for p in r["passes"]:
+        how = (f"fit {p['fit_rms_db']:.2f} dB rms" if "fit_rms_db" in p
+               else p.get("error", ""))
+        out.write(f"  test loop with g0 = {p['test_g0']:.4g}: {how}\n")
     for ev in r["fault_events"]:
         out.write(f"  FAULT {ev['code']} at t = {ev['t']:.4f} s: {ev['detail']}\n")
     if "error" in r:

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from eha_hil.config import ConfigError
-from eha_hil.control.references import JerkLimits, RefSample, Reference, StepSequence
+from eha_hil.control.references import RefSample, Reference, StepSequence
 from eha_hil.gateway import GatewayConfig
 
 

@@ -37,7 +37,6 @@ from eha_hil.gateway import GatewayConfig
 from sim_target.plant import EHAPlant, PlantConfig
 
 from .excitation import Glide, Hold, Multisine, Schedule, Sum, Windowed, require_inside
-from .frequency import plant_response
 
 MULTISINE_PERIOD_S = 0.5
 MULTISINE_LINES = tuple(range(2, 21))        # x 1/period: 4 .. 40 Hz
@@ -68,8 +67,8 @@ def _move(x: float, target: float, speed: float) -> Glide | None:
     return Glide(x, math.copysign(abs(gap) / (RAMP_S + cruise), gap), RAMP_S, cruise)
 
 
-def identification_plan(cfg: GatewayConfig, centre: float = 0.0, speed: float = 0.05,
-                        line_accel: float = 0.3) -> IdentificationPlan:
+def identification_plan(cfg: GatewayConfig, centre: float = 0.0, speed: float = 0.03,
+                        line_accel: float = 0.15) -> IdentificationPlan:
     """The test as one reference; refused if any of it would leave the soft limits."""
     if not speed > 0:
         raise ConfigError("--speed", f"must be > 0, got {speed}")
@@ -84,8 +83,14 @@ def identification_plan(cfg: GatewayConfig, centre: float = 0.0, speed: float = 
     travel = speed * (RAMP_S + cruise)
     start = centre - 0.5 * travel
     lead = cfg.arming.blend_s + 0.1
-    segments: list[tuple[float, Reference]] = [(lead, Hold(start))]
+    # From rest at the centre to the first glide's start at the glide speed: never faster
+    # than the test itself (the arming blend alone would rush there).
+    segments: list[tuple[float, Reference]] = [(lead, Hold(centre))]
     t = lead
+    to_start = _move(centre, start, speed)
+    if to_start is not None:
+        segments += [(to_start.duration, to_start), (0.2, Hold(start))]
+        t += to_start.duration + 0.2
     windows, cruises = [], []
     x = start
     for direction in (1, -1):
@@ -160,6 +165,9 @@ def measure_plant(samples: tuple[np.ndarray, np.ndarray], commands: tuple[np.nda
     """``samples``: (sample instants, positions); ``commands``: (deadlines, commands sent)."""
     per_glide = []
     for window in plan.dynamic_windows:
+        if np.count_nonzero((samples[0] >= window[0]) & (samples[0] < window[1])) < 100:
+            raise ValueError(f"no encoder samples over the multisine window {window[0]:.2f}-"
+                             f"{window[1]:.2f} s")
         y = line_amplitudes(*samples, plan.lines_hz, window)
         u = line_amplitudes(*commands, plan.lines_hz, window)
         per_glide.append(y / u)
@@ -201,8 +209,38 @@ def model_plant(g0: float, wh: float, zeta: float) -> LinearPlant:
 
 
 def model_response(params: np.ndarray, f_hz: np.ndarray, ts: float) -> np.ndarray:
-    g0, wh, zeta, delay = np.exp(params[0]), np.exp(params[1]), np.exp(params[2]), params[3]
-    return plant_response(model_plant(g0, wh, zeta), ts, max(delay, 0.0), f_hz)
+    """The fitted model's response at ``f_hz`` (params: log g0, log wh, log zeta, delay).
+
+    The same sampled model as ``plant_response(model_plant(...))`` (zero-order hold, delay
+    split into whole and fractional periods as :func:`eha_hil.control.discretise.zoh_delayed`
+    does), worked in the eigenbasis of the companion matrix, where each mode is a scalar:
+    no matrix exponential in the fit's inner loop (hundreds of calls, and a small ``expm``
+    costs milliseconds where BLAS threads contend for a shared machine's cores).
+    """
+    g0, wh, zeta, delay = math.exp(params[0]), math.exp(params[1]), math.exp(params[2]), params[3]
+    delay = max(float(delay), 0.0)
+    disc = complex(zeta * zeta - 1.0) ** 0.5 * wh
+    if abs(disc) < 1e-9 * wh:                    # critically damped: split the double root
+        disc = 1e-9 * wh
+    lam = np.array([0.0, -zeta * wh + disc, -zeta * wh - disc])
+    vander = np.vstack([np.ones(3), lam, lam * lam])            # eigenvectors [1, l, l^2]
+    b = np.linalg.solve(vander, np.array([0.0, 0.0, g0]))      # V^-1 B
+    c = vander[0]                                               # C V
+    whole = int(math.floor(delay / ts + 1e-12))
+    frac = delay / ts - whole
+    if frac < 1e-12:
+        frac = 0.0
+
+    def held(t: float) -> np.ndarray:             # int_0^t e^{l s} ds
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out = np.where(lam == 0, t, (np.exp(lam * t) - 1.0) / np.where(lam == 0, 1, lam))
+        return out
+
+    late = held((1.0 - frac) * ts)
+    early = np.exp(lam * (1.0 - frac) * ts) * held(frac * ts)
+    z = np.exp(2j * math.pi * np.asarray(f_hz, dtype=float) * ts)[:, None]
+    modes = (late * z ** (-whole) + early * z ** (-whole - 1)) / (z - np.exp(lam * ts))
+    return (modes * (c * b)).sum(axis=1)
 
 
 def _residuals(params, frf: PlantFRF, ts: float, weights: np.ndarray) -> np.ndarray:
