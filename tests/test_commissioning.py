@@ -30,7 +30,8 @@ from sim_target.plant import EHAPlant, PlantConfig
 
 
 def cli_json(capsys, *argv):
-    code = main(list(argv) + ["--json", "--quiet"])
+    quiet = ["--quiet"] if argv[0] in ("step-test", "sweep", "identify") else []
+    code = main(list(argv) + ["--json"] + quiet)
     out = capsys.readouterr().out
     assert code == 0, out
     return json.loads(out)
@@ -50,10 +51,12 @@ def test_steps_parse_and_bad_lists_are_refused():
     ["step-test", "--steps", "0.2:+5"],                              # inside the arming blend
     ["sweep", "--amplitude-mm", "20", "--center-mm", "75"],
     ["identify", "--center-mm", "70"],                               # its glides reach 97 mm
-    ["identify", "--noise", "1e-6"],                                 # drive option, no --demo
+    ["identify", "--noise", "1e-6", "--interface", "virtual"],      # drive option, no --demo
+    ["sweep"],                                                       # no drive named at all
 ])
 def test_excitations_beyond_the_soft_limits_are_refused_before_anything_moves(argv, capsys):
-    demo = [] if "--noise" in argv else ["--demo", "--lockstep"]
+    demo = [] if "--interface" in argv or argv == ["sweep"] else [
+        "--demo", "--lockstep"]
     assert main(argv + demo) == 2
     err = capsys.readouterr().err
     assert "configuration refused" in err and "Traceback" not in err

@@ -89,6 +89,9 @@ def target(args: argparse.Namespace, s: RunSettings) -> Target:
     if args.lockstep:
         args.demo = True
     if not args.demo:
+        if not (args.config or args.interface):
+            raise ConfigError("--demo", "no drive named: give --config FILE or --interface/"
+                                        "--channel for a real one, or --demo for the simulated")
         for option in ("plant_config", "noise", "inject"):
             if getattr(args, option):
                 raise ConfigError(f"--{option.replace('_', '-')}", "applies to the simulated "

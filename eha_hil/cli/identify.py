@@ -1,8 +1,8 @@
 """``eha-hil identify``: measure the numbers the controller and the stability check need.
 
 A closed-loop test through the gateway (the ESO controller with the nominal g0, and if its
-fit is poor once more with half of it; every safety check on): two glides at ``--speed`` with a multisine on top, then
-glides at 25, 50 and 100 mm/s for the force map. It reports, each with its standard deviation
+fit is poor once more with half of it; every safety check on): two glides at ``--speed``
+with a multisine on top, then glides at 25, 50 and 100 mm/s for the force map. It reports, each with its standard deviation
 (one sigma) and the residual of its fit:
 
 - g0, the input gain as the ESO sees it: jerk per rad/s of command, at high frequency;
@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from eha_hil.commissioning import session
-from eha_hil.commissioning.identification import (identification_plan, identify,
-                                                  model_response)
+from eha_hil.commissioning.identification import (GLIDE_SPEED, LINE_ACCEL,
+                                                  identification_plan, identify, model_response)
 from eha_hil.config import ConfigError
 
 from . import commission
@@ -55,10 +55,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                        description=__doc__, epilog=EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", metavar="FILE.toml", help="write the configuration fragment")
-    p.add_argument("--speed", type=float, default=0.05, metavar="M_S",
-                   help="speed of the glides carrying the multisine (default 0.05 m/s)")
-    p.add_argument("--line-accel", type=float, default=0.3, metavar="M_S2",
-                   help="acceleration amplitude of each multisine line (default 0.3 m/s^2)")
+    p.add_argument("--speed", type=float, default=GLIDE_SPEED, metavar="M_S",
+                   help=f"speed of the glides carrying the multisine (default {GLIDE_SPEED:g} "
+                        f"m/s)")
+    p.add_argument("--line-accel", type=float, default=LINE_ACCEL, metavar="M_S2",
+                   help=f"acceleration amplitude of each multisine line (default "
+                        f"{LINE_ACCEL:g} m/s^2)")
     p.add_argument("--center-mm", type=float, default=0.0, metavar="MM")
     commission.add_target_options(p)
     p.set_defaults(func=run)

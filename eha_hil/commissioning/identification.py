@@ -45,6 +45,8 @@ MEASURE_PERIODS = 2
 FRICTION_SPEEDS = (0.025, 0.05, 0.1)         # m/s; above the Stribeck region of an EHA
 FRICTION_CRUISE_S = 0.4
 RAMP_S = 0.3
+GLIDE_SPEED = 0.03                           # m/s, the glides carrying the multisine
+LINE_ACCEL = 0.15                            # m/s^2, each line's acceleration amplitude
 # A cruise's first part still carries the end of the ramp's transient.
 CRUISE_SKIP_S = 0.1
 
@@ -67,8 +69,8 @@ def _move(x: float, target: float, speed: float) -> Glide | None:
     return Glide(x, math.copysign(abs(gap) / (RAMP_S + cruise), gap), RAMP_S, cruise)
 
 
-def identification_plan(cfg: GatewayConfig, centre: float = 0.0, speed: float = 0.03,
-                        line_accel: float = 0.15) -> IdentificationPlan:
+def identification_plan(cfg: GatewayConfig, centre: float = 0.0, speed: float = GLIDE_SPEED,
+                        line_accel: float = LINE_ACCEL) -> IdentificationPlan:
     """The test as one reference; refused if any of it would leave the soft limits."""
     if not speed > 0:
         raise ConfigError("--speed", f"must be > 0, got {speed}")
