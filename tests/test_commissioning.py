@@ -294,3 +294,14 @@ def test_fit_model_in_the_eigenbasis_equals_the_zero_order_hold_of_the_check(zet
     f = np.array([0.5, 7.0, 19.0, 40.0])
     reference = fr.plant_response(ident.model_plant(20.0, 120.0, zeta), 1e-3, delay, f)
     assert np.allclose(ident.model_response(params, f, 1e-3), reference, rtol=1e-8)
+
+
+@pytest.mark.slow
+def test_step_test_agrees_with_simulate_on_the_plant_spec_steps(capsys):
+    out = cli_json(capsys, "step-test", "--demo", "--lockstep")
+    offline = cli_json(capsys, "simulate", "--scenario", "step", "--delay", "0.0002")
+    (run,) = out["runs"]
+    assert run["complete"] and [s["t_start"] for s in run["steps"]] == [1.0, 4.0, 7.0]
+    for ours, theirs in zip(run["steps"], offline["steps"]):
+        assert ours["settling_time_s"] == pytest.approx(theirs["settling_time_s"], rel=0.1)
+        assert ours["overshoot_pct"] == pytest.approx(theirs["overshoot_pct"], abs=1.0)
