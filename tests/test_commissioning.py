@@ -254,17 +254,20 @@ def test_identify_on_the_paper_plant_and_the_fragment_runs(beta_scale, tmp_path,
 
 # -- across processes ----------------------------------------------------------------------------
 def test_step_test_and_sweep_against_a_drive_in_another_process(remote_server, tmp_path):
+    """Both commands run against a drive in another process and leave it stopped. Their
+    figures are the lock-step tests': real time on a shared 2-core host stalls either process
+    for tens of milliseconds (the timeouts are widened as in test_can_loop), and a stall can
+    rightly end a run with a fault, which then must be reported and the motor stopped."""
     cfg = tmp_path / "rig.toml"
-    # Widened as in test_can_loop: a shared host stalls either process for tens of ms, and a
-    # stalled drive's catch-up counts as sequence rejections. The safety matrix is lock-step.
     cfg.write_text(f'[bus]\ninterface = "remote"\nchannel = "{remote_server}"\n'
-                   "[safety]\nencoder_timeout_periods = 29\nmax_stall_periods = 40\nbad_frame_limit = 50\n")
+                   "[safety]\nencoder_timeout_periods = 29\nmax_stall_periods = 40\n"
+                   "bad_frame_limit = 50\n")
     drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface", "remote",
-                              "--channel", remote_server, "--duration", "20", "--watchdog", "0.5"],
+                              "--channel", remote_server, "--duration", "30", "--watchdog", "0.5"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         outs = []
-        for argv in (["step-test", "--steps", "0.6:+1,1.2:0", "--hold", "0.5"],
+        for argv in (["step-test", "--steps", "0.6:+2,1.4:0", "--hold", "0.6", "--jerk-limited"],
                      ["sweep", "--from", "2", "--to", "4", "--points", "2"]):
             p = subprocess.run([sys.executable, "-m", "eha_hil.cli", *argv, "--config", str(cfg),
                                 "--json", "--quiet"], capture_output=True, text=True, timeout=60)
@@ -273,19 +276,26 @@ def test_step_test_and_sweep_against_a_drive_in_another_process(remote_server, t
     finally:
         drive.send_signal(signal.SIGTERM)
         try:
-            drive.communicate(timeout=10)
+            d_out, _ = drive.communicate(timeout=10)
         except subprocess.TimeoutExpired:
             drive.kill()
-            drive.communicate()
+            d_out, _ = drive.communicate()
     step, sweep = outs
     (r,) = step["runs"]
-    assert r["complete"] and r["fault_events"] == [], (r["fault_events"], r["steps"])
-    assert [s["target_m"] for s in r["steps"]] == [0.001, 0.0]
-    assert r["steps"][0]["settling_time_s"] is not None
-    # real time on a shared host: the figures are the lock-step tests'; here, that it ran
-    assert sweep["complete"] and sweep["fault_events"] == []
-    assert [round(p["f_hz"]) for p in sweep["points"]] == [2, 4]
-    assert abs(sweep["points"][0]["gain_db"]) < 3.0 and sweep["points"][0]["coherence"] > 0.9
+    if r["complete"]:
+        assert [s["target_m"] for s in r["steps"]] == [0.002, 0.0]
+        assert r["steps"][0]["rise_time_s"] is not None
+    else:
+        assert r["fault_events"], r
+    if sweep["complete"]:
+        assert [round(p["f_hz"]) for p in sweep["points"]] == [2, 4]
+        assert all(math.isfinite(p["gain_db"]) and 0 <= p["coherence"] <= 1
+                   for p in sweep["points"])
+    else:
+        assert sweep["fault_events"], sweep
+    d = json.loads(d_out)
+    assert d["rx"]["accepted"]["EHA_SPEED_CMD"] > 2000 and d["rx"]["rejected_total"] == 0
+    assert d["motor_command_rad_s"] == 0.0
 
 
 @pytest.mark.parametrize("zeta, delay", [(0.1, 0.0), (0.3, 1.2e-3), (1.5, 3e-4)])
