@@ -41,13 +41,6 @@ class Schedule(Reference):
         return ref.sample(min(t - start, duration) if i == len(self.segments) - 1
                           else t - start)
 
-    def steps(self, t_final: float | None = None):
-        out = []
-        for start, (_, ref) in zip(self.starts, self.segments):
-            out += [s._replace(t_start=s.t_start + start, t_end=s.t_end + start)
-                    for s in ref.steps()]
-        return out
-
 
 @dataclass(frozen=True)
 class Hold(Reference):
