@@ -92,6 +92,7 @@ class Excitation:
     status: dict[str, np.ndarray]
     duration_s: float
     stopped: bool
+    reached_s: float          # the latest excitation time the gateway followed
 
     @property
     def gateway(self) -> Gateway:
@@ -99,9 +100,9 @@ class Excitation:
 
     @property
     def complete(self) -> bool:
-        t_scn, _, _ = self.samples()
-        return (not self.stopped and not self.gateway.fault_events and t_scn.size > 0
-                and t_scn[-1] >= self.duration_s - 2 * self.gateway.ts)
+        """Followed to its end, not stopped, no fault."""
+        return (not self.stopped and not self.gateway.fault_events
+                and self.reached_s >= self.duration_s)
 
     def samples(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(excitation time at each sample, position, reference there) while controlled."""
@@ -175,7 +176,8 @@ def run(target: Target, cfg: GatewayConfig, reference: Reference, stop: threadin
     period = cfg.timing.period
 
     def check(gateway: Gateway) -> None:
-        if stop.is_set() or gateway.state == GatewayState.FAULT or watched.latest >= duration + 2 * period:
+        if (stop.is_set() or gateway.state == GatewayState.FAULT
+                or watched.latest >= duration + 2 * period):
             end.set()
         if progress is not None:
             progress.show(int(max(watched.latest, 0.0) / period), gateway.state.name)
@@ -217,4 +219,5 @@ def run(target: Target, cfg: GatewayConfig, reference: Reference, stop: threadin
             done.set()
     if progress is not None:
         progress.show(int(duration / period), "", force=True)
-    return Excitation(result, tap.arrays(), duration, stopped=stop.is_set())
+    return Excitation(result, tap.arrays(), duration, stopped=stop.is_set(),
+                      reached_s=watched.latest)
