@@ -100,9 +100,9 @@ def target(args: argparse.Namespace, s: RunSettings) -> Target:
     overrides = {} if args.noise is None else {"encoder_noise": args.noise}
     timing = s.gateway.timing
     drive = DriveConfig(period_s=timing.period, timing=timing.drive_timing, seed=args.seed)
-    return Target("lockstep" if args.lockstep else "realtime", plant=plant_config(args, **overrides),
-                  drive=drive, faults=tuple(parse_fault(spec) for spec in args.inject),
-                  dbc=s.dbc)
+    return Target("lockstep" if args.lockstep else "realtime",
+                  plant=plant_config(args, **overrides), drive=drive,
+                  faults=tuple(parse_fault(spec) for spec in args.inject), dbc=s.dbc)
 
 
 def with_controller(cfg: GatewayConfig, controller: str) -> GatewayConfig:

@@ -2,8 +2,8 @@
 
 A closed-loop test through the gateway (the ESO controller with the nominal g0, and if its
 fit is poor once more with half of it; every safety check on): two glides at ``--speed``
-with a multisine on top, then glides at 25, 50 and 100 mm/s for the force map. It reports, each with its standard deviation
-(one sigma) and the residual of its fit:
+with a multisine on top, then glides at 25, 50 and 100 mm/s for the force map. It reports,
+each with its standard deviation (one sigma) and the residual of its fit:
 
 - g0, the input gain as the ESO sees it: jerk per rad/s of command, at high frequency;
 - the hydraulic natural frequency and its damping;
@@ -190,7 +190,8 @@ def print_table(r: dict) -> None:
             continue
         out.write(f"  {label:30} {e['value'] * scale:10.4g} {unit:16} +- {e['std'] * scale:.2g}\n")
     fit = r["fit"]
-    out.write(f"  fit: dynamics {fit['dynamics_rms_db']:.2f} dB / {fit['dynamics_rms_deg']:.1f} deg "
+    out.write(f"  fit: dynamics {fit['dynamics_rms_db']:.2f} dB / "
+              f"{fit['dynamics_rms_deg']:.1f} deg "
               f"rms over {fit['dynamics_lines']} lines; force map "
               f"{commission.fmt(fit['friction_rms_n'], '.2f', ' N')} rms over "
               f"{fit['friction_points']} pressure frames\n")
