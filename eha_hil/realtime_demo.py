@@ -44,6 +44,7 @@ import can
 import numpy as np
 
 from eha_hil.clock import MonotonicClock
+from eha_hil.control.references import Reference
 from eha_hil.gateway import FaultEvent, Gateway, GatewayConfig
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.recorder import CycleRecorder
@@ -242,11 +243,13 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
                       dbc: str | Path | None = None, stop: threading.Event | None = None,
                       spin_s: float = 0.0, faults: list[FaultSpec] | None = None,
                       real_time: bool = True,
-                      after_cycle: Callable[[Gateway], None] | None = None
-                      ) -> RealtimeDemoResult:
+                      after_cycle: Callable[[Gateway], None] | None = None,
+                      reference: Reference | None = None,
+                      on_start: Callable[[Gateway], None] | None = None) -> RealtimeDemoResult:
     """Gateway and simulated drive in two threads, each on its own clock, virtual bus;
     ``real_time``: both threads SCHED_FIFO where granted (see the module docstring);
-    ``after_cycle(gateway)`` after each gateway cycle (the event log)."""
+    ``after_cycle(gateway)`` after each gateway cycle (the event log); ``reference`` replaces
+    the configured scenario; ``on_start(gateway)`` once the stability check has passed."""
     from eha_hil.busio import BusIO
 
     schema = load_schema(dbc)
@@ -260,8 +263,11 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         log = _start_log(stack, lambda: can.Bus(interface="virtual", channel=channel), log_path)
         gw_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
         drive_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
-        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16))
+        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
+                          reference=reference)
         stability = gateway.check_stability()
+        if on_start is not None:
+            on_start(gateway)
         drive_clock, gw_clock = MonotonicClock(spin_s), MonotonicClock(spin_s)
         drive_thread = _DriveThread(
             lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,

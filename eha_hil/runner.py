@@ -32,6 +32,7 @@ import numpy as np
 from eha_hil.busio import BusConfig, BusIO, open_bus
 from eha_hil.clock import MonotonicClock, SimClock
 from eha_hil.config import ConfigError
+from eha_hil.control.references import Reference
 from eha_hil.control.stability import StabilityReport
 from eha_hil.gateway import Gateway, GatewayConfig
 from eha_hil.metrics import SINE_SKIP_S, rms, step_metrics
@@ -202,12 +203,14 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                  on_cycle: Callable[[int, Gateway, DriveNode], None] | None = None,
                  stop: threading.Event | None = None,
                  faults: list[FaultSpec] | None = None,
-                 after_cycle: Callable[[Gateway], None] | None = None) -> RunResult:
+                 after_cycle: Callable[[Gateway], None] | None = None,
+                 reference: Reference | None = None) -> RunResult:
     """Gateway and drive over the virtual bus in simulated time (see the module docstring).
 
     ``transport_delay`` (default: the gateway's model of it) is from a deadline to the command
     acting in the drive. ``on_cycle`` is called before each gateway cycle (fault injection),
-    ``after_cycle`` after it (event log).
+    ``after_cycle`` after it (event log). ``reference`` replaces the configured scenario
+    (:class:`~eha_hil.gateway.Gateway`).
     """
     ts = gw_cfg.timing.period
     delay = gw_cfg.timing.transport_delay_s if transport_delay is None else transport_delay
@@ -231,7 +234,8 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
             stack.callback(log.close)
         drive = DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send, start_time=0.0,
                           injector=_injector(faults, drive_cfg))
-        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16))
+        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
+                          reference=reference)
         stability = gateway.check_stability()
         t = 0.0
         try:
@@ -288,13 +292,15 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
                 dbc: str | Path | None = None, axis: int = 0,
                 on_start: Callable[[Gateway], None] | None = None,
                 after_cycle: Callable[[Gateway], None] | None = None,
-                before_shutdown: Callable[[Gateway], None] | None = None) -> RunResult:
+                before_shutdown: Callable[[Gateway], None] | None = None,
+                reference: Reference | None = None) -> RunResult:
     """The gateway against whatever drive is on the configured bus, until ``stop``.
 
     The loop's thread gets the real time ``gw_cfg.timing`` asks for (:mod:`eha_hil.realtime`;
     a ``required`` request refused raises ConfigError before the first cycle).
     ``after_cycle(gateway)`` runs after each cycle in the loop's thread (watchdog, status,
     event log: eha_hil.service), ``before_shutdown(gateway)`` before the shutdown frames.
+    ``reference`` replaces the configured scenario.
     """
     schema = load_schema(dbc, axis)
     protocol = Protocol(schema)
@@ -308,7 +314,7 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
         bus = open_bus(bus_cfg, rx_ids)
         stack.callback(bus.shutdown)
         gateway = Gateway(gw_cfg, protocol, BusIO(bus), CycleRecorder(capacity),
-                          bitrate=bus_cfg.bitrate)
+                          bitrate=bus_cfg.bitrate, reference=reference)
         stability = gateway.check_stability()
         # Frames that queued while the check ran are history, not feedback.
         flushed = len(drain(bus, limit=1_000_000))
