@@ -15,6 +15,8 @@ from eha_hil.control.references import StepSegment
 SETTLING_BAND = 0.02      # +-2 % of the step size
 STEADY_WINDOW_S = 0.2     # steady-state error: mean |e| over the last 0.2 s before the next step
 SINE_SKIP_S = 1.0         # sine metrics start after the start-up peaking
+SKIPPED_SCENARIOS = ("sine", "hold")   # scenarios whose metrics start after SINE_SKIP_S
+COMMAND_HF_CUTOFF_HZ = 20.0  # command_hf_rms: what a 2nd-order zero-phase low-pass at 20 Hz removes
 
 
 def rms(x: np.ndarray) -> float:
@@ -69,5 +71,31 @@ def step_metrics(t: np.ndarray, x: np.ndarray, seg: StepSegment) -> StepMetrics:
 
 
 def tracking_window(t: np.ndarray, scenario: str) -> np.ndarray:
-    """Samples that count for RMS/max error: after 1 s for the sine, the whole run otherwise."""
-    return t >= SINE_SKIP_S if scenario == "sine" else np.ones_like(t, dtype=bool)
+    """Samples that count for RMS/max error: after 1 s for sine and hold, the whole run otherwise."""
+    return t >= SINE_SKIP_S if scenario in SKIPPED_SCENARIOS else np.ones_like(t, dtype=bool)
+
+
+def command_hf_rms(t: np.ndarray, command: np.ndarray, rate_hz: float,
+                   cutoff_hz: float = COMMAND_HF_CUTOFF_HZ) -> float:
+    """RMS of the command minus its zero-phase low-pass, over the samples after 1 s.
+
+    The low-pass is a 2nd-order Butterworth at ``cutoff_hz`` run forwards and backwards
+    (``scipy.signal.sosfiltfilt``: zero phase, so the slow part cancels exactly and what is
+    left is the content above the cutoff: the chatter a pump hears). It filters the whole
+    record, so the first second only serves as the filter's run-in. NaN when no sample is
+    after 1 s or the record is too short for the filter.
+    """
+    from scipy.signal import butter, sosfiltfilt
+
+    sel = t >= SINE_SKIP_S
+    sos = butter(2, cutoff_hz, fs=rate_hz, output="sos")
+    if not sel.any() or command.size <= 3 * (2 * sos.shape[0] + 1):
+        return math.nan
+    slow = sosfiltfilt(sos, command)
+    return rms((command - slow)[sel])
+
+
+def position_peak_to_peak(t: np.ndarray, x: np.ndarray) -> float:
+    """max - min of the position over the samples after 1 s (NaN when there is none)."""
+    xs = x[t >= SINE_SKIP_S]
+    return float(np.ptp(xs)) if xs.size else math.nan

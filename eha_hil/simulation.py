@@ -25,7 +25,8 @@ from eha_hil.control.gains import GainPreset, preset_for
 from eha_hil.control.limits import CommandLimits
 from eha_hil.control.references import SCENARIOS, JerkLimits, Reference, scenario_reference
 from eha_hil.control.stability import StabilityReport, hydraulic_plant
-from eha_hil.metrics import StepMetrics, rms, step_metrics, tracking_window
+from eha_hil.metrics import (StepMetrics, command_hf_rms, position_peak_to_peak, rms, step_metrics,
+                             tracking_window)
 from sim_target.encoder import Encoder
 from sim_target.plant import EHAPlant, PlantConfig
 
@@ -147,12 +148,17 @@ class SimulationResult:
             "max_error_m": _finite_or_none(max_e),
             "max_abs_command_rad_s": float(np.max(np.abs(self.command))) if self.command.size
             else None,
+            "command_hf_rms_rad_s": None if self.diverged_at is not None else _finite_or_none(
+                command_hf_rms(self.t, self.command, cfg.rate_hz)),
             "duration_s": cfg.duration,
             "delay_s": cfg.delay,
             "wall_time_s": self.wall_time_s,
         }
         if cfg.scenario == "step":
             out["steps"] = [s.as_dict() for s in self.steps()]
+        if cfg.scenario == "hold":
+            out["position_pp_m"] = None if self.diverged_at is not None else _finite_or_none(
+                position_peak_to_peak(self.t, self.xp))
         return out
 
 
@@ -212,7 +218,7 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
             xp_rec[k], xv_rec[k], pa_rec[k], pb_rec[k] = state.xp, state.xv, state.PA, state.PB
             u_rec[k] = u
             if xhat_rec is not None:
-                xhat_rec[k] = controller.observer.xhat
+                xhat_rec[k] = controller.estimates()
                 kd_rec[k] = controller.kd
                 w_rec[k] = controller.unlimited_command
             else:

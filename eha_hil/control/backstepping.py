@@ -36,6 +36,7 @@ from eha_hil.config import ConfigError, require_choice, require_non_negative, re
 
 from .base import PositionController
 from .eso import OBSERVER_FORMS, make_observer
+from .friction import FrictionFeedforward
 from .limits import CommandLimits
 from .references import RefSample
 
@@ -57,13 +58,19 @@ class ESOGains:
     nu2: float = 1.0
     kd_max: float = math.inf     # cap on the nonlinear damping gain [1/s]
     damping: str = "sqrt"
+    # Options beyond the paper (off in the ``paper`` preset; each module says why):
+    friction: FrictionFeedforward | None = None   # known friction jerk along the reference
+    disturbance_rate: bool = False   # ESO with a disturbance-rate state (discrete observer only)
+    command_filter_hz: float = 0.0   # first-order low-pass on the command [Hz] (0: none)
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
         require_choice("damping", self.damping, DAMPING_READINGS)
+        if self.disturbance_rate and self.observer != "discrete":
+            raise ConfigError("disturbance_rate", "is an option of the discrete observer")
         for name in ("wo", "k1", "k2", "k3"):
             require_positive(name, getattr(self, name))
-        for name in ("kd1", "kd2", "nu1", "nu2"):
+        for name in ("kd1", "kd2", "nu1", "nu2", "command_filter_hz"):
             require_non_negative(name, getattr(self, name))
         if not self.kd_max >= 0:
             raise ConfigError("kd_max", f"must be >= 0 (inf for no cap), got {self.kd_max!r}")
@@ -90,9 +97,14 @@ class ESOBacksteppingController(PositionController):
         require_positive("g0", g0)
         self.gains = gains
         self.g0 = g0
-        self.observer = make_observer(g0, gains.wo, ts, model_delay, gains.observer)
+        self.observer = make_observer(g0, gains.wo, ts, model_delay, gains.observer,
+                                      gains.disturbance_rate)
         self.kd = 0.0
         self._frozen_kd: float | None = None
+        fc = gains.command_filter_hz
+        # Share of the step towards the law's command each period (1: no filter).
+        self._filter_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * ts) if fc > 0 else 1.0
+        self._forced_moving: bool | None = None
 
     def reset(self, y0: float, u0: float = 0.0) -> None:
         self.observer.reset(y0, u0)
@@ -100,10 +112,14 @@ class ESOBacksteppingController(PositionController):
         self.kd = self.gains.damping_gain(0.0, -self.g0 * u0)
         self.unlimited_command = u0
 
-    def law(self, xhat, ref: RefSample) -> tuple[float, float]:
-        """Eq. 28: the unlimited command and the damping gain used."""
+    def law(self, xhat, ref: RefSample, known_jerk: float = 0.0) -> tuple[float, float]:
+        """Eq. 28: the unlimited command and the damping gain used.
+
+        ``known_jerk`` is the part of the lumped disturbance a model gives (friction
+        feedforward): removed beside the estimate ``d``, which is then only the remainder.
+        """
         g = self.gains
-        x1, x2, x3, d = xhat
+        x1, x2, x3, d = xhat[:4]
         r, r1, r2, r3 = ref
         k1, k2 = g.k1, g.k2
         e1 = x1 - r
@@ -113,13 +129,24 @@ class ESOBacksteppingController(PositionController):
         x2d_ddot = -k1 * (x3 - r2) + r3
         x3d_dot = -k2 * (x3 - x2d_dot) + x2d_ddot
         kd = g.damping_gain(e1, d) if self._frozen_kd is None else self._frozen_kd
-        return (-(g.k3 + kd) * e3 + x3d_dot - d) / self.g0, kd
+        return (-(g.k3 + kd) * e3 + x3d_dot - d - known_jerk) / self.g0, kd
 
     def step(self, y: float | None, ref: RefSample, age: float = 0.0) -> float:
+        if self.gains.disturbance_rate:
+            moving = (ref.dx != 0.0 or ref.ddx != 0.0 or ref.dddx != 0.0
+                      if self._forced_moving is None else self._forced_moving)
+            self.observer.use_rate(moving)
         xhat = self.observer.update(y, age)
-        w, self.kd = self.law(xhat, ref)
+        known = self.gains.friction.jerk(ref) if self.gains.friction is not None else 0.0
+        w, self.kd = self.law(xhat, ref, known)
+        if self._filter_alpha < 1.0:
+            # The filter's state is the command sent last: the observer sees what is sent,
+            # so it knows the filter and the limits after it (no windup).
+            w = self.last_command + self._filter_alpha * (w - self.last_command)
         u = self._limit(w, float(xhat[0]))
-        self.observer.commit(u)
+        # The observer's input is the command plus the known jerk in command units: it
+        # predicts with both, so its d estimates only what the model misses.
+        self.observer.commit(u + known / self.g0)
         self.last_command = u
         return u
 
@@ -127,13 +154,17 @@ class ESOBacksteppingController(PositionController):
         self.observer.skip(periods)
 
     def estimates(self) -> tuple[float, float, float, float]:
-        return tuple(float(v) for v in self.observer.xhat)
+        return tuple(float(v) for v in self.observer.xhat[:4])
 
     # -- linearisation ------------------------------------------------------------------------
     def state_vector(self) -> np.ndarray:
-        return self.observer.state_vector()
+        v = self.observer.state_vector()
+        return np.append(v, self.last_command) if self._filter_alpha < 1.0 else v
 
     def load_state_vector(self, v: np.ndarray) -> None:
+        if self._filter_alpha < 1.0:
+            self.last_command = float(v[-1])
+            v = v[:-1]
         self.observer.load_state_vector(v)
 
     def kd_range(self, e1_bound: float, d_bound: float) -> tuple[float, float]:
@@ -150,13 +181,18 @@ class ESOBacksteppingController(PositionController):
             values = list(np.geomspace(lo, hi, count))
         else:
             values = [0.0] + list(np.geomspace(max(hi * 1e-3, 1e-6), hi, count - 1))
-        return [(f"kd={kd:.4g}", self._frozen(kd)) for kd in values]
+        if not self.gains.disturbance_rate:
+            return [(f"kd={kd:.4g}", self._frozen(kd)) for kd in values]
+        # Both observer modes: with the rate state (reference moving) and without (at rest).
+        return [(f"kd={kd:.4g}, {'moving' if moving else 'at rest'}", self._frozen(kd, moving))
+                for moving in (True, False) for kd in values]
 
     @contextlib.contextmanager
-    def _frozen(self, kd: float):
-        saved = self._frozen_kd
+    def _frozen(self, kd: float, moving: bool | None = None):
+        saved = self._frozen_kd, self._forced_moving
         self._frozen_kd = float(kd)
+        self._forced_moving = moving
         try:
             yield
         finally:
-            self._frozen_kd = saved
+            self._frozen_kd, self._forced_moving = saved

@@ -22,6 +22,21 @@ the loop's transport delay: a command committed at step k acts from ``k*Ts + del
     the paper reproduction at 100 kHz. Samples must be fresh (age 0).
 
 A missing measurement turns an update into a pure prediction.
+
+Disturbance rate (option of the discrete form, ``disturbance_rate=True``)
+    One state more, ``x = [x1, x2, x3, d, r]`` with ``dd = r, dr = 0``: the "generalized ESO" of
+    Miklosovic & Gao (ACC 2006, the paper above, section 4) and the high-order ESO of Godbole,
+    Kolhe & Talole, "Performance analysis of generalized extended state observer in tackling
+    sinusoidal disturbances", IEEE TCST 21(6), 2013. Why: on the realistic plant the lumped
+    disturbance of a sine is large (chamber B held by the charge circuit halves the real input
+    gain, and the oil compression by the piston speed adds to it: several hundred m/s^3) and
+    changes all the time; a constant-d model estimates a ramp with a lag of about ``5/wo``
+    times its rate, which the loop turns into a tracking error in phase with it. With the rate
+    state a ramp is estimated without lag. All five poles sit at ``z = exp(-wo*Ts)``.
+    At rest the rate state is a second integral action against stiction: the stick-slip limit
+    cycle grows from about 12 to about 50 um peak to peak. ``use_rate(False)`` (the controller
+    calls it while the reference stands still) zeroes the rate and corrects with the gain of
+    the four-state observer, with the same poles: at rest the observer is the plain one.
 """
 
 from __future__ import annotations
@@ -55,7 +70,7 @@ def current_observer_gain(phi: np.ndarray, pole: float) -> np.ndarray:
     scale = np.diag([ts**i for i in range(n)])
     inv_scale = np.diag([ts**-i for i in range(n)])
     phi_s = scale @ phi @ inv_scale
-    c1 = C_OUT @ phi_s
+    c1 = phi_s[:1, :]     # C Phi, C measuring the first state
     obs = np.vstack([c1 @ np.linalg.matrix_power(phi_s, i) for i in range(n)])
     coeffs = np.poly([pole] * n)
     char_phi = sum(c * np.linalg.matrix_power(phi_s, n - i) for i, c in enumerate(coeffs))
@@ -91,6 +106,19 @@ def chain_step(x1: float, x2: float, x3: float, d: float, u: float, g0: float, h
             d)
 
 
+def chain_step_rate(x1: float, x2: float, x3: float, d: float, r: float, u: float, g0: float,
+                    h: float) -> tuple[float, float, float, float, float]:
+    """As :func:`chain_step` with the disturbance ramping at ``r``: dd = r, r constant."""
+    j = g0 * u + d
+    hh = h * h
+    hhh = hh * h
+    return (x1 + h * x2 + 0.5 * hh * x3 + hhh / 6.0 * j + hhh * h / 24.0 * r,
+            x2 + h * x3 + 0.5 * hh * j + hhh / 6.0 * r,
+            x3 + h * j + 0.5 * hh * r,
+            d + h * r,
+            r)
+
+
 class DiscreteESO:
     """Current-observer ESO on the instants the samples were taken (see the module docstring)."""
 
@@ -99,20 +127,38 @@ class DiscreteESO:
     # two periods.
     PROBE_COMMANDS = 3
 
-    def __init__(self, g0: float, wo: float, ts: float, delay: float = 0.0):
+    def __init__(self, g0: float, wo: float, ts: float, delay: float = 0.0,
+                 disturbance_rate: bool = False):
         _check_bandwidth(wo)
         self.g0, self.wo, self.ts, self.delay = g0, wo, ts, delay
-        a, b = integrator_chain(4, 2)
+        self.n = 5 if disturbance_rate else 4
+        a, b = integrator_chain(self.n, 2)
         self.phi, gammas = zoh_delayed(a, b * g0, ts, delay)
         self.gamma = np.hstack(gammas)
         self.gain = current_observer_gain(self.phi, math.exp(-wo * ts))
         self._l = tuple(float(v) for v in self.gain)
-        self.f = (np.eye(4) - np.outer(self.gain, C_OUT[0])) @ self.phi
+        c_out = np.eye(1, self.n)[0]
+        self.f = (np.eye(self.n) - np.outer(self.gain, c_out)) @ self.phi
+        self._step = chain_step_rate if disturbance_rate else chain_step
+        self._l_moving = self._l
+        if disturbance_rate:   # the four-state gain, for use_rate(False)
+            phi4, _ = zoh_delayed(*integrator_chain(4, 2), ts, 0.0)
+            self._l_rest = tuple(float(v) for v in current_observer_gain(
+                phi4, math.exp(-wo * ts))) + (0.0,)
+        self.rate_active = disturbance_rate
         self.reset(0.0)
+
+    def use_rate(self, active: bool) -> None:
+        """Estimate the disturbance rate (True) or hold it at zero (False); see the module doc."""
+        if self.n == 4 or active == self.rate_active:
+            return
+        self.rate_active = active
+        self._l = self._l_moving if active else self._l_rest
 
     def reset(self, y: float, u: float = 0.0) -> None:
         """Start at rest at the measured position, as if ``u`` had always been applied."""
-        self._xs = (y, 0.0, 0.0, -self.g0 * u)   # estimate at the last sample instant
+        # estimate at the last sample instant
+        self._xs = (y, 0.0, 0.0, -self.g0 * u) + (0.0,) * (self.n - 4)
         self._t_sample = 0.0
         self._now = 0.0
         self._u_before = u                       # command in force before the schedule
@@ -125,13 +171,13 @@ class DiscreteESO:
         return the estimate predicted to now."""
         if self._regular_pattern:
             self._rebuild_pattern(age)
+        if self.n == 5 and not self.rate_active:
+            self._xs = (*self._xs[:4], 0.0)
         t_sample = self._now - age
         if y is not None and t_sample >= self._t_sample - 1e-12:
-            x1, x2, x3, d = self._propagate(self._xs, self._t_sample, t_sample)
-            innovation = y - x1
-            l1, l2, l3, l4 = self._l
-            self._xs = (x1 + l1 * innovation, x2 + l2 * innovation, x3 + l3 * innovation,
-                        d + l4 * innovation)
+            x = self._propagate(self._xs, self._t_sample, t_sample)
+            innovation = y - x[0]
+            self._xs = tuple(xi + li * innovation for xi, li in zip(x, self._l))
             self._t_sample = t_sample
             self._forget_before(t_sample)
         self.xhat = self._propagate(self._xs, self._t_sample, self._now)
@@ -154,19 +200,18 @@ class DiscreteESO:
         """The chain from ``t0`` to ``t1`` under the commands in force on the way."""
         u = self._u_before
         t = t0
-        x1, x2, x3, d = x
-        g0 = self.g0
+        g0, step = self.g0, self._step
         for t_act, u_next in self._schedule:
             if t_act <= t:
                 u = u_next
                 continue
             if t_act >= t1:
                 break
-            x1, x2, x3, d = chain_step(x1, x2, x3, d, u, g0, t_act - t)
+            x = step(*x, u, g0, t_act - t)
             t, u = t_act, u_next
         if t1 > t:
-            x1, x2, x3, d = chain_step(x1, x2, x3, d, u, g0, t1 - t)
-        return x1, x2, x3, d
+            x = step(*x, u, g0, t1 - t)
+        return x
 
     def _forget_before(self, t: float) -> None:
         """Commands acting by ``t`` are history: the last of them is the one in force."""
@@ -187,8 +232,8 @@ class DiscreteESO:
         return np.array([*self._xs, *commands])
 
     def load_state_vector(self, v: np.ndarray) -> None:
-        self._xs = tuple(float(x) for x in v[:4])
-        self._probe_commands = [float(u) for u in v[4:]]
+        self._xs = tuple(float(x) for x in v[:self.n])
+        self._probe_commands = [float(u) for u in v[self.n:]]
         self._regular_pattern = True
 
     def _rebuild_pattern(self, age: float) -> None:
@@ -265,9 +310,12 @@ class ContinuousESO:
 
 
 def make_observer(g0: float, wo: float, ts: float, delay: float = 0.0,
-                  form: str = "discrete") -> DiscreteESO | ContinuousESO:
+                  form: str = "discrete", disturbance_rate: bool = False
+                  ) -> DiscreteESO | ContinuousESO:
     if form == "discrete":
-        return DiscreteESO(g0, wo, ts, delay)
+        return DiscreteESO(g0, wo, ts, delay, disturbance_rate)
+    if disturbance_rate:
+        raise ValueError("the disturbance-rate state is an option of the discrete observer")
     if form == "continuous":
         return ContinuousESO(g0, wo, ts, delay)
     raise ValueError(f"observer form must be one of {OBSERVER_FORMS}, got {form!r}")

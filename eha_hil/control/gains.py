@@ -7,10 +7,12 @@ behaves like the paper at update rates near 100 kHz. The rate presets follow one
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 from .backstepping import ESOGains
+from .friction import FrictionFeedforward
 from .pid import PIDGains
 
 
@@ -51,8 +53,19 @@ DAMPING_D_AT_CAP = 1000.0     # m/s^3: kd reaches its cap at this lumped disturb
 DAMPING_CAP_TS = 0.65
 
 
-def design_for_rate(rate_hz: float) -> GainPreset:
-    """Gains for a loop at ``rate_hz`` that keep the paper's structure (see the rule above)."""
+# The ``-plus`` presets (issue 12) add the options beyond the paper's structure: friction
+# feedforward with plant-spec.md's model, the disturbance-rate state while the reference moves,
+# and a first-order command low-pass at 200 Hz against the encoder quantum amplified by the
+# observer (seen by the observer: it is part of what is sent). The disturbance part of the
+# nonlinear damping is cut to 1 % of its rate value: with the rate state d is estimated well,
+# and kd driven by it only amplified the quantisation noise (cap and e1 part as above).
+PLUS_COMMAND_FILTER_HZ = 200.0
+PLUS_KD2_SHARE = 0.01
+
+
+def design_for_rate(rate_hz: float, plus: bool = False) -> GainPreset:
+    """Gains for a loop at ``rate_hz`` that keep the paper's structure (see the rule above);
+    ``plus``: with the options beyond it (the ``-plus`` presets)."""
     if not (rate_hz > 0 and math.isfinite(rate_hz)):
         raise ValueError(f"loop rate must be a finite number > 0, got {rate_hz}")
     fs = rate_hz
@@ -63,12 +76,20 @@ def design_for_rate(rate_hz: float) -> GainPreset:
                    kd1=DAMPING_KD1, nu1=DAMPING_NU1, kd2=kd_max / DAMPING_D_AT_CAP, nu2=1.0,
                    kd_max=kd_max, damping="sqrt")
     name = f"{rate_hz / 1000:g}khz" if rate_hz % 1000 == 0 else f"{rate_hz:g}hz"
-    return GainPreset(name, eso, PAPER.pid, rate_hz,
-                      f"designed for {rate_hz:g} Hz by the rate design rule")
+    if not plus:
+        return GainPreset(name, eso, PAPER.pid, rate_hz,
+                          f"designed for {rate_hz:g} Hz by the rate design rule")
+    eso = dataclasses.replace(eso, kd2=eso.kd2 * PLUS_KD2_SHARE, disturbance_rate=True,
+                              friction=FrictionFeedforward(lead=0.0),
+                              command_filter_hz=PLUS_COMMAND_FILTER_HZ)
+    return GainPreset(f"{name}-plus", eso, PAPER.pid, rate_hz,
+                      f"designed for {rate_hz:g} Hz with friction feedforward, the "
+                      "disturbance-rate state and a command filter")
 
 
-PRESETS: dict[str, GainPreset] = {p.name: p for p in (PAPER, design_for_rate(1000.0),
-                                                      design_for_rate(2000.0))}
+PRESETS: dict[str, GainPreset] = {p.name: p for p in (
+    PAPER, design_for_rate(1000.0), design_for_rate(2000.0),
+    design_for_rate(1000.0, plus=True), design_for_rate(2000.0, plus=True))}
 
 
 def preset_for(name: str, rate_hz: float) -> GainPreset:

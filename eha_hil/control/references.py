@@ -234,17 +234,20 @@ class RampHold(Reference):
         return RefSample(x0 + slope * (t - t0), slope, 0.0, 0.0)
 
 
-SCENARIOS = ("sine", "step")
+SCENARIOS = ("sine", "step", "hold")
 STEP_LEVELS = ((0.0, 0.0), (1.0, 0.010), (4.0, -0.010), (7.0, 0.0))
 
 
 def scenario_reference(name: str, *, jerk_limited: bool = False,
                        jerk_limits: JerkLimits | None = None, duration: float = 10.0
                        ) -> Reference:
-    """The scenarios of plant-spec.md: ``sine`` (paper Fig. 3) and the ``step`` sequence."""
+    """The scenarios of plant-spec.md, ``sine`` (paper Fig. 3) and the ``step`` sequence, and
+    ``hold``: rest at the start position (what shows hunting at standstill)."""
     if name == "sine":
         return Sine(duration=duration)
     if name == "step":
         limits = (jerk_limits or JerkLimits()) if jerk_limited else None
         return StepSequence(STEP_LEVELS, duration=duration, jerk_limits=limits)
+    if name == "hold":
+        return StepSequence(STEP_LEVELS[:1], duration=duration)
     raise ValueError(f"unknown scenario {name!r}; known: {', '.join(SCENARIOS)}")
