@@ -62,15 +62,19 @@ class ESOGains:
     friction: FrictionFeedforward | None = None   # known friction jerk along the reference
     disturbance_rate: bool = False   # ESO with a disturbance-rate state (discrete observer only)
     command_filter_hz: float = 0.0   # first-order low-pass on the command [Hz] (0: none)
+    innovation_deadband: float = 0.0  # ESO innovation within +-this is quantisation [m] (0: off)
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
         require_choice("damping", self.damping, DAMPING_READINGS)
         if self.disturbance_rate and self.observer != "discrete":
             raise ConfigError("disturbance_rate", "is an option of the discrete observer")
+        if self.innovation_deadband and self.observer != "discrete":
+            raise ConfigError("innovation_deadband", "is an option of the discrete observer")
         for name in ("wo", "k1", "k2", "k3"):
             require_positive(name, getattr(self, name))
-        for name in ("kd1", "kd2", "nu1", "nu2", "command_filter_hz"):
+        for name in ("kd1", "kd2", "nu1", "nu2", "command_filter_hz",
+                     "innovation_deadband"):
             require_non_negative(name, getattr(self, name))
         if not self.kd_max >= 0:
             raise ConfigError("kd_max", f"must be >= 0 (inf for no cap), got {self.kd_max!r}")
@@ -98,7 +102,7 @@ class ESOBacksteppingController(PositionController):
         self.gains = gains
         self.g0 = g0
         self.observer = make_observer(g0, gains.wo, ts, model_delay, gains.observer,
-                                      gains.disturbance_rate)
+                                      gains.disturbance_rate, gains.innovation_deadband)
         self.kd = 0.0
         self._frozen_kd: float | None = None
         fc = gains.command_filter_hz
@@ -189,10 +193,13 @@ class ESOBacksteppingController(PositionController):
 
     @contextlib.contextmanager
     def _frozen(self, kd: float, moving: bool | None = None):
-        saved = self._frozen_kd, self._forced_moving
+        """The linear part: kd frozen, the observer mode fixed, and the innovation deadband
+        open, as it is for innovations beyond it."""
+        saved = self._frozen_kd, self._forced_moving, self.observer.deadband
         self._frozen_kd = float(kd)
         self._forced_moving = moving
+        self.observer.deadband = 0.0
         try:
             yield
         finally:
-            self._frozen_kd, self._forced_moving = saved
+            self._frozen_kd, self._forced_moving, self.observer.deadband = saved

@@ -23,6 +23,16 @@ the loop's transport delay: a command committed at step k acts from ``k*Ts + del
 
 A missing measurement turns an update into a pure prediction.
 
+Innovation deadband (option of the discrete form, ``deadband``)
+    A quantisation-aware update: a sample only says the position lies within half a count of
+    it, so an innovation inside ``+-deadband`` (half the count) is consistent with the
+    prediction and corrects nothing; a larger one corrects by its excess over the band (the
+    distance of the prediction to the interval the sample allows, as in set-membership
+    estimation: Schweppe, "Recursive state estimation: unknown but bounded errors and system
+    inputs", IEEE TAC 13(1), 1968). Why: with all four gains acting on every count, the 1 um
+    quantum reached the command as about 2 rad/s RMS above 20 Hz. The stability check takes
+    the linear part (innovations beyond the band, gain 1); inside it the observer predicts.
+
 Disturbance rate (option of the discrete form, ``disturbance_rate=True``)
     One state more, ``x = [x1, x2, x3, d, r]`` with ``dd = r, dr = 0``: the "generalized ESO" of
     Miklosovic & Gao (ACC 2006, the paper above, section 4) and the high-order ESO of Godbole,
@@ -128,9 +138,10 @@ class DiscreteESO:
     PROBE_COMMANDS = 3
 
     def __init__(self, g0: float, wo: float, ts: float, delay: float = 0.0,
-                 disturbance_rate: bool = False):
+                 disturbance_rate: bool = False, deadband: float = 0.0):
         _check_bandwidth(wo)
         self.g0, self.wo, self.ts, self.delay = g0, wo, ts, delay
+        self.deadband = deadband
         self.n = 5 if disturbance_rate else 4
         a, b = integrator_chain(self.n, 2)
         self.phi, gammas = zoh_delayed(a, b * g0, ts, delay)
@@ -177,6 +188,10 @@ class DiscreteESO:
         if y is not None and t_sample >= self._t_sample - 1e-12:
             x = self._propagate(self._xs, self._t_sample, t_sample)
             innovation = y - x[0]
+            if self.deadband:
+                db = self.deadband
+                innovation = innovation - db if innovation > db else (
+                    innovation + db if innovation < -db else 0.0)
             self._xs = tuple(xi + li * innovation for xi, li in zip(x, self._l))
             self._t_sample = t_sample
             self._forget_before(t_sample)
@@ -253,6 +268,7 @@ class ContinuousESO:
     """
 
     form = "continuous"
+    deadband = 0.0      # no innovation deadband (an option of the discrete form)
 
     def __init__(self, g0: float, wo: float, ts: float, delay: float = 0.0):
         _check_bandwidth(wo)
@@ -310,12 +326,13 @@ class ContinuousESO:
 
 
 def make_observer(g0: float, wo: float, ts: float, delay: float = 0.0,
-                  form: str = "discrete", disturbance_rate: bool = False
-                  ) -> DiscreteESO | ContinuousESO:
+                  form: str = "discrete", disturbance_rate: bool = False,
+                  deadband: float = 0.0) -> DiscreteESO | ContinuousESO:
     if form == "discrete":
-        return DiscreteESO(g0, wo, ts, delay, disturbance_rate)
-    if disturbance_rate:
-        raise ValueError("the disturbance-rate state is an option of the discrete observer")
+        return DiscreteESO(g0, wo, ts, delay, disturbance_rate, deadband)
+    if disturbance_rate or deadband:
+        raise ValueError("the disturbance-rate state and the innovation deadband are options "
+                         "of the discrete observer")
     if form == "continuous":
         return ContinuousESO(g0, wo, ts, delay)
     raise ValueError(f"observer form must be one of {OBSERVER_FORMS}, got {form!r}")

@@ -51,6 +51,12 @@ DAMPING_D_AT_CAP = 1000.0     # m/s^3: kd reaches its cap at this lumped disturb
 # hydraulic mode in the loop the bound drops to about 0.8. 0.65 keeps a margin at every delay up
 # to one sample; the stability check verifies the loop over the whole range of kd up to the cap.
 DAMPING_CAP_TS = 0.65
+# Quantisation-aware update (issue 12): an innovation within half the 1 um encoder count of
+# plant-spec.md is what the quantiser hides, not news about the state; correcting with it is
+# what put 2 rad/s of content above 20 Hz on the command. Sine HF 2.07 -> 1.1 rad/s with the
+# tracking error unchanged (tools/robustness.py: no variation worse). For a finer encoder set
+# ``innovation_deadband`` to half its count.
+INNOVATION_DEADBAND = 0.5e-6  # m
 
 
 # The ``-plus`` presets (issue 12) add the options beyond the paper's structure: friction
@@ -58,28 +64,40 @@ DAMPING_CAP_TS = 0.65
 # and a first-order command low-pass at 200 Hz against the encoder quantum amplified by the
 # observer (seen by the observer: it is part of what is sent). The disturbance part of the
 # nonlinear damping is cut to 1 % of its rate value: with the rate state d is estimated well,
-# and kd driven by it only amplified the quantisation noise (cap and e1 part as above).
+# and kd driven by it only amplified the quantisation noise (cap and e1 part as above). The
+# innovation deadband is off there: with the rate state it raised the HF (2.07 -> 2.86 rad/s).
 PLUS_COMMAND_FILTER_HZ = 200.0
 PLUS_KD2_SHARE = 0.01
 
 
-def design_for_rate(rate_hz: float, plus: bool = False) -> GainPreset:
-    """Gains for a loop at ``rate_hz`` that keep the paper's structure (see the rule above);
-    ``plus``: with the options beyond it (the ``-plus`` presets)."""
+VARIANTS = ("", "basic", "plus")
+
+
+def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
+    """Gains for a loop at ``rate_hz`` by the rule above: ``""`` the rate presets (``1khz``:
+    the paper's structure with the quantisation-aware update), ``"basic"`` the paper's structure
+    alone (``1khz-basic``, the rule before issue 12), ``"plus"`` with the options beyond it."""
     if not (rate_hz > 0 and math.isfinite(rate_hz)):
         raise ValueError(f"loop rate must be a finite number > 0, got {rate_hz}")
+    if variant not in VARIANTS:
+        raise ValueError(f"design variant must be one of {VARIANTS}, got {variant!r}")
     fs = rate_hz
     wo = min(OBSERVER_WO_MAX, OBSERVER_WO_TS_MAX * fs)
     k = wo / BACKSTEPPING_WO_OVER_K
     kd_max = DAMPING_CAP_TS * fs - k      # > 0 at every rate: k <= 0.08*fs
     eso = ESOGains(observer="discrete", wo=wo, k1=k, k2=k, k3=k,
                    kd1=DAMPING_KD1, nu1=DAMPING_NU1, kd2=kd_max / DAMPING_D_AT_CAP, nu2=1.0,
-                   kd_max=kd_max, damping="sqrt")
+                   kd_max=kd_max, damping="sqrt", innovation_deadband=INNOVATION_DEADBAND)
     name = f"{rate_hz / 1000:g}khz" if rate_hz % 1000 == 0 else f"{rate_hz:g}hz"
-    if not plus:
+    if variant == "":
         return GainPreset(name, eso, PAPER.pid, rate_hz,
                           f"designed for {rate_hz:g} Hz by the rate design rule")
+    if variant == "basic":
+        return GainPreset(f"{name}-basic", dataclasses.replace(eso, innovation_deadband=0.0),
+                          PAPER.pid, rate_hz, f"designed for {rate_hz:g} Hz, the paper's "
+                          "structure only (x1 and g0 known, every innovation used)")
     eso = dataclasses.replace(eso, kd2=eso.kd2 * PLUS_KD2_SHARE, disturbance_rate=True,
+                              innovation_deadband=0.0,
                               friction=FrictionFeedforward(lead=0.0),
                               command_filter_hz=PLUS_COMMAND_FILTER_HZ)
     return GainPreset(f"{name}-plus", eso, PAPER.pid, rate_hz,
@@ -89,7 +107,8 @@ def design_for_rate(rate_hz: float, plus: bool = False) -> GainPreset:
 
 PRESETS: dict[str, GainPreset] = {p.name: p for p in (
     PAPER, design_for_rate(1000.0), design_for_rate(2000.0),
-    design_for_rate(1000.0, plus=True), design_for_rate(2000.0, plus=True))}
+    *(design_for_rate(rate, variant) for variant in ("basic", "plus")
+      for rate in (1000.0, 2000.0)))}
 
 
 def preset_for(name: str, rate_hz: float) -> GainPreset:

@@ -1,0 +1,161 @@
+"""Issue 12 options of the ESO controller: disturbance-rate state, friction feedforward,
+command filter, the -plus presets, and the metrics that measure them."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from eha_hil.control.backstepping import ESOBacksteppingController
+from eha_hil.control.discretise import integrator_chain, zoh_delayed
+from eha_hil.control.eso import DiscreteESO
+from eha_hil.control.friction import FrictionFeedforward
+from eha_hil.control.gains import PRESETS, design_for_rate
+from eha_hil.control.limits import UNLIMITED
+from eha_hil.control.references import RefSample, Sine
+from eha_hil.metrics import command_hf_rms, position_peak_to_peak
+from eha_hil.simulation import SimulationConfig, simulate
+from sim_target.plant import PlantConfig, friction
+
+G0 = 24.69
+TS = 1e-3
+
+
+def test_command_hf_rms_keeps_what_lies_above_20_hz():
+    t = np.arange(0.0, 4.0, TS)
+    slow = 20.0 * np.sin(2 * math.pi * 0.25 * t)
+    fast = 1.5 * np.sin(2 * math.pi * 150.0 * t)
+    assert command_hf_rms(t, slow + fast, 1000.0) == pytest.approx(1.5 / math.sqrt(2), rel=0.02)
+    assert command_hf_rms(t, slow, 1000.0) < 0.01   # the filter's end effects only
+    assert math.isnan(command_hf_rms(t[:500], slow[:500], 1000.0))   # nothing after 1 s
+
+
+def test_position_peak_to_peak_after_one_second():
+    t = np.arange(0.0, 3.0, TS)
+    x = np.where(t < 1.0, 5e-3, 2e-6 * np.sin(2 * math.pi * 3 * t))
+    assert position_peak_to_peak(t, x) == pytest.approx(4e-6, rel=1e-3)
+
+
+def _ramp_run(obs, rate, seconds=0.05):
+    """The chain at rest under u = 0 with d ramping at ``rate``: final (truth, estimate)."""
+    phi, _ = zoh_delayed(np.eye(4, k=1), np.zeros((4, 1)), TS, 0.0)
+    x = np.zeros(4)
+    obs.reset(0.0)
+    for _ in range(int(seconds / TS)):
+        x = phi @ x + np.array([TS**4 / 24, TS**3 / 6, TS**2 / 2, TS]) * rate
+        xhat = obs.update(x[0])
+        obs.commit(0.0)
+    return x, np.array(xhat)
+
+
+def test_rate_state_estimates_a_ramping_disturbance_without_lag():
+    rate = 2e4   # m/s^4
+    x, plain = _ramp_run(DiscreteESO(G0, 450.0, TS), rate)
+    _, with_rate = _ramp_run(DiscreteESO(G0, 450.0, TS, disturbance_rate=True), rate)
+    lag = x[3] - plain[3]
+    assert lag > 0.5 * 5 * rate / 450.0 / 2      # the constant-d model lags (about 4.5/wo*rate)
+    assert abs(x[3] - with_rate[3]) < 1e-3 * lag
+    assert with_rate[4] == pytest.approx(rate, rel=1e-3)
+
+
+def test_rate_observer_poles_and_its_four_state_mode_at_rest():
+    obs = DiscreteESO(G0, 450.0, TS, disturbance_rate=True)
+    assert np.allclose(np.poly(obs.f), np.poly([math.exp(-450.0 * TS)] * 5), atol=1e-9)
+    plain = DiscreteESO(G0, 450.0, TS)
+    obs.use_rate(False)
+    for o in (obs, plain):
+        o.reset(0.0, u=1.0)
+    for k in range(30):      # the same samples: at rest the rate observer is the plain one
+        y = 1e-6 * math.sin(0.3 * k)
+        a, b = obs.update(y), plain.update(y)
+        obs.commit(1.0)
+        plain.commit(1.0)
+    assert np.allclose(a[:4], b, rtol=1e-9, atol=1e-12) and a[4] == 0.0
+
+
+def test_friction_feedforward_is_the_jerk_of_the_plant_friction_along_the_reference():
+    ff = FrictionFeedforward(lead=0.0)
+    plant = PlantConfig()
+    ref = Sine()
+    for t in (0.98, 0.999, 1.0005, 1.3):
+        h = 1e-6
+        dff = (friction(plant, ref.sample(t + h).dx) - friction(plant, ref.sample(t - h).dx)) / (2 * h)
+        assert ff.jerk(ref.sample(t)) == pytest.approx(-dff / plant.m, rel=1e-4, abs=1e-6)
+    assert ff.jerk(RefSample(0.01, 0.0, 0.0, 0.0)) == 0.0   # nothing at rest
+
+
+def test_observer_is_told_the_known_jerk_so_its_d_is_only_the_remainder():
+    gains = dataclasses.replace(PRESETS["1khz"].eso, friction=FrictionFeedforward(lead=0.0))
+    ctrl = ESOBacksteppingController(gains, G0, TS, UNLIMITED)
+    ctrl.reset(0.0)
+    ref = Sine().sample(1.0)               # at a reversal: a large known jerk
+    known = gains.friction.jerk(ref)
+    assert abs(known) > 100.0
+    u = ctrl.step(0.0, ref)
+    assert ctrl.observer.last_command == pytest.approx(u + known / G0)
+
+
+def test_command_filter_is_a_first_order_lag_and_part_of_the_checked_state():
+    gains = dataclasses.replace(PRESETS["1khz"].eso, command_filter_hz=100.0)
+    ctrl = ESOBacksteppingController(gains, G0, TS, UNLIMITED)
+    plain = ESOBacksteppingController(PRESETS["1khz"].eso, G0, TS, UNLIMITED)
+    ctrl.reset(0.0)
+    plain.reset(0.0)
+    ref = RefSample(1e-4, 0.0, 0.0, 0.0)
+    alpha = 1 - math.exp(-2 * math.pi * 100.0 * TS)
+    assert ctrl.step(0.0, ref) == pytest.approx(alpha * plain.step(0.0, ref), rel=1e-12)
+    n_plain = plain.state_vector().size
+    assert ctrl.state_vector().size == n_plain + 1 and ctrl.state_vector()[-1] == ctrl.last_command
+
+
+def test_plus_preset_is_checked_in_both_observer_modes_and_keeps_the_paper_preset_plain():
+    plus = design_for_rate(1000.0, "plus")
+    assert plus.name == "1khz-plus" and PRESETS["1khz-plus"] == plus
+    ctrl = ESOBacksteppingController(plus.eso, G0, TS, UNLIMITED)
+    labels = [label for label, _ in ctrl.linearisation_points()]
+    assert any("moving" in s for s in labels) and any("at rest" in s for s in labels)
+    paper = PRESETS["paper"].eso
+    assert (paper.friction, paper.disturbance_rate, paper.command_filter_hz) == (None, False, 0.0)
+
+
+@pytest.mark.parametrize("preset, rate", [("1khz-plus", 1000.0), ("2khz-plus", 2000.0)])
+def test_plus_presets_are_accepted_by_the_check_at_their_rates(preset, rate):
+    for delay_periods in (0.0, 0.5, 1.0):
+        cfg = SimulationConfig(gains=preset, rate_hz=rate, delay=delay_periods / rate,
+                               plant=PlantConfig.preset("paper", step_hz=max(rate, 1e4)))
+        assert cfg.stability().stable
+
+
+def test_plus_preset_sine_on_the_realistic_plant_halves_the_error():
+    basic = simulate(SimulationConfig(scenario="sine", duration=3.5, gains="1khz"))
+    plus = simulate(SimulationConfig(scenario="sine", duration=3.5, gains="1khz-plus"))
+    rms_b, max_b = basic.tracking()
+    rms_p, max_p = plus.tracking()
+    assert rms_p < 6e-6 and max_p < 25e-6          # the issue's bars (a reversal at 3 s)
+    assert rms_p < 0.5 * rms_b and max_p < 0.5 * max_b
+
+
+def test_hold_scenario_reports_the_peak_to_peak_position():
+    s = simulate(SimulationConfig(scenario="hold", duration=2.0)).summary()
+    assert s["scenario"] == "hold" and 0.0 < s["position_pp_m"] < 50e-6
+    assert s["command_hf_rms_rad_s"] > 0.0
+
+
+def test_innovation_deadband_ignores_what_the_quantum_hides_and_corrects_the_excess():
+    def run(y, deadband):
+        obs = DiscreteESO(G0, 450.0, TS, deadband=deadband)
+        obs.reset(0.0)
+        obs.commit(0.0)
+        return np.array(obs.update(y))
+
+    assert np.array_equal(run(0.4e-6, 0.5e-6), run(0.0, 0.0))        # inside: a prediction
+    assert np.allclose(run(1.5e-6, 0.5e-6), run(1.0e-6, 0.0), rtol=1e-12, atol=1e-18)
+
+
+def test_quantisation_aware_update_quiets_the_command_of_the_rate_preset():
+    runs = {g: simulate(SimulationConfig(scenario="sine", duration=2.5, gains=g)).summary()
+            for g in ("1khz-basic", "1khz")}
+    basic, quiet = runs["1khz-basic"], runs["1khz"]
+    assert quiet["command_hf_rms_rad_s"] < 0.65 * basic["command_hf_rms_rad_s"]
+    assert quiet["rms_error_m"] < 1.05 * basic["rms_error_m"]

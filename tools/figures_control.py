@@ -1,0 +1,59 @@
+#!/usr/bin/env python3
+"""Before/after figure of issue 12: the sine on the realistic plant at 1 kHz, ``1khz-basic``
+(the paper's structure, the rule before issue 12) against ``1khz`` (with the quantisation-aware
+update) and ``1khz-plus`` (friction feedforward, disturbance-rate state, command filter): the
+tracking error around the velocity reversal at 3 s, and the spectrum of the command.
+
+    python tools/figures_control.py            # writes docs/control-quality.png
+    python tools/figures_control.py --out f.png --rate 2000
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+from scipy.signal import welch
+
+from eha_hil.simulation import SimulationConfig, simulate
+from sim_target.plant import PlantConfig
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", default="docs/control-quality.png")
+    ap.add_argument("--rate", type=float, default=1000.0)
+    args = ap.parse_args()
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    khz = f"{args.rate / 1000:g}khz"
+    fig, (ax_e, ax_s) = plt.subplots(1, 2, figsize=(10, 3.6))
+    for gains in (f"{khz}-basic", khz, f"{khz}-plus"):
+        r = simulate(SimulationConfig(scenario="sine", rate_hz=args.rate, gains=gains,
+                                      duration=10.0, plant=PlantConfig.preset("realistic")))
+        s = r.summary()
+        label = (f"{gains}: RMS {s['rms_error_m'] * 1e6:.1f} um, max "
+                 f"{s['max_error_m'] * 1e6:.1f} um, HF {s['command_hf_rms_rad_s']:.2f} rad/s")
+        near = (r.t > 2.9) & (r.t < 3.2)
+        ax_e.plot(r.t[near], r.error[near] * 1e6, label=label)
+        f, p = welch(r.command[r.t >= 1.0], fs=args.rate, nperseg=1024)
+        ax_s.semilogy(f, np.sqrt(p), label=gains)
+    ax_e.set(xlabel="t [s]", ylabel="error [um]", title="error at the reversal at t = 3 s")
+    ax_e.legend(fontsize=7)
+    ax_s.axvline(20.0, color="grey", lw=0.8, ls="--")
+    ax_s.set(xlabel="f [Hz]", ylabel="command [rad/s/sqrt(Hz)]",
+             title="command spectrum after 1 s (dashed: 20 Hz)")
+    ax_s.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=90)
+    print(args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
