@@ -4,8 +4,11 @@
 Each variation changes the true plant or loop while the controller keeps its nominal model
 (g0 from the nominal bulk modulus, observer assuming no transport delay). Printed as the ratio
 to the nominal RMS of the same plant fidelity; a run that diverges or is refused shows as such.
+Several presets (``--gains a,b,c``) print side by side, each variation marked ``!`` where it
+is above ``--bound`` (40 um, issue 12) or diverged.
 
     python tools/robustness.py --rate 1000
+    python tools/robustness.py --rate 1000 --gains 1khz-basic,1khz,1khz-plus
     python tools/robustness.py --rate 2000 --gains 2khz --json
 """
 
@@ -45,32 +48,51 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rate", type=float, default=1000.0)
-    ap.add_argument("--gains", default="auto")
+    ap.add_argument("--gains", default="auto", help="preset, or presets separated by commas")
+    ap.add_argument("--bound", type=float, default=40e-6, metavar="M",
+                    help="RMS above which a variation is marked (default 40 um)")
     ap.add_argument("--duration", type=float, default=10.0)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    jobs = [(fid, label, pk, lk, args.rate, args.gains, args.duration)
+    presets = [g.strip() for g in args.gains.split(",") if g.strip()]
+    jobs = [(fid, label, pk, lk, args.rate, gains, args.duration) for gains in presets
             for fid in ("paper", "realistic") for label, pk, lk in variations(args.rate)]
     with Pool(args.jobs) as pool:
         results = pool.map(_run, jobs)
-    nominal = {fid: rms for fid, label, rms, _ in results if label == "nominal"}
-    rows = []
-    for fid, label, rms, diverged in results:
-        ratio = None if rms is None or not nominal[fid] else rms / nominal[fid]
-        rows.append({"plant": fid, "variation": label, "rms_error_m": rms, "diverged": diverged,
-                     "ratio_to_nominal": ratio})
+    per_preset = len(results) // len(presets)
+    tables = {}
+    for gains, chunk in zip(presets, (results[i:i + per_preset]
+                                      for i in range(0, len(results), per_preset))):
+        nominal = {fid: rms for fid, label, rms, _ in chunk if label == "nominal"}
+        rows = []
+        for fid, label, rms, diverged in chunk:
+            ratio = None if rms is None or not nominal[fid] else rms / nominal[fid]
+            rows.append({"plant": fid, "variation": label, "rms_error_m": rms,
+                         "diverged": diverged, "ratio_to_nominal": ratio,
+                         "within_bound": not diverged and rms is not None
+                         and rms <= args.bound})
+        tables[gains] = rows
     if args.json:
-        json.dump(rows, sys.stdout, indent=2)
+        json.dump(tables[presets[0]] if len(presets) == 1 else tables, sys.stdout, indent=2)
         print()
         return 0
-    print(f"sine RMS after 1 s, {args.rate:g} Hz, gains {args.gains}; ratio to nominal")
-    for row in rows:
-        rms = "diverged" if row["diverged"] else f"{row['rms_error_m'] * 1e6:8.2f} um"
-        ratio = "" if row["ratio_to_nominal"] is None else f"x{row['ratio_to_nominal']:.2f}"
-        print(f"  {row['plant']:9s} {row['variation']:14s} {rms:>12s}  {ratio}")
-    worst = max((r["ratio_to_nominal"] or float("inf")) for r in rows)
-    print(f"worst ratio: x{worst:.2f}")
+    print(f"sine RMS after 1 s, {args.rate:g} Hz; ratio to nominal; "
+          f"! above {args.bound * 1e6:g} um or diverged")
+    print(f"  {'':9s} {'':14s}" + "".join(f" {g:>22s}" for g in presets))
+    for i, row in enumerate(tables[presets[0]]):
+        cells = []
+        for gains in presets:
+            r = tables[gains][i]
+            rms = "diverged" if r["diverged"] else f"{r['rms_error_m'] * 1e6:.2f} um"
+            ratio = "" if r["ratio_to_nominal"] is None else f"x{r['ratio_to_nominal']:.2f}"
+            mark = " " if r["within_bound"] else "!"
+            cells.append(f" {rms:>11s} {ratio:>8s} {mark}")
+        print(f"  {row['plant']:9s} {row['variation']:14s}" + "".join(cells))
+    for gains in presets:
+        worst = max((r["ratio_to_nominal"] or float("inf")) for r in tables[gains])
+        marked = sum(not r["within_bound"] for r in tables[gains])
+        print(f"{gains}: worst ratio x{worst:.2f}, {marked} variation(s) marked")
     return 0
 
 
