@@ -64,6 +64,10 @@ class SimulationConfig:
         if self.model_delay is not None:
             require_non_negative("model_delay", self.model_delay)
         require_positive("nominal_beta", self.nominal_beta)
+        try:
+            preset_for(self.gains, self.rate_hz)
+        except ValueError as err:
+            raise ConfigError("gains", str(err)) from None
         if self.plant.step_hz < self.rate_hz:
             raise ConfigError("plant.step_hz", f"plant integration rate {self.plant.step_hz:g} Hz "
                                                f"is below the loop rate {self.rate_hz:g} Hz")

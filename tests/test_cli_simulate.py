@@ -57,7 +57,8 @@ def test_no_check_runs_the_refused_configuration(capsys):
 
 @pytest.mark.parametrize("argv, field", [(["--rate", "-5"], "rate_hz"),
                                          (["--w-max", "-1"], "--w-max"),
-                                         (["--noise=-1e-6"], "plant.encoder_noise")])
+                                         (["--noise=-1e-6"], "plant.encoder_noise"),
+                                         (["--gains", "nope"], "gains")])
 def test_bad_values_refuse_to_start_naming_the_field(capsys, argv, field):
     assert main(["simulate", *argv]) == 2
     assert field in capsys.readouterr().err

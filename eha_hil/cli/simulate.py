@@ -111,6 +111,10 @@ def print_human(s: dict) -> None:
         out.write(f"  DIVERGED at t = {s['diverged_at_s']:.4f} s\n")
     out.write(f"  rms error {format_um(s['rms_error_m'])}, max error {format_um(s['max_error_m'])}, "
               f"max |command| {s['max_abs_command_rad_s']:.1f} rad/s\n")
+    if s["command_hf_rms_rad_s"] is not None:
+        out.write(f"  command above 20 Hz: {s['command_hf_rms_rad_s']:.3f} rad/s RMS\n")
+    if s.get("position_pp_m") is not None:
+        out.write(f"  position peak to peak after 1 s: {format_um(s['position_pp_m'])}\n")
     for st in s.get("steps", []):
         settle = "never" if st["settling_time_s"] is None else f"{st['settling_time_s']:.3f} s"
         rise = "n/a" if st["rise_time_s"] is None else f"{st['rise_time_s']:.3f} s"

@@ -43,8 +43,8 @@ Disturbance rate (option of the discrete form, ``disturbance_rate=True``)
     changes all the time; a constant-d model estimates a ramp with a lag of about ``5/wo``
     times its rate, which the loop turns into a tracking error in phase with it. With the rate
     state a ramp is estimated without lag. All five poles sit at ``z = exp(-wo*Ts)``.
-    At rest the rate state is a second integral action against stiction: the stick-slip limit
-    cycle grows from about 12 to about 50 um peak to peak. ``use_rate(False)`` (the controller
+    At rest the rate state is a second integral action against stiction: the oscillation in
+    the stick band grows from about 12 to 44-64 um peak to peak. ``use_rate(False)`` (the controller
     calls it while the reference stands still) zeroes the rate and corrects with the gain of
     the four-state observer, with the same poles: at rest the observer is the plain one.
 """

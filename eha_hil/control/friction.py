@@ -1,8 +1,8 @@
 """Friction feedforward along the reference: the jerk a known friction model makes.
 
-Why. On the realistic plant almost all of the sine tracking error comes from the velocity
-reversals: Coulomb plus Stribeck friction flips by ``2*(a0 + a1)`` within a few milliseconds,
-the acceleration jumps with it, and the ESO, which sees the flip only as a lumped-disturbance
+Why. On the realistic plant the largest sine tracking errors are at the velocity reversals:
+Coulomb plus Stribeck friction flips by ``2*(a0 + a1)`` within a few milliseconds, the
+acceleration jumps with it, and the ESO, which sees the flip only as a lumped-disturbance
 impulse, needs several milliseconds to re-estimate it. Friction compensation by a model is the
 standard remedy in servo drives (Armstrong-Helouvry, Dupont & Canudas de Wit, "A survey of
 models, analysis tools and compensation methods for the control of machines with friction",
@@ -21,6 +21,12 @@ derivative, ``-Ff'(v)*dv/dt/m``. Evaluated along the reference (velocity and acc
 is a known part of ``d``: the law removes it and the observer predicts with it, so the ESO only
 has to estimate what the model misses. At rest (zero reference velocity and acceleration) it is
 zero: it does nothing for holding still.
+
+Measured (docs/control-quality.md): alone it takes the sine max error from 61.7 to 58 um only.
+The piston still sticks for 30-40 ms at each reversal: with chamber B held by the charge
+circuit the real input gain is about half of g0, so the flow planned with g0 moves half the
+force, and the release of the stick band is slower than the reference crosses it. Scaled or
+widened models did no better. Beside the disturbance-rate state it is worth 20 % in RMS.
 """
 
 from __future__ import annotations
@@ -43,7 +49,9 @@ class FrictionFeedforward:
     a2: float = 50.0          # viscous friction [N s/m]
     v_sign: float = 1e-4      # sgn(v) smoothed as tanh(v/v_sign) [m/s]
     mass: float = 80.0        # moving mass [kg]: friction force to acceleration
-    lead: float = 1.5e-3      # [s] ahead: the 1 ms speed loop plus half a 1 kHz hold
+    # [s] ahead, for the drive's speed loop and the hold; measured best at 0 (1.5 and 4 ms
+    # cost 2-4 % of sine RMS): the stick band, not the drive, sets the timing.
+    lead: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("a0", "a1", "a2", "lead"):

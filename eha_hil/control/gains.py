@@ -98,7 +98,7 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
                           "structure only (x1 and g0 known, every innovation used)")
     eso = dataclasses.replace(eso, kd2=eso.kd2 * PLUS_KD2_SHARE, disturbance_rate=True,
                               innovation_deadband=0.0,
-                              friction=FrictionFeedforward(lead=0.0),
+                              friction=FrictionFeedforward(),
                               command_filter_hz=PLUS_COMMAND_FILTER_HZ)
     return GainPreset(f"{name}-plus", eso, PAPER.pid, rate_hz,
                       f"designed for {rate_hz:g} Hz with friction feedforward, the "
