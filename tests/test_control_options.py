@@ -102,9 +102,12 @@ def test_command_filter_is_a_first_order_lag_and_part_of_the_checked_state():
     plain = ESOBacksteppingController(PRESETS["1khz"].eso, G0, TS, UNLIMITED)
     ctrl.reset(0.0)
     plain.reset(0.0)
-    ref = RefSample(1e-4, 0.0, 0.0, 0.0)
+    ref = RefSample(1e-4, 1e-3, 0.0, 0.0)          # moving: the filter acts
     alpha = 1 - math.exp(-2 * math.pi * 100.0 * TS)
     assert ctrl.step(0.0, ref) == pytest.approx(alpha * plain.step(0.0, ref), rel=1e-12)
+    rest = RefSample(2e-4, 0.0, 0.0, 0.0)          # at rest: it does not
+    before = ctrl.last_command
+    assert ctrl.step(0.0, rest) != pytest.approx(before + alpha * (plain.step(0.0, rest) - before))
     n_plain = plain.state_vector().size
     assert ctrl.state_vector().size == n_plain + 1 and ctrl.state_vector()[-1] == ctrl.last_command
 
@@ -159,3 +162,12 @@ def test_quantisation_aware_update_quiets_the_command_of_the_rate_preset():
     basic, quiet = runs["1khz-basic"], runs["1khz"]
     assert quiet["command_hf_rms_rad_s"] < 0.65 * basic["command_hf_rms_rad_s"]
     assert quiet["rms_error_m"] < 1.05 * basic["rms_error_m"]
+
+
+def test_kd2_moving_applies_only_while_the_reference_moves():
+    g = dataclasses.replace(PRESETS["1khz"].eso, kd2_moving=0.0)
+    assert g.damping_gain(0.0, 500.0, moving=True) == pytest.approx(g.damping_gain(0.0, 0.0, True))
+    assert g.damping_gain(0.0, 500.0) > g.damping_gain(0.0, 0.0) + 0.5 * g.kd2 * 500.0
+    ctrl = ESOBacksteppingController(g, G0, TS, UNLIMITED)
+    lo, hi = ctrl.kd_range(1e-3, 1000.0)
+    assert lo == pytest.approx(g.damping_gain(0.0, 0.0, True)) and hi == g.kd_max

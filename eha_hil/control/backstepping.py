@@ -61,8 +61,9 @@ class ESOGains:
     # Options beyond the paper (off in the ``paper`` preset; each module says why):
     friction: FrictionFeedforward | None = None   # known friction jerk along the reference
     disturbance_rate: bool = False   # ESO with a disturbance-rate state (discrete observer only)
-    command_filter_hz: float = 0.0   # first-order low-pass on the command [Hz] (0: none)
+    command_filter_hz: float = 0.0   # first-order command low-pass while moving [Hz] (0: none)
     innovation_deadband: float = 0.0  # ESO innovation within +-this is quantisation [m] (0: off)
+    kd2_moving: float | None = None   # kd2 while the reference moves (None: kd2 always)
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
@@ -78,16 +79,33 @@ class ESOGains:
             require_non_negative(name, getattr(self, name))
         if not self.kd_max >= 0:
             raise ConfigError("kd_max", f"must be >= 0 (inf for no cap), got {self.kd_max!r}")
+        if self.kd2_moving is not None:
+            require_non_negative("kd2_moving", self.kd2_moving)
 
-    def damping_gain(self, e1: float, d: float) -> float:
+    def damping_gain(self, e1: float, d: float, moving: bool = False) -> float:
         """The nonlinear damping gain kd(e1, d), capped at ``kd_max``."""
+        kd2 = self.kd2_moving if moving and self.kd2_moving is not None else self.kd2
         if self.damping == "sqrt":
-            kd = self.kd1 * math.sqrt(e1 * e1 + self.nu1) + self.kd2 * math.sqrt(d * d + self.nu2)
+            kd = self.kd1 * math.sqrt(e1 * e1 + self.nu1) + kd2 * math.sqrt(d * d + self.nu2)
         elif self.damping == "quadratic":
-            kd = self.kd1 * (e1 * e1 + self.nu1) + self.kd2 * (d * d + self.nu2)
+            kd = self.kd1 * (e1 * e1 + self.nu1) + kd2 * (d * d + self.nu2)
         else:
             return 0.0
         return kd if kd < self.kd_max else self.kd_max
+
+
+def _kd_values(lo: float, hi: float, count: int) -> list[float]:
+    """Frozen damping gains spanning [lo, hi] for the linearised check."""
+    if hi <= lo * (1 + 1e-9):
+        return [lo]
+    if lo > 0:
+        return list(np.geomspace(lo, hi, count))
+    return [0.0] + list(np.geomspace(max(hi * 1e-3, 1e-6), hi, count - 1))
+
+
+def _moving(ref: RefSample) -> bool:
+    """The reference moves (a plain step's jump has zero derivatives: it counts as at rest)."""
+    return ref.dx != 0.0 or ref.ddx != 0.0 or ref.dddx != 0.0
 
 
 class ESOBacksteppingController(PositionController):
@@ -132,20 +150,22 @@ class ESOBacksteppingController(PositionController):
         e3 = x3 - (-k2 * e2 + x2d_dot)
         x2d_ddot = -k1 * (x3 - r2) + r3
         x3d_dot = -k2 * (x3 - x2d_dot) + x2d_ddot
-        kd = g.damping_gain(e1, d) if self._frozen_kd is None else self._frozen_kd
+        moving = _moving(ref) if self._forced_moving is None else self._forced_moving
+        kd = g.damping_gain(e1, d, moving) if self._frozen_kd is None else self._frozen_kd
         return (-(g.k3 + kd) * e3 + x3d_dot - d - known_jerk) / self.g0, kd
 
     def step(self, y: float | None, ref: RefSample, age: float = 0.0) -> float:
+        moving = _moving(ref) if self._forced_moving is None else self._forced_moving
         if self.gains.disturbance_rate:
-            moving = (ref.dx != 0.0 or ref.ddx != 0.0 or ref.dddx != 0.0
-                      if self._forced_moving is None else self._forced_moving)
             self.observer.use_rate(moving)
         xhat = self.observer.update(y, age)
         known = self.gains.friction.jerk(ref) if self.gains.friction is not None else 0.0
         w, self.kd = self.law(xhat, ref, known)
-        if self._filter_alpha < 1.0:
+        if self._filter_alpha < 1.0 and moving:
             # The filter's state is the command sent last: the observer sees what is sent,
-            # so it knows the filter and the limits after it (no windup).
+            # so it knows the filter and the limits after it (no windup). Only while the
+            # reference moves: at rest (steps, hold) its lag beside a damping gain at the cap
+            # leaves no margin at one period of delay.
             w = self.last_command + self._filter_alpha * (w - self.last_command)
         u = self._limit(w, float(xhat[0]))
         # The observer's input is the command plus the known jerk in command units: it
@@ -171,25 +191,25 @@ class ESOBacksteppingController(PositionController):
             v = v[:-1]
         self.observer.load_state_vector(v)
 
-    def kd_range(self, e1_bound: float, d_bound: float) -> tuple[float, float]:
-        """Smallest and largest damping gain over |e1| <= e1_bound, |d| <= d_bound."""
+    def kd_range(self, e1_bound: float, d_bound: float, moving: bool | None = None
+                 ) -> tuple[float, float]:
+        """Smallest and largest damping gain over |e1| <= e1_bound, |d| <= d_bound, with the
+        reference moving or at rest (None: either)."""
         g = self.gains
-        return g.damping_gain(0.0, 0.0), g.damping_gain(e1_bound, d_bound)
+        modes = (False, True) if moving is None else (moving,)
+        return (min(g.damping_gain(0.0, 0.0, m) for m in modes),
+                max(g.damping_gain(e1_bound, d_bound, m) for m in modes))
 
     def linearisation_points(self, e1_bound: float = 1e-3, d_bound: float = 1000.0,
                              count: int = 6) -> list[tuple[str, contextlib.AbstractContextManager]]:
-        lo, hi = self.kd_range(e1_bound, d_bound)
-        if hi <= lo * (1 + 1e-9):
-            values = [lo]
-        elif lo > 0:
-            values = list(np.geomspace(lo, hi, count))
-        else:
-            values = [0.0] + list(np.geomspace(max(hi * 1e-3, 1e-6), hi, count - 1))
-        if not self.gains.disturbance_rate:
-            return [(f"kd={kd:.4g}", self._frozen(kd)) for kd in values]
-        # Both observer modes: with the rate state (reference moving) and without (at rest).
+        g = self.gains
+        if not (g.disturbance_rate or g.kd2_moving is not None or g.command_filter_hz):
+            return [(f"kd={kd:.4g}", self._frozen(kd))
+                    for kd in _kd_values(*self.kd_range(e1_bound, d_bound), count)]
+        # Each mode over its own range: moving (rate state, kd2_moving, command filter), at rest.
         return [(f"kd={kd:.4g}, {'moving' if moving else 'at rest'}", self._frozen(kd, moving))
-                for moving in (True, False) for kd in values]
+                for moving in (True, False)
+                for kd in _kd_values(*self.kd_range(e1_bound, d_bound, moving), count)]
 
     @contextlib.contextmanager
     def _frozen(self, kd: float, moving: bool | None = None):

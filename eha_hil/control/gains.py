@@ -62,9 +62,11 @@ INNOVATION_DEADBAND = 0.5e-6  # m
 # The ``-plus`` presets (issue 12) add the options beyond the paper's structure: friction
 # feedforward with plant-spec.md's model, the disturbance-rate state while the reference moves,
 # and a first-order command low-pass at 200 Hz against the encoder quantum amplified by the
-# observer (seen by the observer: it is part of what is sent). The disturbance part of the
-# nonlinear damping is cut to 1 % of its rate value: with the rate state d is estimated well,
-# and kd driven by it only amplified the quantisation noise (cap and e1 part as above). The
+# observer (seen by the observer: it is part of what is sent). While the reference moves the
+# disturbance part of the nonlinear damping is cut to 1 % of its rule value: with the rate
+# state d is estimated well, and kd driven by it only amplified the quantisation noise; at
+# rest (plain steps, hold) it keeps the rule's value, which holds step overshoot at 3 % (12 %
+# with 1 % there too). Cap and e1 part as above. The
 # innovation deadband is off there: with the rate state it raised the HF (2.07 -> 2.86 rad/s).
 PLUS_COMMAND_FILTER_HZ = 200.0
 PLUS_KD2_SHARE = 0.01
@@ -96,7 +98,7 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
         return GainPreset(f"{name}-basic", dataclasses.replace(eso, innovation_deadband=0.0),
                           PAPER.pid, rate_hz, f"designed for {rate_hz:g} Hz, the paper's "
                           "structure only (x1 and g0 known, every innovation used)")
-    eso = dataclasses.replace(eso, kd2=eso.kd2 * PLUS_KD2_SHARE, disturbance_rate=True,
+    eso = dataclasses.replace(eso, kd2_moving=eso.kd2 * PLUS_KD2_SHARE, disturbance_rate=True,
                               innovation_deadband=0.0,
                               friction=FrictionFeedforward(),
                               command_filter_hz=PLUS_COMMAND_FILTER_HZ)
