@@ -171,3 +171,17 @@ def test_kd2_moving_applies_only_while_the_reference_moves():
     ctrl = ESOBacksteppingController(g, G0, TS, UNLIMITED)
     lo, hi = ctrl.kd_range(1e-3, 1000.0)
     assert lo == pytest.approx(g.damping_gain(0.0, 0.0, True)) and hi == g.kd_max
+
+
+def test_plus_preset_over_the_bus_tracks_the_offline_loop():
+    from eha_hil.gateway import GatewayConfig, TimingConfig
+    from eha_hil.runner import run_lockstep
+    from sim_target.node import DriveConfig
+
+    gw = GatewayConfig(scenario="sine", gains="1khz-plus", timing=TimingConfig(drive_timing="free"))
+    can = run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(timing="free"), 3.5)
+    offline = simulate(SimulationConfig(scenario="sine", gains="1khz-plus", duration=3.5,
+                                        delay=0.0002))
+    s = can.summary()
+    assert s["gains"] == "1khz-plus" and s["fault_events"] == []
+    assert s["rms_error_m"] == pytest.approx(offline.summary()["rms_error_m"], rel=0.05)
