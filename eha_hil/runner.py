@@ -33,7 +33,7 @@ from eha_hil.clock import MonotonicClock, SimClock
 from eha_hil.config import ConfigError
 from eha_hil.control.stability import StabilityReport
 from eha_hil.gateway import Gateway, GatewayConfig
-from eha_hil.metrics import SINE_SKIP_S, rms, step_metrics
+from eha_hil.metrics import rms, step_metrics, tracking_window
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.recorder import CycleRecorder
 from eha_hil.states import GatewayState
@@ -153,7 +153,7 @@ class RunResult:
         gw = self.gateway
         cfg = gw.cfg
         t_scn, y, ref = self.tracking()
-        window = t_scn >= (SINE_SKIP_S if cfg.scenario == "sine" else 0.0)
+        window = tracking_window(t_scn, cfg.scenario)
         err = (y - ref)[window]
         rows = self.rows
         lat = rows["lateness"]

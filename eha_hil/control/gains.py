@@ -66,8 +66,8 @@ INNOVATION_DEADBAND = 0.5e-6  # m
 # disturbance part of the nonlinear damping is cut to 1 % of its rule value: with the rate
 # state d is estimated well, and kd driven by it only amplified the quantisation noise; at
 # rest (plain steps, hold) it keeps the rule's value, which holds step overshoot at 3 % (12 %
-# with 1 % there too). Cap and e1 part as above. The
-# innovation deadband is off there: with the rate state it raised the HF (2.07 -> 2.86 rad/s).
+# with 1 % there too). Cap and e1 part as above. The innovation deadband is off there: with
+# the rate state it raised the HF (2.07 -> 2.86 rad/s).
 PLUS_COMMAND_FILTER_HZ = 200.0
 PLUS_KD2_SHARE = 0.01
 
