@@ -36,6 +36,7 @@ from eha_hil.config import ConfigError, require_choice, require_non_negative, re
 
 from .base import PositionController
 from .eso import OBSERVER_FORMS, make_observer
+from .friction import FrictionFeedforward
 from .limits import CommandLimits
 from .references import RefSample
 
@@ -57,26 +58,54 @@ class ESOGains:
     nu2: float = 1.0
     kd_max: float = math.inf     # cap on the nonlinear damping gain [1/s]
     damping: str = "sqrt"
+    # Options beyond the paper (off in the ``paper`` preset; each module says why):
+    friction: FrictionFeedforward | None = None   # known friction jerk along the reference
+    disturbance_rate: bool = False   # ESO with a disturbance-rate state (discrete observer only)
+    command_filter_hz: float = 0.0   # first-order command low-pass while moving [Hz] (0: none)
+    innovation_deadband: float = 0.0  # ESO innovation within +-this is quantisation [m] (0: off)
+    kd2_moving: float | None = None   # kd2 while the reference moves (None: kd2 always)
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
         require_choice("damping", self.damping, DAMPING_READINGS)
+        if self.disturbance_rate and self.observer != "discrete":
+            raise ConfigError("disturbance_rate", "is an option of the discrete observer")
+        if self.innovation_deadband and self.observer != "discrete":
+            raise ConfigError("innovation_deadband", "is an option of the discrete observer")
         for name in ("wo", "k1", "k2", "k3"):
             require_positive(name, getattr(self, name))
-        for name in ("kd1", "kd2", "nu1", "nu2"):
+        for name in ("kd1", "kd2", "nu1", "nu2", "command_filter_hz",
+                     "innovation_deadband"):
             require_non_negative(name, getattr(self, name))
         if not self.kd_max >= 0:
             raise ConfigError("kd_max", f"must be >= 0 (inf for no cap), got {self.kd_max!r}")
+        if self.kd2_moving is not None:
+            require_non_negative("kd2_moving", self.kd2_moving)
 
-    def damping_gain(self, e1: float, d: float) -> float:
+    def damping_gain(self, e1: float, d: float, moving: bool = False) -> float:
         """The nonlinear damping gain kd(e1, d), capped at ``kd_max``."""
+        kd2 = self.kd2_moving if moving and self.kd2_moving is not None else self.kd2
         if self.damping == "sqrt":
-            kd = self.kd1 * math.sqrt(e1 * e1 + self.nu1) + self.kd2 * math.sqrt(d * d + self.nu2)
+            kd = self.kd1 * math.sqrt(e1 * e1 + self.nu1) + kd2 * math.sqrt(d * d + self.nu2)
         elif self.damping == "quadratic":
-            kd = self.kd1 * (e1 * e1 + self.nu1) + self.kd2 * (d * d + self.nu2)
+            kd = self.kd1 * (e1 * e1 + self.nu1) + kd2 * (d * d + self.nu2)
         else:
             return 0.0
         return kd if kd < self.kd_max else self.kd_max
+
+
+def _kd_values(lo: float, hi: float, count: int) -> list[float]:
+    """Frozen damping gains spanning [lo, hi] for the linearised check."""
+    if hi <= lo * (1 + 1e-9):
+        return [lo]
+    if lo > 0:
+        return list(np.geomspace(lo, hi, count))
+    return [0.0] + list(np.geomspace(max(hi * 1e-3, 1e-6), hi, count - 1))
+
+
+def _moving(ref: RefSample) -> bool:
+    """The reference moves (a plain step's jump has zero derivatives: it counts as at rest)."""
+    return ref.dx != 0.0 or ref.ddx != 0.0 or ref.dddx != 0.0
 
 
 class ESOBacksteppingController(PositionController):
@@ -90,9 +119,14 @@ class ESOBacksteppingController(PositionController):
         require_positive("g0", g0)
         self.gains = gains
         self.g0 = g0
-        self.observer = make_observer(g0, gains.wo, ts, model_delay, gains.observer)
+        self.observer = make_observer(g0, gains.wo, ts, model_delay, gains.observer,
+                                      gains.disturbance_rate, gains.innovation_deadband)
         self.kd = 0.0
         self._frozen_kd: float | None = None
+        fc = gains.command_filter_hz
+        # Share of the step towards the law's command each period (1: no filter).
+        self._filter_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * ts) if fc > 0 else 1.0
+        self._forced_moving: bool | None = None
 
     def reset(self, y0: float, u0: float = 0.0) -> None:
         self.observer.reset(y0, u0)
@@ -100,10 +134,14 @@ class ESOBacksteppingController(PositionController):
         self.kd = self.gains.damping_gain(0.0, -self.g0 * u0)
         self.unlimited_command = u0
 
-    def law(self, xhat, ref: RefSample) -> tuple[float, float]:
-        """Eq. 28: the unlimited command and the damping gain used."""
+    def law(self, xhat, ref: RefSample, known_jerk: float = 0.0) -> tuple[float, float]:
+        """Eq. 28: the unlimited command and the damping gain used.
+
+        ``known_jerk`` is the part of the lumped disturbance a model gives (friction
+        feedforward): removed beside the estimate ``d``, which is then only the remainder.
+        """
         g = self.gains
-        x1, x2, x3, d = xhat
+        x1, x2, x3, d = xhat[:4]
         r, r1, r2, r3 = ref
         k1, k2 = g.k1, g.k2
         e1 = x1 - r
@@ -112,14 +150,27 @@ class ESOBacksteppingController(PositionController):
         e3 = x3 - (-k2 * e2 + x2d_dot)
         x2d_ddot = -k1 * (x3 - r2) + r3
         x3d_dot = -k2 * (x3 - x2d_dot) + x2d_ddot
-        kd = g.damping_gain(e1, d) if self._frozen_kd is None else self._frozen_kd
-        return (-(g.k3 + kd) * e3 + x3d_dot - d) / self.g0, kd
+        moving = _moving(ref) if self._forced_moving is None else self._forced_moving
+        kd = g.damping_gain(e1, d, moving) if self._frozen_kd is None else self._frozen_kd
+        return (-(g.k3 + kd) * e3 + x3d_dot - d - known_jerk) / self.g0, kd
 
     def step(self, y: float | None, ref: RefSample, age: float = 0.0) -> float:
+        moving = _moving(ref) if self._forced_moving is None else self._forced_moving
+        if self.gains.disturbance_rate:
+            self.observer.use_rate(moving)
         xhat = self.observer.update(y, age)
-        w, self.kd = self.law(xhat, ref)
+        known = self.gains.friction.jerk(ref) if self.gains.friction is not None else 0.0
+        w, self.kd = self.law(xhat, ref, known)
+        if self._filter_alpha < 1.0 and moving:
+            # The filter's state is the command sent last: the observer sees what is sent,
+            # so it knows the filter and the limits after it (no windup). Only while the
+            # reference moves: at rest (steps, hold) its lag beside a damping gain at the cap
+            # leaves no margin at one period of delay.
+            w = self.last_command + self._filter_alpha * (w - self.last_command)
         u = self._limit(w, float(xhat[0]))
-        self.observer.commit(u)
+        # The observer's input is the command plus the known jerk in command units: it
+        # predicts with both, so its d estimates only what the model misses.
+        self.observer.commit(u + known / self.g0)
         self.last_command = u
         return u
 
@@ -127,36 +178,48 @@ class ESOBacksteppingController(PositionController):
         self.observer.skip(periods)
 
     def estimates(self) -> tuple[float, float, float, float]:
-        return tuple(float(v) for v in self.observer.xhat)
+        return tuple(float(v) for v in self.observer.xhat[:4])
 
     # -- linearisation ------------------------------------------------------------------------
     def state_vector(self) -> np.ndarray:
-        return self.observer.state_vector()
+        v = self.observer.state_vector()
+        return np.append(v, self.last_command) if self._filter_alpha < 1.0 else v
 
     def load_state_vector(self, v: np.ndarray) -> None:
+        if self._filter_alpha < 1.0:
+            self.last_command = float(v[-1])
+            v = v[:-1]
         self.observer.load_state_vector(v)
 
-    def kd_range(self, e1_bound: float, d_bound: float) -> tuple[float, float]:
-        """Smallest and largest damping gain over |e1| <= e1_bound, |d| <= d_bound."""
+    def kd_range(self, e1_bound: float, d_bound: float, moving: bool | None = None
+                 ) -> tuple[float, float]:
+        """Smallest and largest damping gain over |e1| <= e1_bound, |d| <= d_bound, with the
+        reference moving or at rest (None: either)."""
         g = self.gains
-        return g.damping_gain(0.0, 0.0), g.damping_gain(e1_bound, d_bound)
+        modes = (False, True) if moving is None else (moving,)
+        return (min(g.damping_gain(0.0, 0.0, m) for m in modes),
+                max(g.damping_gain(e1_bound, d_bound, m) for m in modes))
 
     def linearisation_points(self, e1_bound: float = 1e-3, d_bound: float = 1000.0,
                              count: int = 6) -> list[tuple[str, contextlib.AbstractContextManager]]:
-        lo, hi = self.kd_range(e1_bound, d_bound)
-        if hi <= lo * (1 + 1e-9):
-            values = [lo]
-        elif lo > 0:
-            values = list(np.geomspace(lo, hi, count))
-        else:
-            values = [0.0] + list(np.geomspace(max(hi * 1e-3, 1e-6), hi, count - 1))
-        return [(f"kd={kd:.4g}", self._frozen(kd)) for kd in values]
+        g = self.gains
+        if not (g.disturbance_rate or g.kd2_moving is not None or g.command_filter_hz):
+            return [(f"kd={kd:.4g}", self._frozen(kd))
+                    for kd in _kd_values(*self.kd_range(e1_bound, d_bound), count)]
+        # Each mode over its own range: moving (rate state, kd2_moving, command filter), at rest.
+        return [(f"kd={kd:.4g}, {'moving' if moving else 'at rest'}", self._frozen(kd, moving))
+                for moving in (True, False)
+                for kd in _kd_values(*self.kd_range(e1_bound, d_bound, moving), count)]
 
     @contextlib.contextmanager
-    def _frozen(self, kd: float):
-        saved = self._frozen_kd
+    def _frozen(self, kd: float, moving: bool | None = None):
+        """The linear part: kd frozen, the observer mode fixed, and the innovation deadband
+        open, as it is for innovations beyond it."""
+        saved = self._frozen_kd, self._forced_moving, self.observer.deadband
         self._frozen_kd = float(kd)
+        self._forced_moving = moving
+        self.observer.deadband = 0.0
         try:
             yield
         finally:
-            self._frozen_kd = saved
+            self._frozen_kd, self._forced_moving, self.observer.deadband = saved
