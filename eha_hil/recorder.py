@@ -1,4 +1,9 @@
-"""Per-cycle records of the gateway: a preallocated ring buffer, no allocation per cycle."""
+"""Per-cycle records of the gateway: a preallocated ring buffer, no allocation per cycle.
+
+The ring is what a run keeps in RAM; :mod:`eha_hil.record` streams it to disk as it fills
+(:meth:`CycleRecorder.since`), so that a service running for days keeps a bounded window here
+and the whole run in its files. Units of each field: :data:`UNITS`.
+"""
 
 from __future__ import annotations
 
@@ -24,6 +29,14 @@ CYCLE_FIELDS = (
 )
 
 
+# Units of the fields above, for file headers and metadata ("" where there is none); a field
+# added above without an entry here is recorded all the same, without a unit.
+UNITS = {"t": "s", "t_scn": "s", "lateness": "s", "compute": "s", "age": "s", "y": "m",
+         "ref": "m", "ref_sample": "m", "command": "rad/s", "x1": "m", "x2": "m/s",
+         "x3": "m/s^2", "d": "m/s^3", "kd": "1/s", "rejected": "frames",
+         "send_failures": "frames"}
+
+
 class CycleRecorder:
     """Keeps the last ``capacity`` cycles; :meth:`rows` returns them oldest first."""
 
@@ -47,3 +60,20 @@ class CycleRecorder:
             return self._buf[: self.count].copy()
         i = self.count % self.capacity
         return np.concatenate([self._buf[i:], self._buf[:i]])
+
+    def since(self, start: int) -> tuple[np.ndarray, int]:
+        """The cycles numbered ``start`` .. ``count - 1`` still in the ring, oldest first, and
+        how many of those the ring had already overwritten (lost to a reader that lagged).
+
+        Safe against one writer appending meanwhile (the gateway's thread): a row is complete
+        once ``count`` covers it, and rows overwritten during the copy are dropped and counted.
+        """
+        end = self.count
+        first = max(start, end - self.capacity)
+        i, j = first % self.capacity, end % self.capacity
+        if end - first == self.capacity or (j < i):
+            out = np.concatenate([self._buf[i:], self._buf[:j]])
+        else:
+            out = self._buf[i:j].copy()
+        overwritten = max(0, self.count - self.capacity - first)   # appended during the copy
+        return out[overwritten:], first - start + overwritten

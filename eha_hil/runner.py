@@ -35,6 +35,7 @@ from eha_hil.control.stability import StabilityReport
 from eha_hil.gateway import Gateway, GatewayConfig
 from eha_hil.metrics import SINE_SKIP_S, rms, step_metrics
 from eha_hil.protocol import Protocol, load_schema
+from eha_hil.record import RecordSink
 from eha_hil.recorder import CycleRecorder
 from eha_hil.states import GatewayState
 from sim_target.faults import FaultInjector, FaultSpec
@@ -141,6 +142,7 @@ class RunResult:
     drive: DriveNode | None = None
     log: FrameLog | None = None
     extra: dict = field(default_factory=dict)
+    record: RecordSink | None = None
 
     def tracking(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(scenario time at the sample, measured position, reference there) while controlled."""
@@ -210,6 +212,8 @@ class RunResult:
                             "rx": self.drive.receiver.summary()}
         if self.log is not None:
             out["log"] = {"path": str(self.log.path), "frames": self.log.frames}
+        if self.record is not None:
+            out["record"] = self.record.summary()
         out.update(self.extra)
         return out
 
@@ -219,13 +223,34 @@ def _pct(x: np.ndarray, q: float) -> float | None:
     return float(np.percentile(x, q)) if x.size else None
 
 
+def _open_record(stack: ExitStack, record: RecordSink | None, gateway: Gateway,
+                 stability: StabilityReport, mode: str) -> None:
+    """Stream the gateway's cycles to ``record`` from now on; closed on every exit path."""
+    if record is None:
+        return
+    record.open(gateway.recorder, {
+        "mode": mode, "config": gateway.cfg, "gains": gateway.preset.name,
+        "stability": {"stable": stability.stable, "spectral_radius": stability.spectral_radius,
+                      "verdict": stability.summary()}})
+    stack.callback(record.close)
+
+
+def _finished(result: RunResult, record: RecordSink | None) -> RunResult:
+    """The summary of a run that ended normally goes into the record's sidecar too."""
+    if record is not None:
+        result.record = record
+        record.close(result.summary())
+    return result
+
+
 # -- lock-step ---------------------------------------------------------------------------------
 def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
                  duration: float, transport_delay: float | None = None,
                  log_path: str | Path | None = None, dbc: str | Path | None = None,
                  on_cycle: Callable[[int, Gateway, DriveNode], None] | None = None,
                  stop: threading.Event | None = None,
-                 faults: list[FaultSpec] | None = None) -> RunResult:
+                 faults: list[FaultSpec] | None = None,
+                 record: RecordSink | None = None) -> RunResult:
     """Gateway and drive over the virtual bus in simulated time (see the module docstring).
 
     ``transport_delay`` (default: the gateway's model of it) is from a deadline to the command
@@ -255,6 +280,7 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                           injector=_injector(faults, drive_cfg))
         gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16))
         stability = gateway.check_stability()
+        _open_record(stack, record, gateway, stability, "lockstep")
         t = 0.0
         try:
             for k in range(n):
@@ -271,6 +297,8 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                 if log is not None:
                     for msg in drain(log_bus):
                         log.write(msg)
+                if record is not None:
+                    record.poll()
         finally:
             t_end = t + ts
             gateway.shutdown(t_end)
@@ -280,9 +308,10 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
             if log is not None:
                 for msg in drain(log_bus):
                     log.write(msg)
-    return RunResult(gateway, gateway.recorder.rows(), stability, "lockstep",
-                     wall_time_s=time.perf_counter() - wall0, drive=drive, log=log,
-                     extra={"transport_delay_s": delay, "drive_timing": drive_cfg.timing})
+    return _finished(RunResult(gateway, gateway.recorder.rows(), stability, "lockstep",
+                               wall_time_s=time.perf_counter() - wall0, drive=drive, log=log,
+                               extra={"transport_delay_s": delay,
+                                      "drive_timing": drive_cfg.timing}), record)
 
 
 # -- real time -------------------------------------------------------------------------------
@@ -327,7 +356,8 @@ def _injector(faults: list[FaultSpec] | None, drive_cfg: DriveConfig) -> FaultIn
 def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
                       duration: float, log_path: str | Path | None = None,
                       dbc: str | Path | None = None, stop: threading.Event | None = None,
-                      spin_s: float = 0.0, faults: list[FaultSpec] | None = None) -> RunResult:
+                      spin_s: float = 0.0, faults: list[FaultSpec] | None = None,
+                      record: RecordSink | None = None) -> RunResult:
     """Gateway and simulated drive in two threads, each on its own clock, virtual bus."""
     schema = load_schema(dbc)
     channel = virtual_channel()
@@ -341,6 +371,7 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         drive_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
         gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16))
         stability = gateway.check_stability()
+        _open_record(stack, record, gateway, stability, "realtime")
         drive_clock, gw_clock = MonotonicClock(spin_s), MonotonicClock(spin_s)
         drive_thread = _DriveThread(
             lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,
@@ -350,6 +381,8 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         # period after the drive's, so that their cycles interleave instead of contending.
         t0 = drive_thread.drive.t + 0.5 * drive_cfg.period_s + 0.01
         with realtime_gc():
+            if record is not None:
+                record.start_writer()
             drive_thread.start()
             stack.callback(drive_thread.join, 2.0)
             stack.callback(drive_stop.set)
@@ -364,16 +397,18 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
                 time.sleep(max(LOG_SETTLE_S, 3 * drive_cfg.period_s))
         if drive_thread.error is not None:
             raise drive_thread.error
-    return RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
-                     missed_cycles=gateway.overruns, wall_time_s=time.perf_counter() - wall0,
-                     drive=drive_thread.drive, log=log,
-                     extra={"drive_timing": drive_cfg.timing})
+    return _finished(RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
+                               missed_cycles=gateway.overruns,
+                               wall_time_s=time.perf_counter() - wall0,
+                               drive=drive_thread.drive, log=log,
+                               extra={"drive_timing": drive_cfg.timing}), record)
 
 
 def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | None,
                 stop: threading.Event, log_path: str | Path | None = None,
                 dbc: str | Path | None = None, axis: int = 0,
-                on_start: Callable[[Gateway], None] | None = None) -> RunResult:
+                on_start: Callable[[Gateway], None] | None = None,
+                record: RecordSink | None = None) -> RunResult:
     """The gateway against whatever drive is on the configured bus, until ``stop``."""
     schema = load_schema(dbc, axis)
     protocol = Protocol(schema)
@@ -389,10 +424,13 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
         gateway = Gateway(gw_cfg, protocol, BusIO(bus), CycleRecorder(capacity),
                           bitrate=bus_cfg.bitrate)
         stability = gateway.check_stability()
+        _open_record(stack, record, gateway, stability, "realtime")
         # Frames that queued while the check ran are history, not feedback.
         flushed = len(drain(bus, limit=1_000_000))
         if on_start is not None:
             on_start(gateway)
+        if record is not None:
+            record.start_writer()
         try:
             with realtime_gc(bounded=n is not None):
                 run_fixed_rate(
@@ -403,9 +441,10 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
             gateway.shutdown(clock.now())
             if log is not None:
                 time.sleep(LOG_SETTLE_S)     # the log's reader thread sees the last frames
-    return RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
-                     missed_cycles=gateway.overruns, wall_time_s=time.perf_counter() - wall0,
-                     log=log, extra={"flushed_at_start": flushed})
+    return _finished(RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
+                               missed_cycles=gateway.overruns,
+                               wall_time_s=time.perf_counter() - wall0,
+                               log=log, extra={"flushed_at_start": flushed}), record)
 
 
 def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig,

@@ -127,3 +127,7 @@ def print_run_summary(s: dict) -> None:
                   f"{format_um(st['steady_state_error_m'])}\n")
     if "log" in s:
         out.write(f"  log: {s['log']['frames']} frames in {s['log']['path']}\n")
+    if "record" in s:
+        r = s["record"]
+        out.write(f"  record: {r['rows']} cycles in {r['path']} ({r['rows_lost']} lost, "
+                  f"{r['segments_rotated']} rotations)\n")

@@ -22,6 +22,7 @@ from eha_hil.config import ConfigError
 
 from .common import (add_loop_options, install_stop_signals, plant_config, print_json,
                      print_run_summary)
+from .recording import add_record_options, record_sink
 
 EPILOG = """\
 examples:
@@ -58,6 +59,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="raw frames; format from the suffix (.log candump, .asc, .blf, .csv)")
     p.add_argument("--inject", action="append", default=[], metavar="SPEC",
                    help="a fault in the simulated drive, KIND@TIME[,KEY=VALUE...] (see below)")
+    add_record_options(p)
     # Unset unless given, so that a --config file's values stand (defaults: GatewayConfig's).
     p.set_defaults(func=run, controller=None, scenario=None, rate=None, gains=None, w_max=None,
                    slew_max=None, jerk_limited=None)
@@ -94,14 +96,15 @@ def run(args: argparse.Namespace) -> int:
     plant = plant_config(args, **overrides)
     drive = DriveConfig(period_s=gw.timing.period, timing=gw.timing.drive_timing, seed=args.seed)
     faults = [parse_fault(spec) for spec in args.inject]
+    record = record_sink(args)
     stop = threading.Event()
     install_stop_signals(stop)
     if args.lockstep:
         result = run_lockstep(gw, plant, drive, args.duration, log_path=args.log, stop=stop,
-                              faults=faults)
+                              faults=faults, record=record)
     else:
         result = run_realtime_demo(gw, plant, drive, args.duration, log_path=args.log, stop=stop,
-                                   faults=faults, spin_s=gw.timing.spin_s)
+                                   faults=faults, spin_s=gw.timing.spin_s, record=record)
     finish(args, result)
     return 0
 

@@ -15,6 +15,7 @@ from eha_hil.runner import run_gateway
 from eha_hil.settings import RunSettings, load_settings, with_overrides
 
 from .common import add_bus_options, install_stop_signals, print_json, print_run_summary
+from .recording import add_record_options, record_sink
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
@@ -26,6 +27,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="stop after S seconds (default: the file's duration_s, else run on)")
     p.add_argument("--log", metavar="FILE", help="raw frames (suffix picks the format)")
     p.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    add_record_options(p)
     p.set_defaults(func=run)
 
 
@@ -41,10 +43,11 @@ def settings_from_args(args: argparse.Namespace) -> RunSettings:
 
 def run(args: argparse.Namespace) -> int:
     s = settings_from_args(args)
+    record = record_sink(args)
     stop = threading.Event()
     install_stop_signals(stop)
     result = run_gateway(s.gateway, s.bus, s.duration_s, stop, log_path=s.log, dbc=s.dbc,
-                         axis=s.axis)
+                         axis=s.axis, record=record)
     if args.json:
         print_json(result.summary())
     else:
