@@ -1,8 +1,14 @@
-"""Figures of closed-loop runs (matplotlib, drawn off-screen)."""
+"""Every figure of the project (matplotlib, drawn off-screen), in this one module.
+
+- :func:`plot_run`: an offline simulation (``eha-hil simulate --plot``).
+- :func:`plot_record`: a gateway run, from its cycle records or from a raw frame log
+  (``eha-hil plot``, ``eha-hil demo --plot``), one or two runs overlaid.
+- :func:`plot_comparison`, :func:`plot_estimates`: the paper's figures (``eha-hil paper``).
+"""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -15,10 +21,11 @@ UM = 1e6
 MM = 1e3
 
 
-def _save(fig, path: str | Path) -> Path:
+def _save(fig, path: str | Path, layout: bool = True) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
+    if layout:
+        fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
@@ -105,3 +112,94 @@ def plot_estimates(path: str | Path, t: np.ndarray, truth: Sequence[np.ndarray],
     ax[0].set_title(title)
     ax[-1].set_xlabel("t [s]")
     return _save(fig, path)
+
+
+# Gateway states as background bands (the names of eha_hil.states.GatewayState).
+STATE_COLOURS = {"START": "#dddddd", "WAIT_FEEDBACK": "#f3e6a5", "ARMING": "#bcd7f0",
+                 "RUNNING": "#ffffff", "FAULT": "#f4b3b3", "STOPPED": "#bbbbbb"}
+
+
+def plot_record(path: str | Path, runs: Mapping[str, Mapping[str, np.ndarray]], title: str,
+                t_from: float | None = None, t_to: float | None = None) -> Path:
+    """Position and reference, error, command, encoder age of one run or several overlaid.
+
+    ``runs`` maps a label to columns as in a cycle record (``t``, ``y``, ``ref``,
+    ``ref_sample``, ``command``, ``age``, ``state``, ``fault``, integer codes for the last
+    two; ``ref`` all NaN where the source has none, a frame log). Time runs from each run's
+    first row; the first run's states are drawn as coloured bands, its faults as red lines.
+    """
+    from eha_hil.states import FaultCode, GatewayState
+
+    has_ref = any(np.isfinite(c["ref"]).any() for c in runs.values())
+    names = ["position", "error", "command", "age"] if has_ref else ["position", "command", "age"]
+    fig, axes = plt.subplots(len(names), 1, figsize=(10, 2.2 * len(names) + 0.6), sharex=True)
+    ax = dict(zip(names, axes))
+    for k, (label, c) in enumerate(runs.items()):
+        t = c["t"] - c["t"][0]
+        sel = np.ones(t.size, bool)
+        if t_from is not None:
+            sel &= t >= t_from
+        if t_to is not None:
+            sel &= t <= t_to
+        t = t[sel]
+        col = {n: v[sel] for n, v in c.items() if hasattr(v, "__len__") and len(v) == sel.size}
+        tag = f"{label}: " if len(runs) > 1 else ""
+        if k == 0:
+            _state_bands(axes, t, col["state"], GatewayState)
+            _fault_marks(axes, t, col["fault"], FaultCode)
+            if has_ref:
+                ax["position"].plot(t, col["ref"] * MM, "k--", lw=1, label="reference")
+        y_ok = np.isfinite(col["y"])
+        ax["position"].plot(t[y_ok], col["y"][y_ok] * MM, lw=1.1, label=tag + "position")
+        if has_ref:
+            err = col["ref_sample"] - col["y"]
+            ok = np.isfinite(err)
+            ax["error"].plot(t[ok], err[ok] * UM, lw=0.9, label=tag + "error")
+        ax["command"].plot(t, col["command"], lw=0.9, label=tag + "command")
+        age_ok = np.isfinite(col["age"])
+        ax["age"].plot(t[age_ok], col["age"][age_ok] * MM, ".", ms=1.5, label=tag + "age")
+    ax["position"].set_ylabel("position [mm]")
+    ax["position"].legend(loc="upper right", fontsize=8)
+    ax["position"].set_title(title)
+    if has_ref:
+        ax["error"].set_ylabel("ref - y [um]")
+        _clip_to_body(ax["error"], np.concatenate([
+            (c["ref_sample"] - c["y"])[np.isfinite(c["ref_sample"] - c["y"])]
+            for c in runs.values()]) * UM)
+    ax["command"].set_ylabel("speed cmd [rad/s]")
+    ax["age"].set_ylabel("encoder age [ms]")
+    if len(runs) > 1:
+        for a in axes:
+            a.legend(loc="upper right", fontsize=8)
+    axes[-1].set_xlabel("t [s] from the first row")
+    for a in axes:
+        a.grid(alpha=0.3)
+    handles = [plt.Rectangle((0, 0), 1, 1, fc=STATE_COLOURS[s.name], ec="#999999")
+               for s in GatewayState]
+    fig.legend(handles, [s.name for s in GatewayState], loc="lower center", ncol=6,
+               fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.04, 1, 1))
+    return _save(fig, path, layout=False)
+
+
+def _state_bands(axes, t: np.ndarray, state: np.ndarray, enum) -> None:
+    if t.size == 0:
+        return
+    change = np.flatnonzero(np.diff(state)) + 1
+    starts = np.concatenate([[0], change])
+    ends = np.concatenate([change, [t.size - 1]])
+    for i, j in zip(starts, ends):
+        colour = STATE_COLOURS.get(enum(int(state[i])).name, "#ffffff")
+        for a in axes:
+            a.axvspan(t[i], t[j], color=colour, alpha=0.6, lw=0, zorder=0)
+
+
+def _fault_marks(axes, t: np.ndarray, fault: np.ndarray, enum) -> None:
+    onsets = np.flatnonzero((fault[1:] != 0) & (fault[1:] != fault[:-1])) + 1
+    if fault.size and fault[0] != 0:
+        onsets = np.concatenate([[0], onsets])
+    for i in onsets:
+        for a in axes:
+            a.axvline(t[i], color="red", lw=1.2, zorder=3)
+        axes[0].annotate(enum(int(fault[i])).name, (t[i], 1.0), xycoords=("data", "axes fraction"),
+                         xytext=(3, -10), textcoords="offset points", color="red", fontsize=8)

@@ -63,6 +63,10 @@ class FrameLog:
         self.frames = 0
 
     def write(self, msg: can.Message) -> None:
+        # A channel given by name (a virtual bus's "eha-1f3a...", a remote URL) is no channel
+        # number: BLF's writer would fail on it. The log is of one bus anyway.
+        if isinstance(msg.channel, str):
+            msg.channel = None
         self.writer.on_message_received(msg)
         self.frames += 1
 

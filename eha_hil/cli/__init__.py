@@ -9,14 +9,14 @@ from collections.abc import Sequence
 from eha_hil.config import ConfigError
 from eha_hil.control.factory import UnstableLoopError
 
-from . import demo, paper, reset, run, sim, simulate
+from . import demo, log, monitor, paper, plot, reset, run, sim, simulate
 
 # Exit codes shared by every subcommand.
 EXIT_OK = 0                # (an error of ours escaping as a traceback exits 1)
 EXIT_BAD_CONFIG = 2      # also argparse's code for a bad command line
 EXIT_UNSTABLE = 3        # refused by the stability check
 
-SUBCOMMANDS = (demo, run, sim, reset, simulate, paper)
+SUBCOMMANDS = (demo, run, sim, reset, simulate, paper, log, plot, monitor)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -119,15 +119,10 @@ def finish(args: argparse.Namespace, result: RunResult) -> None:
 
 
 def plot(path: str, r: RunResult) -> None:
-    import numpy as np
+    """The figure ``eha-hil plot`` draws of this run's record."""
+    from eha_hil.plotting import plot_record
 
-    from eha_hil.plotting import plot_run
-
-    rows = r.rows
-    sel = ~np.isnan(rows["t_scn"]) & ~np.isnan(rows["y"])   # controlled cycles with a sample
     cfg = r.gateway.cfg
     title = (f"{cfg.controller} over CAN ({r.mode}), {cfg.scenario}, {cfg.timing.rate_hz:g} Hz, "
              f"gains {r.gateway.preset.name}")
-    plot_run(path, rows["t_scn"][sel] - rows["age"][sel], rows["ref_sample"][sel],
-             rows["y"][sel], rows["command"][sel], title, None,
-             rows["d"][sel] if cfg.controller == "eso" else None)
+    plot_record(path, {"run": {n: r.rows[n] for n in r.rows.dtype.names}}, title)

@@ -1,0 +1,176 @@
+"""``eha-hil log``: a passive logger of the bus, on any python-can interface.
+
+It sends nothing (it never calls send; where the interface can, the bus is also put in
+listen-only mode). Every frame goes to ``-o FILE`` as it came, in any python-can format by the
+suffix (``.asc``, ``.blf``, ``.log`` candump, ``.trc``, ``.csv``, ...), and with
+``--decoded FILE.csv`` to one row per frame: time, identifier, message name, the receive
+verdict (``accepted``, or the rejection reason: ``e2e_crc``, ``e2e_repeat``, ``wrong_dlc``,
+...; the gateway's own checks), and every signal of the schema with its unit in the column
+name (empty where the frame is of another message). A line on stderr each second gives the
+frames per second of each message and the rejections by reason. Ends after ``--duration``, or
+on SIGINT/SIGTERM; the files are complete either way.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import threading
+import time
+
+import can
+
+from eha_hil.busio import BusConfig, open_bus
+from eha_hil.busview import META_COLUMNS, BusView, RateMeter
+from eha_hil.config import ConfigError
+from eha_hil.protocol import Protocol, load_schema
+from eha_hil.protocol.schema import MESSAGES
+from eha_hil.record import check_output_path
+from eha_hil.runner import FrameLog
+from eha_hil.settings import RunSettings, load_settings, with_overrides
+
+from .common import add_bus_options, install_stop_signals, print_json
+
+EPILOG = """\
+examples:
+  eha-hil log --interface socketcan --channel can0 -o run.blf
+  eha-hil log --interface remote --channel ws://127.0.0.1:54701/ --duration 3 \\
+      -o x.asc --decoded x.csv
+  eha-hil log --filter EHA_GW_STATUS --filter EHA_DRIVE_STATUS --decoded status.csv
+"""
+
+
+def add_subparser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("log", help="passive bus logger: raw frames and decoded signals",
+                       description=__doc__, epilog=EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", metavar="FILE.toml", help="bus settings as for 'eha-hil run'")
+    add_bus_options(p)
+    p.add_argument("--axis", type=int, default=None)
+    p.add_argument("--dbc", metavar="FILE", help="the schema (default: the installed eha.dbc)")
+    p.add_argument("-o", "--output", action="append", default=[], metavar="FILE",
+                   help="raw frames; the suffix picks the format (repeatable: -o x.asc -o "
+                        "x.log, the candump format being what 'cantools decode' reads)")
+    p.add_argument("--decoded", metavar="FILE.csv", help="one row per frame, decoded")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (default: until SIGINT)")
+    p.add_argument("--filter", action="append", default=[], metavar="MESSAGE",
+                   help=f"only this message (repeatable): {', '.join(MESSAGES)}")
+    p.add_argument("--force", action="store_true", help="overwrite existing files")
+    p.add_argument("--json", action="store_true", help="print the counts as JSON at the end")
+    p.add_argument("--quiet", action="store_true", help="no per-second summary line")
+    p.set_defaults(func=run)
+
+
+class DecodedCsv:
+    """One row per frame; flushed every second and closed on every exit path."""
+
+    def __init__(self, path, view: BusView):
+        self.view = view
+        self.columns = view.signal_columns()
+        self._file = open(path, "w", newline="", encoding="utf-8")
+        self._csv = csv.writer(self._file)
+        self._csv.writerow(list(META_COLUMNS) + [c for c, _, _ in self.columns])
+        self.rows = 0
+
+    def write(self, f) -> None:
+        signals = [_cell(self.view.choice_name(m, s, f.values[s]))
+                   if m == f.message and s in f.values else "" for _, m, s in self.columns]
+        self._csv.writerow([repr(f.t), f"0x{f.frame_id:03X}", f.dlc, f.message, f.verdict,
+                            *signals])
+        self.rows += 1
+
+    def flush(self) -> None:
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def _cell(value) -> str:
+    # 12 significant digits: the signals' resolution (0.1 um in 0.5 m) without float noise
+    return f"{value:.12g}" if isinstance(value, float) else str(value)
+
+
+def _summary_line(elapsed: float, rates: dict, view: BusView) -> str:
+    short = {n: n.removeprefix("EHA_") for n in MESSAGES}
+    r = "  ".join(f"{short.get(k, k)} {v:.0f}/s" for k, v in rates.items()) or "no frames"
+    rej = ", ".join(f"{k} {v}" for k, v in sorted(view.verdicts.items())) or "none"
+    return f"[{elapsed:6.1f} s] {r} | rejected: {rej}"
+
+
+def run(args: argparse.Namespace) -> int:
+    s = load_settings(args.config) if args.config else RunSettings(bus=BusConfig())
+    s = with_overrides(s, interface=args.interface, channel=args.channel, bitrate=args.bitrate)
+    axis = args.axis if args.axis is not None else s.axis
+    protocol = Protocol(load_schema(args.dbc or s.dbc, axis))
+    for name in args.filter:
+        if name not in protocol.codecs:
+            raise ConfigError("--filter", f"unknown message {name!r}; the schema has "
+                                          f"{', '.join(MESSAGES)}")
+    wanted = {protocol.codecs[n].frame_id for n in args.filter}
+    for path in args.output:
+        check_output_path("-o", path, None, args.force)
+    if args.decoded:
+        check_output_path("--decoded", args.decoded, (".csv",), args.force)
+    if args.duration is not None and not args.duration > 0:
+        raise ConfigError("--duration", f"must be > 0 s, got {args.duration}")
+    stop = threading.Event()
+    install_stop_signals(stop)
+    view = BusView(protocol)
+    meter = RateMeter()
+    raws: list[FrameLog] = []
+    decoded = None
+    bus = None
+    t0 = time.monotonic()
+    try:
+        for path in args.output:
+            raws.append(FrameLog(path))
+        decoded = DecodedCsv(args.decoded, view) if args.decoded else None
+        bus = open_bus(s.bus, sorted(wanted))
+        try:
+            bus.state = can.BusState.PASSIVE
+        except (NotImplementedError, can.CanError, AttributeError, ValueError):
+            pass                    # most interfaces have no listen-only mode: we never send
+        print(f"eha-hil log: listening on {s.bus.interface} {s.bus.channel}; this command "
+              f"sends nothing", file=sys.stderr, flush=True)
+        t0 = time.monotonic()
+        next_line = t0 + 1.0
+        end = None if args.duration is None else t0 + args.duration
+        while not stop.is_set():
+            now = time.monotonic()
+            if end is not None and now >= end:
+                break
+            msg = bus.recv(timeout=min(0.05, max(0.0, (end or now + 1) - now)))
+            if msg is not None and (not wanted or msg.arbitration_id in wanted):
+                frame = view.classify(msg)
+                meter.add(frame.message, now)
+                for raw in raws:
+                    raw.write(msg)
+                if decoded is not None:
+                    decoded.write(frame)
+            if now >= next_line:
+                next_line += 1.0
+                if decoded is not None:
+                    decoded.flush()
+                if not args.quiet:
+                    print(_summary_line(now - t0, meter.rates(now), view), file=sys.stderr,
+                          flush=True)
+    finally:
+        if bus is not None:
+            bus.shutdown()
+        for raw in raws:
+            raw.close()
+        if decoded is not None:
+            decoded.close()
+    counts = {"duration_s": time.monotonic() - t0, "frames": dict(view.frames),
+              "rejected": dict(view.verdicts),
+              "accepted": dict(view.receiver.accepted)}
+    if args.json:
+        print_json(counts)
+    else:
+        total = sum(view.frames.values())
+        print(f"logged {total} frames in {counts['duration_s']:.1f} s: "
+              + ", ".join(f"{k} {v}" for k, v in sorted(view.frames.items())), flush=True)
+    return 0

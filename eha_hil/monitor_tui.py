@@ -1,0 +1,119 @@
+"""The terminal view of ``eha-hil monitor`` (textual; ``pip install 'eha-hil[monitor]'``).
+
+Polls the bus every ``poll_s`` without blocking, feeds :class:`~eha_hil.monitor.MonitorModel`
+and redraws: the state in colour, the lines of the model, scrolling traces of position and
+command. ``r`` asks for confirmation, then sends one E2E-protected ``EHA_RESET_REQ``; ``q``
+quits. Tested headless with textual's pilot (``App.run_test``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from textual.app import App, ComposeResult
+from textual.containers import Horizontal, Vertical
+from textual.screen import ModalScreen
+from textual.widgets import Button, Footer, Label, Sparkline, Static
+
+from eha_hil.monitor import MonitorModel
+
+STATE_STYLE = {"RUNNING": "bold white on dark_green", "ARMING": "bold black on cyan",
+               "WAIT_FEEDBACK": "bold black on yellow", "FAULT": "bold white on red",
+               "STOPPED": "bold white on grey37", "SILENT": "bold white on red",
+               "NO_STATUS": "bold black on grey70", "START": "bold black on grey70"}
+
+
+class ConfirmReset(ModalScreen[bool]):
+    """Reset only on an explicit yes: a reset re-arms the axis."""
+
+    BINDINGS = [("y", "answer(True)", "yes"), ("n", "answer(False)", "no"),
+                ("escape", "answer(False)", "no")]
+    DEFAULT_CSS = """
+    ConfirmReset { align: center middle; }
+    #dialog { width: 60; height: auto; border: thick $error; padding: 1 2; background: $surface; }
+    """
+
+    def compose(self) -> ComposeResult:
+        with Vertical(id="dialog"):
+            yield Label("Send EHA_RESET_REQ? The gateway clears its latched fault, waits for "
+                        "feedback and arms the axis again.")
+            with Horizontal():
+                yield Button("Reset (y)", variant="error", id="yes")
+                yield Button("Cancel (n)", id="no")
+
+    def on_button_pressed(self, event: Button.Pressed) -> None:
+        self.dismiss(event.button.id == "yes")
+
+    def action_answer(self, yes: bool) -> None:
+        self.dismiss(yes)
+
+
+class MonitorApp(App):
+    TITLE = "eha-hil monitor"
+    BINDINGS = [("r", "reset", "reset fault"), ("q", "quit", "quit")]
+    DEFAULT_CSS = """
+    #state { height: 3; content-align: center middle; text-style: bold; }
+    Sparkline { height: 4; margin: 0 1; }
+    .line { margin: 0 1; }
+    """
+
+    def __init__(self, model: MonitorModel, poll: Callable[[], None],
+                 send_reset: Callable[[], None], where: str, poll_s: float = 0.05):
+        super().__init__()
+        self.model, self._poll, self._send_reset = model, poll, send_reset
+        self.where, self.poll_s = where, poll_s
+        self.resets_sent = 0
+
+    def compose(self) -> ComposeResult:
+        yield Static(id="state")
+        yield Static(classes="line", id="gateway")
+        yield Static(classes="line", id="axis")
+        yield Static(classes="line", id="drive")
+        yield Static(classes="line", id="rates")
+        yield Label(" position [mm], last 10 s")
+        yield Sparkline([], id="position")
+        yield Label(" speed command [rad/s], last 10 s")
+        yield Sparkline([], id="command")
+        yield Static(classes="line", id="note")
+        yield Footer()
+
+    def on_mount(self) -> None:
+        self.sub_title = self.where
+        self.set_interval(self.poll_s, self.refresh_view)
+        self.refresh_view()
+
+    def refresh_view(self) -> None:
+        self._poll()
+        m = self.model
+        state = m.state()
+        label = state if m.gw is None or state != "FAULT" else f"FAULT {m.fault()}"
+        widget = self.query_one("#state", Static)
+        widget.update(label)
+        widget.styles.background = None
+        widget.set_styles(_css(STATE_STYLE.get(state, "")))
+        self.query_one("#gateway", Static).update(m.gateway_line())
+        self.query_one("#axis", Static).update(m.axis_line())
+        self.query_one("#drive", Static).update(m.drive_line())
+        self.query_one("#rates", Static).update(m.rates_line())
+        self.query_one("#position", Sparkline).data = list(m.position_trace)
+        self.query_one("#command", Sparkline).data = list(m.command_trace)
+
+    def action_reset(self) -> None:
+        def answered(yes: bool | None) -> None:
+            note = self.query_one("#note", Static)
+            if yes:
+                self._send_reset()
+                self.resets_sent += 1
+                note.update("reset requested (EHA_RESET_REQ sent)")
+            else:
+                note.update("reset cancelled")
+
+        self.push_screen(ConfirmReset(), answered)
+
+
+def _css(style: str) -> str:
+    """'bold white on red' as textual CSS."""
+    if " on " not in style:
+        return ""
+    fg, bg = style.split(" on ")
+    return f"color: {fg.split()[-1]}; background: {bg};"
