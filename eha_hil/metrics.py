@@ -1,4 +1,4 @@
-"""Tracking metrics of plant-spec.md, computed from sampled records.
+"""Tracking metrics of docs/model.md section 8, computed from sampled records.
 
 Undefined metrics (a step that never settles) are ``None``, never an exception.
 """

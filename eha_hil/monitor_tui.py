@@ -17,10 +17,11 @@ from textual.widgets import Button, Footer, Label, Sparkline, Static
 
 from eha_hil.monitor import MonitorModel
 
-STATE_STYLE = {"RUNNING": "bold white on dark_green", "ARMING": "bold black on cyan",
-               "WAIT_FEEDBACK": "bold black on yellow", "FAULT": "bold white on red",
-               "STOPPED": "bold white on grey37", "SILENT": "bold white on red",
-               "NO_STATUS": "bold black on grey70", "START": "bold black on grey70"}
+# (text, background) of the state banner
+STATE_COLOURS = {"RUNNING": ("white", "darkgreen"), "ARMING": ("black", "cyan"),
+                 "WAIT_FEEDBACK": ("black", "yellow"), "FAULT": ("white", "red"),
+                 "STOPPED": ("white", "dimgray"), "SILENT": ("white", "red"),
+                 "NO_STATUS": ("black", "lightgray"), "START": ("black", "lightgray")}
 
 
 class ConfirmReset(ModalScreen[bool]):
@@ -89,8 +90,8 @@ class MonitorApp(App):
         label = state if m.gw is None or state != "FAULT" else f"FAULT {m.fault()}"
         widget = self.query_one("#state", Static)
         widget.update(label)
-        widget.styles.background = None
-        widget.set_styles(_css(STATE_STYLE.get(state, "")))
+        widget.styles.color, widget.styles.background = STATE_COLOURS.get(state,
+                                                                          ("white", "black"))
         self.query_one("#gateway", Static).update(m.gateway_line())
         self.query_one("#axis", Static).update(m.axis_line())
         self.query_one("#drive", Static).update(m.drive_line())
@@ -110,10 +111,3 @@ class MonitorApp(App):
 
         self.push_screen(ConfirmReset(), answered)
 
-
-def _css(style: str) -> str:
-    """'bold white on red' as textual CSS."""
-    if " on " not in style:
-        return ""
-    fg, bg = style.split(" on ")
-    return f"color: {fg.split()[-1]}; background: {bg};"

@@ -3,7 +3,7 @@
 States ``(xp, xv, PA, PB, wm)``: piston position [m] and velocity [m/s], chamber pressures [Pa],
 and the motor speed [rad/s] actually turning the pump (equal to the command in the ``paper``
 fidelity, the output of the drive's speed loop in the ``realistic`` one). Equations and symbols
-follow ``shared/paper/equations.md``; the values the paper leaves open follow ``plant-spec.md``.
+follow ``docs/model.md`` (section 1), which also gives the values the paper leaves open.
 
 Integration is classical RK4 at a fixed step, the motor-speed command held over the step. Everything
 here is pure: a state goes in, a new state comes out, no clock and no randomness (the encoder noise
@@ -34,7 +34,7 @@ RK4_SAFE_STEP = 2.5
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """Every parameter of the simulated EHA (SI units). Defaults: plant-spec.md, ``realistic``."""
+    """Every parameter of the simulated EHA (SI units). Defaults: docs/model.md, ``realistic``."""
 
     fidelity: str = "realistic"
     # Paper Table 1
@@ -46,7 +46,7 @@ class PlantConfig:
     Dp: float = 8.43521e-8       # pump displacement [m^3/rad]
     Cp: float = 2e-13            # pump leakage [m^5/(N s)]
     beta: float = 1.8e9          # true bulk modulus [Pa]; the controller only knows the nominal one
-    # Open values fixed by plant-spec.md
+    # Open values fixed in docs/model.md
     xp_lim: float = 0.10         # stroke is -xp_lim .. +xp_lim [m]
     VA0: float = 1.2e-5          # chamber A volume at xp = 0 [m^3]
     VB0: float = 8.5e-6          # chamber B volume at xp = 0 [m^3]
@@ -98,7 +98,7 @@ class PlantConfig:
 
     @classmethod
     def preset(cls, fidelity: str = "realistic", **overrides: Any) -> "PlantConfig":
-        """The plant-spec.md defaults of one fidelity; ``paper`` has an ideal encoder."""
+        """The docs/model.md defaults of one fidelity; ``paper`` has an ideal encoder."""
         require_choice("fidelity", fidelity, FIDELITIES)
         base = {"fidelity": fidelity}
         if fidelity == "paper":
@@ -118,7 +118,7 @@ class PlantConfig:
 
     @property
     def g0(self) -> float:
-        """Input gain of the control-oriented model at xp = 0 (equations.md section 2)."""
+        """Input gain of the control-oriented model at xp = 0 (docs/model.md section 2)."""
         return self.beta * self.Dp * (self.SA / self.VA0 + self.SB / self.VB0) / self.m
 
     def hydraulic_natural_frequency(self, xp: float = 0.0) -> float:
@@ -177,7 +177,7 @@ class EHAPlant:
 
     # -- states -------------------------------------------------------------------------------
     def initial_state(self) -> PlantState:
-        """At rest at ``xp0`` with the chamber pressures in force balance (plant-spec.md)."""
+        """At rest at ``xp0`` with the chamber pressures in force balance (docs/model.md)."""
         c = self.config
         pa = (c.FL + c.SB * c.PB0 + c.k * c.xp0) / c.SA
         return PlantState(c.xp0, 0.0, pa, c.PB0, 0.0)

@@ -1,4 +1,4 @@
-"""Metric definitions of plant-spec.md on responses whose metrics are known in closed form."""
+"""Metric definitions of docs/model.md section 8 on responses whose metrics are known in closed form."""
 
 import math
 

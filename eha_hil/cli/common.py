@@ -26,7 +26,7 @@ def add_loop_options(p: argparse.ArgumentParser) -> None:
                    help="sine: 15 mm at 0.25 Hz; step: +-10 mm steps at 1, 4, 7 s")
     p.add_argument("--rate", type=float, default=1000.0, metavar="HZ", help="loop rate")
     p.add_argument("--plant", choices=FIDELITIES, default="realistic",
-                   help="fidelity of the simulated EHA (plant-spec.md)")
+                   help="fidelity of the simulated EHA (docs/model.md)")
     p.add_argument("--plant-config", metavar="FILE.toml",
                    help="TOML file with a [plant] table overriding the fidelity's defaults")
     p.add_argument("--duration", type=float, default=10.0, metavar="S")

@@ -6,7 +6,7 @@ With the estimates in place of the states and ``r = x1d``:
     x3d = -k2 e2 + d(x2d)/dt,                    e3 = x3 - x3d
     w = ( -k3 e3 + d(x3d)/dt - d - kd(e1, d) e3 ) / g0
 
-The derivatives of the virtual controls are analytic (equations.md section 4), with the estimate
+The derivatives of the virtual controls are analytic (docs/model.md section 4), with the estimate
 ``x_{i+1}`` standing for the derivative of ``x_i``:
 
     d(x2d)/dt  = -k1 (x2 - r') + r''
@@ -16,7 +16,7 @@ The derivatives of the virtual controls are analytic (equations.md section 4), w
 With kd frozen and perfect estimates the tracking errors obey a triangular system with poles
 -k1, -k2 and -(k3 + kd). The nonlinear damping gain (Remark 3) has three readings:
 
-``sqrt`` (equations.md's reading, default)   kd1*sqrt(e1^2 + nu1) + kd2*sqrt(d^2 + nu2)
+``sqrt`` (docs/model.md reading, default)    kd1*sqrt(e1^2 + nu1) + kd2*sqrt(d^2 + nu2)
 ``quadratic`` (the plain-product reading)    kd1*(e1^2 + nu1) + kd2*(d^2 + nu2)
 ``none``                                     0 (the comparison of "kd = 0")
 

@@ -1,6 +1,6 @@
 """Extended state observer of paper eqs. 18-24, in a form for a sampled loop.
 
-The observed model is the control-oriented one of equations.md section 2 extended by the lumped
+The observed model is the control-oriented one of docs/model.md section 2 extended by the lumped
 disturbance: ``x = [x1, x2, x3, d]``, ``dx1 = x2, dx2 = x3, dx3 = g0*u + d, dd = 0``; only ``x1`` is
 measured. Both realisations are clocked by the loop (one ``update`` per period ``Ts``) and know
 the loop's transport delay: a command committed at step k acts from ``k*Ts + delay`` on.

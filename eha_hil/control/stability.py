@@ -10,7 +10,7 @@ Plant models:
 
 ``chain``
     The design model of the ESO controller: three integrators with the nominal gain ``g0``
-    (equations.md section 2, disturbance zero). PID on this model is structurally unstable (its
+    (docs/model.md section 2, disturbance zero). PID on this model is structurally unstable (its
     characteristic polynomial misses the s^3 term), so it is checked for the ESO controller only.
 ``hydraulic``
     Paper eq. 1 linearised at mid-stroke with the nominal parameters
