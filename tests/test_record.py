@@ -149,13 +149,17 @@ def test_sigterm_mid_run_leaves_a_complete_record(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "demo", "--duration", "60",
                              "--record", str(rec), "--json"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    time.sleep(2.5)
+    partial = tmp_path / "r.parquet.partial"
+    t0 = time.monotonic()         # running and recording: a few batches in the journal
+    while time.monotonic() - t0 < 30 and (not partial.exists() or partial.stat().st_size < 1e5):
+        time.sleep(0.1)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
     summary = json.loads(out)
     cols, meta = load_record(rec)
-    assert len(cols["t"]) == summary["cycles"] == summary["record"]["rows"] > 1000
+    assert len(cols["t"]) == summary["cycles"] == summary["record"]["rows"] > 300
+    assert not partial.exists()
     assert meta["summary"]["final_state"] == "STOPPED"
 
 

@@ -111,7 +111,7 @@ def test_monitor_model_reads_state_fault_and_drive_from_status_frames(faulted_ru
 def test_monitor_tui_shows_the_state_change_and_sends_a_confirmed_reset(faulted_run):
     """The textual app, headless: frames of a run that faults are put on a virtual bus in
     two halves; the state widget follows. Then r, y: one valid reset request on the bus."""
-    from eha_hil.monitor_tui import MonitorApp
+    from eha_hil.monitor_tui import ConfirmReset, MonitorApp
 
     d, result = faulted_run
     t_fault = result.gateway.fault_events[0].t
@@ -146,10 +146,15 @@ def test_monitor_tui_shows_the_state_change_and_sends_a_confirmed_reset(faulted_
                 app.refresh_view()
                 seen.append(str(app.query_one("#state").content))
             await pilot.press("r")
-            await pilot.pause(0.1)
+            await until(lambda: isinstance(app.screen, ConfirmReset))
             await pilot.press("y")
-            await pilot.pause(0.1)
+            await until(lambda: app.resets_sent > 0)
             return seen
+
+    async def until(condition, timeout=10.0):
+        t0 = time.monotonic()
+        while not condition() and time.monotonic() - t0 < timeout:
+            await asyncio.sleep(0.05)
 
     try:
         seen = asyncio.run(scenario())
