@@ -126,7 +126,8 @@ def plot_record(path: str | Path, runs: Mapping[str, Mapping[str, np.ndarray]], 
     ``runs`` maps a label to columns as in a cycle record (``t``, ``y``, ``ref``,
     ``ref_sample``, ``command``, ``age``, ``state``, ``fault``, integer codes for the last
     two; ``ref`` all NaN where the source has none, a frame log). Time runs from each run's
-    first row; the first run's states are drawn as coloured bands, its faults as red lines.
+    first row; the first run's states are drawn as coloured bands, faults as vertical lines
+    (red for the first run, the run's colour for the others).
     """
     from eha_hil.states import FaultCode, GatewayState
 
@@ -144,9 +145,9 @@ def plot_record(path: str | Path, runs: Mapping[str, Mapping[str, np.ndarray]], 
         t = t[sel]
         col = {n: v[sel] for n, v in c.items() if hasattr(v, "__len__") and len(v) == sel.size}
         tag = f"{label}: " if len(runs) > 1 else ""
+        _fault_marks(axes, t, col["fault"], FaultCode, tag, "red" if k == 0 else f"C{k}")
         if k == 0:
             _state_bands(axes, t, col["state"], GatewayState)
-            _fault_marks(axes, t, col["fault"], FaultCode)
             if has_ref:
                 ax["position"].plot(t, col["ref"] * MM, "k--", lw=1, label="reference")
         y_ok = np.isfinite(col["y"])
@@ -194,12 +195,13 @@ def _state_bands(axes, t: np.ndarray, state: np.ndarray, enum) -> None:
             a.axvspan(t[i], t[j], color=colour, alpha=0.6, lw=0, zorder=0)
 
 
-def _fault_marks(axes, t: np.ndarray, fault: np.ndarray, enum) -> None:
+def _fault_marks(axes, t: np.ndarray, fault: np.ndarray, enum, tag: str, colour: str) -> None:
     onsets = np.flatnonzero((fault[1:] != 0) & (fault[1:] != fault[:-1])) + 1
     if fault.size and fault[0] != 0:
         onsets = np.concatenate([[0], onsets])
     for i in onsets:
         for a in axes:
-            a.axvline(t[i], color="red", lw=1.2, zorder=3)
-        axes[0].annotate(enum(int(fault[i])).name, (t[i], 1.0), xycoords=("data", "axes fraction"),
-                         xytext=(3, -10), textcoords="offset points", color="red", fontsize=8)
+            a.axvline(t[i], color=colour, lw=1.2, ls="-" if colour == "red" else "--", zorder=3)
+        axes[0].annotate(tag + enum(int(fault[i])).name, (t[i], 1.0),
+                         xycoords=("data", "axes fraction"), xytext=(3, -10),
+                         textcoords="offset points", color=colour, fontsize=8)

@@ -1,0 +1,45 @@
+"""The figures of the README's "Commissioning and watching a rig", regenerated:
+
+    python docs/make_figures.py
+
+Lock-step runs (deterministic, no hardware), each then drawn by `eha-hil plot` exactly as a user
+would: a record, the raw frame log of the same run, and two controllers overlaid. Writes small
+PNGs next to this file.
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from eha_hil.cli import main  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+
+
+def run(*argv: str) -> None:
+    code = main(list(argv))
+    if code != 0:
+        raise SystemExit(f"eha-hil {' '.join(argv)}: exit {code}")
+
+
+def figures() -> None:
+    with tempfile.TemporaryDirectory() as d:
+        d = Path(d)
+        run("demo", "--lockstep", "--scenario", "step", "--duration", "10",
+            "--inject", "crc@8.5,n=8", "--record", str(d / "step.csv"),
+            "--log", str(d / "step.blf"))
+        run("plot", str(d / "step.csv"), "-o", str(HERE / "plot-record.png"), "--force")
+        run("plot", str(d / "step.blf"), "-o", str(HERE / "plot-framelog.png"), "--force")
+        for controller in ("eso", "pid"):
+            run("demo", "--lockstep", "--scenario", "sine", "--duration", "6",
+                "--controller", controller, "--record", str(d / f"{controller}.parquet"))
+        run("plot", "--controller-compare", str(d / "eso.parquet"), str(d / "pid.parquet"),
+            "--from", "1", "--to", "6", "-o", str(HERE / "plot-compare.png"), "--force")
+
+
+if __name__ == "__main__":
+    figures()
