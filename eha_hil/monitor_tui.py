@@ -66,16 +66,19 @@ class MonitorApp(App):
         self.resets_sent = 0
 
     def compose(self) -> ComposeResult:
-        yield Static(id="state")
-        yield Static(classes="line", id="gateway")
-        yield Static(classes="line", id="axis")
-        yield Static(classes="line", id="drive")
-        yield Static(classes="line", id="rates")
+        # Kept by reference: the view is refreshed while the confirmation screen is on top.
+        self.banner = Static(id="state")
+        self.lines = {name: Static(classes="line", id=name)
+                      for name in ("gateway", "axis", "drive", "rates")}
+        self.traces = {name: Sparkline([], id=name) for name in ("position", "command")}
+        self.note = Static(classes="line", id="note")
+        yield self.banner
+        yield from self.lines.values()
         yield Label(" position [mm], last 10 s")
-        yield Sparkline([], id="position")
+        yield self.traces["position"]
         yield Label(" speed command [rad/s], last 10 s")
-        yield Sparkline([], id="command")
-        yield Static(classes="line", id="note")
+        yield self.traces["command"]
+        yield self.note
         yield Footer()
 
     def on_mount(self) -> None:
@@ -87,27 +90,24 @@ class MonitorApp(App):
         self._poll()
         m = self.model
         state = m.state()
-        label = state if m.gw is None or state != "FAULT" else f"FAULT {m.fault()}"
-        widget = self.query_one("#state", Static)
-        widget.update(label)
-        widget.styles.color, widget.styles.background = STATE_COLOURS.get(state,
-                                                                          ("white", "black"))
-        self.query_one("#gateway", Static).update(m.gateway_line())
-        self.query_one("#axis", Static).update(m.axis_line())
-        self.query_one("#drive", Static).update(m.drive_line())
-        self.query_one("#rates", Static).update(m.rates_line())
-        self.query_one("#position", Sparkline).data = list(m.position_trace)
-        self.query_one("#command", Sparkline).data = list(m.command_trace)
+        self.banner.update(state if state != "FAULT" else f"FAULT {m.fault()}")
+        self.banner.styles.color, self.banner.styles.background = STATE_COLOURS.get(
+            state, ("white", "black"))
+        self.lines["gateway"].update(m.gateway_line())
+        self.lines["axis"].update(m.axis_line())
+        self.lines["drive"].update(m.drive_line())
+        self.lines["rates"].update(m.rates_line())
+        self.traces["position"].data = list(m.position_trace)
+        self.traces["command"].data = list(m.command_trace)
 
     def action_reset(self) -> None:
         def answered(yes: bool | None) -> None:
-            note = self.query_one("#note", Static)
             if yes:
                 self._send_reset()
                 self.resets_sent += 1
-                note.update("reset requested (EHA_RESET_REQ sent)")
+                self.note.update("reset requested (EHA_RESET_REQ sent)")
             else:
-                note.update("reset cancelled")
+                self.note.update("reset cancelled")
 
         self.push_screen(ConfirmReset(), answered)
 

@@ -189,11 +189,14 @@ class RecordSink:
             raise ConfigError("--record-keep", f"must be >= 0, got {keep}")
         if batch_rows <= 0:
             raise ConfigError("record batch_rows", f"must be > 0, got {batch_rows}")
-        for old in (self.sidecar, self.path.with_name(self.path.name + PARTIAL)):
-            if old.exists() and not force:
-                raise ConfigError("--record", f"{old} exists; add --force to overwrite it")
         self.max_bytes = None if max_mb is None else int(max_mb * 1e6)
         self.keep = keep
+        others = [self.sidecar, self.path.with_name(self.path.name + PARTIAL)]
+        if self.max_bytes is not None:          # rotation would shift or drop these
+            others += [self.rotated_path(k) for k in range(1, keep + 2)]
+        for old in others:
+            if old.exists() and not force:
+                raise ConfigError("--record", f"{old} exists; add --force to overwrite it")
         self.batch_rows = batch_rows
         self.recorder: CycleRecorder | None = None
         self.meta: dict = {}

@@ -144,7 +144,7 @@ def test_monitor_tui_shows_the_state_change_and_sends_a_confirmed_reset(faulted_
                     feeder.send(f)
                 await pilot.pause(0.2)
                 app.refresh_view()
-                seen.append(str(app.query_one("#state").content))
+                seen.append(str(app.banner.content))
             await pilot.press("r")
             await until(lambda: isinstance(app.screen, ConfirmReset))
             await pilot.press("y")
