@@ -6,6 +6,7 @@ import json
 import re
 import subprocess
 import sys
+import threading
 import time
 
 import can
@@ -167,6 +168,72 @@ def test_monitor_tui_shows_the_state_change_and_sends_a_confirmed_reset(faulted_
     assert seen == ["RUNNING", "FAULT E2E_CRC"]
     assert app.resets_sent == 1
     assert got is not None and PROTO.reset_req.decode(got.data)["Request"] == 1
+
+
+def _replay_when_listening(channel, frames, listeners=2):
+    """Put ``frames`` on a virtual channel once the command under test has opened it."""
+    from can.interfaces import virtual
+
+    def feed():
+        t0 = time.monotonic()
+        while len(virtual.channels.get(channel, ())) < listeners and time.monotonic() - t0 < 20:
+            time.sleep(0.01)
+        for f in frames:
+            feeder.send(f)
+
+    feeder = can.Bus(interface="virtual", channel=channel)
+    thread = threading.Thread(target=feed, daemon=True)
+    thread.start()
+    return feeder, thread
+
+
+def test_log_on_a_virtual_bus_decodes_every_frame_with_its_verdict(faulted_run, tmp_path,
+                                                                   capsys):
+    d, _ = faulted_run
+    frames = list(can.LogReader(str(d / "r.blf")))
+    channel = virtual_channel()
+    feeder, thread = _replay_when_listening(channel, frames)
+    try:
+        assert main(["log", "--interface", "virtual", "--channel", channel, "--duration", "2.5",
+                     "-o", str(tmp_path / "x.log"), "--decoded", str(tmp_path / "x.csv"),
+                     "--json", "--quiet"]) == 0
+    finally:
+        thread.join(5)
+        feeder.shutdown()
+    out = capsys.readouterr()
+    assert "this command sends nothing" in out.err
+    counts = json.loads(out.out)
+    assert sum(counts["frames"].values()) == len(frames)
+    # the injected burst, and the good frame after it: its alive counter is 9 past the last
+    # accepted one (E2E profile 2 calls that a jump; the frame after it continues and passes)
+    assert counts["rejected"] == {"e2e_crc": 8, "e2e_jump": 1}
+    with open(tmp_path / "x.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == len(frames) == len(list(can.LogReader(str(tmp_path / "x.log"))))
+    bad = [r for r in rows if r["verdict"] != "accepted"]
+    assert len(bad) == 9 and {r["message"] for r in bad} == {"EHA_ENCODER"}
+    enc = [r for r in rows if r["message"] == "EHA_ENCODER" and r["verdict"] == "accepted"]
+    pos = np.array([float(r["EHA_ENCODER.Position[m]"]) for r in enc])
+    assert 0.009 < pos.max() < 0.011                  # the +10 mm step, in metres
+    status = [r for r in rows if r["message"] == "EHA_GW_STATUS"]
+    assert {r["EHA_GW_STATUS.GwState"] for r in status} >= {"RUNNING", "FAULT", "STOPPED"}
+
+
+def test_monitor_plain_on_a_virtual_bus(faulted_run, capsys):
+    d, _ = faulted_run
+    frames = [f for f in can.LogReader(str(d / "r.blf"))][:1500]     # while running
+    channel = virtual_channel()
+    feeder, thread = _replay_when_listening(channel, frames)
+    try:
+        assert main(["monitor", "--plain", "--interface", "virtual", "--channel", channel,
+                     "--duration", "1.2", "--interval", "0.5"]) == 0
+    finally:
+        thread.join(5)
+        feeder.shutdown()
+    lines = capsys.readouterr().out.splitlines()
+    assert "sends nothing" in lines[0]
+    assert "gateway RUNNING fault NONE controller eso" in lines[1]
+    assert "drive ENABLED" in lines[1] and "rejected here: none" in lines[1]
 
 
 def _wait_line(stream, pattern, timeout):

@@ -126,7 +126,10 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     try:
         for path in args.output:
-            raws.append(FrameLog(path))
+            try:
+                raws.append(FrameLog(path))
+            except ConfigError as err:          # FrameLog speaks of --log; here it is -o
+                raise ConfigError("-o", err.reason) from None
         decoded = DecodedCsv(args.decoded, view) if args.decoded else None
         bus = open_bus(s.bus, sorted(wanted))
         try:
