@@ -23,8 +23,10 @@ SHORT = {"EHA_SPEED_CMD": "cmd", "EHA_ENCODER": "enc", "EHA_GW_STATUS": "gw",
 
 
 class MonitorModel:
-    def __init__(self, view: BusView, trace_s: float = 10.0, trace_points: int = 400):
+    def __init__(self, view: BusView, trace_s: float = 10.0, trace_points: int = 400,
+                 stale_s: float = STATUS_STALE_S):
         self.view = view
+        self.stale_s = stale_s
         self.rates = RateMeter()
         self.gw: dict | None = None
         self.drive: dict | None = None
@@ -63,7 +65,7 @@ class MonitorModel:
         now = time.monotonic() if now is None else now
         if self.gw is None:
             return "NO_STATUS"
-        if now - self.gw_seen > STATUS_STALE_S:
+        if now - self.gw_seen > self.stale_s:
             return "SILENT"
         return GatewayState(int(self.gw["GwState"])).name
 

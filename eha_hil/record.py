@@ -250,9 +250,11 @@ class RecordSink:
     def start_writer(self, interval_s: float = 0.05) -> None:
         """Write from a thread of its own every ``interval_s`` (real-time runs): the control
         thread only appends to the ring. Writes of 10 rows, each flushed: a write holds the
-        interpreter lock for about 0.2 ms (CSV, 20 us a row), and the flush's system call lets
-        the control thread take it, so a deadline is never held up by a whole batch."""
+        interpreter lock for about 0.2 ms (CSV, 20 us a row) and the flush's system call lets
+        the control thread take it, so a deadline waits for one such chunk at most, never for
+        a whole batch."""
         self._chunk_rows = min(self.batch_rows, 10)
+
         def loop() -> None:
             try:
                 while not self._stop.wait(interval_s):

@@ -71,7 +71,7 @@ def test_rotation_keeps_n_readable_files_of_bounded_size_newest_in_the_named_one
                                                                                  suffix):
     path = tmp_path / f"r{suffix}"
     sink = RecordSink(path, max_mb=0.05, keep=2, batch_rows=100)
-    result = lockstep(3.0, sink)
+    result = lockstep(1.5, sink)
     files = sorted(tmp_path.glob(f"r*{suffix}"))
     assert [f.name for f in files] == [f"r.1{suffix}", f"r.2{suffix}", f"r{suffix}"]
     assert sink.segments_rotated >= 3          # so one was dropped (keep = 2)

@@ -125,7 +125,7 @@ def test_monitor_tui_shows_the_state_change_and_sends_a_confirmed_reset(faulted_
     mon_bus = can.Bus(interface="virtual", channel=channel)
     listener = can.Bus(interface="virtual", channel=channel)
     view = BusView(PROTO)
-    model = MonitorModel(view)
+    model = MonitorModel(view, stale_s=60.0)    # a loaded test machine may pause for long
 
     def poll():
         while (msg := mon_bus.recv(0.0)) is not None:

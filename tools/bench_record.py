@@ -75,9 +75,9 @@ def main() -> int:
     print(f"peak at exit (summary of the run included): {samples[-1][2] / 1024:.1f} MB")
     for s in samples[::30]:
         print(f"  t = {s[0]:5.0f} s  RSS {s[1] / 1024:6.1f} MB  peak {s[2] / 1024:6.1f} MB")
-    print(f"{len(files)} files, all readable, {rows} rows in them "
-          f"(record says {summary['record']['rows']} written, {summary['record']['segments_rotated']} "
-          f"rotations); largest {max(sizes):.2f} MB")
+    rec = summary["record"]
+    print(f"{len(files)} files, all readable, {rows} rows in them (record says {rec['rows']} "
+          f"written, {rec['segments_rotated']} rotations); largest {max(sizes):.2f} MB")
     return 0
 
 
