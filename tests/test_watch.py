@@ -4,6 +4,7 @@ import asyncio
 import csv
 import json
 import re
+import signal
 import subprocess
 import sys
 import threading
@@ -263,7 +264,12 @@ def test_logger_and_monitor_across_processes(remote_server, tmp_path):
         monitor = subprocess.Popen(CLI + ["monitor", "--plain", *bus, "--duration", "12",
                                           "--interval", "0.25"],
                                    stdout=subprocess.PIPE, text=True)
-        procs = [drive, log, monitor]
+        stopped = subprocess.Popen(CLI + ["log", *bus, "-o", str(tmp_path / "int.blf"),
+                                          "--decoded", str(tmp_path / "int.csv"), "--json",
+                                          "--quiet"],
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs = [drive, log, monitor, stopped]
+        _wait_line(stopped.stderr, "sends nothing", 20)
         _wait_line(log.stderr, "sends nothing", 20)
         _wait_line(monitor.stdout, "sends nothing", 20)
         gw = subprocess.Popen(CLI + ["run", "--config", str(cfg), *bus, "--duration", "3",
@@ -271,6 +277,8 @@ def test_logger_and_monitor_across_processes(remote_server, tmp_path):
         procs.append(gw)
         _, t_running = _wait_line(monitor.stdout, "gateway RUNNING", 20)
         gw_out, _ = gw.communicate(timeout=30)
+        stopped.send_signal(signal.SIGINT)              # a logger stopped by hand
+        stopped_out, _ = stopped.communicate(timeout=30)
         log_out, _ = log.communicate(timeout=30)
         monitor.communicate(timeout=30)
         drive.communicate(timeout=30)
@@ -295,3 +303,9 @@ def test_logger_and_monitor_across_processes(remote_server, tmp_path):
     enc = [r for r in rows if r["message"] == "EHA_ENCODER"]
     assert {r["verdict"] for r in rows} == {"accepted"}
     assert all(abs(float(r["EHA_ENCODER.Position[m]"])) < 0.1 for r in enc)
+    # SIGINT: both files complete, every frame of the count in each
+    assert stopped.returncode == 0
+    n = sum(json.loads(stopped_out)["frames"].values())
+    assert len(list(can.LogReader(str(tmp_path / "int.blf")))) == n > 2000
+    with open(tmp_path / "int.csv", newline="") as f:
+        assert len(list(csv.DictReader(f))) == n
