@@ -233,8 +233,13 @@ def test_monitor_plain_on_a_virtual_bus(faulted_run, capsys):
         feeder.shutdown()
     lines = capsys.readouterr().out.splitlines()
     assert "sends nothing" in lines[0]
-    assert "gateway RUNNING fault NONE controller eso" in lines[1]
-    assert "drive ENABLED" in lines[1] and "rejected here: none" in lines[1]
+    states = [re.search(r"gateway (\w+)", line).group(1) for line in lines[1:]]
+    # a line at once on each change of state; the replay is over in a moment, and half a
+    # second without a status frame the gateway is reported silent
+    assert states[:2] == ["ARMING", "RUNNING"] and states[-1] == "SILENT"
+    running = lines[1 + states.index("RUNNING")]
+    assert "gateway RUNNING fault NONE controller eso" in running
+    assert "drive ENABLED" in running and "rejected here: none" in running
 
 
 def _wait_line(stream, pattern, timeout):

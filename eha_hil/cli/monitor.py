@@ -8,7 +8,8 @@ gateway's process is needed.
 
 The terminal view needs textual (``pip install 'eha-hil[monitor]'``): ``r`` sends the
 E2E-protected reset request after a confirmation, ``q`` quits. ``--plain`` prints one status
-line per second instead (SSH, journald, CI); it sends nothing.
+line per second instead, and one at once whenever the gateway's state changes (SSH, journald,
+CI); it sends nothing.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     add_bus_options(p)
     p.add_argument("--axis", type=int, default=None)
     p.add_argument("--dbc", metavar="FILE", help="the schema (default: the installed eha.dbc)")
-    p.add_argument("--plain", action="store_true", help="one status line per second, no TUI")
+    p.add_argument("--plain", action="store_true", help="one status line per second and on each state change, no TUI")
     p.add_argument("--interval", type=float, default=1.0, metavar="S",
                    help="--plain: seconds between lines (default 1)")
     p.add_argument("--duration", type=float, default=None, metavar="S",
@@ -88,6 +89,7 @@ def plain(model: MonitorModel, bus, where: str, interval: float, duration: float
     print(f"eha-hil monitor: listening on {where}; --plain sends nothing", flush=True)
     t0 = time.monotonic()
     next_line = t0 + interval
+    shown = model.state()
     while not stop.is_set():
         now = time.monotonic()
         if duration is not None and now - t0 >= duration:
@@ -95,7 +97,11 @@ def plain(model: MonitorModel, bus, where: str, interval: float, duration: float
         msg = bus.recv(timeout=max(0.0, min(0.05, next_line - now)))
         if msg is not None:
             model.feed(model.view.classify(msg))
-        if time.monotonic() >= next_line:
-            next_line += interval
-            print(time.strftime("%H:%M:%S ") + model.status_line(), flush=True)
+        now = time.monotonic()
+        # a line each interval, and at once when the gateway's state changes
+        if now >= next_line or model.state(now) != shown:
+            if now >= next_line:
+                next_line += interval * max(1, int((now - next_line) // interval) + 1)
+            shown = model.state(now)
+            print(time.strftime("%H:%M:%S ") + model.status_line(now), flush=True)
     sys.stdout.flush()
