@@ -344,7 +344,7 @@ def load_record(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
     sidecar = path.with_name(path.name + ".json")
     if sidecar.is_file():
         meta = {**meta, **json.loads(sidecar.read_text())}    # the sidecar is written last
-    for f, enum in ENUM_FIELDS.items():
+    for f, enum in ENUM_FIELDS.items():         # Parquet's are names still
         if f in cols and cols[f].dtype == object:
             lookup = {m.name: int(m) for m in enum}
             cols[f] = np.array([lookup[v] for v in cols[f]], dtype=np.int8)
@@ -352,19 +352,24 @@ def load_record(path: str | Path) -> tuple[dict[str, np.ndarray], dict]:
 
 
 def _load_csv(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+    """Column by column as the lines come (a day's record does not fit as lists of strings)."""
+    from array import array
+
     with open(path, newline="", encoding="utf-8") as f:
-        lines = (line for line in f if not line.startswith("#"))
-        reader = csv.reader(lines)
+        reader = csv.reader(line for line in f if not line.startswith("#"))
         header = next(reader, None)
         if not header or "t" not in header:
             raise ValueError("no header with a 't' column")
-        data = list(reader)
-    raw = dict(zip(header, zip(*data))) if data else {h: () for h in header}
-    cols = {}
-    for name, values in raw.items():
-        cols[name] = (np.array(values, dtype=object) if name in ENUM_FIELDS
-                      else np.array(values, dtype=float))
-    return cols, {}
+        lookups = {i: {m.name: int(m) for m in ENUM_FIELDS[h]}
+                   for i, h in enumerate(header) if h in ENUM_FIELDS}
+        cols = [array("b") if i in lookups else array("d") for i in range(len(header))]
+        for line_no, row in enumerate(reader, start=2):
+            if len(row) != len(header):
+                raise ValueError(f"row {line_no} has {len(row)} fields, the header {len(header)}")
+            for i, value in enumerate(row):
+                cols[i].append(lookups[i][value] if i in lookups else float(value))
+    return {h: np.frombuffer(c, dtype=np.int8 if i in lookups else np.float64).copy()
+            for i, (h, c) in enumerate(zip(header, cols))}, {}
 
 
 def _load_arrow(path: Path, partial: bool) -> tuple[dict[str, np.ndarray], dict]:

@@ -28,6 +28,7 @@ examples:
   eha-hil plot --controller-compare eso.parquet pid.parquet -o eso-vs-pid.png
 """
 RECORD_SUFFIXES = (".parquet", ".parquet" + PARTIAL)
+PLOTTED = ("t", "y", "ref", "ref_sample", "command", "age", "state", "fault")
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
@@ -101,6 +102,10 @@ def run(args: argparse.Namespace) -> int:
     descr = []
     for path in inputs:
         cols, what = load_run(path, args.dbc, args.axis)
+        missing = [c for c in PLOTTED if c not in cols]
+        if missing:
+            raise ConfigError("plot", f"{path}: no column {', '.join(missing)} (not a record of "
+                                      f"this version?)")
         if len(cols["t"]) == 0:
             raise ConfigError("plot", f"{path}: no rows")
         runs[Path(path).name] = cols
