@@ -39,6 +39,15 @@ def figures() -> None:
                 "--controller", controller, "--record", str(d / f"{controller}.parquet"))
         run("plot", "--controller-compare", str(d / "eso.parquet"), str(d / "pid.parquet"),
             "--from", "1", "--to", "6", "-o", str(HERE / "plot-compare.png"), "--force")
+    for png in ("plot-record.png", "plot-framelog.png", "plot-compare.png"):
+        shrink(HERE / png)
+
+
+def shrink(path: Path) -> None:
+    """A 64-colour palette: a third of the size, nothing visible lost on line plots."""
+    from PIL import Image    # matplotlib's own dependency
+
+    Image.open(path).convert("RGB").quantize(64).save(path, optimize=True)
 
 
 if __name__ == "__main__":
