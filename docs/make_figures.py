@@ -45,7 +45,7 @@ def figures() -> None:
 
 def shrink(path: Path) -> None:
     """A 64-colour palette: a third of the size, nothing visible lost on line plots."""
-    from PIL import Image    # matplotlib's own dependency
+    from PIL import Image  # matplotlib's own dependency
 
     Image.open(path).convert("RGB").quantize(64).save(path, optimize=True)
 

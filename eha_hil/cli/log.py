@@ -124,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
     decoded = None
     bus = None
     t0 = time.monotonic()
+    failed = False
     try:
         for path in args.output:
             try:
@@ -145,7 +146,13 @@ def run(args: argparse.Namespace) -> int:
             now = time.monotonic()
             if end is not None and now >= end:
                 break
-            msg = bus.recv(timeout=min(0.05, max(0.0, (end or now + 1) - now)))
+            try:
+                msg = bus.recv(timeout=min(0.05, max(0.0, (end or now + 1) - now)))
+            except (can.CanError, OSError) as err:
+                # the files are closed below, complete up to here
+                print(f"eha-hil log: the bus failed: {err}", file=sys.stderr, flush=True)
+                failed = True
+                break
             if msg is not None and (not wanted or msg.arbitration_id in wanted):
                 frame = view.classify(msg)
                 meter.add(frame.message, now)
@@ -176,4 +183,4 @@ def run(args: argparse.Namespace) -> int:
         total = sum(view.frames.values())
         print(f"logged {total} frames in {counts['duration_s']:.1f} s: "
               + ", ".join(f"{k} {v}" for k, v in sorted(view.frames.items())), flush=True)
-    return 0
+    return 1 if failed else 0
