@@ -48,8 +48,9 @@ from eha_hil.control.references import Reference
 from eha_hil.gateway import FaultEvent, Gateway, GatewayConfig
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.recorder import CycleRecorder
-from eha_hil.runner import (LOG_SETTLE_S, RunResult, _injector, _start_log, drain, gateway_cycle,
-                            realtime_gc, virtual_channel)
+from eha_hil.record import RecordSink
+from eha_hil.runner import (LOG_SETTLE_S, RunResult, _finished, _injector, _open_record,
+                            _start_log, drain, gateway_cycle, realtime_gc, virtual_channel)
 from eha_hil.scheduler import run_fixed_rate
 from eha_hil.states import FaultCode
 from sim_target.faults import FaultSpec
@@ -245,11 +246,13 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
                       real_time: bool = True,
                       after_cycle: Callable[[Gateway], None] | None = None,
                       reference: Reference | None = None,
-                      on_start: Callable[[Gateway], None] | None = None) -> RealtimeDemoResult:
+                      on_start: Callable[[Gateway], None] | None = None,
+                      record: RecordSink | None = None) -> RealtimeDemoResult:
     """Gateway and simulated drive in two threads, each on its own clock, virtual bus;
     ``real_time``: both threads SCHED_FIFO where granted (see the module docstring);
     ``after_cycle(gateway)`` after each gateway cycle (the event log); ``reference`` replaces
-    the configured scenario; ``on_start(gateway)`` once the stability check has passed."""
+    the configured scenario; ``on_start(gateway)`` once the stability check has passed;
+    ``record`` streams the cycles to disk from a writer thread."""
     from eha_hil.busio import BusIO
 
     schema = load_schema(dbc)
@@ -266,6 +269,7 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
                           reference=reference)
         stability = gateway.check_stability()
+        _open_record(stack, record, gateway, stability, "realtime")
         if on_start is not None:
             on_start(gateway)
         drive_clock, gw_clock = MonotonicClock(spin_s), MonotonicClock(spin_s)
@@ -278,6 +282,8 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         t0 = drive_thread.drive.t + 0.5 * drive_cfg.period_s + 0.01
         with realtime_gc(), _real_time_for_the_run(real_time, drive_thread.core) as \
                 gateway_priority:
+            if record is not None:
+                record.start_writer()
             drive_thread.start()
             stack.callback(drive_thread.join, 2.0)
             stack.callback(drive_stop.set)
@@ -291,10 +297,11 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
                 time.sleep(max(LOG_SETTLE_S, 3 * drive_cfg.period_s))
         if drive_thread.error is not None:
             raise drive_thread.error
-    return RealtimeDemoResult(gateway, gateway.recorder.rows(), stability, "realtime",
-                              missed_cycles=gateway.overruns,
-                              wall_time_s=time.perf_counter() - wall0,
-                              drive=drive_thread.drive, log=log,
-                              extra={"drive_timing": drive_cfg.timing},
-                              drive_lateness=lateness, drive_priority=drive_thread.priority,
-                              gateway_priority=gateway_priority)
+    result = RealtimeDemoResult(gateway, gateway.recorder.rows(), stability, "realtime",
+                                missed_cycles=gateway.overruns,
+                                wall_time_s=time.perf_counter() - wall0,
+                                drive=drive_thread.drive, log=log,
+                                extra={"drive_timing": drive_cfg.timing},
+                                drive_lateness=lateness, drive_priority=drive_thread.priority,
+                                gateway_priority=gateway_priority)
+    return _finished(result, record)

@@ -38,6 +38,7 @@ from eha_hil.gateway import Gateway, GatewayConfig
 from eha_hil.metrics import rms, step_metrics, tracking_window
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.realtime import realtime_thread
+from eha_hil.record import RecordSink
 from eha_hil.recorder import CycleRecorder
 from eha_hil.scheduler import run_fixed_rate  # noqa: F401  (re-exported)
 from eha_hil.states import GatewayState
@@ -66,6 +67,10 @@ class FrameLog:
         self.frames = 0
 
     def write(self, msg: can.Message) -> None:
+        # A channel given by name (a virtual bus's "eha-1f3a...", a remote URL) is no channel
+        # number: BLF's writer would fail on it. The log is of one bus anyway.
+        if isinstance(msg.channel, str):
+            msg.channel = None
         self.writer.on_message_received(msg)
         self.frames += 1
 
@@ -118,6 +123,7 @@ class RunResult:
     drive: DriveNode | None = None
     log: FrameLog | None = None
     extra: dict = field(default_factory=dict)
+    record: RecordSink | None = None
 
     def tracking(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(scenario time at the sample, measured position, reference there) while controlled."""
@@ -187,6 +193,8 @@ class RunResult:
                             "rx": self.drive.receiver.summary()}
         if self.log is not None:
             out["log"] = {"path": str(self.log.path), "frames": self.log.frames}
+        if self.record is not None:
+            out["record"] = self.record.summary()
         out.update(self.extra)
         return out
 
@@ -194,6 +202,26 @@ class RunResult:
 def _pct(x: np.ndarray, q: float) -> float | None:
     x = x[np.isfinite(x)]
     return float(np.percentile(x, q)) if x.size else None
+
+
+def _open_record(stack: ExitStack, record: RecordSink | None, gateway: Gateway,
+                 stability: StabilityReport, mode: str) -> None:
+    """Stream the gateway's cycles to ``record`` from now on; closed on every exit path."""
+    if record is None:
+        return
+    record.open(gateway.recorder, {
+        "mode": mode, "config": gateway.cfg, "gains": gateway.preset.name,
+        "stability": {"stable": stability.stable, "spectral_radius": stability.spectral_radius,
+                      "verdict": stability.summary()}})
+    stack.callback(record.close)
+
+
+def _finished(result: RunResult, record: RecordSink | None) -> RunResult:
+    """The summary of a run that ended normally goes into the record's sidecar too."""
+    if record is not None:
+        result.record = record
+        record.close(result.summary())
+    return result
 
 
 # -- lock-step ---------------------------------------------------------------------------------
@@ -204,7 +232,8 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                  stop: threading.Event | None = None,
                  faults: list[FaultSpec] | None = None,
                  after_cycle: Callable[[Gateway], None] | None = None,
-                 reference: Reference | None = None) -> RunResult:
+                 reference: Reference | None = None,
+                 record: RecordSink | None = None) -> RunResult:
     """Gateway and drive over the virtual bus in simulated time (see the module docstring).
 
     ``transport_delay`` (default: the gateway's model of it) is from a deadline to the command
@@ -237,6 +266,7 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
         gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
                           reference=reference)
         stability = gateway.check_stability()
+        _open_record(stack, record, gateway, stability, "lockstep")
         t = 0.0
         try:
             for k in range(n):
@@ -255,6 +285,8 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                 if log is not None:
                     for msg in drain(log_bus):
                         log.write(msg)
+                if record is not None:
+                    record.poll()
         finally:
             t_end = t + ts
             gateway.shutdown(t_end)
@@ -264,9 +296,10 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
             if log is not None:
                 for msg in drain(log_bus):
                     log.write(msg)
-    return RunResult(gateway, gateway.recorder.rows(), stability, "lockstep",
-                     wall_time_s=time.perf_counter() - wall0, drive=drive, log=log,
-                     extra={"transport_delay_s": delay, "drive_timing": drive_cfg.timing})
+    return _finished(RunResult(gateway, gateway.recorder.rows(), stability, "lockstep",
+                               wall_time_s=time.perf_counter() - wall0, drive=drive, log=log,
+                               extra={"transport_delay_s": delay,
+                                      "drive_timing": drive_cfg.timing}), record)
 
 
 # -- real time (the demo's two threads: eha_hil.realtime_demo) -------------------------------
@@ -293,14 +326,15 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
                 on_start: Callable[[Gateway], None] | None = None,
                 after_cycle: Callable[[Gateway], None] | None = None,
                 before_shutdown: Callable[[Gateway], None] | None = None,
-                reference: Reference | None = None) -> RunResult:
+                reference: Reference | None = None,
+                record: RecordSink | None = None) -> RunResult:
     """The gateway against whatever drive is on the configured bus, until ``stop``.
 
     The loop's thread gets the real time ``gw_cfg.timing`` asks for (:mod:`eha_hil.realtime`;
     a ``required`` request refused raises ConfigError before the first cycle).
     ``after_cycle(gateway)`` runs after each cycle in the loop's thread (watchdog, status,
     event log: eha_hil.service), ``before_shutdown(gateway)`` before the shutdown frames.
-    ``reference`` replaces the configured scenario.
+    ``reference`` replaces the configured scenario; ``record`` streams the cycles to disk.
     """
     schema = load_schema(dbc, axis)
     protocol = Protocol(schema)
@@ -316,6 +350,7 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
         gateway = Gateway(gw_cfg, protocol, BusIO(bus), CycleRecorder(capacity),
                           bitrate=bus_cfg.bitrate, reference=reference)
         stability = gateway.check_stability()
+        _open_record(stack, record, gateway, stability, "realtime")
         # Frames that queued while the check ran are history, not feedback.
         flushed = len(drain(bus, limit=1_000_000))
         if on_start is not None:
@@ -323,6 +358,8 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
         tm = gw_cfg.timing
         rt = stack.enter_context(realtime_thread(tm.realtime, tm.priority, tm.cpu,
                                                  tm.lock_memory))
+        if record is not None:
+            record.start_writer()
         try:
             with realtime_gc(bounded=n is not None):
                 run_fixed_rate(clock, tm.period, gateway_cycle(gateway, clock, after_cycle),
@@ -335,14 +372,16 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
                 gateway.shutdown(clock.now())
             if log is not None:
                 time.sleep(LOG_SETTLE_S)     # the log's reader thread sees the last frames
-    return RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
-                     missed_cycles=gateway.overruns, wall_time_s=time.perf_counter() - wall0,
-                     log=log, extra={"flushed_at_start": flushed, "realtime": rt.as_dict()})
+    return _finished(RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
+                               missed_cycles=gateway.overruns,
+                               wall_time_s=time.perf_counter() - wall0, log=log,
+                               extra={"flushed_at_start": flushed, "realtime": rt.as_dict()}),
+                     record)
 
 
 def gateway_cycle(gateway: Gateway, clock: MonotonicClock,
-                   after_cycle: Callable[[Gateway], None] | None
-                   ) -> Callable[[float, float], None]:
+                  after_cycle: Callable[[Gateway], None] | None
+                  ) -> Callable[[float, float], None]:
     if after_cycle is None:
         return lambda deadline, late: gateway.cycle(deadline, late, clock.bus_time())
 

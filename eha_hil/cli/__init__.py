@@ -10,16 +10,16 @@ from eha_hil.config import ConfigError
 from eha_hil.control.factory import UnstableLoopError
 from eha_hil.eventlog import logging_to_stderr
 
-from . import (bench, check_config, demo, identify, paper, reset, run, sim, simulate, step_test,
-               sweep)
+from . import (bench, check_config, demo, identify, log, monitor, paper, plot, reset, run, sim,
+               simulate, step_test, sweep)
 
 # Exit codes shared by every subcommand.
 EXIT_OK = 0                # (an error of ours escaping as a traceback exits 1)
 EXIT_BAD_CONFIG = 2      # also argparse's code for a bad command line
 EXIT_UNSTABLE = 3        # refused by the stability check
 
-SUBCOMMANDS = (demo, run, sim, reset, simulate, paper, step_test, sweep, identify, check_config,
-               bench)
+SUBCOMMANDS = (demo, run, sim, reset, simulate, paper, step_test, sweep, identify, log, plot,
+               monitor, check_config, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -211,7 +211,7 @@ def add_loop_options(p: argparse.ArgumentParser, rate_type: Callable[[str], floa
                    help="sine: 15 mm at 0.25 Hz; step: +-10 mm steps at 1, 4, 7 s")
     p.add_argument("--rate", type=rate_type, default=1000.0, metavar="HZ", help="loop rate")
     p.add_argument("--plant", choices=FIDELITIES, default="realistic",
-                   help="fidelity of the simulated EHA (plant-spec.md)")
+                   help="fidelity of the simulated EHA (docs/model.md)")
     p.add_argument("--plant-config", type=existing_file, metavar="FILE.toml",
                    help="TOML file with a [plant] table overriding the fidelity's defaults")
     p.add_argument("--duration", type=positive_float, default=10.0, metavar="S")
@@ -326,3 +326,7 @@ def print_run_summary(s: dict) -> None:
                   f"{'locked' if rt['memory_locked'] else 'not locked'}\n")
     if "log" in s:
         out.write(f"  log: {s['log']['frames']} frames in {s['log']['path']}\n")
+    if "record" in s:
+        r = s["record"]
+        out.write(f"  record: {r['rows']} cycles in {r['path']} ({r['rows_lost']} lost, "
+                  f"{r['segments_rotated']} rotations)\n")

@@ -23,6 +23,7 @@ from eha_hil.config import ConfigError
 from .common import (add_log_level_option, add_loop_options, existing_file, fault_spec,
                      install_stop_signals, non_negative_float, non_negative_int, output_file,
                      plant_config, print_json, print_run_summary, require_a_period)
+from .recording import add_record_options, record_sink
 
 EPILOG = """\
 examples:
@@ -64,6 +65,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="real time: keep both threads at normal priority (by default they run "
                         "SCHED_FIFO where the kernel grants it, as the drive's own processor "
                         "and a drive PC would)")
+    add_record_options(p)
     # Unset unless given, so that a --config file's values stand (defaults: GatewayConfig's).
     p.set_defaults(func=run, controller=None, scenario=None, rate=None, gains=None, w_max=None,
                    slew_max=None, jerk_limited=None)
@@ -101,17 +103,18 @@ def run(args: argparse.Namespace) -> int:
     plant = plant_config(args, **overrides)
     drive = DriveConfig(period_s=gw.timing.period, timing=gw.timing.drive_timing, seed=args.seed)
     faults = list(args.inject)
+    record = record_sink(args)
     stop = threading.Event()
     install_stop_signals(stop)
     events = EventLog()
     if args.lockstep:
         result = run_lockstep(gw, plant, drive, args.duration, log_path=args.log, stop=stop,
-                              faults=faults, after_cycle=events.observe)
+                              faults=faults, after_cycle=events.observe, record=record)
     else:
         result = run_realtime_demo(gw, plant, drive, args.duration, log_path=args.log, stop=stop,
                                    faults=faults, spin_s=gw.timing.spin_s,
                                    real_time=not args.normal_priority,
-                                   after_cycle=events.observe)
+                                   after_cycle=events.observe, record=record)
     events.close(result.gateway)
     finish(args, result)
     return 0
@@ -134,15 +137,10 @@ def finish(args: argparse.Namespace, result: RunResult) -> None:
 
 
 def plot(path: str, r: RunResult) -> None:
-    import numpy as np
+    """The figure ``eha-hil plot`` draws of this run's record."""
+    from eha_hil.plotting import plot_record
 
-    from eha_hil.plotting import plot_run
-
-    rows = r.rows
-    sel = ~np.isnan(rows["t_scn"]) & ~np.isnan(rows["y"])   # controlled cycles with a sample
     cfg = r.gateway.cfg
     title = (f"{cfg.controller} over CAN ({r.mode}), {cfg.scenario}, {cfg.timing.rate_hz:g} Hz, "
              f"gains {r.gateway.preset.name}")
-    plot_run(path, rows["t_scn"][sel] - rows["age"][sel], rows["ref_sample"][sel],
-             rows["y"][sel], rows["command"][sel], title, None,
-             rows["d"][sel] if cfg.controller == "eso" else None)
+    plot_record(path, {"run": {n: r.rows[n] for n in r.rows.dtype.names}}, title)

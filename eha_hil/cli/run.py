@@ -24,6 +24,7 @@ from eha_hil.settings import RunSettings, load_settings, with_overrides
 
 from .common import (add_bus_options, add_log_level_option, duration_s, existing_file,
                      install_stop_signals, output_file, print_json, print_run_summary)
+from .recording import add_record_options, record_sink
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
@@ -38,6 +39,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="raw frames (suffix picks the format)")
     p.add_argument("--json", action="store_true", help="print the run summary as JSON")
     add_log_level_option(p)
+    add_record_options(p)
     p.set_defaults(func=run)
 
 
@@ -58,9 +60,10 @@ def run(args: argparse.Namespace) -> int:
     monitor = ServiceMonitor(notifier, EventLog())
     try:
         s = settings_from_args(args)
+        record = record_sink(args)
         result = run_gateway(s.gateway, s.bus, s.duration_s, stop, log_path=s.log, dbc=s.dbc,
                              axis=s.axis, after_cycle=monitor.after_cycle,
-                             before_shutdown=monitor.stopping)
+                             before_shutdown=monitor.stopping, record=record)
     except (ConfigError, UnstableLoopError) as err:
         monitor.refused(str(err))
         raise
