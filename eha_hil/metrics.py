@@ -9,7 +9,6 @@ import math
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.signal import butter, sosfiltfilt
 
 from eha_hil.control.references import StepSegment
 
@@ -86,6 +85,8 @@ def command_hf_rms(t: np.ndarray, command: np.ndarray, rate_hz: float,
     record, so the first second only serves as the filter's run-in. NaN when no sample is
     after 1 s or the record is too short for the filter.
     """
+    from scipy.signal import butter, sosfiltfilt   # 1 s to import: only where it is used
+
     sel = t >= SINE_SKIP_S
     sos = butter(2, cutoff_hz, fs=rate_hz, output="sos")
     if not sel.any() or command.size <= 3 * (2 * sos.shape[0] + 1):   # sosfiltfilt's padding
