@@ -172,6 +172,22 @@ def test_step_test_follows_a_custom_list_with_the_metrics_of_plant_spec(capsys, 
     assert len((tmp_path / "s.csv").read_text().splitlines()) == 3
 
 
+def test_step_test_records_every_cycle_of_each_controller(capsys, tmp_path):
+    rec = tmp_path / "r.csv"
+    out = cli_json(capsys, "step-test", "--demo", "--lockstep", "--steps", "0.6:+2",
+                   "--hold", "0.4", "--plant", "paper", "--controller", "eso,pid",
+                   "--record", str(rec))
+    for run_summary in out["runs"]:
+        path = tmp_path / f"r-{run_summary['controller']}.csv"
+        lines = path.read_text().splitlines()
+        assert lines[0].startswith("# eha-hil cycle record; units:")
+        header, rows = lines[1].split(","), lines[2:]
+        sidecar = json.loads((tmp_path / f"{path.name}.json").read_text())
+        assert len(rows) == sidecar["summary"]["cycles"] > 900
+        assert {"t", "ref", "y", "command", "state"} <= set(header)
+    assert not rec.exists()          # two runs: one file each, none under the bare name
+
+
 def test_sweep_measures_the_model_up_to_the_bandwidth(capsys):
     out = cli_json(capsys, "sweep", "--demo", "--lockstep", "--plant", "paper", "--from", "2",
                    "--to", "12", "--points", "3")

@@ -21,6 +21,7 @@ from eha_hil.settings import RunSettings, load_settings, with_overrides
 from sim_target.node import DriveConfig
 from sim_target.plant import FIDELITIES
 
+from .recording import add_record_options, record_sink
 from .common import (add_bus_options, existing_file, fault_spec, gain_preset, install_stop_signals,
                      non_negative_float, non_negative_int, output_file, plant_config, rate_hz)
 
@@ -66,8 +67,7 @@ def add_target_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", type=output_file, metavar="FILE.png", help="write the figure")
     p.add_argument("--log", type=output_file, metavar="FILE", help="raw frames (suffix picks the format)")
     p.add_argument("--quiet", action="store_true", help="no progress line on stderr")
-    # The per-cycle record of every run (--record FILE) is wired by its owner: one call in
-    # eha_hil.commissioning.session.run.
+    add_record_options(p)
 
 
 def settings(args: argparse.Namespace) -> RunSettings:
@@ -139,3 +139,20 @@ def fmt(x: float | None, spec: str, unit: str = "") -> str:
     return text.rjust(len(format(0.0, spec)) + len(unit))
 
 
+
+
+def run_file(path: str | None, label: str, runs: int) -> str | None:
+    """``path`` itself for a single run; ``STEM-LABEL.SUFFIX`` for each of several (a frame log
+    or a record per controller or pass)."""
+    if path is None or runs == 1:
+        return path
+    stem, dot, suffix = path.rpartition(".")
+    return f"{stem}-{label}.{suffix}" if dot else f"{path}-{label}"
+
+
+def record_for(args: argparse.Namespace, label: str, runs: int):
+    """The ``--record`` sink of one run of ``runs`` (None without ``--record``)."""
+    if not args.record:
+        return None
+    return record_sink(argparse.Namespace(**{**vars(args), "log": None,
+                                             "record": run_file(args.record, label, runs)}))

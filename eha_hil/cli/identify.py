@@ -82,15 +82,19 @@ def run(args: argparse.Namespace) -> int:
                                line_accel=args.line_accel)
     if args.out:
         _writable(args.out)
+    # every record path checked before anything moves
+    records = [commission.record_for(args, f"pass{i + 1}", len(TEST_G0_FACTORS))
+               for i in range(len(TEST_G0_FACTORS))]
     stop = commission.stop_event()
     passes, best = [], None
-    for factor in TEST_G0_FACTORS:
+    for factor, record in zip(TEST_G0_FACTORS, records):
         test_cfg = dataclasses.replace(cfg, plant=dataclasses.replace(
             cfg.plant, beta=cfg.plant.beta * factor))
         progress = commission.progress(args, f"identify (test g0 {test_cfg.plant.g0:.3g})",
                                        test_cfg, plan.reference.duration)
         ex = session.run(target, test_cfg, plan.reference, stop, progress,
-                         log_path=args.log if factor == TEST_G0_FACTORS[0] else None)
+                         log_path=args.log if factor == TEST_G0_FACTORS[0] else None,
+                         record=record)
         progress.done("complete" if ex.complete else "INCOMPLETE")
         record = {"test_g0": test_cfg.plant.g0, "complete": ex.complete,
                   "fault_events": ex.fault_events()}

@@ -74,15 +74,18 @@ def run(args: argparse.Namespace) -> int:
         cfg = commission.with_controller(s.gateway, name)
         plans.append((cfg, step_reference(cfg, steps, jerk_limited=args.jerk_limited,
                                           hold_s=args.hold)))
+    # every record path checked before anything moves
+    records = [commission.record_for(args, name, len(names)) for name in names]
     stop = commission.stop_event()
     runs, traces = [], []
-    for cfg, reference in plans:
+    for (cfg, reference), record in zip(plans, records):
         if stop.is_set():
             break
         progress = commission.progress(args, f"step-test {cfg.controller}", cfg,
                                        reference.duration)
         ex = session.run(target, cfg, reference, stop, progress,
-                         log_path=_log_for(args.log, cfg.controller, len(names)))
+                         log_path=commission.run_file(args.log, cfg.controller, len(names)),
+                         record=record)
         runs.append(summary(ex, reference))
         progress.done("complete" if ex.complete else "INCOMPLETE")
         traces.append((cfg.controller, ex))
@@ -102,13 +105,6 @@ def run(args: argparse.Namespace) -> int:
 
 STEP_KEYS = ["t_start", "target_m", "rise_time_s", "overshoot_pct", "settling_time_s",
              "steady_state_error_m", "peak_command_rad_s"]
-
-
-def _log_for(path: str | None, controller: str, runs: int) -> str | None:
-    if path is None or runs == 1:
-        return path
-    stem, dot, suffix = path.rpartition(".")
-    return f"{stem}-{controller}.{suffix}" if dot else f"{path}-{controller}"
 
 
 def summary(ex: session.Excitation, reference) -> dict:

@@ -65,9 +65,11 @@ def run(args: argparse.Namespace) -> int:
                                                                                args.controller)
     plan = sweep_plan(cfg, args.f_from, args.f_to, args.points, args.amplitude_mm * 1e-3,
                       centre=args.center_mm * 1e-3, max_accel=args.max_accel)
+    record = commission.record_for(args, "sweep", 1)
     stop = commission.stop_event()
     progress = commission.progress(args, f"sweep {cfg.controller}", cfg, plan.reference.duration)
-    ex = session.run(target, cfg, plan.reference, stop, progress, log_path=args.log)
+    ex = session.run(target, cfg, plan.reference, stop, progress, log_path=args.log,
+                     record=record)
     progress.done("complete" if ex.complete else "INCOMPLETE")
     gw = ex.gateway
     plant = hydraulic_plant(*EHAPlant(cfg.plant).linearise(plan.centre))

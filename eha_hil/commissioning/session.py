@@ -20,6 +20,7 @@ import numpy as np
 from eha_hil.busio import BusConfig
 from eha_hil.control.references import Reference
 from eha_hil.gateway import Gateway, GatewayConfig
+from eha_hil.record import RecordSink
 from eha_hil.runner import RunResult, run_gateway, run_lockstep, run_realtime_demo
 from eha_hil.states import GatewayState
 from sim_target.faults import FaultSpec
@@ -162,12 +163,12 @@ class _Watched(Reference):
 
 
 def run(target: Target, cfg: GatewayConfig, reference: Reference, stop: threading.Event,
-        progress: Progress | None = None, log_path: str | None = None) -> Excitation:
+        progress: Progress | None = None, log_path: str | None = None,
+        record: RecordSink | None = None) -> Excitation:
     """Take ``reference`` through the gateway on ``target``; returns when it is over, when the
     gateway latches a fault, or on ``stop`` (SIGINT/SIGTERM: the gateway's own shutdown).
 
-    The per-cycle ``--record`` file of the other commands belongs here: the integrator wires
-    it to ``Excitation.result.rows`` (the gateway's own records) once it exists.
+    ``record`` streams every cycle of the run to disk, as ``--record`` does for ``run``.
     """
     duration = reference.duration
     watched = _Watched(reference)
@@ -190,7 +191,7 @@ def run(target: Target, cfg: GatewayConfig, reference: Reference, stop: threadin
 
         result = run_lockstep(cfg, target.plant, target.drive, duration + LOCKSTEP_MARGIN_S,
                               log_path=log_path, dbc=target.dbc, on_cycle=on_cycle, stop=end,
-                              faults=list(target.faults), reference=watched)
+                              faults=list(target.faults), reference=watched, record=record)
     else:
         done = threading.Event()
 
@@ -210,11 +211,11 @@ def run(target: Target, cfg: GatewayConfig, reference: Reference, stop: threadin
                 result = run_realtime_demo(cfg, target.plant, target.drive, run_s,
                                            log_path=log_path, dbc=target.dbc, stop=end,
                                            spin_s=cfg.timing.spin_s, faults=list(target.faults),
-                                           reference=watched, on_start=on_start)
+                                           reference=watched, on_start=on_start, record=record)
             else:
                 result = run_gateway(cfg, target.bus, run_s, end, log_path=log_path,
                                      dbc=target.dbc, axis=target.axis, on_start=on_start,
-                                     reference=watched)
+                                     reference=watched, record=record)
         finally:
             done.set()
     if progress is not None:
