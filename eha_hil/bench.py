@@ -27,6 +27,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from eha_hil import realtime
 from eha_hil.clock import MonotonicClock
 from eha_hil.gateway import GatewayConfig
 from eha_hil.scheduler import run_fixed_rate, timer_slack_ns
@@ -210,18 +211,13 @@ def _realtime(fn: Callable[[], np.ndarray]) -> tuple[np.ndarray | None, str]:
     """``fn`` under SCHED_FIFO pinned to the last usable core, or (None, why not)."""
     if not hasattr(os, "sched_setscheduler"):
         return None, "no SCHED_FIFO on this platform"
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(RT_PRIORITY))
-    except OSError as err:
-        return None, f"SCHED_FIFO refused: {err.strerror} (needs CAP_SYS_NICE or an rtprio limit)"
-    pinned = "not pinned"
-    try:
-        cpus = sorted(os.sched_getaffinity(0))
-        os.sched_setaffinity(0, {cpus[-1]})
-        pinned = f"pinned to CPU {cpus[-1]}"
-    except (AttributeError, OSError):
-        pass
-    return fn(), f"SCHED_FIFO priority {RT_PRIORITY}, {pinned}, spin {RT_SPIN_S * 1e6:.0f} us"
+    cpus = sorted(os.sched_getaffinity(0))
+    with realtime.realtime_thread("auto", RT_PRIORITY, cpus[-1], False,
+                                  who="the benchmark loop") as grant:
+        if grant.policy != "fifo":
+            return None, f"SCHED_FIFO refused: {'; '.join(grant.refused)}"
+        return fn(), (f"SCHED_FIFO priority {grant.priority}, CPU "
+                      f"{','.join(map(str, grant.cpu))}, spin {RT_SPIN_S * 1e6:.0f} us")
 
 
 def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:

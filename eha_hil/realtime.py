@@ -100,8 +100,10 @@ def current(mode: str = "off", refused: tuple[str, ...] = ()) -> RealtimeGrant:
 
 
 # -- the request ---------------------------------------------------------------------------
-def request(mode: str, priority: int, cpu: int | None, lock_memory: bool) -> RealtimeGrant:
-    """Ask for what ``mode`` says (see the module docstring); the grant, read back."""
+def request(mode: str, priority: int, cpu: int | None, lock_memory: bool,
+            who: str = "the loop") -> RealtimeGrant:
+    """Ask for what ``mode`` says (see the module docstring) for the calling thread, ``who``
+    in the log; the grant, read back."""
     if mode == "off":
         return current(mode)
     refused = []
@@ -129,23 +131,23 @@ def request(mode: str, priority: int, cpu: int | None, lock_memory: bool) -> Rea
     if refused and mode == "required":
         raise ConfigError("timing.realtime", "required, but refused: " + "; ".join(refused))
     if refused:
-        log.warning("real time partly granted: %s; refused: %s", grant.describe(),
+        log.warning("real time for %s partly granted: %s; refused: %s", who, grant.describe(),
                     "; ".join(refused))
     else:
-        log.info("real time granted: %s", grant.describe())
+        log.info("real time for %s granted: %s", who, grant.describe())
     return grant
 
 
 @contextlib.contextmanager
-def realtime_thread(mode: str, priority: int, cpu: int | None, lock_memory: bool
-                    ) -> Iterator[RealtimeGrant]:
+def realtime_thread(mode: str, priority: int, cpu: int | None, lock_memory: bool,
+                    who: str = "the loop") -> Iterator[RealtimeGrant]:
     """:func:`request` for the calling thread; what was changed is undone on exit, so that a
     run inside a longer-lived process (a test, a tool) leaves it as it was."""
     policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     affinity = os.sched_getaffinity(0)
     locked_before = _memory_locked()
     try:
-        yield request(mode, priority, cpu, lock_memory)
+        yield request(mode, priority, cpu, lock_memory, who)
     finally:
         # also after a refusal: "required" may have been granted part of what it asked for
         if mode != "off":

@@ -31,7 +31,6 @@ and not the other: the false alarm again.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import threading
 import time
@@ -43,6 +42,7 @@ from pathlib import Path
 import can
 import numpy as np
 
+from eha_hil import realtime
 from eha_hil.clock import MonotonicClock
 from eha_hil.control.references import Reference
 from eha_hil.gateway import FaultEvent, Gateway, GatewayConfig
@@ -150,42 +150,9 @@ def _shared_core() -> int | None:
         return None
 
 
-def _real_time_thread(priority: int, core: int | None) -> str:
-    """SCHED_FIFO for the calling thread, and ``core``, where granted; what was, in words."""
-    pinned = ""
-    if core is not None:
-        try:
-            os.sched_setaffinity(0, {core})
-            pinned = f", on CPU {core}"
-        except OSError:
-            pass
-    if not hasattr(os, "sched_setscheduler"):
-        return f"normal priority (no SCHED_FIFO on this platform){pinned}"
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except OSError as err:
-        return f"normal priority (SCHED_FIFO refused: {err.strerror}){pinned}"
-    return f"SCHED_FIFO priority {priority}{pinned}"
-
-
-@contextlib.contextmanager
-def _real_time_for_the_run(wanted: bool, core: int | None):
-    """The calling thread at SCHED_FIFO on ``core`` while the run lasts; its own policy and
-    cores restored after."""
-    if not wanted or not hasattr(os, "sched_getscheduler"):
-        yield "normal priority (not asked)" if not wanted else _real_time_thread(RT_PRIORITY,
-                                                                                core)
-        return
-    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
-    cores = os.sched_getaffinity(0)
-    try:
-        yield _real_time_thread(RT_PRIORITY, core)
-    finally:
-        try:
-            os.sched_setscheduler(0, policy, param)
-            os.sched_setaffinity(0, cores)
-        except OSError:
-            pass
+def _describe(grant: realtime.RealtimeGrant) -> str:
+    refused = f" (refused: {'; '.join(grant.refused)})" if grant.refused else ""
+    return f"{grant.policy} priority {grant.priority}, CPU {','.join(map(str, grant.cpu))}{refused}"
 
 
 class _DriveThread(threading.Thread):
@@ -198,12 +165,14 @@ class _DriveThread(threading.Thread):
         self.lateness = lateness
         self.real_time = real_time
         self.core = _shared_core() if real_time else None
-        self.priority = "normal priority (not asked)"
+        self.priority = "other priority 0 (not asked)"
         self.error: BaseException | None = None
 
     def run(self) -> None:
         if self.real_time:
-            self.priority = _real_time_thread(RT_PRIORITY, self.core)
+            # never undone: the thread ends with the run
+            self.priority = _describe(realtime.request("auto", RT_PRIORITY, self.core, False,
+                                                       who="the simulated drive"))
 
         def tick(deadline: float, late: float) -> None:
             now = self.clock.now()
@@ -280,8 +249,10 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         # The two threads share one interpreter: start the gateway's deadlines half a drive
         # period after the drive's, so that their cycles interleave instead of contending.
         t0 = drive_thread.drive.t + 0.5 * drive_cfg.period_s + 0.01
-        with realtime_gc(), _real_time_for_the_run(real_time, drive_thread.core) as \
-                gateway_priority:
+        with realtime_gc(), realtime.realtime_thread(
+                "auto" if real_time else "off", RT_PRIORITY, drive_thread.core, False,
+                who="the demo's gateway") as grant:
+            gateway_priority = _describe(grant)
             if record is not None:
                 record.start_writer()
             drive_thread.start()

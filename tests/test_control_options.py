@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from eha_hil.control.backstepping import ESOBacksteppingController
-from eha_hil.control.discretise import integrator_chain, zoh_delayed
+from eha_hil.control.discretise import zoh_delayed
 from eha_hil.control.eso import DiscreteESO
 from eha_hil.control.friction import FrictionFeedforward
 from eha_hil.control.gains import PRESETS, design_for_rate

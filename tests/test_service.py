@@ -290,7 +290,7 @@ def test_realtime_required_is_granted_here_and_reported(tmp_path, capsys):
     rt = json.loads(out.out)["realtime"]
     assert rt == {"mode": "required", "policy": "fifo", "priority": 10, "cpu": [0],
                   "memory_locked": True, "refused": []}
-    assert "real time granted: policy fifo priority 10" in out.err
+    assert "real time for the loop granted: policy fifo priority 10" in out.err
     assert realtime.current() == before          # given back when the run ends
 
 
@@ -319,7 +319,7 @@ def test_realtime_auto_runs_with_what_it_gets(monkeypatch, caplog):
         with realtime.realtime_thread("auto", 50, None, True) as grant:
             pass
     assert grant.policy == "other" and not grant.memory_locked and len(grant.refused) == 2
-    assert "real time partly granted" in caplog.text
+    assert "real time for the loop partly granted" in caplog.text
 
 
 # -- check-config ----------------------------------------------------------------------------

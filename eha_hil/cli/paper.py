@@ -64,8 +64,6 @@ def _runs(args: argparse.Namespace) -> list[tuple[str, SimulationConfig]]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from eha_hil.config import ConfigError
-
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     runs = _runs(args)
