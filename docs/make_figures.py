@@ -2,8 +2,9 @@
 
     python docs/make_figures.py
 
-Lock-step runs (deterministic, no hardware), each then drawn by `eha-hil plot` exactly as a user
-would: a record, the raw frame log of the same run, and two controllers overlaid. Writes small
+Lock-step runs (deterministic, no hardware), made by the commands exactly as a user would run
+them: `identify`, `step-test` and `sweep` against the simulated drive, then a record, the raw
+frame log of the same run and two controllers overlaid, drawn by `eha-hil plot`. Writes small
 PNGs next to this file.
 """
 
@@ -29,6 +30,12 @@ def run(*argv: str) -> None:
 def figures() -> None:
     with tempfile.TemporaryDirectory() as d:
         d = Path(d)
+        run("identify", "--demo", "--lockstep", "--noise", "2e-6", "--quiet",
+            "--plot", str(HERE / "identify.png"))
+        run("step-test", "--demo", "--lockstep", "--controller", "eso,pid", "--quiet",
+            "--steps", "1:+5,3:-5,5:0", "--hold", "1.5", "--plot", str(HERE / "step-test.png"))
+        run("sweep", "--demo", "--lockstep", "--from", "0.5", "--to", "40", "--quiet",
+            "--plot", str(HERE / "sweep.png"))
         run("demo", "--lockstep", "--scenario", "step", "--duration", "10",
             "--inject", "crc@8.5,n=8", "--record", str(d / "step.csv"),
             "--log", str(d / "step.blf"))
@@ -39,7 +46,8 @@ def figures() -> None:
                 "--controller", controller, "--record", str(d / f"{controller}.parquet"))
         run("plot", "--controller-compare", str(d / "eso.parquet"), str(d / "pid.parquet"),
             "--from", "1", "--to", "6", "-o", str(HERE / "plot-compare.png"), "--force")
-    for png in ("plot-record.png", "plot-framelog.png", "plot-compare.png"):
+    for png in ("identify.png", "step-test.png", "sweep.png", "plot-record.png",
+                "plot-framelog.png", "plot-compare.png"):
         shrink(HERE / png)
 
 
