@@ -41,9 +41,9 @@ from eha_hil.control.limits import CommandLimits
 from eha_hil.control.references import SCENARIOS, Blended, JerkLimits, RefSample, scenario_reference
 from eha_hil.control.stability import StabilityReport, hydraulic_plant
 from eha_hil.protocol import FrameReceiver, Protocol, Received, Rejection
+from eha_hil.model import PlantConfig, linearise
 from eha_hil.recorder import CycleRecorder
 from eha_hil.states import CONTROLLER_IDS, DriveState, FaultCode, GatewayState
-from sim_target.plant import EHAPlant, PlantConfig
 
 AGE_SOURCES = ("stamp", "receive")
 # A rejection of a consumed message counts towards the fault of its class.
@@ -294,9 +294,8 @@ class Gateway:
         self.io = io
         self.recorder = recorder or CycleRecorder()
         self.ts = cfg.timing.period
-        nominal = EHAPlant(cfg.plant)
         self.g0 = cfg.plant.g0
-        self._hydraulic = hydraulic_plant(*nominal.linearise(0.0))
+        self._hydraulic = hydraulic_plant(*linearise(cfg.plant, 0.0))
         self.preset = preset_for(cfg.gains, cfg.timing.rate_hz)
         self.limits = cfg.command_limits()
         speed_max = protocol.speed_cmd.message.get_signal_by_name("MotorSpeedCmd").maximum

@@ -24,7 +24,7 @@ from eha_hil.busio import BusConfig
 from eha_hil.config import ConfigError, from_mapping, load_toml
 from eha_hil.control.limits import CommandLimits
 from eha_hil.gateway import ArmingConfig, GatewayConfig, SafetyConfig, TimingConfig
-from sim_target.plant import PlantConfig
+from eha_hil.model import PlantConfig
 
 RUN_KEYS = ("axis", "dbc", "duration_s", "log")
 SECTIONS = ("bus", "gateway", "timing", "limits", "safety", "arming", "plant")
