@@ -28,7 +28,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections import Counter, deque
 from dataclasses import dataclass, field
 
 from cantools.database.errors import EncodeError
@@ -44,26 +43,13 @@ from eha_hil.protocol import FrameReceiver, Protocol, Received, Rejection
 from eha_hil.model import PlantConfig, linearise
 from eha_hil.recorder import CycleRecorder
 from eha_hil.states import CONTROLLER_IDS, DriveState, FaultCode, GatewayState
+from eha_hil.supervisor import REJECTION_FAULT, RejectionWindow, SafetyConfig, Supervisor
+
+__all__ = ["AGE_SOURCES", "ArmingConfig", "FaultEvent", "Gateway", "GatewayConfig",
+           "REJECTION_FAULT", "RejectionWindow", "SafetyConfig", "SampleSequence",
+           "TimingConfig"]
 
 AGE_SOURCES = ("stamp", "receive")
-# A rejection of a consumed message counts towards the fault of its class.
-REJECTION_FAULT = {
-    Rejection.E2E_CRC: FaultCode.E2E_CRC,
-    Rejection.E2E_REPEAT: FaultCode.E2E_COUNTER,
-    Rejection.E2E_JUMP: FaultCode.E2E_COUNTER,
-    Rejection.WRONG_DLC: FaultCode.BAD_FRAME,
-    Rejection.OUT_OF_RANGE: FaultCode.BAD_FRAME,
-    Rejection.NON_FINITE: FaultCode.BAD_FRAME,
-    Rejection.DECODE_ERROR: FaultCode.BAD_FRAME,
-    Rejection.REMOTE_FRAME: FaultCode.BAD_FRAME,
-    Rejection.IMPLAUSIBLE: FaultCode.BAD_FRAME,
-    Rejection.SAMPLE_SEQ: FaultCode.E2E_COUNTER,
-    Rejection.ERROR_FRAME: FaultCode.BUS_ERROR,
-}
-# Position margin of the plausibility check beyond max_speed*dt: quantisation and noise.
-PLAUSIBLE_MARGIN_M = 50e-6
-
-
 @dataclass(frozen=True)
 class TimingConfig:
     rate_hz: float = 1000.0
@@ -102,54 +88,6 @@ class TimingConfig:
         if self.drive_timing == "sync":
             return (max(0.0, self.period - self.transport_delay_s),)
         return (0.0, self.period)
-
-
-@dataclass(frozen=True)
-class SafetyConfig:
-    encoder_timeout_periods: int = 3     # ENCODER_TIMEOUT after this many periods without sample
-    # ... and after the loop itself misses this many deadlines in a row (its host stalled);
-    # shorter stalls only count as overruns. Below the drive's 50 ms command watchdog.
-    max_stall_periods: int = 20
-    bad_frame_limit: int = 5             # rejections of one class within the window trip it
-    bad_frame_window_s: float = 0.1
-    # Alive-counter advance accepted (frames lost in between) for EHA_DRIVE_STATUS and
-    # EHA_RESET_REQ; the encoder's counter is checked against its sample sequence instead.
-    max_counter_delta: int = 4
-    soft_limits_m: tuple[float, float] = (-0.095, 0.095)
-    brake_zone_m: float = 0.005          # commands towards a soft limit taper to 0 over this
-    # TRACKING_ERROR: |position - reference| beyond tracking_error_m, or the command cut by
-    # its limits, continuously for tracking_error_time_s. A 20 mm step leaves the band and
-    # rides the speed limit for about 40 ms; a stuck encoder does both for good.
-    tracking_error_m: float = 0.005
-    tracking_error_time_s: float = 0.2
-    max_speed_m_s: float = 0.5           # a sample implying a faster piston is implausible
-    bus_error_cycles: int = 10           # consecutive failed sends (or receives) before BUS_ERROR
-    auto_rearm: bool = False
-    rearm_delay_s: float = 1.0
-
-    def __post_init__(self) -> None:
-        if self.encoder_timeout_periods < 1:
-            raise ConfigError("safety.encoder_timeout_periods", "must be >= 1")
-        if self.max_stall_periods < 1:
-            raise ConfigError("safety.max_stall_periods", "must be >= 1")
-        if self.bad_frame_limit < 1:
-            raise ConfigError("safety.bad_frame_limit", "must be >= 1")
-        require_positive("safety.bad_frame_window_s", self.bad_frame_window_s)
-        if not 1 <= self.max_counter_delta <= 14:
-            raise ConfigError("safety.max_counter_delta", "must lie in 1..14")
-        lo, hi = self.soft_limits_m
-        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
-            raise ConfigError("safety.soft_limits_m", f"limits out of order or not finite: "
-                                                      f"[{lo}, {hi}]")
-        require_non_negative("safety.brake_zone_m", self.brake_zone_m)
-        if 2 * self.brake_zone_m >= hi - lo:
-            raise ConfigError("safety.brake_zone_m", "the two brake zones overlap")
-        require_positive("safety.tracking_error_m", self.tracking_error_m)
-        require_positive("safety.tracking_error_time_s", self.tracking_error_time_s)
-        require_positive("safety.max_speed_m_s", self.max_speed_m_s)
-        if self.bus_error_cycles < 1:
-            raise ConfigError("safety.bus_error_cycles", "must be >= 1")
-        require_positive("safety.rearm_delay_s", self.rearm_delay_s)
 
 
 @dataclass(frozen=True)
@@ -210,30 +148,12 @@ class GatewayConfig:
 @dataclass
 class FaultEvent:
     code: FaultCode
-    t: float
+    t: float            # on the gateway's clock (the deadline of the cycle that latched it)
     detail: str
+    t_run: float = math.nan   # since the run started (what summaries, JSON and logs show)
 
     def as_dict(self) -> dict:
-        return {"code": self.code.name, "t": self.t, "detail": self.detail}
-
-
-class RejectionWindow:
-    """Counts rejections per fault class over a sliding time window."""
-
-    def __init__(self, window_s: float):
-        self.window_s = window_s
-        self._events: dict[FaultCode, deque] = {}
-
-    def add(self, code: FaultCode, t: float, n: int = 1) -> int:
-        q = self._events.setdefault(code, deque())
-        for _ in range(n):
-            q.append(t)
-        while q and q[0] <= t - self.window_s:
-            q.popleft()
-        return len(q)
-
-    def clear(self) -> None:
-        self._events.clear()
+        return {"code": self.code.name, "t": self.t_run, "detail": self.detail}
 
 
 class SampleSequence:
@@ -318,19 +238,19 @@ class Gateway:
         self.first_safe_command_t: float | None = None
         self.cycle_index = 0
         self.overruns = 0
-        self._missing = 0
-        self._valid_streak = 0
         self._sequence = SampleSequence(self.ts, cfg.arming.feedback_samples)
-        self._last_used: tuple[float, float] | None = None   # (y, time taken) of the last used
-        self._encoder_rejections: Counter = Counter()   # since the last valid sample
         self._encoder_id = protocol.encoder.frame_id
         self._max_sample_age = (cfg.safety.encoder_timeout_periods + 1) * self.ts
-        self._saturated_since: float | None = None
         self._t_arm: float | None = None
         self._reference = None
         self._fault_since: float | None = None
-        self._tracking_over_since: float | None = None
-        self._rejections = RejectionWindow(cfg.safety.bad_frame_window_s)
+        self.t_origin: float | None = None   # run start on the gateway clock (first cycle)
+        # Ages from stamps are known to the stamp's microsecond; from receive times to about
+        # one frame on the wire.
+        age_resolution = 1e-6 if cfg.timing.age_source == "stamp" else self._encoder_wire_s
+        self.supervisor = Supervisor(cfg.safety, cfg.plant, self.ts,
+                                     cfg.timing.transport_delay_s, self.limits.slew_max,
+                                     age_resolution, self._trip)
         self._reset_requested = False
         self._faulted_at_entry = False
         self._t_prev: float | None = None
@@ -351,6 +271,8 @@ class Gateway:
         """One period at deadline ``t`` (gateway clock), woken ``lateness`` after it;
         ``bus_now`` is the bus clock at the wake-up (for ages from receive timestamps)."""
         t_start = time.perf_counter()
+        if self.t_origin is None:
+            self.t_origin = t
         if self.state == GatewayState.START:
             self.state = GatewayState.WAIT_FEEDBACK
         self._faulted_at_entry = self.state == GatewayState.FAULT
@@ -371,7 +293,8 @@ class Gateway:
         y = age = math.nan
         if sample is not None:
             y, age = sample
-        self._detect_feedback(t, sample)
+        self.supervisor.feedback(t, sample, self.state in (GatewayState.ARMING,
+                                                           GatewayState.RUNNING), self.io)
         self._advance_state(t, sample)
 
         command, enable, ref, ref_sample = 0.0, False, math.nan, math.nan
@@ -380,6 +303,7 @@ class Gateway:
         if not enable:
             command = 0.0
         sent = self._send_command(t, command, enable)
+        self.supervisor.commit(t, command if enable and sent else 0.0)
         if (sent and not enable and self.fault != FaultCode.NONE
                 and self.first_safe_command_t is None):
             self.first_safe_command_t = t
@@ -412,14 +336,14 @@ class Gateway:
         for msg in self.io.drain():
             got = self.receiver.classify(msg)
             if isinstance(got, Rejection):
-                self._count_rejection(got, t, msg.arbitration_id == self._encoder_id)
+                self.supervisor.rejected(got, t, msg.arbitration_id == self._encoder_id)
             elif got is None:
                 continue
             elif got.name == "EHA_ENCODER":
                 fresh = self._fresh_sample(got, t, bus_now)
                 if isinstance(fresh, Rejection):
                     self.receiver.count(got.name, fresh)
-                    self._count_rejection(fresh, t, True)
+                    self.supervisor.rejected(fresh, t, True)
                 elif fresh is not None:
                     candidate = fresh
             elif got.name == "EHA_DRIVE_STATUS":
@@ -431,27 +355,10 @@ class Gateway:
         if candidate is None:
             return None
         y, age = candidate
-        t_sample = t - age
-        last = self._last_used
-        if last is not None:
-            reach = self.cfg.safety.max_speed_m_s * max(t_sample - last[1], self.ts)
-            if abs(y - last[0]) > reach + PLAUSIBLE_MARGIN_M:
-                self.receiver.count("EHA_ENCODER", Rejection.IMPLAUSIBLE)
-                self._count_rejection(Rejection.IMPLAUSIBLE, t, True)
-                return None
-        self._last_used = (y, t_sample)
+        if not self.supervisor.plausible(y, t - age, t):
+            self.receiver.count("EHA_ENCODER", Rejection.IMPLAUSIBLE)
+            return None
         return y, age
-
-    def _count_rejection(self, reason: Rejection, t: float, encoder: bool) -> None:
-        code = REJECTION_FAULT.get(reason)
-        if encoder:
-            self._encoder_rejections[code or FaultCode.ENCODER_TIMEOUT] += 1
-        if code is None:
-            return
-        n = self._rejections.add(code, t)
-        if n >= self.cfg.safety.bad_frame_limit:
-            self._trip(code, t, f"{n} frames rejected ({reason.value}) within "
-                                f"{self.cfg.safety.bad_frame_window_s:g} s")
 
     def _fresh_sample(self, got: Received, t: float, bus_now: float
                       ) -> tuple[float, float] | Rejection | None:
@@ -483,50 +390,19 @@ class Gateway:
 
     def _on_drive_status(self, t: float, values: dict) -> None:
         self.drive_state = DriveState(int(values["DriveState"]))
-        if self.drive_state == DriveState.FAULT and self.state in (GatewayState.ARMING,
-                                                                   GatewayState.RUNNING):
-            self._trip(FaultCode.DRIVE_FAULT, t, f"drive reports fault {int(values['DriveFault'])}")
+        self.supervisor.drive_status(t, values, self.state in (GatewayState.ARMING,
+                                                               GatewayState.RUNNING))
 
-    # -- detection and states ----------------------------------------------------------------
-    def _detect_feedback(self, t: float, sample: tuple[float, float] | None) -> None:
-        """Feedback lost: cycles run without a new sample. (Deadlines the loop itself missed
-        are not counted here: the samples kept coming and wait in the queue; a stall has its
-        own bound, ``max_stall_periods``.)"""
-        if sample is None:
-            self._missing += 1
-            self._valid_streak = 0
-        else:
-            self._missing = 0
-            self._valid_streak += 1
-            self._encoder_rejections.clear()
-        active = self.state in (GatewayState.ARMING, GatewayState.RUNNING)
-        if active and self._missing > self.cfg.safety.encoder_timeout_periods:
-            # Frames that came but were rejected name the cause better than the timeout.
-            cause = (self._encoder_rejections.most_common(1)[0][0] if self._encoder_rejections
-                     else FaultCode.ENCODER_TIMEOUT)
-            self._trip(cause, t, f"no valid encoder sample for {self._missing} periods"
-                       + (f" ({sum(self._encoder_rejections.values())} encoder frames rejected)"
-                          if self._encoder_rejections else ""))
-        bound = self.cfg.safety.bus_error_cycles
-        if self.io.consecutive_failures >= bound:
-            self._trip(FaultCode.BUS_ERROR, t, f"{self.io.consecutive_failures} sends failed "
-                                               f"in a row: {self.io.last_error}")
-        if self.io.consecutive_receive_failures >= bound:
-            self._trip(FaultCode.BUS_ERROR, t, f"{self.io.consecutive_receive_failures} "
-                                               f"receives failed in a row: {self.io.last_error}")
-        if sample is not None and active:
-            lo, hi = self.cfg.safety.soft_limits_m
-            if not lo <= sample[0] <= hi:
-                self._trip(FaultCode.SOFT_LIMIT, t, f"position {sample[0]:.6f} m outside "
-                                                    f"[{lo}, {hi}]")
-
+    # -- states ------------------------------------------------------------------------------
     def _trip(self, code: FaultCode, t: float, detail: str) -> None:
         if self.state in (GatewayState.FAULT, GatewayState.STOPPED):
             return
         self.state = GatewayState.FAULT
         self.fault = code
         self._fault_since = t
-        self.fault_events.append(FaultEvent(code, t, detail))
+        self.supervisor.disarm()
+        origin = t if self.t_origin is None else self.t_origin
+        self.fault_events.append(FaultEvent(code, t, detail, t_run=t - origin))
 
     def _advance_state(self, t: float, sample: tuple[float, float] | None) -> None:
         s = self.state
@@ -536,29 +412,26 @@ class Gateway:
             if self._reset_requested or rearm:
                 self._reset_requested = False
                 self.fault = FaultCode.NONE
-                self._rejections.clear()
-                self._encoder_rejections.clear()
+                self.supervisor.reset()
                 self.receiver.resync()
                 self._sequence.reset()
-                self._last_used = None
-                self._valid_streak = 0
                 self.state = GatewayState.WAIT_FEEDBACK
             return
         self._reset_requested = False
-        if s == GatewayState.WAIT_FEEDBACK and self._valid_streak >= self.cfg.arming.feedback_samples:
+        if s == GatewayState.WAIT_FEEDBACK and self.supervisor.valid_streak >= self.cfg.arming.feedback_samples:
             lo, hi = self.cfg.safety.soft_limits_m
             # Never arm into a known fault: a drive that reports one, or a piston off limits.
             if self.drive_state != DriveState.FAULT and lo <= sample[0] <= hi:
-                self._arm(t, sample[0])
+                self._arm(t, sample)
         elif s == GatewayState.ARMING and t - self._t_arm >= self.cfg.arming.blend_s:
             self.state = GatewayState.RUNNING
 
-    def _arm(self, t: float, y0: float) -> None:
+    def _arm(self, t: float, sample: tuple[float, float]) -> None:
+        y0, age = sample
         self.controller.reset(y0, 0.0)
         self._t_arm = t
         self._reference = Blended(self.scenario, y0, self.cfg.arming.blend_s)
-        self._tracking_over_since = None
-        self._saturated_since = None
+        self.supervisor.arm(y0, t - age)
         self.state = GatewayState.ARMING
 
     def _control(self, t: float, sample: tuple[float, float] | None
@@ -574,28 +447,12 @@ class Gateway:
         if not math.isfinite(u) or (est is not None and not all(map(math.isfinite, est))):
             self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"controller output {u!r}")
             return 0.0, False, ref.x, r_then
-        if self.state == GatewayState.RUNNING and self._tracking_lost(t, sample, r_then):
+        if self.supervisor.estimates(t, est):
+            return 0.0, False, ref.x, r_then
+        if self.state == GatewayState.RUNNING and self.supervisor.tracking_lost(
+                t, sample, r_then, self.controller.saturated):
             return 0.0, False, ref.x, r_then
         return u, True, ref.x, r_then
-
-    def _tracking_lost(self, t: float, sample, r_then: float) -> bool:
-        """TRACKING_ERROR: out of the band, or cut by the limits, for too long (SafetyConfig)."""
-        limit_t = self.cfg.safety.tracking_error_time_s
-        if sample is not None:
-            if abs(sample[0] - r_then) <= self.cfg.safety.tracking_error_m:
-                self._tracking_over_since = None
-            elif self._tracking_over_since is None:
-                self._tracking_over_since = t
-        if not self.controller.saturated:
-            self._saturated_since = None
-        elif self._saturated_since is None:
-            self._saturated_since = t
-        for since, what in ((self._tracking_over_since, "position outside the tracking band"),
-                            (self._saturated_since, "command held at its limits")):
-            if since is not None and t - since >= limit_t:
-                self._trip(FaultCode.TRACKING_ERROR, t, f"{what} for {t - since:.3f} s")
-                return True
-        return False
 
     # -- send and record ---------------------------------------------------------------------
     def _send_command(self, t: float, speed: float, enable: bool) -> bool:

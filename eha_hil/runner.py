@@ -37,7 +37,7 @@ from eha_hil.metrics import SINE_SKIP_S, rms, step_metrics
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.recorder import CycleRecorder
 from eha_hil.states import GatewayState
-from sim_target.faults import FaultInjector, FaultSpec
+from sim_target.faults import FaultInjector, FaultSpec, injection_report
 from sim_target.node import DriveConfig, DriveNode
 from sim_target.plant import PlantConfig
 
@@ -204,6 +204,10 @@ class RunResult:
         if self.drive is not None:
             inj = self.drive.injector
             out["injected"] = dict(inj.injected) if inj is not None else {}
+            out["injections"] = injection_report(
+                inj.faults if inj is not None else [],
+                [(e.code.name, e.t_run) for e in gw.fault_events],
+                self.drive.record.arrays(), self.drive.t_origin)
             out["drive"] = {"samples_sent": self.drive.samples_sent,
                             "final_state": self.drive.drive_state.name,
                             "fault": self.drive.fault.name,
@@ -349,6 +353,8 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         # The two threads share one interpreter: start the gateway's deadlines half a drive
         # period after the drive's, so that their cycles interleave instead of contending.
         t0 = drive_thread.drive.t + 0.5 * drive_cfg.period_s + 0.01
+        # Fault times count from the drive's start, the instant its injection times count from.
+        gateway.t_origin = drive_thread.drive.t
         with realtime_gc():
             drive_thread.start()
             stack.callback(drive_thread.join, 2.0)

@@ -29,6 +29,10 @@ class FaultCode(IntEnum):
     CONTROLLER_NONFINITE = 7
     DRIVE_FAULT = 8
     BUS_ERROR = 9
+    ENCODER_STUCK = 10
+    ENCODER_IMPLAUSIBLE = 11
+    OVERLOAD = 12
+    MODEL_MISMATCH = 13
 
 
 class DriveState(IntEnum):

@@ -54,6 +54,7 @@ class FaultSpec:
     kind: str
     t: float
     params: dict = field(default_factory=dict)
+    text: str = ""          # as written on the command line
 
     @property
     def until(self) -> float:
@@ -109,7 +110,7 @@ def parse_fault(spec: str) -> FaultSpec:
         params.setdefault("len", 7.0)
     if kind in ("jump", "load") and not params:
         raise ConfigError(field_name, f"{kind} needs its size ({', '.join(KINDS[kind])})")
-    return FaultSpec(kind, t, params)
+    return FaultSpec(kind, t, params, spec)
 
 
 class FaultInjector:
@@ -217,3 +218,40 @@ def _with_counter(msg: can.Message, counter: int, crc: Callable[[bytes, int], in
     data[1] = (data[1] & 0xF0) | (counter & 0x0F)
     data[0] = crc(data, counter)
     return _with_data(msg, bytes(data))
+
+
+# A piston slower than this, with the motor commanded to zero, is at standstill.
+STANDSTILL_M_S = 1e-3
+
+
+def injection_report(faults: list[FaultSpec], events: list[tuple[str, float]],
+                     record: dict[str, np.ndarray], t_origin: float) -> list[dict]:
+    """Per injection: the first fault latched at or after it, how soon, and how far the piston
+    really went.
+
+    ``events`` are (code, run-relative time) of the latched faults; ``record`` is the drive's
+    true state at each sample (:meth:`sim_target.node.DriveRecord.arrays`), on the drive clock
+    whose run starts at ``t_origin``. ``true_travel_m`` is the largest |xp - xp(t)| from the
+    injection until the motor is at standstill after the fault (or the end of the run).
+    """
+    t_rec = record["t"] - t_origin
+    out = []
+    for f in faults:
+        after = [(code, t) for code, t in events if t >= f.t - 1e-9]
+        code, t_fault = after[0] if after else (None, None)
+        travel = None
+        start = int(np.searchsorted(t_rec, f.t - 1e-9))
+        if start < t_rec.size:
+            end = t_rec.size
+            if t_fault is not None:
+                still = np.flatnonzero((t_rec > t_fault) & (record["command"] == 0.0)
+                                       & (np.abs(record["xv"]) < STANDSTILL_M_S))
+                if still.size:
+                    end = int(still[0]) + 1
+            xp = record["xp"][start:end]
+            travel = float(np.max(np.abs(xp - xp[0]))) if xp.size else 0.0
+        out.append({"spec": f.text or f"{f.kind}@{f.t:g}", "kind": f.kind, "t": f.t,
+                    "detected_code": code,
+                    "detected_after_s": None if t_fault is None else t_fault - f.t,
+                    "true_travel_m": travel})
+    return out

@@ -126,6 +126,11 @@ class DriveNode:
         self._fault_times = [start_time + t for t in injector.times()] if injector else []
         self._delayed: list[tuple[float, can.Message]] = []   # frames held back by a fault
 
+    @property
+    def t_origin(self) -> float:
+        """The run's start on the drive clock: injection times count from it."""
+        return self._t0
+
     # -- inputs ------------------------------------------------------------------------------
     def on_frame(self, msg: can.Message, arrival: float) -> None:
         """A frame from the bus, arrived at ``arrival`` on the drive clock."""

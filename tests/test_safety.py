@@ -62,8 +62,11 @@ MATRIX = [
     ("counter-freeze@1.5,n=20", FaultCode.E2E_COUNTER, (N_TIMEOUT + 1) * TS),
     ("counter-skip@1.5,n=20", FaultCode.E2E_COUNTER, (N_TIMEOUT + 1) * TS),
     ("dlc@1.5,len=7,n=20", FaultCode.BAD_FRAME, (N_TIMEOUT + 1) * TS),
-    ("jump@1.5,mm=5", FaultCode.BAD_FRAME, (N_TIMEOUT + 1) * TS),
-    ("stuck@1.5", FaultCode.TRACKING_ERROR, 0.3),
+    ("jump@1.5,mm=5", FaultCode.ENCODER_IMPLAUSIBLE, 3 * TS),
+    ("jump@1.5,mm=2", FaultCode.ENCODER_IMPLAUSIBLE, 3 * TS),
+    ("jump@1.5,mm=0.3", FaultCode.ENCODER_IMPLAUSIBLE, 3 * TS),
+    ("stuck@1.5", FaultCode.ENCODER_STUCK, 0.02),
+    ("load@1.5,newtons=5000", FaultCode.OVERLOAD, 0.01),
     ("drive-fault@1.5", FaultCode.DRIVE_FAULT, 0.025),
     (nan_in_observer, FaultCode.CONTROLLER_NONFINITE, TS),
     (bus_refuses_sends, FaultCode.BUS_ERROR, 11 * TS),
@@ -382,3 +385,86 @@ def test_bad_configuration_refuses_to_start_naming_the_field(tmp_path, capsys, t
 def test_bad_injection_spec_is_refused(capsys):
     assert main(["demo", "--lockstep", "--inject", "drop@1"]) == 2
     assert "drop takes either p=PROBABILITY or n=FRAMES" in capsys.readouterr().err
+
+
+# The per-injection report (demo --json "injections"): latency and true travel bounds of the
+# model-based checks, with the travel measured on the simulated drive's true state.
+INJECTION_BOUNDS = [
+    # (scenario, duration, injection, code, latest detection [s], largest true travel [m])
+    ("sine", 4.3, "stuck@4,for=1", "ENCODER_STUCK", 0.020, 4e-3),
+    ("sine", 5.2, "jump@5,mm=2", "ENCODER_IMPLAUSIBLE", 0.010, 0.5e-3),
+    ("sine", 5.2, "jump@5,mm=0.3", "ENCODER_IMPLAUSIBLE", 0.010, 0.6e-3),
+    ("step", 4.5, "jump@4.3,mm=-2", "ENCODER_IMPLAUSIBLE", 0.010, 4.5e-3),
+    ("step", 4.3, "stuck@3.5,for=1", "ENCODER_STUCK", 0.520, 4e-3),
+    ("sine", 3.2, "load@3,newtons=5000", "OVERLOAD", 0.010, None),
+]
+
+
+@pytest.mark.parametrize("scenario, duration, inject, code, within, travel", INJECTION_BOUNDS,
+                         ids=[b[2] for b in INJECTION_BOUNDS])
+def test_lying_encoder_caught_by_the_model(scenario, duration, inject, code, within, travel):
+    s = run([inject], duration=duration, scenario=scenario).summary()
+    (rep,) = s["injections"]
+    assert rep["spec"] == inject and rep["kind"] == inject.split("@")[0]
+    assert rep["detected_code"] == code, s["fault_events"]
+    assert 0.0 <= rep["detected_after_s"] <= within + 1e-9
+    if travel is not None:
+        assert rep["true_travel_m"] <= travel
+    assert s["max_abs_command_after_fault_rad_s"] == 0.0
+
+
+def test_no_false_alarm_from_the_model_check_short_sweep():
+    """Representative healthy runs (tools/supervisor_margin.py runs the 60 s sweep)."""
+    for scenario, plant, faults, kw in (
+            ("step", {"encoder_noise": 2e-6}, ["drop@0,p=0.01"], {}),
+            ("sine", {"beta": 0.9e9, "FL": 1000.0}, [], {}),
+            ("step", {}, [], {"controller": "pid"})):
+        gw = GatewayConfig(scenario=scenario, **kw)
+        r = run_lockstep(gw, PlantConfig.preset("realistic", **plant), DriveConfig(), 5.0,
+                         faults=[parse_fault(f) for f in faults])
+        assert r.gateway.fault_events == [], (scenario, plant, r.summary()["fault_events"])
+        assert r.gateway.supervisor.model_check.test.peak < 1.0
+
+
+def test_innovation_bound_derivation_against_numbers():
+    from eha_hil.model_check import innovation_bound, kalman_design
+    plant = PlantConfig()
+    b = innovation_bound(plant, TS, noise=2e-6, resolution=1e-6, d_bound=1000.0, slew_max=1e5,
+                         delay_uncertainty=0.5 * TS, v_max=0.5, age_resolution=1e-6,
+                         k_sigma=5.0, horizon=1)
+    # transport delay: (Dp/SA) * slew_max*Ts * 0.5 Ts = 8.43521e-8/7.94226e-5 * 100 * 5e-4
+    assert b.delay == pytest.approx(8.43521e-8 / 7.94226e-5 * 100.0 * 5e-4, rel=1e-12)
+    assert b.age == pytest.approx(0.5e-6)
+    # the innovation std is at least the measurement's own (2 um noise, 1 um quantum) ...
+    sigma = math.sqrt(2e-6**2 + 1e-6**2 / 12)
+    assert sigma < b.innovation_std < 3 * sigma
+    assert b.innovation_std == pytest.approx(4.41e-6, rel=0.01)
+    assert b.total == pytest.approx(5 * b.innovation_std + b.delay + b.age, rel=1e-12)
+    assert b.total == pytest.approx(75.7e-6, rel=0.01)
+    # ... and no process noise leaves only the measurement: std -> sigma, sqrt(1 + CPC'/R)
+    _, _, quiet, _, _ = kalman_design(plant, TS, noise=2e-6, resolution=1e-6, d_bound=1e-9)
+    assert quiet == pytest.approx(sigma, rel=1e-3)
+    # a faster loop: less force change per period, a tighter bound
+    b2 = innovation_bound(plant, TS / 2, noise=2e-6, resolution=1e-6, d_bound=1000.0,
+                          slew_max=1e5, delay_uncertainty=0.25 * TS, v_max=0.5,
+                          age_resolution=1e-6, k_sigma=5.0, horizon=1)
+    assert b2.total < b.total
+
+
+def test_one_outlier_does_not_trip_the_window_test():
+    from eha_hil.model_check import Evidence, WindowTest
+    w = WindowTest(8, 3)
+    ratios = [0.1, 50.0, 0.2, 0.1, 40.0, 0.3, 0.1, 0.1, 30.0, 0.1]   # never 3 in 8
+    assert all(w.add(Evidence(i, 0.0, 0.0, r, 0.0)) <= 1.0 for i, r in enumerate(ratios))
+    w.reset()
+    assert [w.add(Evidence(i, 0.0, 0.0, 2.0, 0.0)) > 1.0 for i in range(3)] == [False, False, True]
+
+
+def test_new_safety_thresholds_are_refused_out_of_range():
+    from eha_hil.config import ConfigError
+    for bad in ({"innovation_hits": 1}, {"innovation_hits": 9, "innovation_window": 8},
+                {"innovation_k_sigma": 1.0}, {"overload_pressure_fraction": 1.5},
+                {"estimate_bound_factor": 0.5}, {"delay_uncertainty_periods": 2.0}):
+        with pytest.raises(ConfigError) as err:
+            SafetyConfig(**bad)
+        assert err.value.field.startswith("safety.")

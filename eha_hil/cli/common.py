@@ -120,6 +120,11 @@ def print_run_summary(s: dict) -> None:
                   f"{tm['lateness_p99_s'] * 1e6:.0f} us, max {tm['lateness_max_s'] * 1e6:.0f} us\n")
     for ev in s["fault_events"]:
         out.write(f"  FAULT {ev['code']} at t = {ev['t']:.4f} s: {ev['detail']}\n")
+    for inj in s.get("injections", []):
+        found = ("nothing detected" if inj["detected_code"] is None else
+                 f"{inj['detected_code']} after {inj['detected_after_s'] * 1e3:.1f} ms")
+        travel = "n/a" if inj["true_travel_m"] is None else f"{inj['true_travel_m'] * 1e3:.3f} mm"
+        out.write(f"  injected {inj['spec']} at {inj['t']:g} s: {found}, true travel {travel}\n")
     for st in s.get("steps", []):
         settle = "never" if st["settling_time_s"] is None else f"{st['settling_time_s']:.3f} s"
         out.write(f"  step at {st['t_start']:g} s: overshoot {st['overshoot_pct']:.1f} %, "

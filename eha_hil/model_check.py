@@ -1,0 +1,293 @@
+"""The supervisor's own model of the plant, and the bound on its innovation.
+
+Frame checks (E2E, sequence, freshness) cannot see an encoder that sends well-formed frames of a
+wrong position. This model can: an observer of the nominal plant, independent of the controller
+(so it guards the PID as well as the ESO), driven by the commands actually sent, predicts where
+the piston was at the instant each sample was taken. The *innovation* ``i = y - xp_pred`` of a
+healthy encoder is bounded by numbers the design already fixes; a stuck, jumping or back-driven
+reading leaves that bound and stays out.
+
+Model: eq. 1 linearised, not the g0 chain
+------------------------------------------
+The chain ``x3' = g0*u + d`` the controller's ESO uses has no hydraulic steady state: at a
+steady speed its lumped ``d`` is ``-g0*u`` (7400 m/s^3 at the 300 rad/s limit), so a bound on its
+innovation or on its ``d`` would have to admit anything the commands can do. Eq. 1 linearised at
+mid-stroke (:func:`eha_hil.model.linearise`) carries the pump flow into the chambers and the
+oil's stiffness, plus the drive's speed loop (``tau_w``) and the nominal load ``FL``; what is
+left unknown is a force ``F`` (friction, load change), the sixth state, modelled as a random walk.
+States ``[xp, xv, PA, PB, wm, F]``; a command sent at deadline ``t`` acts from
+``t + transport_delay``; between events the model is solved exactly (zero-order hold, matrix
+exponential cached by interval). The estimate lives at the instant of the last trusted sample.
+
+Gain and innovation bound
+-------------------------
+The gain is the steady-state Kalman gain (current form) of that model, and the innovation's
+standard deviation ``s = sqrt(C P C' + R)`` comes with it. Both follow from the design's numbers:
+
+- process: the gain design rides a lumped disturbance of ``D = DAMPING_D_AT_CAP`` (1000 m/s^3) in
+  jerk, a force changing at ``m*D`` (80 kN/s): ``F`` changes by ``m*D*Ts`` per period (std);
+- measurement: encoder noise ``sigma_n`` (the 2 um the gains are designed for) and quantisation
+  ``q`` (uniform): ``R = sigma_n^2 + q^2/12``.
+
+Two deterministic terms are added to ``k_sigma * s``:
+
+- transport delay: the model places each command ``delay`` after its deadline; an error of up to
+  ``delay_uncertainty`` shifts a command change of at most ``slew_max*Ts`` by as much, a position
+  error of at most ``(Dp/SA) * slew_max*Ts * delay_uncertainty`` over the period;
+- sample age: the instant a sample was taken is known to ``age_resolution`` (the 1 us stamp of
+  ``EHA_ENCODER``; with ``age_source = "receive"``, one frame's wire time): ``v_max*age_resolution``.
+
+Decision
+--------
+One outlier must not trip, a trend must. The statistic is the ``hits``-th largest of
+``|i|/bound`` over the last ``window`` samples; it exceeds 1 only when ``hits`` samples of the
+window were out. With Gaussian innovations at ``k_sigma = 5`` one sample is out with probability
+p = 5.7e-7; three of eight, C(8,3) p^3 = 1e-17 per sample. A persistent fault keeps every sample
+out: it trips on the ``hits``-th sample. A sample out of the bound is not trusted (the model
+coasts on the commands), so a fault is never absorbed into the estimate.
+
+Stuck reading: while the readings stay within one count, the model is also run open-loop from the
+last sample before they froze; its prediction ``n`` samples on has the variance of the Kalman
+prediction over ``n`` periods (:meth:`InnovationBound.horizon`). A frozen reading the commanded
+motion has left by more than that bound is ``ENCODER_STUCK``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import NamedTuple
+
+import numpy as np
+from scipy.linalg import expm
+
+from eha_hil.model import PlantConfig, linearise
+
+# Scaling of the states for the Riccati equation: m, m/s, MPa, MPa, 100 rad/s, kN.
+STATE_SCALE = np.array([1.0, 1.0, 1e-6, 1e-6, 1e-2, 1e-3])
+RICCATI_STEPS = 20000     # periods; the slowest observable mode (-2.7/s) settles in 5000 at 1 kHz
+
+
+def plant_matrices(c: PlantConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Continuous ``(A, B, b_load)`` of the supervisor's model: eq. 1 linearised at mid-stroke,
+    the speed loop and the unknown force; inputs the command and the constant nominal load."""
+    a4, b4, _ = linearise(c, 0.0)
+    a = np.zeros((6, 6))
+    a[:4, :4] = a4
+    a[1, 5] = 1.0 / c.m                 # the unknown force acts on the piston
+    b = np.zeros(6)
+    b_load = np.zeros(6)
+    b_load[1] = -1.0 / c.m
+    if c.tau_w > 0.0:
+        a[2:4, 4] = b4[2:4, 0]          # the pump turns at wm
+        a[4, 4] = -1.0 / c.tau_w
+        b[4] = 1.0 / c.tau_w
+    else:
+        b[2:4] = b4[2:4, 0]
+    return a, b, b_load
+
+
+class InnovationBound(NamedTuple):
+    """The bound on |innovation| [m] and its terms (see the module docstring)."""
+
+    innovation_std: float      # s = sqrt(C P C' + R) [m]
+    k_sigma: float
+    delay: float               # transport-delay term [m]
+    age: float                 # sample-age term [m]
+    horizon_std: tuple         # std of the open-loop prediction n periods on, n = 1.. [m]
+
+    @property
+    def total(self) -> float:
+        return self.k_sigma * self.innovation_std + self.delay + self.age
+
+    def horizon(self, n: int) -> float:
+        """Bound on a reading against the open-loop prediction ``n`` periods on."""
+        std = self.horizon_std[min(n, len(self.horizon_std)) - 1]
+        return self.k_sigma * std + n * (self.delay + self.age)
+
+
+def kalman_design(plant: PlantConfig, ts: float, *, noise: float, resolution: float,
+                  d_bound: float) -> tuple[np.ndarray, np.ndarray, float, np.ndarray, np.ndarray]:
+    """(Phi, gain, innovation std, corrected covariance, process noise) of the steady-state
+    Kalman filter, in SI units."""
+    a, _, _ = plant_matrices(plant)
+    phi = expm(a * ts)
+    s = np.diag(STATE_SCALE)
+    s_inv = np.diag(1.0 / STATE_SCALE)
+    phi_s = s @ phi @ s_inv
+    c = np.zeros((1, 6))
+    c[0, 0] = 1.0
+    q = np.zeros((6, 6))
+    force_step = plant.m * d_bound * ts
+    q[5, 5] = (force_step * STATE_SCALE[5]) ** 2
+    r = np.array([[noise**2 + resolution**2 / 12.0]])
+    # The Riccati recursion run to its steady state (not solve_discrete_are): the closed oil
+    # circuit and the unknown force share a mode at z = 1 that the position cannot tell apart;
+    # no noise drives it, so its covariance just stays, and the rest converges.
+    p_pred = np.diag([r[0, 0], 1e-6, 1e-4, 1e-4, 1e-2, 1e-2])
+    k_prev = np.zeros((6, 1))
+    for i in range(RICCATI_STEPS):
+        k = p_pred @ c.T / float((c @ p_pred @ c.T + r)[0, 0])
+        p_pred = phi_s @ (p_pred - k @ c @ p_pred) @ phi_s.T + q
+        if i % 100 == 0:
+            if np.max(np.abs(k - k_prev)) <= 1e-12 * np.max(np.abs(k)):
+                break
+            k_prev = k
+    innov_var = float((c @ p_pred @ c.T + r)[0, 0])
+    gain_s = (p_pred @ c.T / innov_var)[:, 0]
+    p_corr = (np.eye(6) - np.outer(gain_s, c[0])) @ p_pred
+    gain = s_inv @ gain_s
+    # back to SI: P = S^-1 P_s S^-1
+    return phi, gain, math.sqrt(innov_var), s_inv @ p_corr @ s_inv, s_inv @ q @ s_inv
+
+
+def innovation_bound(plant: PlantConfig, ts: float, *, noise: float, resolution: float,
+                     d_bound: float, slew_max: float, delay_uncertainty: float, v_max: float,
+                     age_resolution: float, k_sigma: float, horizon: int,
+                     design: tuple | None = None) -> InnovationBound:
+    """The derivation of the module docstring, term by term (``design``: the
+    :func:`kalman_design` of the same numbers, if already made)."""
+    phi, _, std, p_corr, q = design or kalman_design(plant, ts, noise=noise,
+                                                     resolution=resolution, d_bound=d_bound)
+    r = noise**2 + resolution**2 / 12.0
+    stds = []
+    p = p_corr
+    for _ in range(horizon):
+        p = phi @ p @ phi.T + q
+        stds.append(math.sqrt(p[0, 0] + r))
+    step = slew_max * ts if math.isfinite(slew_max) else plant.w_max
+    delay = plant.Dp / plant.SA * step * delay_uncertainty
+    return InnovationBound(std, k_sigma, delay, v_max * age_resolution, tuple(stds))
+
+
+class Evidence(NamedTuple):
+    t: float            # instant the sample was taken
+    y: float            # reading
+    innovation: float   # y - predicted position [m]
+    ratio: float        # |innovation| / bound
+    command: float      # command in force at that instant [rad/s]
+
+
+class _Transitions:
+    """Exact zero-order-hold transitions of the model over an interval, cached by its length."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, b_load: float):
+        self._a, self._b = a, np.column_stack([b, b_load])
+        self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __call__(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        key = round(h * 1e8)
+        got = self._cache.get(key)
+        if got is None:
+            n = self._a.shape[0]
+            aug = np.zeros((n + 2, n + 2))
+            aug[:n, :n] = self._a * h
+            aug[:n, n:] = self._b * h
+            e = expm(aug)
+            got = (e[:n, :n], e[:n, n:])
+            if len(self._cache) < 4096:
+                self._cache[key] = got
+        return got
+
+
+class FeedbackModel:
+    """The supervisor's observer (see the module docstring) on the instants samples were taken."""
+
+    def __init__(self, plant: PlantConfig, gain: np.ndarray, delay: float):
+        self.plant, self.delay = plant, delay
+        a, b, b_load = plant_matrices(plant)
+        self._phi = _Transitions(a, b, b_load)
+        self._gain = gain
+        self._fl = plant.FL
+        self.reset(0.0, 0.0)
+
+    def reset(self, y: float, t: float) -> None:
+        """At rest at ``y`` at instant ``t``, pressures in balance with the nominal load."""
+        c = self.plant
+        pb = c.PB0
+        pa = (c.FL + c.SB * pb + c.k * y) / c.SA
+        self._xs = np.array([y, 0.0, pa, pb, 0.0, 0.0])
+        self._t = t
+        self._u_before = 0.0
+        self._schedule: deque[tuple[float, float]] = deque()
+
+    def copy(self) -> "FeedbackModel":
+        other = object.__new__(FeedbackModel)
+        other.__dict__.update(self.__dict__)
+        other._schedule = deque(self._schedule)
+        return other
+
+    @property
+    def t(self) -> float:
+        return self._t
+
+    @property
+    def estimate(self) -> np.ndarray:
+        """[xp, xv, PA, PB, wm, F] at the last trusted sample."""
+        return self._xs
+
+    def commit(self, t: float, u: float) -> None:
+        """The command sent at deadline ``t`` (zero when disabled): it acts from t + delay."""
+        self._schedule.append((t + self.delay, u))
+
+    def command_at(self, t: float) -> float:
+        u = self._u_before
+        for t_act, u_next in self._schedule:
+            if t_act > t:
+                break
+            u = u_next
+        return u
+
+    def predict(self, t: float) -> np.ndarray:
+        """The model from the last trusted sample to ``t`` under the commands on the way."""
+        u, tt, x = self._u_before, self._t, self._xs
+        for t_act, u_next in self._schedule:
+            if t_act <= tt:
+                u = u_next
+                continue
+            if t_act >= t:
+                break
+            x = self._advance(x, u, t_act - tt)
+            tt, u = t_act, u_next
+        if t > tt:
+            x = self._advance(x, u, t - tt)
+        return x
+
+    def _advance(self, x: np.ndarray, u: float, h: float) -> np.ndarray:
+        phi, gam = self._phi(h)
+        return phi @ x + gam[:, 0] * u + gam[:, 1] * self._fl
+
+    def correct(self, y: float, t: float) -> None:
+        """Trust the sample ``y`` taken at ``t``: the Kalman correction there."""
+        if t < self._t:
+            return
+        x = self.predict(t)
+        self._xs = x + self._gain * (y - x[0])
+        self._t = t
+        while self._schedule and self._schedule[0][0] <= t:
+            self._u_before = self._schedule.popleft()[1]
+
+
+class WindowTest:
+    """``hits`` of the last ``window`` samples out of the bound (the module docstring)."""
+
+    def __init__(self, window: int, hits: int):
+        self.hits = hits
+        self._window: deque[Evidence] = deque(maxlen=window)
+        self.peak = 0.0        # largest statistic seen (for the margin)
+
+    def reset(self) -> None:
+        self._window.clear()
+
+    def add(self, ev: Evidence) -> float:
+        """The statistic after ``ev``: > 1 trips."""
+        self._window.append(ev)
+        if len(self._window) < self.hits:
+            return 0.0
+        s = sorted((e.ratio for e in self._window), reverse=True)[self.hits - 1]
+        if s > self.peak:
+            self.peak = s
+        return s
+
+    def out_of_bound(self) -> list[Evidence]:
+        return [e for e in self._window if e.ratio > 1.0]

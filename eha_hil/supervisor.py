@@ -1,0 +1,417 @@
+"""The feedback supervisor: every detection of the gateway, the model-based ones included.
+
+The gateway's cycle is receive, supervise, control, send; this module is "supervise". It owns
+the safety settings (:class:`SafetyConfig`) and decides every fault the gateway latches:
+
+- frames: rejections of one class at the bad-frame rate (``E2E_CRC``, ``E2E_COUNTER``,
+  ``BAD_FRAME``, ``BUS_ERROR``), consecutive failed sends or receives (``BUS_ERROR``);
+- feedback lost: cycles without a valid sample (``ENCODER_TIMEOUT``, or the class of the frames
+  that came and were rejected);
+- feedback lying, from its own model (:mod:`eha_hil.model_check`), independent of the controller:
+  a reading within one count while the model moves (``ENCODER_STUCK``), readings or an offset
+  the plant cannot have produced (``ENCODER_IMPLAUSIBLE``, implausible samples included: a
+  rejected sample is evidence, not a gap), a piston moving against the command at the relief
+  pressure (``OVERLOAD``, also from the pressures of ``EHA_DRIVE_STATUS``);
+- estimates: the controller's lumped disturbance (or, for a controller without one, the model's
+  unknown force) beyond its design bound for ``estimate_bound_time_s`` (``MODEL_MISMATCH``);
+- position: outside the soft limits (``SOFT_LIMIT``), off the reference or the command held at
+  its limits for too long (``TRACKING_ERROR``); the drive's own fault (``DRIVE_FAULT``).
+
+The supervisor reads no clock and sends nothing: times come in, faults go out through ``trip``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from eha_hil.config import ConfigError, require_positive
+from eha_hil.control.gains import DAMPING_D_AT_CAP
+from eha_hil.model import PlantConfig
+from eha_hil.model_check import (Evidence, FeedbackModel, InnovationBound, WindowTest,
+                                 innovation_bound, kalman_design)
+from eha_hil.protocol import Rejection
+from eha_hil.states import DriveState, FaultCode
+
+# A rejection of a consumed message counts towards the fault of its class. An implausible
+# sample is not here: it is evidence for the model check, which names it.
+REJECTION_FAULT = {
+    Rejection.E2E_CRC: FaultCode.E2E_CRC,
+    Rejection.E2E_REPEAT: FaultCode.E2E_COUNTER,
+    Rejection.E2E_JUMP: FaultCode.E2E_COUNTER,
+    Rejection.WRONG_DLC: FaultCode.BAD_FRAME,
+    Rejection.OUT_OF_RANGE: FaultCode.BAD_FRAME,
+    Rejection.NON_FINITE: FaultCode.BAD_FRAME,
+    Rejection.DECODE_ERROR: FaultCode.BAD_FRAME,
+    Rejection.REMOTE_FRAME: FaultCode.BAD_FRAME,
+    Rejection.SAMPLE_SEQ: FaultCode.E2E_COUNTER,
+    Rejection.ERROR_FRAME: FaultCode.BUS_ERROR,
+}
+# Position margin of the plausibility check beyond max_speed*dt: quantisation and noise.
+PLAUSIBLE_MARGIN_M = 50e-6
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    encoder_timeout_periods: int = 3     # ENCODER_TIMEOUT after this many periods without sample
+    # ... and after the loop itself misses this many deadlines in a row (its host stalled);
+    # shorter stalls only count as overruns. Below the drive's 50 ms command watchdog.
+    max_stall_periods: int = 20
+    bad_frame_limit: int = 5             # rejections of one class within the window trip it
+    bad_frame_window_s: float = 0.1
+    # Alive-counter advance accepted (frames lost in between) for EHA_DRIVE_STATUS and
+    # EHA_RESET_REQ; the encoder's counter is checked against its sample sequence instead.
+    max_counter_delta: int = 4
+    soft_limits_m: tuple[float, float] = (-0.095, 0.095)
+    brake_zone_m: float = 0.005          # commands towards a soft limit taper to 0 over this
+    # TRACKING_ERROR: |position - reference| beyond tracking_error_m, or the command cut by
+    # its limits, continuously for tracking_error_time_s. A 20 mm step leaves the band and
+    # rides the speed limit for about 40 ms; a stuck encoder does both for good.
+    tracking_error_m: float = 0.005
+    tracking_error_time_s: float = 0.2
+    max_speed_m_s: float = 0.5           # a sample implying a faster piston is implausible
+    bus_error_cycles: int = 10           # consecutive failed sends (or receives) before BUS_ERROR
+    auto_rearm: bool = False
+    rearm_delay_s: float = 1.0
+    # The model check (eha_hil.model_check): the innovation bound is derived from the design's
+    # numbers; these are its inputs and the decision's window.
+    model_check: bool = True
+    innovation_k_sigma: float = 5.0      # standard deviations of the innovation in the bound
+    encoder_noise_m: float = 2e-6        # the encoder noise the gains are designed for
+    delay_uncertainty_periods: float = 0.5   # error of the transport-delay model, in periods
+    innovation_window: int = 8           # samples in the window ...
+    innovation_hits: int = 3             # ... of which this many out of the bound trip
+    # OVERLOAD from EHA_DRIVE_STATUS: a chamber at this fraction of the relief pressure.
+    overload_pressure_fraction: float = 0.9
+    # MODEL_MISMATCH: |d_hat| beyond this many times the design bound (DAMPING_D_AT_CAP) ...
+    estimate_bound_factor: float = 10.0
+    estimate_bound_time_s: float = 0.05  # ... for this long
+
+    def __post_init__(self) -> None:
+        if self.encoder_timeout_periods < 1:
+            raise ConfigError("safety.encoder_timeout_periods", "must be >= 1")
+        if self.max_stall_periods < 1:
+            raise ConfigError("safety.max_stall_periods", "must be >= 1")
+        if self.bad_frame_limit < 1:
+            raise ConfigError("safety.bad_frame_limit", "must be >= 1")
+        require_positive("safety.bad_frame_window_s", self.bad_frame_window_s)
+        if not 1 <= self.max_counter_delta <= 14:
+            raise ConfigError("safety.max_counter_delta", "must lie in 1..14")
+        lo, hi = self.soft_limits_m
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo < hi):
+            raise ConfigError("safety.soft_limits_m", f"limits out of order or not finite: "
+                                                      f"[{lo}, {hi}]")
+        if not 0 <= self.brake_zone_m:
+            raise ConfigError("safety.brake_zone_m", "must be >= 0")
+        if 2 * self.brake_zone_m >= hi - lo:
+            raise ConfigError("safety.brake_zone_m", "the two brake zones overlap")
+        require_positive("safety.tracking_error_m", self.tracking_error_m)
+        require_positive("safety.tracking_error_time_s", self.tracking_error_time_s)
+        require_positive("safety.max_speed_m_s", self.max_speed_m_s)
+        if self.bus_error_cycles < 1:
+            raise ConfigError("safety.bus_error_cycles", "must be >= 1")
+        require_positive("safety.rearm_delay_s", self.rearm_delay_s)
+        _require_range("safety.innovation_k_sigma", self.innovation_k_sigma, 3.0, 20.0)
+        _require_range("safety.encoder_noise_m", self.encoder_noise_m, 0.0, 1e-4)
+        _require_range("safety.delay_uncertainty_periods", self.delay_uncertainty_periods,
+                       0.0, 1.0)
+        if not 2 <= self.innovation_hits <= self.innovation_window <= 64:
+            raise ConfigError("safety.innovation_hits", f"need 2 <= innovation_hits <= "
+                                                        f"innovation_window <= 64 (one outlier "
+                                                        f"must not trip), got "
+                                                        f"{self.innovation_hits} of "
+                                                        f"{self.innovation_window}")
+        _require_range("safety.overload_pressure_fraction", self.overload_pressure_fraction,
+                       0.5, 1.0)
+        _require_range("safety.estimate_bound_factor", self.estimate_bound_factor, 1.0, 100.0)
+        _require_range("safety.estimate_bound_time_s", self.estimate_bound_time_s, 0.001, 1.0)
+
+
+def _require_range(name: str, value: float, lo: float, hi: float) -> None:
+    if not (isinstance(value, int | float) and lo <= value <= hi):
+        raise ConfigError(name, f"must lie in [{lo:g}, {hi:g}], got {value!r}")
+
+
+class RejectionWindow:
+    """Counts rejections per fault class over a sliding time window."""
+
+    def __init__(self, window_s: float):
+        self.window_s = window_s
+        self._events: dict[FaultCode, deque] = {}
+
+    def add(self, code: FaultCode, t: float, n: int = 1) -> int:
+        q = self._events.setdefault(code, deque())
+        for _ in range(n):
+            q.append(t)
+        while q and q[0] <= t - self.window_s:
+            q.popleft()
+        return len(q)
+
+    def clear(self) -> None:
+        self._events.clear()
+
+
+class ModelCheck:
+    """The innovation test of :mod:`eha_hil.model_check` and the classification of its trips."""
+
+    def __init__(self, safety: SafetyConfig, plant: PlantConfig, ts: float, delay: float,
+                 slew_max: float, age_resolution: float):
+        self.safety = safety
+        self.ts = ts
+        noise = safety.encoder_noise_m
+        resolution = plant.encoder_resolution
+        self.count = max(resolution, 1e-7)        # one count of the encoder
+        design = kalman_design(plant, ts, noise=noise, resolution=resolution,
+                               d_bound=DAMPING_D_AT_CAP)
+        self.bound: InnovationBound = innovation_bound(
+            plant, ts, noise=noise, resolution=resolution, d_bound=DAMPING_D_AT_CAP,
+            slew_max=slew_max, delay_uncertainty=safety.delay_uncertainty_periods * ts,
+            v_max=safety.max_speed_m_s, age_resolution=age_resolution,
+            k_sigma=safety.innovation_k_sigma, horizon=1, design=design)
+        gain = design[1]
+        self.model = FeedbackModel(plant, gain, delay)
+        self.test = WindowTest(safety.innovation_window, safety.innovation_hits)
+        self.active = False
+        self.last: Evidence | None = None
+        # The largest force the hydraulics can oppose: relief pressure on the piston.
+        self.force_limit = plant.P_relief * plant.SA
+        # ... and the whole range of the two chambers between zero and the relief pressure.
+        self.overload_force = plant.P_relief * (plant.SA + plant.SB)
+        self._frozen, self._frozen_at = 0, math.nan
+
+    def start(self, y: float, t_sample: float) -> None:
+        self.model.reset(y, t_sample)
+        self.test.reset()
+        self.active = True
+
+    def stop(self) -> None:
+        self.active = False
+
+    def commit(self, t: float, u: float) -> None:
+        if self.active:
+            self.model.commit(t, u)
+
+    def sample(self, y: float, t_sample: float, trusted: bool
+               ) -> tuple[FaultCode, str] | None:
+        """One sample taken at ``t_sample`` (``trusted``: passed the frame checks); a fault if
+        the window test trips."""
+        if not self.active or t_sample < self.model.t:
+            return None
+        x = self.model.predict(t_sample)
+        innovation = y - x[0]
+        ratio = abs(innovation) / self.bound.total
+        ev = Evidence(t_sample, y, innovation, ratio, self.model.command_at(t_sample))
+        self.last = ev
+        stat = self.test.add(ev)
+        if trusted and ratio <= 1.0:
+            self.model.correct(y, t_sample)
+            self._frozen = self._frozen + 1 if abs(y - self._frozen_at) <= self.count * 1.001 else 0
+            if not self._frozen:
+                self._frozen_at = y
+        if stat > 1.0:
+            return self._classify()
+        force = abs(self.model.estimate[5])
+        frozen = self._frozen >= self.safety.innovation_hits
+        if force > (self.force_limit if frozen else self.overload_force):
+            # No load the relief valves hold pushes this hard: either the reading is held while
+            # the piston moves, or the load is beyond the valves (the piston is back-driven).
+            what = f"unknown force {force:.0f} N on the model"
+            if frozen:
+                return FaultCode.ENCODER_STUCK, (f"reading held at {y:.6f} m for {self._frozen} "
+                                                 f"samples while commanded: {what}, beyond the "
+                                                 f"{self.force_limit:.0f} N of the relief valves")
+            return FaultCode.OVERLOAD, f"{what}, beyond the {self.overload_force:.0f} N of both " \
+                                       f"chambers at the relief pressure"
+        return None
+
+    def _classify(self) -> tuple[FaultCode, str]:
+        out = self.test.out_of_bound()
+        first, last = out[0], out[-1]
+        ys = [e.y for e in out]
+        detail = (f"{len(out)} samples off the model by up to "
+                  f"{max(abs(e.innovation) for e in out) * 1e3:.3f} mm "
+                  f"(bound {self.bound.total * 1e3:.3f} mm)")
+        growth = abs(last.innovation) - abs(first.innovation)
+        if (max(ys) - min(ys) <= self.count * 1.001
+                and growth > self.bound.k_sigma * self.bound.innovation_std):
+            return FaultCode.ENCODER_STUCK, f"reading held at {ys[-1]:.6f} m while the model " \
+                                            f"moves: {detail}"
+        moved = last.y - first.y
+        if growth > self.bound.total and moved * last.command < 0 and abs(moved) > self.bound.total:
+            return FaultCode.OVERLOAD, f"piston moving against the command " \
+                                       f"({last.command:.0f} rad/s): {detail}"
+        return FaultCode.ENCODER_IMPLAUSIBLE, detail
+
+
+class Supervisor:
+    """Every detection of the gateway (module docstring); faults leave through ``trip``."""
+
+    def __init__(self, safety: SafetyConfig, plant: PlantConfig, ts: float, delay: float,
+                 slew_max: float, age_resolution: float,
+                 trip: Callable[[FaultCode, float, str], None]):
+        self.cfg = safety
+        self.plant = plant
+        self.ts = ts
+        self.trip = trip
+        self.rejections = RejectionWindow(safety.bad_frame_window_s)
+        self.encoder_rejections: Counter = Counter()   # since the last valid sample
+        self.missing = 0
+        self.valid_streak = 0
+        self.model_check = ModelCheck(safety, plant, ts, delay, slew_max, age_resolution)
+        self._tracking_over_since: float | None = None
+        self._saturated_since: float | None = None
+        self._estimate_over_since: float | None = None
+        self._last_used: tuple[float, float] | None = None   # (y, time taken)
+        self._reach_from = 0.0    # the time the reach of the next sample counts from
+        self._last_arrival: float | None = None
+        self._relief_frames = 0
+
+    # -- life cycle ----------------------------------------------------------------------------
+    def reset(self) -> None:
+        """After a fault is reset: counts and references anew, the model stopped."""
+        self.rejections.clear()
+        self.encoder_rejections.clear()
+        self._last_used = self._last_arrival = None
+        self.valid_streak = 0
+        self.model_check.stop()
+
+    def arm(self, y0: float, t_sample: float) -> None:
+        self._tracking_over_since = self._saturated_since = self._estimate_over_since = None
+        if self.cfg.model_check:
+            self.model_check.start(y0, t_sample)
+
+    def disarm(self) -> None:
+        self.model_check.stop()
+
+    # -- frames --------------------------------------------------------------------------------
+    def rejected(self, reason: Rejection, t: float, encoder: bool) -> None:
+        code = REJECTION_FAULT.get(reason)
+        if encoder:
+            self.encoder_rejections[code or FaultCode.ENCODER_TIMEOUT] += 1
+        if code is None:
+            return
+        n = self.rejections.add(code, t)
+        if n >= self.cfg.bad_frame_limit:
+            self.trip(code, t, f"{n} frames rejected ({reason.value}) within "
+                               f"{self.cfg.bad_frame_window_s:g} s")
+
+    def plausible(self, y: float, t_sample: float, t: float) -> bool:
+        """A sample moved no faster than ``max_speed_m_s`` from the last one used.
+
+        The reach grows with the time since the last used sample only over samples that never
+        arrived: a sample that came and was rejected as implausible is evidence (it goes to the
+        model check), not a gap that lets the next one through.
+        """
+        last, previous = self._last_used, self._last_arrival
+        self._last_arrival = t_sample
+        if last is not None and previous is not None:
+            reach = self.cfg.max_speed_m_s * max(t_sample - self._reach_from, self.ts)
+            if abs(y - last[0]) > reach + PLAUSIBLE_MARGIN_M:
+                self._reach_from += t_sample - previous     # covered by a sample, not a gap
+                self.encoder_rejections[FaultCode.ENCODER_IMPLAUSIBLE] += 1
+                self._model_sample(y, t_sample, t, trusted=False)
+                return False
+        self._last_used = (y, t_sample)
+        self._reach_from = t_sample
+        return True
+
+    def drive_status(self, t: float, values: dict, active: bool) -> None:
+        if not active:
+            return
+        if DriveState(int(values["DriveState"])) == DriveState.FAULT:
+            self.trip(FaultCode.DRIVE_FAULT, t, f"drive reports fault {int(values['DriveFault'])}")
+            return
+        # Braking from full speed touches the relief pressure for a few milliseconds; a load the
+        # valves cannot hold keeps it there: two status frames in a row (one heartbeat apart).
+        limit = self.cfg.overload_pressure_fraction * self.plant.P_relief
+        pa, pb = float(values["PressureA"]), float(values["PressureB"])
+        self._relief_frames = self._relief_frames + 1 if max(pa, pb) >= limit else 0
+        if self._relief_frames >= 2:
+            self.trip(FaultCode.OVERLOAD, t, f"chamber pressure {max(pa, pb) / 1e6:.1f} MPa "
+                                             f"at the relief valves (limit {limit / 1e6:.1f} MPa)")
+
+    # -- feedback ------------------------------------------------------------------------------
+    def feedback(self, t: float, sample: tuple[float, float] | None, active: bool,
+                 io) -> None:
+        """Feedback lost (cycles run without a new sample), the bus, the soft limits, and the
+        model check of the sample. (Deadlines the loop itself missed are not counted here: the
+        samples kept coming and wait in the queue; a stall has its own bound.)"""
+        if sample is None:
+            self.missing += 1
+            self.valid_streak = 0
+        else:
+            self.missing = 0
+            self.valid_streak += 1
+            self.encoder_rejections.clear()
+        if active and self.missing > self.cfg.encoder_timeout_periods:
+            # Frames that came but were rejected name the cause better than the timeout.
+            cause = (self.encoder_rejections.most_common(1)[0][0] if self.encoder_rejections
+                     else FaultCode.ENCODER_TIMEOUT)
+            self.trip(cause, t, f"no valid encoder sample for {self.missing} periods"
+                      + (f" ({sum(self.encoder_rejections.values())} encoder frames rejected)"
+                         if self.encoder_rejections else ""))
+        bound = self.cfg.bus_error_cycles
+        if io.consecutive_failures >= bound:
+            self.trip(FaultCode.BUS_ERROR, t, f"{io.consecutive_failures} sends failed "
+                                              f"in a row: {io.last_error}")
+        if io.consecutive_receive_failures >= bound:
+            self.trip(FaultCode.BUS_ERROR, t, f"{io.consecutive_receive_failures} "
+                                              f"receives failed in a row: {io.last_error}")
+        if sample is not None and active:
+            y, age = sample
+            lo, hi = self.cfg.soft_limits_m
+            if not lo <= y <= hi:
+                self.trip(FaultCode.SOFT_LIMIT, t, f"position {y:.6f} m outside [{lo}, {hi}]")
+            self._model_sample(y, t - age, t, trusted=True)
+
+    def _model_sample(self, y: float, t_sample: float, t: float, trusted: bool) -> None:
+        got = self.model_check.sample(y, t_sample, trusted)
+        if got is not None:
+            self.trip(got[0], t, got[1])
+
+    def commit(self, t: float, command: float) -> None:
+        """The command sent at deadline ``t`` (zero when disabled), for the model."""
+        self.model_check.commit(t, command)
+
+    # -- control -------------------------------------------------------------------------------
+    def estimates(self, t: float, est: tuple | None) -> bool:
+        """MODEL_MISMATCH: the controller's lumped disturbance (the model's unknown force over
+        the mass, for a controller without one) beyond its design bound for too long."""
+        if est is not None:
+            d, what = est[3], "controller's disturbance estimate"
+        elif self.model_check.active:
+            d, what = self.model_check.model.estimate[5] / self.plant.m, "model's unknown force/m"
+        else:
+            return False
+        limit = self.cfg.estimate_bound_factor * DAMPING_D_AT_CAP
+        if abs(d) <= limit:
+            self._estimate_over_since = None
+            return False
+        if self._estimate_over_since is None:
+            self._estimate_over_since = t
+        if t - self._estimate_over_since >= self.cfg.estimate_bound_time_s:
+            self.trip(FaultCode.MODEL_MISMATCH, t, f"{what} {d:.0f} beyond +-{limit:.0f} for "
+                                                   f"{t - self._estimate_over_since:.3f} s")
+            return True
+        return False
+
+    def tracking_lost(self, t: float, sample, r_then: float, saturated: bool) -> bool:
+        """TRACKING_ERROR: out of the band, or cut by the limits, for too long (SafetyConfig)."""
+        limit_t = self.cfg.tracking_error_time_s
+        if sample is not None:
+            if abs(sample[0] - r_then) <= self.cfg.tracking_error_m:
+                self._tracking_over_since = None
+            elif self._tracking_over_since is None:
+                self._tracking_over_since = t
+        if not saturated:
+            self._saturated_since = None
+        elif self._saturated_since is None:
+            self._saturated_since = t
+        for since, what in ((self._tracking_over_since, "position outside the tracking band"),
+                            (self._saturated_since, "command held at its limits")):
+            if since is not None and t - since >= limit_t:
+                self.trip(FaultCode.TRACKING_ERROR, t, f"{what} for {t - since:.3f} s")
+                return True
+        return False
