@@ -250,7 +250,7 @@ class Gateway:
         age_resolution = 1e-6 if cfg.timing.age_source == "stamp" else self._encoder_wire_s
         self.supervisor = Supervisor(cfg.safety, cfg.plant, self.ts,
                                      cfg.timing.transport_delay_s, self.limits.slew_max,
-                                     age_resolution, self._trip)
+                                     self.limits.w_max, age_resolution, self._trip)
         self._reset_requested = False
         self._faulted_at_entry = False
         self._t_prev: float | None = None

@@ -11,9 +11,11 @@ the safety settings (:class:`SafetyConfig`) and decides every fault the gateway 
   a reading within one count while the model moves (``ENCODER_STUCK``), readings or an offset
   the plant cannot have produced (``ENCODER_IMPLAUSIBLE``, implausible samples included: a
   rejected sample is evidence, not a gap), a piston moving against the command at the relief
-  pressure (``OVERLOAD``, also from the pressures of ``EHA_DRIVE_STATUS``);
+  force beyond what the relief valves hold (``OVERLOAD``);
 - estimates: the controller's lumped disturbance (or, for a controller without one, the model's
-  unknown force) beyond its design bound for ``estimate_bound_time_s`` (``MODEL_MISMATCH``);
+  unknown force over the mass) beyond ``g0*w_max`` (what a steady speed puts into the chain's
+  ``d``) plus ``estimate_bound_factor`` design bounds, for ``estimate_bound_time_s``
+  (``MODEL_MISMATCH``);
 - position: outside the soft limits (``SOFT_LIMIT``), off the reference or the command held at
   its limits for too long (``TRACKING_ERROR``); the drive's own fault (``DRIVE_FAULT``).
 
@@ -83,10 +85,9 @@ class SafetyConfig:
     delay_uncertainty_periods: float = 0.5   # error of the transport-delay model, in periods
     innovation_window: int = 8           # samples in the window ...
     innovation_hits: int = 3             # ... of which this many out of the bound trip
-    # OVERLOAD from EHA_DRIVE_STATUS: a chamber at this fraction of the relief pressure.
-    overload_pressure_fraction: float = 0.9
-    # MODEL_MISMATCH: |d_hat| beyond this many times the design bound (DAMPING_D_AT_CAP) ...
-    estimate_bound_factor: float = 10.0
+    # MODEL_MISMATCH: |d_hat| beyond g0*w_max (the chain's lumped d at a steady speed is
+    # -g0*u) plus this many times the design bound DAMPING_D_AT_CAP ...
+    estimate_bound_factor: float = 3.0
     estimate_bound_time_s: float = 0.05  # ... for this long
 
     def __post_init__(self) -> None:
@@ -123,9 +124,7 @@ class SafetyConfig:
                                                         f"must not trip), got "
                                                         f"{self.innovation_hits} of "
                                                         f"{self.innovation_window}")
-        _require_range("safety.overload_pressure_fraction", self.overload_pressure_fraction,
-                       0.5, 1.0)
-        _require_range("safety.estimate_bound_factor", self.estimate_bound_factor, 1.0, 100.0)
+        _require_range("safety.estimate_bound_factor", self.estimate_bound_factor, 1.0, 20.0)
         _require_range("safety.estimate_bound_time_s", self.estimate_bound_time_s, 0.001, 1.0)
 
 
@@ -180,6 +179,7 @@ class ModelCheck:
         # ... and the whole range of the two chambers between zero and the relief pressure.
         self.overload_force = plant.P_relief * (plant.SA + plant.SB)
         self._frozen, self._frozen_at = 0, math.nan
+        self.peak_force = [0.0, 0.0]   # largest |unknown force| seen, moving and frozen
 
     def start(self, y: float, t_sample: float) -> None:
         self.model.reset(y, t_sample)
@@ -214,6 +214,8 @@ class ModelCheck:
             return self._classify()
         force = abs(self.model.estimate[5])
         frozen = self._frozen >= self.safety.innovation_hits
+        if force > self.peak_force[frozen]:
+            self.peak_force[frozen] = force
         if force > (self.force_limit if frozen else self.overload_force):
             # No load the relief valves hold pushes this hard: either the reading is held while
             # the piston moves, or the load is beyond the valves (the piston is back-driven).
@@ -249,9 +251,11 @@ class Supervisor:
     """Every detection of the gateway (module docstring); faults leave through ``trip``."""
 
     def __init__(self, safety: SafetyConfig, plant: PlantConfig, ts: float, delay: float,
-                 slew_max: float, age_resolution: float,
+                 slew_max: float, w_max: float, age_resolution: float,
                  trip: Callable[[FaultCode, float, str], None]):
         self.cfg = safety
+        w = w_max if math.isfinite(w_max) else plant.w_max
+        self.estimate_limit = plant.g0 * w + safety.estimate_bound_factor * DAMPING_D_AT_CAP
         self.plant = plant
         self.ts = ts
         self.trip = trip
@@ -266,7 +270,7 @@ class Supervisor:
         self._last_used: tuple[float, float] | None = None   # (y, time taken)
         self._reach_from = 0.0    # the time the reach of the next sample counts from
         self._last_arrival: float | None = None
-        self._relief_frames = 0
+        self.peak_estimate = 0.0   # largest |d_hat| seen (for the margin)
 
     # -- life cycle ----------------------------------------------------------------------------
     def reset(self) -> None:
@@ -320,17 +324,11 @@ class Supervisor:
     def drive_status(self, t: float, values: dict, active: bool) -> None:
         if not active:
             return
+        # The chamber pressures are not a fault of their own: braking from full speed touches
+        # the relief pressure for tens of milliseconds (and the paper's plant has no valves).
+        # An overload shows as the piston moving against the command (the model check).
         if DriveState(int(values["DriveState"])) == DriveState.FAULT:
             self.trip(FaultCode.DRIVE_FAULT, t, f"drive reports fault {int(values['DriveFault'])}")
-            return
-        # Braking from full speed touches the relief pressure for a few milliseconds; a load the
-        # valves cannot hold keeps it there: two status frames in a row (one heartbeat apart).
-        limit = self.cfg.overload_pressure_fraction * self.plant.P_relief
-        pa, pb = float(values["PressureA"]), float(values["PressureB"])
-        self._relief_frames = self._relief_frames + 1 if max(pa, pb) >= limit else 0
-        if self._relief_frames >= 2:
-            self.trip(FaultCode.OVERLOAD, t, f"chamber pressure {max(pa, pb) / 1e6:.1f} MPa "
-                                             f"at the relief valves (limit {limit / 1e6:.1f} MPa)")
 
     # -- feedback ------------------------------------------------------------------------------
     def feedback(self, t: float, sample: tuple[float, float] | None, active: bool,
@@ -385,7 +383,9 @@ class Supervisor:
             d, what = self.model_check.model.estimate[5] / self.plant.m, "model's unknown force/m"
         else:
             return False
-        limit = self.cfg.estimate_bound_factor * DAMPING_D_AT_CAP
+        limit = self.estimate_limit
+        if abs(d) > self.peak_estimate:
+            self.peak_estimate = abs(d)
         if abs(d) <= limit:
             self._estimate_over_since = None
             return False
@@ -415,3 +415,15 @@ class Supervisor:
                 self.trip(FaultCode.TRACKING_ERROR, t, f"{what} for {t - since:.3f} s")
                 return True
         return False
+
+    def margins(self) -> dict[str, float]:
+        """Threshold over the largest healthy statistic seen, per model-based check."""
+        mc = self.model_check
+        return {"innovation": _ratio(1.0, mc.test.peak),
+                "force": min(_ratio(mc.overload_force, mc.peak_force[False]),
+                             _ratio(mc.force_limit, mc.peak_force[True])),
+                "estimate": _ratio(self.estimate_limit, self.peak_estimate)}
+
+
+def _ratio(threshold: float, peak: float) -> float:
+    return threshold / peak if peak > 0 else math.inf

@@ -1,0 +1,98 @@
+#!/usr/bin/env python3
+"""No false alarm from the supervisor's model checks: the healthy sweep, and its margins.
+
+Lock-step runs of ``--duration`` seconds (60 by default) over both plant fidelities, sine and
+step, 1 kHz and 2 kHz, each under the variations of ``tools/robustness.py`` (bulk modulus
+x0.5..x1.5, load 0..1000 N, encoder noise, transport delay off the model), plus 1 % random
+encoder drops and the PID controller. Every run must end without a fault; the margin of each
+model-based check is its threshold over the largest healthy statistic of the run (innovation
+window test, the model's unknown force, the controller's disturbance estimate). The table
+prints the smallest margin of each check per row.
+
+    python tools/supervisor_margin.py                    # the full sweep, 2 processes
+    python tools/supervisor_margin.py --duration 10 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from multiprocessing import Pool
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from robustness import variations  # noqa: E402  (the same variations, one place)
+
+from eha_hil.gateway import GatewayConfig, SafetyConfig, TimingConfig  # noqa: E402
+from eha_hil.runner import run_lockstep  # noqa: E402
+from sim_target.faults import parse_fault  # noqa: E402
+from sim_target.node import DriveConfig  # noqa: E402
+from sim_target.plant import PlantConfig  # noqa: E402
+
+
+def jobs(duration: float) -> list[tuple]:
+    out = []
+    for rate in (1000.0, 2000.0):
+        cases = [(label, pk, lk, "eso", []) for label, pk, lk in variations(rate)]
+        cases += [("drops 1 %", {}, {}, "eso", ["drop@0,p=0.01"]),
+                  ("pid", {}, {}, "pid", [])]
+        for fidelity in ("paper", "realistic"):
+            for scenario in ("sine", "step"):
+                out += [(rate, fidelity, scenario, *case, duration) for case in cases]
+    return out
+
+
+def run(job: tuple) -> dict:
+    rate, fidelity, scenario, label, plant_kw, loop_kw, controller, faults, duration = job
+    timing = TimingConfig(rate_hz=rate, transport_delay_s=loop_kw.get("model_delay", 0.0002))
+    # The PID over CAN leaves the 5 mm tracking band on these scenarios (TRACKING_ERROR, as
+    # before the model checks): widened here so that its runs last and the checks see them.
+    safety = SafetyConfig(tracking_error_m=0.05) if controller == "pid" else SafetyConfig()
+    gw = GatewayConfig(controller=controller, scenario=scenario, timing=timing, safety=safety)
+    r = run_lockstep(gw, PlantConfig.preset(fidelity, **plant_kw),
+                     DriveConfig(period_s=1.0 / rate), duration,
+                     transport_delay=loop_kw.get("delay"),
+                     faults=[parse_fault(f) for f in faults])
+    return {"rate_hz": rate, "fidelity": fidelity, "scenario": scenario, "variation": label,
+            "faults": [e.as_dict() for e in r.gateway.fault_events],
+            **r.gateway.supervisor.margins()}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    with Pool(args.jobs) as pool:
+        results = pool.map(run, jobs(args.duration), chunksize=1)
+    if args.json:
+        json.dump(results, sys.stdout, indent=2, default=lambda x: None)
+        sys.stdout.write("\n")
+    else:
+        print(f"{'rate':>6} {'fidelity':<9} {'scenario':<6} {'variation':<12} "
+              f"{'innovation':>10} {'force':>7} {'estimate':>8}  faults")
+        for r in results:
+            print(f"{r['rate_hz']:>6g} {r['fidelity']:<9} {r['scenario']:<6} "
+                  f"{r['variation']:<12} {_m(r['innovation']):>10} {_m(r['force']):>7} "
+                  f"{_m(r['estimate']):>8}  {', '.join(f['code'] for f in r['faults']) or '-'}")
+        for key in ("innovation", "force", "estimate"):
+            worst = min(results, key=lambda r: r[key])
+            print(f"smallest {key} margin: {_m(worst[key])} ({worst['rate_hz']:g} Hz "
+                  f"{worst['fidelity']} {worst['scenario']} {worst['variation']})")
+    alarms = [r for r in results if r["faults"]]
+    print(f"{len(results)} runs of {args.duration:g} s, {len(alarms)} with a fault",
+          file=sys.stderr)
+    return 1 if alarms else 0
+
+
+def _m(x: float) -> str:
+    return "inf" if not math.isfinite(x) else f"{x:.2f}"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
