@@ -43,10 +43,11 @@ from eha_hil.protocol import FrameReceiver, Protocol, Received, Rejection
 from eha_hil.model import PlantConfig, linearise
 from eha_hil.recorder import CycleRecorder
 from eha_hil.states import CONTROLLER_IDS, DriveState, FaultCode, GatewayState
-from eha_hil.supervisor import REJECTION_FAULT, RejectionWindow, SafetyConfig, Supervisor
+from eha_hil.supervisor import (PLAUSIBLE_MARGIN_M, REJECTION_FAULT, RejectionWindow, SafetyConfig,
+                                 Supervisor)
 
 __all__ = ["AGE_SOURCES", "ArmingConfig", "FaultEvent", "Gateway", "GatewayConfig",
-           "REJECTION_FAULT", "RejectionWindow", "SafetyConfig", "SampleSequence",
+           "PLAUSIBLE_MARGIN_M", "REJECTION_FAULT", "RejectionWindow", "SafetyConfig", "SampleSequence",
            "TimingConfig"]
 
 AGE_SOURCES = ("stamp", "receive")

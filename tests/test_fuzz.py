@@ -90,7 +90,8 @@ def test_corrupted_live_samples_that_pass_the_crc_move_the_position_by_a_bounded
         y0 = 0.004
         for k in range(3):          # three genuine samples: the sequence and the last position
             gw._fresh_sample(_received(proto, k, y0), k * 1e-3, 0.0)
-        gw._last_used = (y0, 2e-3)
+        gw.supervisor.reset()
+        gw.supervisor.plausible(y0, 2e-3, 2e-3)      # the last position used
         genuine = proto.encoder.encode({"EncoderStatus": 0, "Position": y0 + 1e-5,
                                         "SampleTime": 3000, "SampleSeq": 3}, 3)
         data = bytearray(genuine)
