@@ -17,9 +17,9 @@ States (``EHA_GW_STATUS.GwState``)::
   or, opt-in, until ``rearm_delay_s`` has passed; either way the gateway waits for feedback anew.
 - STOPPED: shutdown; disabled zero-speed commands.
 
-Each cycle: drain the receive queue (every frame accepted or counted), take the newest valid
-encoder sample and its real age, run the detections, step the controller (arming and running
-only), send the command, record. Time comes in as an argument: the gateway reads no clock but a
+Each cycle: receive (drain the queue, every frame accepted or counted; the newest valid encoder
+sample and its real age), supervise (:class:`~eha_hil.supervisor.Supervisor`: every detection,
+the model check included; the state machine), control (arming and running only), send, record. Time comes in as an argument: the gateway reads no clock but a
 performance counter for its own compute time.
 """
 
@@ -277,34 +277,27 @@ class Gateway:
         if self.state == GatewayState.START:
             self.state = GatewayState.WAIT_FEEDBACK
         self._faulted_at_entry = self.state == GatewayState.FAULT
-        skipped = 0
-        if self._t_prev is not None:
-            skipped = max(0, round((t - self._t_prev) / self.ts) - 1)
-            if skipped > 0:
-                self.overruns += skipped
-                if self.state in (GatewayState.ARMING, GatewayState.RUNNING):
-                    self.controller.skip_periods(skipped)
-                    if skipped > self.cfg.safety.max_stall_periods:
-                        # The loop itself stood still: no feedback was acted on for as long.
-                        self._trip(FaultCode.ENCODER_TIMEOUT, t, f"the loop stalled for "
-                                                                 f"{skipped} periods")
-        self._t_prev = t
+        self._count_skipped(t)
+        # receive
         bus_deadline = (bus_now - lateness) if bus_now is not None else t
         sample = self._receive(t, bus_deadline)
         y = age = math.nan
         if sample is not None:
             y, age = sample
-        self.supervisor.feedback(t, sample, self.state in (GatewayState.ARMING,
-                                                           GatewayState.RUNNING), self.io)
+        # supervise
+        self.supervisor.feedback(t, sample, self._controlling, self.io)
         self._advance_state(t, sample)
-
+        # control
         command, enable, ref, ref_sample = 0.0, False, math.nan, math.nan
-        if self.state in (GatewayState.ARMING, GatewayState.RUNNING):
+        if self._controlling:
             command, enable, ref, ref_sample = self._control(t, sample)
         if not enable:
             command = 0.0
+        # send (a command the bus did not take never reached the drive: the model holds the
+        # last one, as the drive does)
         sent = self._send_command(t, command, enable)
-        self.supervisor.commit(t, command if enable and sent else 0.0)
+        if sent:
+            self.supervisor.commit(t, command)
         if (sent and not enable and self.fault != FaultCode.NONE
                 and self.first_safe_command_t is None):
             self.first_safe_command_t = t
@@ -315,6 +308,21 @@ class Gateway:
         compute = time.perf_counter() - t_start
         self._record(t, lateness, compute, age, y, ref, ref_sample, command, enable)
         self.cycle_index += 1
+
+    @property
+    def _controlling(self) -> bool:
+        return self.state in (GatewayState.ARMING, GatewayState.RUNNING)
+
+    def _count_skipped(self, t: float) -> None:
+        """Deadlines the loop missed since the last cycle: overruns, the controller told."""
+        if self._t_prev is not None:
+            skipped = max(0, round((t - self._t_prev) / self.ts) - 1)
+            if skipped > 0:
+                self.overruns += skipped
+                if self._controlling:
+                    self.controller.skip_periods(skipped)
+                    self.supervisor.loop_stalled(t, skipped)
+        self._t_prev = t
 
     def shutdown(self, t: float, frames: int = 3) -> None:
         """Stop: disabled zero-speed commands, sent even if the bus has been failing."""
@@ -383,16 +391,14 @@ class Gateway:
             self.receiver.count(got.name, Rejection.SAMPLE_STALE)
             return None
         seq, counter = int(v["SampleSeq"]), int(v["E2E_Counter"])
-        controlling = self.state in (GatewayState.ARMING, GatewayState.RUNNING)
-        verdict = self._sequence.accept(seq, counter, t - age, may_restart=not controlling)
+        verdict = self._sequence.accept(seq, counter, t - age, may_restart=not self._controlling)
         if verdict is not None:
             return verdict
         return float(v["Position"]), age
 
     def _on_drive_status(self, t: float, values: dict) -> None:
         self.drive_state = DriveState(int(values["DriveState"]))
-        self.supervisor.drive_status(t, values, self.state in (GatewayState.ARMING,
-                                                               GatewayState.RUNNING))
+        self.supervisor.drive_status(t, values, self._controlling)
 
     # -- states ------------------------------------------------------------------------------
     def _trip(self, code: FaultCode, t: float, detail: str) -> None:

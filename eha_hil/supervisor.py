@@ -364,6 +364,12 @@ class Supervisor:
                 self.trip(FaultCode.SOFT_LIMIT, t, f"position {y:.6f} m outside [{lo}, {hi}]")
             self._model_sample(y, t - age, t, trusted=True)
 
+    def loop_stalled(self, t: float, skipped: int) -> None:
+        """The loop itself stood still for ``skipped`` deadlines while controlling."""
+        if skipped > self.cfg.max_stall_periods:
+            # No feedback was acted on for as long.
+            self.trip(FaultCode.ENCODER_TIMEOUT, t, f"the loop stalled for {skipped} periods")
+
     def _model_sample(self, y: float, t_sample: float, t: float, trusted: bool) -> None:
         got = self.model_check.sample(y, t_sample, trusted)
         if got is not None:
