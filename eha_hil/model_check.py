@@ -46,10 +46,21 @@ p = 5.7e-7; three of eight, C(8,3) p^3 = 1e-17 per sample. A persistent fault ke
 out: it trips on the ``hits``-th sample. A sample out of the bound is not trusted (the model
 coasts on the commands), so a fault is never absorbed into the estimate.
 
-Stuck reading: while the readings stay within one count, the model is also run open-loop from the
-last sample before they froze; its prediction ``n`` samples on has the variance of the Kalman
-prediction over ``n`` periods (:meth:`InnovationBound.horizon`). A frozen reading the commanded
-motion has left by more than that bound is ``ENCODER_STUCK``.
+Force bound
+-----------
+The innovation alone cannot see a reading that freezes while the piston moves slowly: within
+the design's disturbance a real piston could be stopping, and the filter follows (the
+prediction over the few milliseconds the test needs stays inside the bound). What it cannot
+follow within physics is the force that holding the reading takes: with the pump still
+turning, the model explains a frozen position by an unknown force ``F`` that grows with the
+commanded flow. No load the relief valves hold exceeds ``P_relief*SA`` (1986 N) on the piston;
+beyond it, with the reading within one count for ``hits`` samples, the reading is stuck; with
+the reading moving, the whole range of both chambers ``P_relief*(SA + SB)`` is the bound, beyond
+which the piston is back-driven by a load the valves cannot hold (``OVERLOAD``).
+
+Measured (``tests/test_safety.py``, ``tools/supervisor_margin.py``): a 2 mm or 0.3 mm jump is
+caught on its third sample (2 ms), a 5000 N load in 5 ms, a stuck reading on the sine at 4 s
+in 18 ms (3.5 mm of true travel), one revealed by the next step within 10 ms of its start.
 """
 
 from __future__ import annotations
@@ -94,16 +105,10 @@ class InnovationBound(NamedTuple):
     k_sigma: float
     delay: float               # transport-delay term [m]
     age: float                 # sample-age term [m]
-    horizon_std: tuple         # std of the open-loop prediction n periods on, n = 1.. [m]
 
     @property
     def total(self) -> float:
         return self.k_sigma * self.innovation_std + self.delay + self.age
-
-    def horizon(self, n: int) -> float:
-        """Bound on a reading against the open-loop prediction ``n`` periods on."""
-        std = self.horizon_std[min(n, len(self.horizon_std)) - 1]
-        return self.k_sigma * std + n * (self.delay + self.age)
 
 
 def kalman_design(plant: PlantConfig, ts: float, *, noise: float, resolution: float,
@@ -143,21 +148,15 @@ def kalman_design(plant: PlantConfig, ts: float, *, noise: float, resolution: fl
 
 def innovation_bound(plant: PlantConfig, ts: float, *, noise: float, resolution: float,
                      d_bound: float, slew_max: float, delay_uncertainty: float, v_max: float,
-                     age_resolution: float, k_sigma: float, horizon: int,
+                     age_resolution: float, k_sigma: float,
                      design: tuple | None = None) -> InnovationBound:
     """The derivation of the module docstring, term by term (``design``: the
     :func:`kalman_design` of the same numbers, if already made)."""
-    phi, _, std, p_corr, q = design or kalman_design(plant, ts, noise=noise,
-                                                     resolution=resolution, d_bound=d_bound)
-    r = noise**2 + resolution**2 / 12.0
-    stds = []
-    p = p_corr
-    for _ in range(horizon):
-        p = phi @ p @ phi.T + q
-        stds.append(math.sqrt(p[0, 0] + r))
+    _, _, std, _, _ = design or kalman_design(plant, ts, noise=noise, resolution=resolution,
+                                              d_bound=d_bound)
     step = slew_max * ts if math.isfinite(slew_max) else plant.w_max
     delay = plant.Dp / plant.SA * step * delay_uncertainty
-    return InnovationBound(std, k_sigma, delay, v_max * age_resolution, tuple(stds))
+    return InnovationBound(std, k_sigma, delay, v_max * age_resolution)
 
 
 class Evidence(NamedTuple):

@@ -168,7 +168,7 @@ class ModelCheck:
             plant, ts, noise=noise, resolution=resolution, d_bound=DAMPING_D_AT_CAP,
             slew_max=slew_max, delay_uncertainty=safety.delay_uncertainty_periods * ts,
             v_max=safety.max_speed_m_s, age_resolution=age_resolution,
-            k_sigma=safety.innovation_k_sigma, horizon=1, design=design)
+            k_sigma=safety.innovation_k_sigma, design=design)
         gain = design[1]
         self.model = FeedbackModel(plant, gain, delay)
         self.test = WindowTest(safety.innovation_window, safety.innovation_hits)

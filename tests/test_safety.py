@@ -433,7 +433,7 @@ def test_innovation_bound_derivation_against_numbers():
     plant = PlantConfig()
     b = innovation_bound(plant, TS, noise=2e-6, resolution=1e-6, d_bound=1000.0, slew_max=1e5,
                          delay_uncertainty=0.5 * TS, v_max=0.5, age_resolution=1e-6,
-                         k_sigma=5.0, horizon=1)
+                         k_sigma=5.0)
     # transport delay: (Dp/SA) * slew_max*Ts * 0.5 Ts = 8.43521e-8/7.94226e-5 * 100 * 5e-4
     assert b.delay == pytest.approx(8.43521e-8 / 7.94226e-5 * 100.0 * 5e-4, rel=1e-12)
     assert b.age == pytest.approx(0.5e-6)
@@ -449,7 +449,7 @@ def test_innovation_bound_derivation_against_numbers():
     # a faster loop: less force change per period, a tighter bound
     b2 = innovation_bound(plant, TS / 2, noise=2e-6, resolution=1e-6, d_bound=1000.0,
                           slew_max=1e5, delay_uncertainty=0.25 * TS, v_max=0.5,
-                          age_resolution=1e-6, k_sigma=5.0, horizon=1)
+                          age_resolution=1e-6, k_sigma=5.0)
     assert b2.total < b.total
 
 
