@@ -469,3 +469,20 @@ def test_new_safety_thresholds_are_refused_out_of_range():
         with pytest.raises(ConfigError) as err:
             SafetyConfig(**bad)
         assert err.value.field.startswith("safety.")
+
+
+def test_realtime_fault_times_are_run_relative():
+    """Real time: fault times count from the run's start (the drive's, whose clock the
+    injections use), not from the host's monotonic clock (hundreds of seconds)."""
+    from eha_hil.runner import run_realtime_demo
+
+    gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=10))
+    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 2.3,
+                          faults=[parse_fault("silence@2")])
+    s = r.summary()
+    assert s["fault_events"], "the silence must be detected"
+    assert all(0.0 <= e["t"] <= 2.4 for e in s["fault_events"]), s["fault_events"]
+    (rep,) = s["injections"]
+    if rep["detected_code"] is not None:        # (a host stall before 2 s trips earlier)
+        assert rep["detected_code"] == "ENCODER_TIMEOUT"
+        assert 0.010 <= rep["detected_after_s"] <= 0.030    # 10 periods + one, and jitter
