@@ -158,7 +158,6 @@ class ModelCheck:
     def __init__(self, safety: SafetyConfig, plant: PlantConfig, ts: float, delay: float,
                  slew_max: float, age_resolution: float):
         self.safety = safety
-        self.ts = ts
         noise = safety.encoder_noise_m
         resolution = plant.encoder_resolution
         self.count = max(resolution, 1e-7)        # one count of the encoder
@@ -173,7 +172,6 @@ class ModelCheck:
         self.model = FeedbackModel(plant, gain, delay)
         self.test = WindowTest(safety.innovation_window, safety.innovation_hits)
         self.active = False
-        self.last: Evidence | None = None
         # The largest force the hydraulics can oppose: relief pressure on the piston.
         self.force_limit = plant.P_relief * plant.SA
         # ... and the whole range of the two chambers between zero and the relief pressure.
@@ -184,6 +182,7 @@ class ModelCheck:
     def start(self, y: float, t_sample: float) -> None:
         self.model.reset(y, t_sample)
         self.test.reset()
+        self._frozen, self._frozen_at = 0, y
         self.active = True
 
     def stop(self) -> None:
@@ -202,9 +201,8 @@ class ModelCheck:
         x = self.model.predict(t_sample)
         innovation = y - x[0]
         ratio = abs(innovation) / self.bound.total
-        ev = Evidence(t_sample, y, innovation, ratio, self.model.command_at(t_sample))
-        self.last = ev
-        stat = self.test.add(ev)
+        stat = self.test.add(Evidence(t_sample, y, innovation, ratio,
+                                      self.model.command_at(t_sample)))
         if trusted and ratio <= 1.0:
             self.model.correct(y, t_sample)
             self._frozen = self._frozen + 1 if abs(y - self._frozen_at) <= self.count * 1.001 else 0
