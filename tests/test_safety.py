@@ -53,6 +53,11 @@ def bus_refuses_sends(gateway, drive):
     gateway.io.bus.send = refuse
 
 
+# Largest true piston travel from the injection to standstill after the fault [m] (the sine
+# moves at 20 mm/s at 1.5 s: its own motion until the stop counts), for the
+# faults of a lying encoder (from the simulated drive's true state, the "injections" report).
+TRAVEL = {"jump@1.5,mm=5": 0.3e-3, "jump@1.5,mm=0.3": 1e-3, "stuck@1.5": 4e-3}
+
 MATRIX = [
     # (injection, expected fault, latest detection after the injection [s])
     ("silence@1.5", FaultCode.ENCODER_TIMEOUT, (N_TIMEOUT + 1) * TS),
@@ -112,6 +117,10 @@ def test_fault_matrix(tmp_path, inject, expected, within):
         assert [c["GwCycle"] for c in cmds[:fault_cycle + 1]] == list(range(fault_cycle + 1))
         assert len(on_bus_after) == r.rows.size + 3 - fault_cycle
     assert r.rows.size == round(2.5 / TS)
+    if inject in TRAVEL:
+        (rep,) = s["injections"]
+        assert rep["detected_code"] == expected.name
+        assert rep["true_travel_m"] <= TRAVEL[inject]
 
 
 def test_encoder_timeout_from_silence_within_n_plus_one_periods():
@@ -399,6 +408,7 @@ INJECTION_BOUNDS = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("scenario, duration, inject, code, within, travel", INJECTION_BOUNDS,
                          ids=[b[2] for b in INJECTION_BOUNDS])
 def test_lying_encoder_caught_by_the_model(scenario, duration, inject, code, within, travel):
