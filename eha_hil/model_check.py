@@ -54,9 +54,9 @@ prediction over the few milliseconds the test needs stays inside the bound). Wha
 follow within physics is the force that holding the reading takes: with the pump still
 turning, the model explains a frozen position by an unknown force ``F`` that grows with the
 commanded flow. No load the relief valves hold exceeds ``P_relief*SA`` (1986 N) on the piston;
-beyond it, with the reading within one count for ``hits`` samples, the reading is stuck; with
-the reading moving, the whole range of both chambers ``P_relief*(SA + SB)`` is the bound, beyond
-which the piston is back-driven by a load the valves cannot hold (``OVERLOAD``).
+beyond it, with the reading within one count for ``hits`` samples, the reading is stuck. (While
+the reading moves the force is no test: in fast steps the valves and the cavitation floor the
+linear model does not know put it past the chambers' whole range.)
 
 Measured (``tests/test_safety.py``, ``tools/supervisor_margin.py``): a 2 mm or 0.3 mm jump is
 caught on its third sample (2 ms), a 5000 N load in 5 ms, a stuck reading on the sine at 4 s

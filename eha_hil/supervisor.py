@@ -10,8 +10,8 @@ the safety settings (:class:`SafetyConfig`) and decides every fault the gateway 
 - feedback lying, from its own model (:mod:`eha_hil.model_check`), independent of the controller:
   a reading within one count while the model moves (``ENCODER_STUCK``), readings or an offset
   the plant cannot have produced (``ENCODER_IMPLAUSIBLE``, implausible samples included: a
-  rejected sample is evidence, not a gap), a piston moving against the command at the relief
-  force beyond what the relief valves hold (``OVERLOAD``);
+  rejected sample is evidence, not a gap), a piston moving against the command with a
+  growing innovation (``OVERLOAD``);
 - estimates: the controller's lumped disturbance (or, for a controller without one, the model's
   unknown force over the mass) beyond ``g0*w_max`` (what a steady speed puts into the chain's
   ``d``) plus ``estimate_bound_factor`` design bounds, for ``estimate_bound_time_s``
@@ -174,10 +174,8 @@ class ModelCheck:
         self.active = False
         # The largest force the hydraulics can oppose: relief pressure on the piston.
         self.force_limit = plant.P_relief * plant.SA
-        # ... and the whole range of the two chambers between zero and the relief pressure.
-        self.overload_force = plant.P_relief * (plant.SA + plant.SB)
         self._frozen, self._frozen_at = 0, math.nan
-        self.peak_force = [0.0, 0.0]   # largest |unknown force| seen, moving and frozen
+        self.peak_force = 0.0      # largest |unknown force| seen on a frozen reading
 
     def start(self, y: float, t_sample: float) -> None:
         self.model.reset(y, t_sample)
@@ -212,18 +210,17 @@ class ModelCheck:
             return self._classify()
         force = abs(self.model.estimate[5])
         frozen = self._frozen >= self.safety.innovation_hits
-        if force > self.peak_force[frozen]:
-            self.peak_force[frozen] = force
-        if force > (self.force_limit if frozen else self.overload_force):
-            # No load the relief valves hold pushes this hard: either the reading is held while
-            # the piston moves, or the load is beyond the valves (the piston is back-driven).
-            what = f"unknown force {force:.0f} N on the model"
-            if frozen:
-                return FaultCode.ENCODER_STUCK, (f"reading held at {y:.6f} m for {self._frozen} "
-                                                 f"samples while commanded: {what}, beyond the "
-                                                 f"{self.force_limit:.0f} N of the relief valves")
-            return FaultCode.OVERLOAD, f"{what}, beyond the {self.overload_force:.0f} N of both " \
-                                       f"chambers at the relief pressure"
+        if frozen and force > self.peak_force:
+            self.peak_force = force
+        if frozen and force > self.force_limit:
+            # No load the relief valves hold pushes this hard: the reading is held while the
+            # piston moves. (While the reading moves, the model's force is no test: in a fast
+            # step the valves and the cavitation floor it does not know put it past the
+            # chambers' whole range; a back-driven piston is the innovation test's.)
+            return FaultCode.ENCODER_STUCK, (f"reading held at {y:.6f} m for {self._frozen} "
+                                             f"samples while commanded: unknown force "
+                                             f"{force:.0f} N on the model, beyond the "
+                                             f"{self.force_limit:.0f} N of the relief valves")
         return None
 
     def _classify(self) -> tuple[FaultCode, str]:
@@ -424,8 +421,7 @@ class Supervisor:
         """Threshold over the largest healthy statistic seen, per model-based check."""
         mc = self.model_check
         return {"innovation": _ratio(1.0, mc.test.peak),
-                "force": min(_ratio(mc.overload_force, mc.peak_force[False]),
-                             _ratio(mc.force_limit, mc.peak_force[True])),
+                "force": _ratio(mc.force_limit, mc.peak_force),
                 "estimate": _ratio(self.estimate_limit, self.peak_estimate)}
 
 

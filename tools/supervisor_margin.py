@@ -6,7 +6,8 @@ step, 1 kHz and 2 kHz, each under the variations of ``tools/robustness.py`` (bul
 x0.5..x1.5, load 0..1000 N, encoder noise, transport delay off the model), plus 1 % random
 encoder drops and the PID controller. Every run must end without a fault; the margin of each
 model-based check is its threshold over the largest healthy statistic of the run (innovation
-window test, the model's unknown force, the controller's disturbance estimate). The table
+window test, the model's unknown force on a frozen reading, the controller's disturbance
+estimate). The table
 prints the smallest margin of each check per row.
 
     python tools/supervisor_margin.py                    # the full sweep, 2 processes
@@ -33,14 +34,15 @@ from sim_target.node import DriveConfig  # noqa: E402
 from sim_target.plant import PlantConfig  # noqa: E402
 
 
-def jobs(duration: float) -> list[tuple]:
+def jobs(duration: float, fidelities=("paper", "realistic"), scenarios=("sine", "step")
+         ) -> list[tuple]:
     out = []
     for rate in (1000.0, 2000.0):
         cases = [(label, pk, lk, "eso", []) for label, pk, lk in variations(rate)]
         cases += [("drops 1 %", {}, {}, "eso", ["drop@0,p=0.01"]),
                   ("pid", {}, {}, "pid", [])]
-        for fidelity in ("paper", "realistic"):
-            for scenario in ("sine", "step"):
+        for fidelity in fidelities:
+            for scenario in scenarios:
                 out += [(rate, fidelity, scenario, *case, duration) for case in cases]
     return out
 
@@ -66,10 +68,14 @@ def main() -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--fidelity", action="append", choices=("paper", "realistic"))
+    ap.add_argument("--scenario", action="append", choices=("sine", "step"))
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    todo = jobs(args.duration, args.fidelity or ("paper", "realistic"),
+                args.scenario or ("sine", "step"))
     with Pool(args.jobs) as pool:
-        results = pool.map(run, jobs(args.duration), chunksize=1)
+        results = pool.map(run, todo, chunksize=1)
     if args.json:
         json.dump(results, sys.stdout, indent=2, default=lambda x: None)
         sys.stdout.write("\n")
