@@ -54,7 +54,7 @@ prediction over the few milliseconds the test needs stays inside the bound). Wha
 follow within physics is the force that holding the reading takes: with the pump still
 turning, the model explains a frozen position by an unknown force ``F`` that grows with the
 commanded flow. No load the relief valves hold exceeds ``P_relief*SA`` (1986 N) on the piston;
-beyond it, with the reading within one count for ``hits`` samples, the reading is stuck. (While
+beyond it, with the reading within one count for ``window`` samples, the reading is stuck. (While
 the reading moves the force is no test: in fast steps the valves and the cavitation floor the
 linear model does not know put it past the chambers' whole range.)
 

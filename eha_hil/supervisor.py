@@ -209,7 +209,9 @@ class ModelCheck:
         if stat > 1.0:
             return self._classify()
         force = abs(self.model.estimate[5])
-        frozen = self._frozen >= self.safety.innovation_hits
+        # Frozen for a whole window: a healthy piston turning round sits within a count for a
+        # few samples, with the model's force high where the plant is off the nominal one.
+        frozen = self._frozen >= self.safety.innovation_window
         if frozen and force > self.peak_force:
             self.peak_force = force
         if frozen and force > self.force_limit:
