@@ -294,10 +294,10 @@ class Gateway:
         if not enable:
             command = 0.0
         # send (a command the bus did not take never reached the drive: the model holds the
-        # last one, as the drive does)
+        # last one, as the drive does; one that left late acts late)
         sent = self._send_command(t, command, enable)
         if sent:
-            self.supervisor.commit(t, command)
+            self.supervisor.commit(t + max(lateness, 0.0), command)
         if (sent and not enable and self.fault != FaultCode.NONE
                 and self.first_safe_command_t is None):
             self.first_safe_command_t = t

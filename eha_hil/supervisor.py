@@ -117,7 +117,7 @@ class SafetyConfig:
         _require_range("safety.innovation_k_sigma", self.innovation_k_sigma, 3.0, 20.0)
         _require_range("safety.encoder_noise_m", self.encoder_noise_m, 0.0, 1e-4)
         _require_range("safety.delay_uncertainty_periods", self.delay_uncertainty_periods,
-                       0.0, 1.0)
+                       0.0, 20.0)
         if not 2 <= self.innovation_hits <= self.innovation_window <= 64:
             raise ConfigError("safety.innovation_hits", f"need 2 <= innovation_hits <= "
                                                         f"innovation_window <= 64 (one outlier "
