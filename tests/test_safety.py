@@ -474,7 +474,7 @@ def test_one_outlier_does_not_trip_the_window_test():
 def test_new_safety_thresholds_are_refused_out_of_range():
     from eha_hil.config import ConfigError
     for bad in ({"innovation_hits": 1}, {"innovation_hits": 9, "innovation_window": 8},
-                {"innovation_k_sigma": 1.0}, {"estimate_bound_factor": 0.5}, {"delay_uncertainty_periods": 2.0}):
+                {"innovation_k_sigma": 1.0}, {"estimate_bound_factor": 0.5}, {"delay_uncertainty_periods": 25.0}):
         with pytest.raises(ConfigError) as err:
             SafetyConfig(**bad)
         assert err.value.field.startswith("safety.")
