@@ -249,6 +249,8 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         # The two threads share one interpreter: start the gateway's deadlines half a drive
         # period after the drive's, so that their cycles interleave instead of contending.
         t0 = drive_thread.drive.t + 0.5 * drive_cfg.period_s + 0.01
+        # Fault times count from the drive's start, the instant its injection times count from.
+        gateway.t_origin = drive_thread.drive.t
         with realtime_gc(), realtime.realtime_thread(
                 "auto" if real_time else "off", RT_PRIORITY, drive_thread.core, False,
                 who="the demo's gateway") as grant:

@@ -42,7 +42,7 @@ from eha_hil.record import RecordSink
 from eha_hil.recorder import CycleRecorder
 from eha_hil.scheduler import run_fixed_rate  # noqa: F401  (re-exported)
 from eha_hil.states import GatewayState
-from sim_target.faults import FaultInjector, FaultSpec
+from sim_target.faults import FaultInjector, FaultSpec, injection_report
 from sim_target.node import DriveConfig, DriveNode
 from sim_target.plant import PlantConfig
 
@@ -187,6 +187,10 @@ class RunResult:
         if self.drive is not None:
             inj = self.drive.injector
             out["injected"] = dict(inj.injected) if inj is not None else {}
+            out["injections"] = injection_report(
+                inj.faults if inj is not None else [],
+                [(e.code.name, e.t_run) for e in gw.fault_events],
+                self.drive.record.arrays(), self.drive.t_origin)
             out["drive"] = {"samples_sent": self.drive.samples_sent,
                             "final_state": self.drive.drive_state.name,
                             "fault": self.drive.fault.name,

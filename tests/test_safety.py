@@ -53,6 +53,11 @@ def bus_refuses_sends(gateway, drive):
     gateway.io.bus.send = refuse
 
 
+# Largest true piston travel from the injection to standstill after the fault [m] (the sine
+# moves at 20 mm/s at 1.5 s: its own motion until the stop counts), for the
+# faults of a lying encoder (from the simulated drive's true state, the "injections" report).
+TRAVEL = {"jump@1.5,mm=5": 0.3e-3, "jump@1.5,mm=0.3": 1e-3, "stuck@1.5": 4e-3}
+
 MATRIX = [
     # (injection, expected fault, latest detection after the injection [s])
     ("silence@1.5", FaultCode.ENCODER_TIMEOUT, (N_TIMEOUT + 1) * TS),
@@ -62,8 +67,10 @@ MATRIX = [
     ("counter-freeze@1.5,n=20", FaultCode.E2E_COUNTER, (N_TIMEOUT + 1) * TS),
     ("counter-skip@1.5,n=20", FaultCode.E2E_COUNTER, (N_TIMEOUT + 1) * TS),
     ("dlc@1.5,len=7,n=20", FaultCode.BAD_FRAME, (N_TIMEOUT + 1) * TS),
-    ("jump@1.5,mm=5", FaultCode.BAD_FRAME, (N_TIMEOUT + 1) * TS),
-    ("stuck@1.5", FaultCode.TRACKING_ERROR, 0.3),
+    ("jump@1.5,mm=5", FaultCode.ENCODER_IMPLAUSIBLE, 3 * TS),
+    ("jump@1.5,mm=0.3", FaultCode.ENCODER_IMPLAUSIBLE, 3 * TS),
+    ("stuck@1.5", FaultCode.ENCODER_STUCK, 0.02),
+    ("load@1.5,newtons=5000", FaultCode.OVERLOAD, 0.01),
     ("drive-fault@1.5", FaultCode.DRIVE_FAULT, 0.025),
     (nan_in_observer, FaultCode.CONTROLLER_NONFINITE, TS),
     (bus_refuses_sends, FaultCode.BUS_ERROR, 11 * TS),
@@ -110,6 +117,10 @@ def test_fault_matrix(tmp_path, inject, expected, within):
         assert [c["GwCycle"] for c in cmds[:fault_cycle + 1]] == list(range(fault_cycle + 1))
         assert len(on_bus_after) == r.rows.size + 3 - fault_cycle
     assert r.rows.size == round(2.5 / TS)
+    if inject in TRAVEL:
+        (rep,) = s["injections"]
+        assert rep["detected_code"] == expected.name
+        assert rep["true_travel_m"] <= TRAVEL[inject]
 
 
 def test_encoder_timeout_from_silence_within_n_plus_one_periods():
@@ -382,3 +393,105 @@ def test_bad_configuration_refuses_to_start_naming_the_field(tmp_path, capsys, t
 def test_bad_injection_spec_is_refused(capsys):
     assert main(["demo", "--lockstep", "--inject", "drop@1"]) == 2
     assert "drop takes either p=PROBABILITY or n=FRAMES" in capsys.readouterr().err
+
+
+# The per-injection report (demo --json "injections"): latency and true travel bounds of the
+# model-based checks, with the travel measured on the simulated drive's true state.
+INJECTION_BOUNDS = [
+    # (scenario, duration, injection, code, latest detection [s], largest true travel [m])
+    ("sine", 4.3, "stuck@4,for=1", "ENCODER_STUCK", 0.020, 4e-3),
+    ("sine", 5.2, "jump@5,mm=2", "ENCODER_IMPLAUSIBLE", 0.010, 0.5e-3),
+    ("sine", 5.2, "jump@5,mm=0.3", "ENCODER_IMPLAUSIBLE", 0.010, 0.6e-3),
+    ("step", 4.5, "jump@4.3,mm=-2", "ENCODER_IMPLAUSIBLE", 0.010, 4.5e-3),
+    ("step", 4.3, "stuck@3.5,for=1", "ENCODER_STUCK", 0.520, 4e-3),
+    ("sine", 3.2, "load@3,newtons=5000", "OVERLOAD", 0.010, None),
+]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scenario, duration, inject, code, within, travel", INJECTION_BOUNDS,
+                         ids=[b[2] for b in INJECTION_BOUNDS])
+def test_lying_encoder_caught_by_the_model(scenario, duration, inject, code, within, travel):
+    s = run([inject], duration=duration, scenario=scenario).summary()
+    (rep,) = s["injections"]
+    assert rep["spec"] == inject and rep["kind"] == inject.split("@")[0]
+    assert rep["detected_code"] == code, s["fault_events"]
+    assert 0.0 <= rep["detected_after_s"] <= within + 1e-9
+    if travel is not None:
+        assert rep["true_travel_m"] <= travel
+    assert s["max_abs_command_after_fault_rad_s"] == 0.0
+
+
+def test_no_false_alarm_from_the_model_check_short_sweep():
+    """Representative healthy runs (tools/supervisor_margin.py runs the 60 s sweep)."""
+    for scenario, plant, faults, kw in (
+            ("step", {"encoder_noise": 2e-6}, ["drop@0,p=0.01"], {}),
+            ("sine", {"beta": 0.9e9, "FL": 1000.0}, [], {}),
+            # (the PID leaves the 5 mm band on steps, as it did before: band widened)
+            ("step", {}, [], {"controller": "pid",
+                              "safety": SafetyConfig(tracking_error_m=0.05)})):
+        gw = GatewayConfig(scenario=scenario, **kw)
+        r = run_lockstep(gw, PlantConfig.preset("realistic", **plant), DriveConfig(), 4.2,
+                         faults=[parse_fault(f) for f in faults])
+        assert r.gateway.fault_events == [], (scenario, plant, r.summary()["fault_events"])
+        assert r.gateway.supervisor.model_check.test.peak < 1.0
+
+
+def test_innovation_bound_derivation_against_numbers():
+    from eha_hil.model_check import innovation_bound, kalman_design
+    plant = PlantConfig()
+    b = innovation_bound(plant, TS, noise=2e-6, resolution=1e-6, d_bound=1000.0, slew_max=1e5,
+                         delay_uncertainty=0.5 * TS, v_max=0.5, age_resolution=1e-6,
+                         k_sigma=5.0)
+    # transport delay: (Dp/SA) * slew_max*Ts * 0.5 Ts = 8.43521e-8/7.94226e-5 * 100 * 5e-4
+    assert b.delay == pytest.approx(8.43521e-8 / 7.94226e-5 * 100.0 * 5e-4, rel=1e-12)
+    assert b.age == pytest.approx(0.5e-6)
+    # the innovation std is at least the measurement's own (2 um noise, 1 um quantum) ...
+    sigma = math.sqrt(2e-6**2 + 1e-6**2 / 12)
+    assert sigma < b.innovation_std < 3 * sigma
+    assert b.innovation_std == pytest.approx(4.41e-6, rel=0.01)
+    assert b.total == pytest.approx(5 * b.innovation_std + b.delay + b.age, rel=1e-12)
+    assert b.total == pytest.approx(75.7e-6, rel=0.01)
+    # ... and no process noise leaves only the measurement: std -> sigma, sqrt(1 + CPC'/R)
+    _, _, quiet, _, _ = kalman_design(plant, TS, noise=2e-6, resolution=1e-6, d_bound=1e-9)
+    assert quiet == pytest.approx(sigma, rel=1e-3)
+    # a faster loop: less force change per period, a tighter bound
+    b2 = innovation_bound(plant, TS / 2, noise=2e-6, resolution=1e-6, d_bound=1000.0,
+                          slew_max=1e5, delay_uncertainty=0.25 * TS, v_max=0.5,
+                          age_resolution=1e-6, k_sigma=5.0)
+    assert b2.total < b.total
+
+
+def test_one_outlier_does_not_trip_the_window_test():
+    from eha_hil.model_check import Evidence, WindowTest
+    w = WindowTest(8, 3)
+    ratios = [0.1, 50.0, 0.2, 40.0, 0.1, 0.3, 0.1, 0.1, 0.1, 0.1, 30.0]   # never 3 in 8
+    assert all(w.add(Evidence(i, 0.0, 0.0, r, 0.0)) <= 1.0 for i, r in enumerate(ratios))
+    w.reset()
+    assert [w.add(Evidence(i, 0.0, 0.0, 2.0, 0.0)) > 1.0 for i in range(3)] == [False, False, True]
+
+
+def test_new_safety_thresholds_are_refused_out_of_range():
+    from eha_hil.config import ConfigError
+    for bad in ({"innovation_hits": 1}, {"innovation_hits": 9, "innovation_window": 8},
+                {"innovation_k_sigma": 1.0}, {"estimate_bound_factor": 0.5}, {"delay_uncertainty_periods": 25.0}):
+        with pytest.raises(ConfigError) as err:
+            SafetyConfig(**bad)
+        assert err.value.field.startswith("safety.")
+
+
+def test_realtime_fault_times_are_run_relative():
+    """Real time: fault times count from the run's start (the drive's, whose clock the
+    injections use), not from the host's monotonic clock (hundreds of seconds)."""
+    from eha_hil.runner import run_realtime_demo
+
+    gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=10))
+    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 2.3,
+                          faults=[parse_fault("silence@2")])
+    s = r.summary()
+    assert s["fault_events"], "the silence must be detected"
+    assert all(0.0 <= e["t"] <= 2.4 for e in s["fault_events"]), s["fault_events"]
+    (rep,) = s["injections"]
+    if rep["detected_code"] is not None:        # (a host stall before 2 s trips earlier)
+        assert rep["detected_code"] == "ENCODER_TIMEOUT"
+        assert 0.010 <= rep["detected_after_s"] <= 0.030    # 10 periods + one, and jitter

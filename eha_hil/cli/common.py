@@ -314,6 +314,11 @@ def print_run_summary(s: dict) -> None:
         out.write(f"  FAULT {ev['code']} at t = {ev['t']:.4f} s: {ev['detail']}\n")
         if ev.get("cause"):
             out.write(f"    cause: {ev['cause']}\n")
+    for inj in s.get("injections", []):
+        found = ("nothing detected" if inj["detected_code"] is None else
+                 f"{inj['detected_code']} after {inj['detected_after_s'] * 1e3:.1f} ms")
+        travel = "n/a" if inj["true_travel_m"] is None else f"{inj['true_travel_m'] * 1e3:.3f} mm"
+        out.write(f"  injected {inj['spec']} at {inj['t']:g} s: {found}, true travel {travel}\n")
     for st in s.get("steps", []):
         settle = "never" if st["settling_time_s"] is None else f"{st['settling_time_s']:.3f} s"
         out.write(f"  step at {st['t_start']:g} s: overshoot {st['overshoot_pct']:.1f} %, "
