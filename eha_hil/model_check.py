@@ -256,11 +256,12 @@ class FeedbackModel:
         phi, gam = self._phi(h)
         return phi @ x + gam[:, 0] * u + gam[:, 1] * self._fl
 
-    def correct(self, y: float, t: float) -> None:
-        """Trust the sample ``y`` taken at ``t``: the Kalman correction there."""
+    def correct(self, y: float, t: float, predicted: np.ndarray | None = None) -> None:
+        """Trust the sample ``y`` taken at ``t``: the Kalman correction there (``predicted``:
+        :meth:`predict` at ``t``, where the caller has it already)."""
         if t < self._t:
             return
-        x = self.predict(t)
+        x = self.predict(t) if predicted is None else predicted
         self._xs = x + self._gain * (y - x[0])
         self._t = t
         while self._schedule and self._schedule[0][0] <= t:

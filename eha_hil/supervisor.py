@@ -202,7 +202,7 @@ class ModelCheck:
         stat = self.test.add(Evidence(t_sample, y, innovation, ratio,
                                       self.model.command_at(t_sample)))
         if trusted and ratio <= 1.0:
-            self.model.correct(y, t_sample)
+            self.model.correct(y, t_sample, x)
             self._frozen = self._frozen + 1 if abs(y - self._frozen_at) <= self.count * 1.001 else 0
             if not self._frozen:
                 self._frozen_at = y
