@@ -288,6 +288,15 @@ def test_unknown_identifiers_are_counted_and_ignored():
     assert np.array_equal(clean.rows["command"], flooded.rows["command"])
 
 
+def _wait_for_bytes(path, size, timeout):
+    """Until ``path`` holds ``size`` bytes (a process's start-up varies with the host's load)."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if path.exists() and path.stat().st_size >= size:
+            return
+        time.sleep(0.05)
+
+
 def _wait_for(path, text, timeout=20.0):
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
@@ -331,7 +340,8 @@ def test_sigterm_to_the_service_leaves_a_complete_log(remote_server, tmp_path):
                            str(log), "--json"], stdout=subprocess.PIPE,
                           stderr=subprocess.PIPE, text=True)
     try:
-        time.sleep(3.0)
+        # ~1500 candump lines of ~50 bytes, well within the drive's 6 s
+        _wait_for_bytes(log, 75_000, timeout=4.5)
         gw.send_signal(signal.SIGTERM)
         out, err = gw.communicate(timeout=20)
         drive.communicate(timeout=30)
