@@ -27,7 +27,7 @@ import numpy as np
 
 from eha_hil.control.backstepping import ESOBacksteppingController
 from eha_hil.control.base import DiscreteLinearModel, PositionController
-from eha_hil.control.references import ZERO_REF, RefSample
+from eha_hil.control.references import RefSample
 from eha_hil.control.stability import LinearPlant, closed_loop_matrix
 from eha_hil.control.discretise import zoh_delayed
 
@@ -88,16 +88,7 @@ def reference_model(controller: PositionController, age: float, disturbance: flo
     else:
         _, frozen = probe.linearisation_points()[0]
     with frozen, probe._without_limits():
-        a, c = np.zeros((n, n)), np.zeros(n)
-        for i in range(n):
-            basis = np.zeros(n)
-            basis[i] = 1.0
-            probe.load_state_vector(basis)
-            c[i] = probe.step(0.0, ZERO_REF, age)
-            a[:, i] = probe.state_vector()
-        probe.load_state_vector(np.zeros(n))
-        d = probe.step(1.0, ZERO_REF, age)
-        b = probe.state_vector().copy()
+        a, b, c, d = probe.probed_matrices(age)
         e, f = np.zeros((n, 4)), np.zeros(4)
         for j in range(4):
             unit = [0.0] * 4

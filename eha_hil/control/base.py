@@ -98,20 +98,25 @@ class PositionController(ABC):
         Probes a copy: the controller itself is left exactly as it was.
         """
         probe = copy.deepcopy(self)
-        n = probe.state_vector().size
         models = []
         for label, frozen in probe.linearisation_points():
             with frozen, probe._without_limits():
-                a = np.zeros((n, n))
-                c = np.zeros(n)
-                for i in range(n):
-                    basis = np.zeros(n)
-                    basis[i] = 1.0
-                    probe.load_state_vector(basis)
-                    c[i] = probe.step(0.0, ZERO_REF, age)
-                    a[:, i] = probe.state_vector()
-                probe.load_state_vector(np.zeros(n))
-                d = probe.step(1.0, ZERO_REF, age)
-                b = probe.state_vector().copy()
-            models.append(DiscreteLinearModel(a, b, c, d, label))
+                models.append(DiscreteLinearModel(*probe.probed_matrices(age), label))
         return models
+
+    def probed_matrices(self, age: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+        """(A, B, C, D) of ``step`` as it stands (nonlinearity frozen, limits off), one probe per
+        unit state and one for a unit measurement, at zero reference. Changes the state: call
+        it on a copy (:meth:`linear_models` does)."""
+        n = self.state_vector().size
+        a = np.zeros((n, n))
+        c = np.zeros(n)
+        for i in range(n):
+            basis = np.zeros(n)
+            basis[i] = 1.0
+            self.load_state_vector(basis)
+            c[i] = self.step(0.0, ZERO_REF, age)
+            a[:, i] = self.state_vector()
+        self.load_state_vector(np.zeros(n))
+        d = self.step(1.0, ZERO_REF, age)
+        return a, self.state_vector().copy(), c, d
