@@ -4,6 +4,8 @@
 - :func:`plot_record`: a gateway run, from its cycle records or from a raw frame log
   (``eha-hil plot``, ``eha-hil demo --plot``), one or two runs overlaid.
 - :func:`plot_comparison`, :func:`plot_estimates`: the paper's figures (``eha-hil paper``).
+- :func:`plot_step_test`, :func:`plot_bode`, :func:`plot_identification`: the commissioning
+  commands (``step-test``, ``sweep``, ``identify`` with ``--plot``).
 """
 
 from __future__ import annotations
@@ -205,3 +207,70 @@ def _fault_marks(axes, t: np.ndarray, fault: np.ndarray, enum, tag: str, colour:
         axes[0].annotate(tag + enum(int(fault[i])).name, (t[i], 1.0),
                          xycoords=("data", "axes fraction"), xytext=(3, -10),
                          textcoords="offset points", color=colour, fontsize=8)
+
+
+# -- commissioning -----------------------------------------------------------------------------
+def plot_step_test(path, series, title: str) -> Path:
+    """``series``: (label, t_sample, reference there, position, t_command, command) per run,
+    overlaid: reference and position, error, command."""
+    fig, ax = plt.subplots(3, 1, figsize=(9, 8), sharex=True)
+    for i, (label, t, ref, y, t_cmd, cmd) in enumerate(series):
+        if i == 0:
+            ax[0].plot(t, ref * MM, "k--", lw=1, label="reference")
+        ax[0].plot(t, y * MM, lw=1.1, label=label)
+        ax[1].plot(t, (ref - y) * MM, lw=1, label=label)
+        ax[2].plot(t_cmd, cmd, lw=1, label=label)
+    ax[0].set_ylabel("position [mm]")
+    ax[1].set_ylabel("error [mm]")
+    ax[2].set_ylabel("command [rad/s]")
+    ax[2].set_xlabel("t [s] (from arming)")
+    ax[0].set_title(title)
+    for a in ax:
+        a.grid(alpha=0.3)
+        a.legend(loc="upper right")
+    return _save(fig, path)
+
+
+def _bode(path, title: str, gain_label: str, measured, curve, curve_fmt: str = "-",
+          marks=None) -> Path:
+    """Magnitude over phase against log frequency: ``measured`` as points, ``curve`` as a line,
+    each ``(label, f, gain_db, phase_deg)``; ``marks(axes)`` adds lines of its own."""
+    fig, ax = plt.subplots(2, 1, figsize=(8, 7), sharex=True)
+    label, f, db, deg = curve
+    ax[0].semilogx(f, db, curve_fmt, lw=1.2, label=label)
+    ax[1].semilogx(f, deg, curve_fmt, lw=1.2, label=label.split(" (")[0])
+    label, f, db, deg = measured
+    ax[0].semilogx(f, db, "o", ms=5, label=label)
+    ax[1].semilogx(f, deg, "o", ms=5, label=label)
+    if marks is not None:
+        marks(ax)
+    ax[0].set_ylabel(gain_label)
+    ax[1].set_ylabel("phase [deg]")
+    ax[1].set_xlabel("frequency [Hz]")
+    ax[0].set_title(title)
+    for a in ax:
+        a.grid(alpha=0.3, which="both")
+        a.legend(loc="lower left")
+    return _save(fig, path)
+
+
+def plot_bode(path, f, gain_db, phase_deg, f_model, model_db, model_deg, title: str,
+              bandwidth_hz: float | None = None) -> Path:
+    """A closed-loop sweep: measured points against the model's curve, the -3 dB line."""
+    def marks(ax):
+        ax[0].axhline(-3.0, color="grey", lw=0.8, ls=":")
+        if bandwidth_hz is not None:
+            ax[0].axvline(bandwidth_hz, color="grey", lw=0.8, ls="--",
+                          label=f"-3 dB at {bandwidth_hz:.2f} Hz")
+
+    return _bode(path, title, "gain [dB]", ("measured", f, gain_db, phase_deg),
+                 ("model (linearised sampled loop)", f_model, model_db, model_deg), "x-", marks)
+
+
+def plot_identification(path, f, measured, model, title: str) -> Path:
+    """The plant's response, command to position: measured lines and the fitted model."""
+    def polar(h):
+        return 20 * np.log10(np.abs(h)), np.degrees(np.unwrap(np.angle(h)))
+
+    return _bode(path, title, "gain [dB re 1 m per rad/s]", ("measured", f, *polar(measured)),
+                 ("fitted model", f, *polar(model)))

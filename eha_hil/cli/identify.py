@@ -128,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
                 fh.write(ident.fragment(source))
             result["out"] = args.out
         if args.plot:
-            from eha_hil.commissioning.figures import plot_identification
+            from eha_hil.plotting import plot_identification
 
             frf, d = ident.frf, ident.dynamics
             params = np.array([math.log(d.g0.value), math.log(d.wh.value),

@@ -137,7 +137,7 @@ def print_table(result: dict) -> None:
 
 
 def plot(path: str, traces: list[tuple[str, session.Excitation]]) -> None:
-    from eha_hil.commissioning.figures import plot_step_test
+    from eha_hil.plotting import plot_step_test
 
     series = []
     for name, ex in traces:
