@@ -168,24 +168,41 @@ class Evidence(NamedTuple):
 
 
 class _Transitions:
-    """Exact zero-order-hold transitions of the model over an interval, cached by its length."""
+    """Exact zero-order-hold transitions of the model over whole microseconds (the resolution
+    of the sample ages), made once per length and kept: a length is split into whole
+    ``COARSE_US`` blocks and a remainder, so at most ``MAX_BLOCKS + COARSE_US`` of them ever
+    exist and a real-time cycle, whose intervals vary from cycle to cycle, finds them made
+    (an exponential per cycle would cost more than the rest of the model check)."""
+
+    COARSE_US = 100
+    MAX_BLOCKS = 1000          # 0.1 s at most in one transition; longer ones are chained
 
     def __init__(self, a: np.ndarray, b: np.ndarray, b_load: float):
         self._a, self._b = a, np.column_stack([b, b_load])
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
 
-    def __call__(self, h: float) -> tuple[np.ndarray, np.ndarray]:
-        key = round(h * 1e8)
-        got = self._cache.get(key)
+    def pieces(self, h: float) -> list[tuple[np.ndarray, np.ndarray]]:
+        """The transitions that make up ``h`` seconds, in order (rounded to 1 us)."""
+        blocks, rest = divmod(round(h * 1e6), self.COARSE_US)
+        out = []
+        while blocks > 0:
+            n = min(blocks, self.MAX_BLOCKS)
+            out.append(self._exact(n * self.COARSE_US))
+            blocks -= n
+        if rest:
+            out.append(self._exact(rest))
+        return out
+
+    def _exact(self, us: int) -> tuple[np.ndarray, np.ndarray]:
+        got = self._cache.get(us)
         if got is None:
             n = self._a.shape[0]
+            h = us * 1e-6
             aug = np.zeros((n + 2, n + 2))
             aug[:n, :n] = self._a * h
             aug[:n, n:] = self._b * h
             e = expm(aug)
-            got = (e[:n, :n], e[:n, n:])
-            if len(self._cache) < 4096:
-                self._cache[key] = got
+            got = self._cache[us] = (e[:n, :n], e[:n, n:])
         return got
 
 
@@ -253,8 +270,9 @@ class FeedbackModel:
         return x
 
     def _advance(self, x: np.ndarray, u: float, h: float) -> np.ndarray:
-        phi, gam = self._phi(h)
-        return phi @ x + gam[:, 0] * u + gam[:, 1] * self._fl
+        for phi, gam in self._phi.pieces(h):
+            x = phi @ x + gam[:, 0] * u + gam[:, 1] * self._fl
+        return x
 
     def correct(self, y: float, t: float, predicted: np.ndarray | None = None) -> None:
         """Trust the sample ``y`` taken at ``t``: the Kalman correction there (``predicted``:

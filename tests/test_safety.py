@@ -505,3 +505,26 @@ def test_realtime_fault_times_are_run_relative():
     if rep["detected_code"] is not None:        # (a host stall before 2 s trips earlier)
         assert rep["detected_code"] == "ENCODER_TIMEOUT"
         assert 0.010 <= rep["detected_after_s"] <= 0.030    # 10 periods + one, and jitter
+
+
+@pytest.mark.parametrize("h_us", [37, 200, 800, 1234, 12_345, 250_001])
+def test_model_transitions_from_cached_pieces_equal_one_exponential(h_us):
+    """The model check chains cached whole-microsecond transitions; over any whole number of
+    microseconds that is the exact zero-order hold of the interval."""
+    from scipy.linalg import expm
+
+    from eha_hil.model import PlantConfig
+    from eha_hil.model_check import _Transitions, plant_matrices
+
+    a, b, b_load = plant_matrices(PlantConfig())
+    pieces = _Transitions(a, b, b_load).pieces(h_us * 1e-6)
+    assert len(pieces) == (h_us // 100 + 999) // 1000 + (h_us % 100 > 0)
+    x, u = np.array([1e-3, 0.01, 4e6, 2e6, 5.0, 10.0]), np.array([3.0, 200.0])
+    for phi, gam in pieces:
+        x = phi @ x + gam @ u
+    n, h = a.shape[0], h_us * 1e-6
+    aug = np.zeros((n + 2, n + 2))
+    aug[:n, :n], aug[:n, n:] = a * h, np.column_stack([b, b_load]) * h
+    e = expm(aug)
+    expected = e[:n, :n] @ np.array([1e-3, 0.01, 4e6, 2e6, 5.0, 10.0]) + e[:n, n:] @ u
+    assert np.allclose(x, expected, rtol=1e-9, atol=1e-12)
