@@ -167,19 +167,43 @@ class Evidence(NamedTuple):
     command: float      # command in force at that instant [rad/s]
 
 
+def _zoh_kernel(n: int):
+    """``x -> Phi x + Gamma [u, load]`` for ``n`` states written out in plain Python, from a
+    transition flattened as :meth:`_Transitions.flat` gives it: on a 6-state model a third of
+    numpy's ``phi @ x + ...`` (each numpy call on so small an array costs more in dispatch than
+    in arithmetic). Sums run in the order of the numpy expression it replaces
+    (:meth:`FeedbackModel.advance_reference`), against which the tests check it."""
+    a = [f"a{i}{j}" for i in range(n) for j in range(n)]
+    g = [f"g{i}{j}" for i in range(n) for j in range(2)]
+    x = [f"x{j}" for j in range(n)]
+    rows = [" + ".join(f"a{i}{j} * x{j}" for j in range(n)) + f" + g{i}0 * u + g{i}1 * load"
+            for i in range(n)]
+    src = (f"def zoh(x, u, load, m):\n    {', '.join(a + g)} = m\n    {', '.join(x)}, = x\n"
+           f"    return ({', '.join(f'({r})' for r in rows)},)\n")
+    ns: dict = {}
+    exec(compile(src, f"<zero-order hold, {n} states>", "exec"), ns)   # noqa: S102 (our text)
+    return ns["zoh"]
+
+
 class _Transitions:
     """Exact zero-order-hold transitions of the model over whole microseconds (the resolution
     of the sample ages), made once per length and kept: a length is split into whole
     ``COARSE_US`` blocks and a remainder, so at most ``MAX_BLOCKS + COARSE_US`` of them ever
     exist and a real-time cycle, whose intervals vary from cycle to cycle, finds them made
-    (an exponential per cycle would cost more than the rest of the model check)."""
+    (an exponential per cycle would cost more than the rest of the model check).
+
+    :meth:`pieces` gives them as numpy arrays (the reference); :meth:`flat` the same numbers as
+    plain tuples for the kernel the model runs on (:func:`_zoh_kernel`)."""
 
     COARSE_US = 100
     MAX_BLOCKS = 1000          # 0.1 s at most in one transition; longer ones are chained
+    MAX_LENGTHS = 4096         # lengths whose flat pieces are kept (a real-time run's few)
 
     def __init__(self, a: np.ndarray, b: np.ndarray, b_load: float):
         self._a, self._b = a, np.column_stack([b, b_load])
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._flat: dict[int, tuple[tuple[float, ...], ...]] = {}
+        self.kernel = _zoh_kernel(a.shape[0])
 
     def pieces(self, h: float) -> list[tuple[np.ndarray, np.ndarray]]:
         """The transitions that make up ``h`` seconds, in order (rounded to 1 us)."""
@@ -192,6 +216,17 @@ class _Transitions:
         if rest:
             out.append(self._exact(rest))
         return out
+
+    def flat(self, h: float) -> tuple[tuple[float, ...], ...]:
+        """:meth:`pieces` of ``h``, each as one tuple: Phi row by row, then Gamma row by row."""
+        us = round(h * 1e6)
+        got = self._flat.get(us)
+        if got is None:
+            got = tuple(tuple(phi.ravel().tolist()) + tuple(gam.ravel().tolist())
+                        for phi, gam in self.pieces(h))
+            if len(self._flat) < self.MAX_LENGTHS:
+                self._flat[us] = got
+        return got
 
     def _exact(self, us: int) -> tuple[np.ndarray, np.ndarray]:
         got = self._cache.get(us)
@@ -213,7 +248,8 @@ class FeedbackModel:
         self.plant, self.delay = plant, delay
         a, b, b_load = plant_matrices(plant)
         self._phi = _Transitions(a, b, b_load)
-        self._gain = gain
+        self._zoh = self._phi.kernel
+        self._gain = tuple(float(g) for g in gain)
         self._fl = plant.FL
         self.reset(0.0, 0.0)
 
@@ -222,7 +258,7 @@ class FeedbackModel:
         c = self.plant
         pb = c.PB0
         pa = (c.FL + c.SB * pb + c.k * y) / c.SA
-        self._xs = np.array([y, 0.0, pa, pb, 0.0, 0.0])
+        self._xs = (float(y), 0.0, pa, pb, 0.0, 0.0)
         self._t = t
         self._u_before = 0.0
         self._schedule: deque[tuple[float, float]] = deque()
@@ -238,8 +274,8 @@ class FeedbackModel:
         return self._t
 
     @property
-    def estimate(self) -> np.ndarray:
-        """[xp, xv, PA, PB, wm, F] at the last trusted sample."""
+    def estimate(self) -> tuple[float, ...]:
+        """(xp, xv, PA, PB, wm, F) at the last trusted sample."""
         return self._xs
 
     def commit(self, t: float, u: float) -> None:
@@ -254,7 +290,7 @@ class FeedbackModel:
             u = u_next
         return u
 
-    def predict(self, t: float) -> np.ndarray:
+    def predict(self, t: float) -> tuple[float, ...]:
         """The model from the last trusted sample to ``t`` under the commands on the way."""
         u, tt, x = self._u_before, self._t, self._xs
         for t_act, u_next in self._schedule:
@@ -269,18 +305,27 @@ class FeedbackModel:
             x = self._advance(x, u, t - tt)
         return x
 
-    def _advance(self, x: np.ndarray, u: float, h: float) -> np.ndarray:
+    def _advance(self, x: tuple[float, ...], u: float, h: float) -> tuple[float, ...]:
+        zoh, load = self._zoh, self._fl
+        for m in self._phi.flat(h):
+            x = zoh(x, u, load, m)
+        return x
+
+    def advance_reference(self, x: np.ndarray, u: float, h: float) -> np.ndarray:
+        """:meth:`_advance` in numpy, on the same transitions: the reference of the tests."""
+        x = np.asarray(x, dtype=float)
         for phi, gam in self._phi.pieces(h):
             x = phi @ x + gam[:, 0] * u + gam[:, 1] * self._fl
         return x
 
-    def correct(self, y: float, t: float, predicted: np.ndarray | None = None) -> None:
+    def correct(self, y: float, t: float, predicted: tuple[float, ...] | None = None) -> None:
         """Trust the sample ``y`` taken at ``t``: the Kalman correction there (``predicted``:
         :meth:`predict` at ``t``, where the caller has it already)."""
         if t < self._t:
             return
         x = self.predict(t) if predicted is None else predicted
-        self._xs = x + self._gain * (y - x[0])
+        innovation = y - x[0]
+        self._xs = tuple([xi + gi * innovation for xi, gi in zip(x, self._gain)])
         self._t = t
         while self._schedule and self._schedule[0][0] <= t:
             self._u_before = self._schedule.popleft()[1]
