@@ -15,10 +15,12 @@ decide when the bus has failed (BUS_ERROR).
 from __future__ import annotations
 
 import errno
+import queue
 from dataclasses import dataclass, field
 from typing import Any
 
 import can
+from can.interfaces.virtual import VirtualBus
 
 from eha_hil.config import ConfigError, require_positive
 
@@ -72,10 +74,22 @@ def open_bus(cfg: BusConfig, receive_ids: list[int], **extra: Any) -> can.BusABC
                                  f"{err}") from err
 
 
+def _virtual_queue(bus: can.BusABC) -> queue.Queue | None:
+    """The receive queue of a python-can virtual bus (each receiver's frames wait in a
+    ``queue.Queue`` that senders put copies into), else None."""
+    q = getattr(bus, "queue", None) if isinstance(bus, VirtualBus) else None
+    return q if isinstance(q, queue.Queue) else None
+
+
 class BusIO:
     def __init__(self, bus: can.BusABC, max_drain: int = 256):
         self.bus = bus
         self.max_drain = max_drain
+        # On the virtual bus, recv(0) is a timed wait on the queue that raises queue.Empty to
+        # say "nothing": 1.2 us for the empty read that ends every drain, 2 us a frame. Its
+        # queue is read directly instead (qsize, get_nowait: what recv does without the
+        # timeout), while the bus is open and filters nothing; otherwise recv as on any bus.
+        self._virtual_queue = _virtual_queue(bus)
         self.sent = 0
         self.send_failures = 0
         self.consecutive_failures = 0
@@ -86,6 +100,16 @@ class BusIO:
 
     def drain(self) -> list[can.Message]:
         """Everything received since the last call (at most ``max_drain`` frames)."""
+        q = self._virtual_queue
+        if q is not None and not self.bus._is_shutdown and self.bus.filters is None:
+            out = []
+            while len(out) < self.max_drain and q.qsize():
+                try:
+                    out.append(q.get_nowait())
+                except queue.Empty:       # another reader took it (never in this project)
+                    break
+            self.consecutive_receive_failures = 0
+            return out
         out = []
         try:
             for _ in range(self.max_drain):

@@ -54,6 +54,14 @@ __all__ = ["AGE_SOURCES", "ArmingConfig", "FaultEvent", "Gateway", "GatewayConfi
 
 AGE_SOURCES = ("stamp", "receive")
 
+# The states and the fault the cycle tests every period, looked up once (an enum member
+# looked up through its class costs 0.1-0.2 us, a dozen times a cycle).
+_START, _WAIT_FEEDBACK, _ARMING, _RUNNING, _FAULT, _STOPPED = (
+    GatewayState.START, GatewayState.WAIT_FEEDBACK, GatewayState.ARMING, GatewayState.RUNNING,
+    GatewayState.FAULT, GatewayState.STOPPED)
+_CONTROLLING = (_ARMING, _RUNNING)
+_NO_FAULT = FaultCode.NONE
+
 
 @dataclass(frozen=True)
 class TimingConfig:
@@ -277,6 +285,8 @@ class Gateway:
         self._faulted_at_entry = False
         self._t_prev: float | None = None
         self.drive_state: DriveState | None = None
+        self._age_from_stamp = cfg.timing.age_source == "stamp"
+        self._estimates: tuple | None = None     # the controller's, as _control read them
 
     # -- start-up ----------------------------------------------------------------------------
     def check_stability(self) -> StabilityReport:
@@ -295,9 +305,10 @@ class Gateway:
         t_start = time.perf_counter()
         if self.t_origin is None:
             self.t_origin = t
-        if self.state == GatewayState.START:
-            self.state = GatewayState.WAIT_FEEDBACK
-        self._faulted_at_entry = self.state == GatewayState.FAULT
+        if self.state == _START:
+            self.state = _WAIT_FEEDBACK
+        self._faulted_at_entry = self.state == _FAULT
+        self._estimates = None
         self._count_skipped(t)
         # receive
         bus_deadline = (bus_now - lateness) if bus_now is not None else t
@@ -319,7 +330,7 @@ class Gateway:
         sent = self._send_command(t, command, enable)
         if sent:
             self.supervisor.commit(t + max(lateness, 0.0), command)
-        if (sent and not enable and self.fault != FaultCode.NONE
+        if (sent and not enable and self.fault != _NO_FAULT
                 and self.first_safe_command_t is None):
             self.first_safe_command_t = t
         # Half a heartbeat out of phase with the drive's status (both start at t = 0): the two
@@ -332,7 +343,7 @@ class Gateway:
 
     @property
     def _controlling(self) -> bool:
-        return self.state in (GatewayState.ARMING, GatewayState.RUNNING)
+        return self.state in _CONTROLLING
 
     def _count_skipped(self, t: float) -> None:
         """Deadlines the loop missed since the last cycle: overruns, the controller told."""
@@ -403,8 +414,8 @@ class Gateway:
         v = got.values
         if v["EncoderStatus"] != 0:
             return Rejection.ENCODER_STATUS
-        if self.cfg.timing.age_source == "stamp":
-            now_us = int(round(t * 1e6))
+        if self._age_from_stamp:
+            now_us = round(t * 1e6)
             age = (((now_us - int(v["SampleTime"])) + 32768) % 65536 - 32768) / 1e6
         else:
             age = (bus_now - got.timestamp) + self._encoder_wire_s + self.cfg.timing.drive_latency_s
@@ -471,13 +482,13 @@ class Gateway:
             ref.x if age == 0.0 else self._reference.sample(t - self._t_arm - age).x)
         # A sample taken after the deadline (the cycle woke late) counts as taken at it.
         u = self.controller.step(y, ref, max(age, 0.0))
-        est = self.controller.estimates()
+        est = self._estimates = self.controller.estimates()
         if not math.isfinite(u) or (est is not None and not all(map(math.isfinite, est))):
             self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"controller output {u!r}")
             return 0.0, False, ref.x, r_then
         if self.supervisor.estimates(t, est):
             return 0.0, False, ref.x, r_then
-        if self.state == GatewayState.RUNNING and self.supervisor.tracking_lost(
+        if self.state == _RUNNING and self.supervisor.tracking_lost(
                 t, sample, r_then, self.controller.saturated):
             return 0.0, False, ref.x, r_then
         return u, True, ref.x, r_then
@@ -504,7 +515,10 @@ class Gateway:
         self.io.send(self.protocol.gw_status.frame(values, timestamp=t), essential=essential)
 
     def _record(self, t, lateness, compute, age, y, ref, ref_sample, command, enable) -> None:
-        est = self.controller.estimates() if self._t_arm is not None else None
+        # the estimates _control read this cycle, if it ran (nothing has moved them since)
+        est = self._estimates
+        if est is None and self._t_arm is not None:
+            est = self.controller.estimates()
         x1, x2, x3, d = est if est is not None else (math.nan,) * 4
         t_scn = math.nan if self._t_arm is None else t - self._t_arm
         # One tuple into the preallocated row: the order of recorder.CYCLE_FIELDS.

@@ -13,6 +13,7 @@ reference the tests compare them with, and the path of every value the layout do
 from __future__ import annotations
 
 import math
+from copy import deepcopy
 from enum import Enum
 from typing import Any
 
@@ -40,6 +41,40 @@ class Rejection(str, Enum):
     SAMPLE_STALE = "sample_stale"    # taken too long ago (or in the future) to be of use
     IMPLAUSIBLE = "implausible"      # the position moved faster than the piston can
     ENCODER_STATUS = "encoder_status"  # the drive flags the sample as invalid
+
+
+class Frame(can.Message):
+    """A ``can.Message`` whose payload is immutable ``bytes`` (the codec's frames).
+
+    python-can's virtual bus sends a ``deepcopy`` of every frame to each receiver; a
+    ``can.Message`` copies itself through its constructor, which copies the payload into a new
+    bytearray (2-5 us a frame, a tenth of the gateway's cycle). The copy of a Frame shares
+    the payload, which nothing can change, and is a Frame again.
+    """
+
+    __slots__ = ()
+
+    def __deepcopy__(self, memo: dict | None) -> "Frame":
+        new = _new_frame(Frame)
+        new.timestamp = self.timestamp
+        new.arbitration_id = self.arbitration_id
+        new.is_extended_id = self.is_extended_id
+        new.is_remote_frame = self.is_remote_frame
+        new.is_error_frame = self.is_error_frame
+        channel = self.channel
+        new.channel = (channel if channel is None or type(channel) in (str, int)
+                       else deepcopy(channel, memo))
+        new.dlc = self.dlc
+        data = self.data
+        new.data = data if type(data) is bytes else deepcopy(data, memo)
+        new.is_fd = self.is_fd
+        new.is_rx = self.is_rx
+        new.bitrate_switch = self.bitrate_switch
+        new.error_state_indicator = self.error_state_indicator
+        return new
+
+
+_new_frame = object.__new__
 
 
 class MessageCodec:
@@ -91,10 +126,10 @@ class MessageCodec:
         """The next frame of this sender: the alive counter advances by one per frame."""
         data = self.encode(values, self._tx_counter)
         self._tx_counter = (self._tx_counter + 1) & 0x0F
-        msg = can.Message(arbitration_id=self.frame_id, dlc=len(data), is_extended_id=False,
-                          timestamp=timestamp)
+        msg = Frame(arbitration_id=self.frame_id, dlc=len(data), is_extended_id=False,
+                    timestamp=timestamp)
         # Immutable data: a sent frame cannot change afterwards, and the copy that python-can's
-        # virtual bus makes for every receiver is a reference instead of a deepcopy (3 us).
+        # virtual bus makes for every receiver shares it (Frame).
         msg.data = data
         return msg
 

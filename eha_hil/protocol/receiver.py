@@ -49,10 +49,14 @@ class FrameReceiver:
         self._last_counter: dict[str, int | None] = {n: None for n in self.consumes}
         self._jump_counter: dict[str, int | None] = {n: None for n in self.consumes}
         self._last_time: dict[str, float] = {}
+        self._counter_checked = {n: n not in self.node_sequenced for n in self.consumes}
+        self._rejected_total = sum(self.rejected.values())
 
     @property
     def rejected_total(self) -> int:
-        return sum(self.rejected.values())
+        """Sum of :attr:`rejected`, kept as they are counted (the gateway reads it every
+        cycle)."""
+        return self._rejected_total
 
     def resync(self, name: str | None = None) -> None:
         """Forget the alive counters (after a timeout, the next frame starts a new sequence)."""
@@ -73,18 +77,19 @@ class FrameReceiver:
         if msg.is_remote_frame:
             return self._reject(codec.name, Rejection.REMOTE_FRAME)
         decoded = codec.decode(msg.data)
+        name = codec.name
         if isinstance(decoded, Rejection):
-            return self._reject(codec.name, decoded)
-        if codec.name not in self.node_sequenced:
-            last_time = self._last_time.get(codec.name)
+            return self._reject(name, decoded)
+        if self._counter_checked[name]:
+            last_time = self._last_time.get(name)
             if last_time is not None and msg.timestamp - last_time > self.resync_gap_s:
-                self.resync(codec.name)
-            self._last_time[codec.name] = msg.timestamp
-            verdict = self._check_counter(codec.name, int(decoded["E2E_Counter"]))
+                self.resync(name)
+            self._last_time[name] = msg.timestamp
+            verdict = self._check_counter(name, int(decoded["E2E_Counter"]))
             if verdict is not None:
-                return self._reject(codec.name, verdict)
-        self.accepted[codec.name] += 1
-        return Received(codec.name, decoded, msg.timestamp, msg)
+                return self._reject(name, verdict)
+        self.accepted[name] += 1
+        return Received(name, decoded, msg.timestamp, msg)
 
     def _check_counter(self, name: str, counter: int) -> Rejection | None:
         last, jump = self._last_counter[name], self._jump_counter[name]
@@ -108,6 +113,7 @@ class FrameReceiver:
 
     def _reject(self, name: str, reason: Rejection) -> Rejection:
         self.rejected[(name, reason)] += 1
+        self._rejected_total += 1
         return reason
 
     def summary(self) -> dict:
