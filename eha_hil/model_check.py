@@ -167,22 +167,29 @@ class Evidence(NamedTuple):
     command: float      # command in force at that instant [rad/s]
 
 
-def _zoh_kernel(n: int):
-    """``x -> Phi x + Gamma [u, load]`` for ``n`` states written out in plain Python, from a
-    transition flattened as :meth:`_Transitions.flat` gives it: on a 6-state model a third of
-    numpy's ``phi @ x + ...`` (each numpy call on so small an array costs more in dispatch than
-    in arithmetic). Sums run in the order of the numpy expression it replaces
-    (:meth:`FeedbackModel.advance_reference`), against which the tests check it."""
+def _kernels(n: int):
+    """The model's two steps for ``n`` states written out in plain Python: on a 6-state model
+    a third of the numpy they replace (each numpy call on so small an array costs more in
+    dispatch than in arithmetic); the tests check them against it.
+
+    - ``zoh(x, u, load, m)``: ``Phi x + Gamma [u, load]``, the transition ``m`` flattened as
+      :meth:`_Transitions.flat` gives it, summed in the order of the numpy expression
+      (:meth:`FeedbackModel.advance_reference`);
+    - ``correct(x, gain, y)``: ``x + gain*(y - x[0])``.
+    """
     a = [f"a{i}{j}" for i in range(n) for j in range(n)]
     g = [f"g{i}{j}" for i in range(n) for j in range(2)]
-    x = [f"x{j}" for j in range(n)]
+    x = ", ".join(f"x{j}" for j in range(n))
+    k = ", ".join(f"k{j}" for j in range(n))
     rows = [" + ".join(f"a{i}{j} * x{j}" for j in range(n)) + f" + g{i}0 * u + g{i}1 * load"
             for i in range(n)]
-    src = (f"def zoh(x, u, load, m):\n    {', '.join(a + g)} = m\n    {', '.join(x)}, = x\n"
-           f"    return ({', '.join(f'({r})' for r in rows)},)\n")
+    src = (f"def zoh(x, u, load, m):\n    {', '.join(a + g)} = m\n    {x}, = x\n"
+           f"    return ({', '.join(f'({r})' for r in rows)},)\n\n"
+           f"def correct(x, gain, y):\n    {x}, = x\n    {k}, = gain\n    i = y - x0\n"
+           f"    return ({', '.join(f'x{j} + k{j} * i' for j in range(n))},)\n")
     ns: dict = {}
-    exec(compile(src, f"<zero-order hold, {n} states>", "exec"), ns)   # noqa: S102 (our text)
-    return ns["zoh"]
+    exec(compile(src, f"<model kernels, {n} states>", "exec"), ns)   # noqa: S102 (our text)
+    return ns["zoh"], ns["correct"]
 
 
 class _Transitions:
@@ -193,7 +200,7 @@ class _Transitions:
     (an exponential per cycle would cost more than the rest of the model check).
 
     :meth:`pieces` gives them as numpy arrays (the reference); :meth:`flat` the same numbers as
-    plain tuples for the kernel the model runs on (:func:`_zoh_kernel`)."""
+    plain tuples for the kernel the model runs on (:func:`_kernels`)."""
 
     COARSE_US = 100
     MAX_BLOCKS = 1000          # 0.1 s at most in one transition; longer ones are chained
@@ -203,7 +210,7 @@ class _Transitions:
         self._a, self._b = a, np.column_stack([b, b_load])
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._flat: dict[int, tuple[tuple[float, ...], ...]] = {}
-        self.kernel = _zoh_kernel(a.shape[0])
+        self.zoh, self.correct = _kernels(a.shape[0])
 
     def pieces(self, h: float) -> list[tuple[np.ndarray, np.ndarray]]:
         """The transitions that make up ``h`` seconds, in order (rounded to 1 us)."""
@@ -248,7 +255,7 @@ class FeedbackModel:
         self.plant, self.delay = plant, delay
         a, b, b_load = plant_matrices(plant)
         self._phi = _Transitions(a, b, b_load)
-        self._zoh = self._phi.kernel
+        self._zoh, self._correct = self._phi.zoh, self._phi.correct
         self._gain = tuple(float(g) for g in gain)
         self._fl = plant.FL
         self.reset(0.0, 0.0)
@@ -324,8 +331,7 @@ class FeedbackModel:
         if t < self._t:
             return
         x = self.predict(t) if predicted is None else predicted
-        innovation = y - x[0]
-        self._xs = tuple([xi + gi * innovation for xi, gi in zip(x, self._gain)])
+        self._xs = self._correct(x, self._gain, y)
         self._t = t
         while self._schedule and self._schedule[0][0] <= t:
             self._u_before = self._schedule.popleft()[1]

@@ -87,6 +87,33 @@ def test_layout_encodes_bit_for_bit_as_cantools_strict(proto, name):
 
 
 @pytest.mark.parametrize("name", MESSAGES)
+def test_codec_encodes_bit_for_bit_as_cantools_strict_and_its_crc(proto, name):
+    """The codec packs the application's signals on the layout and the E2E bytes itself: the
+    frame cantools makes (strict, then the profile 2 CRC), for every counter, or its error."""
+    codec = proto.codecs[name]
+    msg = codec.message
+    app = [s for s in msg.signals if s.name not in ("E2E_CRC", "E2E_Counter")]
+    base = {s.name: (s.minimum if s.minimum > 0 else 0) for s in app}
+    checked = 0
+    for s in app:
+        for i, v in enumerate(_sweep(s, n=10)):
+            values, counter = {**base, s.name: v}, i % 16
+            try:
+                ref = bytearray(msg.encode({**values, "E2E_CRC": 0, "E2E_Counter": counter},
+                                           strict=True))
+            except EncodeError:
+                with pytest.raises(EncodeError):
+                    codec.encode(values, counter)
+                continue
+            ref[0] = compute_profile2_crc(ref, codec.spec.data_ids[counter])
+            assert codec.encode(values, counter) == bytes(ref), (s.name, v, counter)
+            checked += 1
+    assert checked > 10 * len(app)
+    with pytest.raises(EncodeError):            # a counter outside its 4 bits: cantools'
+        codec.encode(base, 16)
+
+
+@pytest.mark.parametrize("name", MESSAGES)
 def test_layout_decodes_as_cantools(proto, name):
     msg = proto.codecs[name].message
     layout = PackedLayout(msg)

@@ -20,7 +20,7 @@ from typing import Any
 import can
 from cantools.database.errors import DecodeError
 
-from .fastpath import PackedLayout, profile2_crc
+from .fastpath import PackedLayout, profile2_crc, profile2_crc8
 
 from .schema import MESSAGES, MessageSpec, Schema
 
@@ -101,7 +101,11 @@ class MessageCodec:
                          for s in spec.message.signals if s.choices
                          and not _always_named(s)]
         self._data_ids = spec.data_ids
-        self._layout = (PackedLayout(spec.message, self._ranges, self._choices)
+        self._crc_of = profile2_crc8 if self.length == 8 else profile2_crc
+        # The layout packs the application's signals; the E2E ones (byte 0 the CRC, the low
+        # nibble of byte 1 the counter: the profile 2 layout the schema requires) are ours.
+        self._layout = (PackedLayout(spec.message, self._ranges, self._choices,
+                                     omit=("E2E_CRC", "E2E_Counter"))
                         if self.length == 8 and PackedLayout.eligible(spec.message) else None)
         self._tx_counter = 0
 
@@ -111,15 +115,17 @@ class MessageCodec:
 
     def encode(self, values: dict[str, Any], counter: int) -> bytes:
         """Payload with counter and CRC; raises cantools' EncodeError on a bad value."""
-        values = {**values, "E2E_CRC": 0, "E2E_Counter": counter}
         data_id = self._data_ids[counter & 0x0F]
-        packed = self._layout.encode(values) if self._layout is not None else None
+        packed = (self._layout.encode_rest(values)
+                  if self._layout is not None and 0 <= counter <= 15 else None)
         if packed is None:   # cantools: every value the layout does not take, and the errors
+            values = {**values, "E2E_CRC": 0, "E2E_Counter": counter}
             payload = bytearray(self.message.encode(values, strict=True))
             payload[0] = profile2_crc(payload, data_id)
             return bytes(payload)
         # byte 0 (E2E_CRC) is packed as 0: the CRC of bytes 1..7 goes in as an integer
-        return (packed | profile2_crc(packed.to_bytes(8, "little"), data_id)).to_bytes(
+        packed |= counter << 8
+        return (packed | profile2_crc8(packed.to_bytes(8, "little"), data_id)).to_bytes(
             8, "little")
 
     def frame(self, values: dict[str, Any], timestamp: float = 0.0) -> can.Message:
@@ -137,7 +143,7 @@ class MessageCodec:
         """Signal values of a protected payload, or the reason it is rejected."""
         if len(data) != self.length:
             return Rejection.WRONG_DLC
-        if profile2_crc(data, self._data_ids[data[1] & 0x0F]) != data[0]:
+        if self._crc_of(data, self._data_ids[data[1] & 0x0F]) != data[0]:
             return Rejection.E2E_CRC
         if self._layout is not None:   # the checks below compiled into it
             values = self._layout.decode_checked(data)

@@ -45,6 +45,14 @@ def profile2_crc(payload: bytes | bytearray, data_id: int) -> int:
     return t[c ^ data_id] ^ 0xFF
 
 
+def profile2_crc8(payload: bytes | bytearray, data_id: int) -> int:
+    """:func:`profile2_crc` of an 8-byte payload, the loop written out (the two per-cycle
+    frames: a third less than the loop)."""
+    t = CRC8_TABLE
+    return t[t[t[t[t[t[t[t[0xFF ^ payload[1]] ^ payload[2]] ^ payload[3]] ^ payload[4]]
+                         ^ payload[5]] ^ payload[6]] ^ payload[7]] ^ data_id] ^ 0xFF
+
+
 def _scaled_to_raw(conv, i: int) -> str:
     """cantools' ``numeric_scaled_to_raw`` of the conversion, written out where it is one of
     the two plain ones (identity, linear, as cantools.database.conversion writes them), else
@@ -66,12 +74,12 @@ class PackedLayout:
     (name, allowed raw values)) are compiled into :meth:`decode_checked`.
     """
 
-    def __init__(self, message: Message, ranges=(), choices=()):
+    def __init__(self, message: Message, ranges=(), choices=(), omit=()):
         self.message = message
         self.length = message.length
         self.names = frozenset(s.name for s in message.signals)
         ns: dict[str, Any] = {"NUMBER": (int, float)}
-        gets, numeric, to_raw, checks, packs = [], [], [], [], []
+        gets, numeric, to_raw, checks, packs = {}, {}, {}, {}, {}
         unpack, fields = [], []
         for i, s in enumerate(message.signals):
             conv = s.conversion
@@ -80,9 +88,10 @@ class PackedLayout:
                               else (0, mask))
             ns[f"to_raw{i}"] = conv.numeric_scaled_to_raw   # cantools' own rounding
             ns[f"scale{i}"], ns[f"offset{i}"] = conv.scale, conv.offset
-            gets.append(f"        v{i} = values[{s.name!r}]")
-            numeric.append(f"isinstance(v{i}, NUMBER)")
-            to_raw.append(f"        r{i} = {_scaled_to_raw(conv, i)}")
+            gets[i] = f"        v{i} = values[{s.name!r}]"
+            numeric[i] = f"isinstance(v{i}, NUMBER)"
+            to_raw[i] = f"        r{i} = {_scaled_to_raw(conv, i)}"
+            checks[i] = []
             # cantools' strict rule (Message._assert_signal_values_valid): the scaled value
             # within [min, max] widened by |scale|*1e-6, unless the raw value is a choice;
             # then the raw value must fit its bits (bitstruct would refuse it).
@@ -99,9 +108,9 @@ class PackedLayout:
                 if conv.choices:
                     ns[f"named{i}"] = frozenset(int(k) for k in conv.choices)
                     cond = f"r{i} not in named{i} and ({cond})"
-                checks.append(f"    if {cond}:\n        return None")
-            checks.append(f"    if not {lo_raw} <= r{i} <= {hi_raw}:\n        return None")
-            packs.append(f"(r{i} & {mask:#x}) << {s.start}")
+                checks[i].append(f"    if {cond}:\n        return None")
+            checks[i].append(f"    if not {lo_raw} <= r{i} <= {hi_raw}:\n        return None")
+            packs[i] = f"(r{i} & {mask:#x}) << {s.start}"
             # decoding: cantools' raw_to_scaled is raw * scale + offset (choices not decoded);
             # an identity conversion leaves the integer as it is
             shifted = f"(r >> {s.start}) & {mask:#x}" if s.start else f"r & {mask:#x}"
@@ -114,13 +123,24 @@ class PackedLayout:
             if not identity:
                 unpack.append(f"    x{i} = x{i} * scale{i} + offset{i}")
             fields.append(f"{s.name!r}: x{i}")
-        n = len(message.signals)
-        encode_src = "\n".join(
-            ["def encode(values):", f"    if len(values) != {n}:", "        return None",
-             "    try:", *gets, "    except KeyError:", "        return None",
-             f"    if not ({' and '.join(numeric)}):", "        return None",
-             "    try:", *to_raw, "    except (ValueError, OverflowError, TypeError):",
-             "        return None", *checks, f"    return {' | '.join(packs)}"])
+
+        def encode_source(fname: str, signals: list[int]) -> str:
+            return "\n".join(
+                [f"def {fname}(values):", f"    if len(values) != {len(signals)}:",
+                 "        return None", "    try:", *(gets[i] for i in signals),
+                 "    except KeyError:", "        return None",
+                 f"    if not ({' and '.join(numeric[i] for i in signals)}):",
+                 "        return None", "    try:", *(to_raw[i] for i in signals),
+                 "    except (ValueError, OverflowError, TypeError):", "        return None",
+                 *(c for i in signals for c in checks[i]),
+                 f"    return {' | '.join(packs[i] for i in signals) or '0'}"])
+
+        every = list(range(len(message.signals)))
+        unknown = set(omit) - self.names
+        if unknown:
+            raise ValueError(f"{message.name} has no signal {sorted(unknown)}")
+        encode_src = (encode_source("encode", every) + "\n\n" + encode_source(
+            "encode_rest", [i for i in every if message.signals[i].name not in omit]))
         index = {s.name: i for i, s in enumerate(message.signals)}
         decode_checks = []
         for name, lo, hi in ranges:
@@ -140,6 +160,9 @@ class PackedLayout:
         self.source = encode_src + "\n\n" + decode_src
         self._encode, self.decode, self.decode_checked = (ns["encode"], ns["decode"],
                                                           ns["decode_checked"])
+        # encode_rest(values) -> the payload with the ``omit`` signals 0 (their caller packs
+        # them: the codec's E2E counter and CRC), values naming every other signal exactly
+        self.encode_rest = ns["encode_rest"]
 
     @staticmethod
     def eligible(message: Message) -> bool:
