@@ -105,7 +105,7 @@ class MessageCodec:
         # The layout packs the application's signals; the E2E ones (byte 0 the CRC, the low
         # nibble of byte 1 the counter: the profile 2 layout the schema requires) are ours.
         self._layout = (PackedLayout(spec.message, self._ranges, self._choices,
-                                     omit=("E2E_CRC", "E2E_Counter"))
+                                     e2e_profile2=True)
                         if self.length == 8 and PackedLayout.eligible(spec.message) else None)
         self._tx_counter = 0
 
@@ -116,17 +116,14 @@ class MessageCodec:
     def encode(self, values: dict[str, Any], counter: int) -> bytes:
         """Payload with counter and CRC; raises cantools' EncodeError on a bad value."""
         data_id = self._data_ids[counter & 0x0F]
-        packed = (self._layout.encode_rest(values)
-                  if self._layout is not None and 0 <= counter <= 15 else None)
-        if packed is None:   # cantools: every value the layout does not take, and the errors
+        payload = (self._layout.encode_protected(values, counter, data_id)
+                   if self._layout is not None and 0 <= counter <= 15 else None)
+        if payload is None:  # cantools: every value the layout does not take, and the errors
             values = {**values, "E2E_CRC": 0, "E2E_Counter": counter}
             payload = bytearray(self.message.encode(values, strict=True))
             payload[0] = profile2_crc(payload, data_id)
             return bytes(payload)
-        # byte 0 (E2E_CRC) is packed as 0: the CRC of bytes 1..7 goes in as an integer
-        packed |= counter << 8
-        return (packed | profile2_crc8(packed.to_bytes(8, "little"), data_id)).to_bytes(
-            8, "little")
+        return payload
 
     def frame(self, values: dict[str, Any], timestamp: float = 0.0) -> can.Message:
         """The next frame of this sender: the alive counter advances by one per frame."""

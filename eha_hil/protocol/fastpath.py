@@ -65,6 +65,11 @@ def _scaled_to_raw(conv, i: int) -> str:
     return f"to_raw{i}(v{i})"
 
 
+def _shifted(name: str, shift: int) -> str:
+    """``name`` shifted right by ``shift`` bits (left where negative)."""
+    return f"({name} >> {shift})" if shift > 0 else f"({name} << {-shift})" if shift else name
+
+
 class PackedLayout:
     """Encode/decode of one message as shifts and masks of its payload taken as an integer.
 
@@ -74,13 +79,15 @@ class PackedLayout:
     (name, allowed raw values)) are compiled into :meth:`decode_checked`.
     """
 
-    def __init__(self, message: Message, ranges=(), choices=(), omit=()):
+    def __init__(self, message: Message, ranges=(), choices=(), e2e_profile2: bool = False):
         self.message = message
         self.length = message.length
         self.names = frozenset(s.name for s in message.signals)
-        ns: dict[str, Any] = {"NUMBER": (int, float)}
+        ns: dict[str, Any] = {"NUMBER": (int, float), "T": CRC8_TABLE}
         gets, numeric, to_raw, checks, packs = {}, {}, {}, {}, {}
         unpack, fields = [], []
+        # byte k of the payload: (signal index, shift of its raw value) of each signal in it
+        in_byte: list[list[tuple[int, int]]] = [[] for _ in range(message.length)]
         for i, s in enumerate(message.signals):
             conv = s.conversion
             mask = (1 << s.length) - 1
@@ -111,10 +118,14 @@ class PackedLayout:
                 checks[i].append(f"    if {cond}:\n        return None")
             checks[i].append(f"    if not {lo_raw} <= r{i} <= {hi_raw}:\n        return None")
             packs[i] = f"(r{i} & {mask:#x}) << {s.start}"
-            # decoding: cantools' raw_to_scaled is raw * scale + offset (choices not decoded);
-            # an identity conversion leaves the integer as it is
-            shifted = f"(r >> {s.start}) & {mask:#x}" if s.start else f"r & {mask:#x}"
-            unpack.append(f"    x{i} = {shifted}")
+            for k in range(s.start // 8, (s.start + s.length - 1) // 8 + 1):
+                in_byte[k].append((i, 8 * k - s.start))
+            # decoding, byte by byte (small integers: no arithmetic on a 64-bit int);
+            # cantools' raw_to_scaled is raw * scale + offset (choices not decoded); an
+            # identity conversion leaves the integer as it is
+            parts = [_shifted(f"data[{k}]", -(8 * k - s.start))
+                     for k in range(s.start // 8, (s.start + s.length - 1) // 8 + 1)]
+            unpack.append(f"    x{i} = ({' | '.join(parts)}) & {mask:#x}")
             if s.is_signed:
                 unpack.append(f"    if x{i} & {1 << (s.length - 1):#x}:\n"
                               f"        x{i} -= {1 << s.length:#x}")
@@ -136,11 +147,9 @@ class PackedLayout:
                  f"    return {' | '.join(packs[i] for i in signals) or '0'}"])
 
         every = list(range(len(message.signals)))
-        unknown = set(omit) - self.names
-        if unknown:
-            raise ValueError(f"{message.name} has no signal {sorted(unknown)}")
-        encode_src = (encode_source("encode", every) + "\n\n" + encode_source(
-            "encode_rest", [i for i in every if message.signals[i].name not in omit]))
+        encode_src = encode_source("encode", every)
+        if e2e_profile2:
+            encode_src += "\n\n" + self._protected_source(encode_source, in_byte)
         index = {s.name: i for i, s in enumerate(message.signals)}
         decode_checks = []
         for name, lo, hi in ranges:
@@ -151,7 +160,7 @@ class PackedLayout:
             i = index[name]
             ns[f"allowed{i}"] = frozenset(allowed)
             decode_checks.append(f"    if x{i} not in allowed{i}:\n        return None")
-        body = ["    r = int.from_bytes(data, 'little')", *unpack]
+        body = unpack
         result = "    return {" + ", ".join(fields) + "}"
         decode_src = "\n".join(["def decode(data):", *body, result, "",
                                 "def decode_checked(data):", *body, *decode_checks, result])
@@ -160,9 +169,35 @@ class PackedLayout:
         self.source = encode_src + "\n\n" + decode_src
         self._encode, self.decode, self.decode_checked = (ns["encode"], ns["decode"],
                                                           ns["decode_checked"])
-        # encode_rest(values) -> the payload with the ``omit`` signals 0 (their caller packs
-        # them: the codec's E2E counter and CRC), values naming every other signal exactly
-        self.encode_rest = ns["encode_rest"]
+        # encode_protected(values, counter, data_id) -> the E2E-protected payload (bytes), or
+        # None: ``values`` names every signal but E2E_CRC and E2E_Counter exactly
+        self.encode_protected = ns.get("encode_protected")
+
+    def _protected_source(self, encode_source, in_byte) -> str:
+        """``encode_protected``: the application's signals checked as :meth:`encode` checks
+        them and packed byte by byte, the counter (0..15, the caller's) in the low nibble of
+        byte 1, the profile 2 CRC of bytes 1.. and the data ID in byte 0."""
+        sig = self.message.signals
+        crc, counter = (self.message.get_signal_by_name(n) for n in ("E2E_CRC", "E2E_Counter"))
+        if (crc.start, crc.length, counter.start, counter.length) != (0, 8, 8, 4):
+            raise ValueError(f"{self.message.name} does not follow the profile 2 layout")
+        app = [i for i, s in enumerate(sig) if s.name not in ("E2E_CRC", "E2E_Counter")]
+        head = encode_source("encode_protected", app).split("\n")
+        head[0] = "def encode_protected(values, counter, data_id):"
+        lines = head[:-1]
+        lines += [f"    r{i} &= {(1 << sig[i].length) - 1:#x}" for i in app if sig[i].is_signed]
+        for k in range(1, self.length):
+            parts = [_shifted(f"r{i}", shift) for i, shift in in_byte[k] if i in app]
+            if k == 1:
+                parts.insert(0, "counter")
+            expr = f"({' | '.join(parts)}) & 0xff" if parts else "0"
+            lines.append(f"    b{k} = {expr}")
+        c = "0xFF"
+        for k in range(1, self.length):
+            c = f"T[{c} ^ b{k}]"
+        lines.append(f"    return bytes((T[{c} ^ data_id] ^ 0xFF, "
+                     + ", ".join(f"b{k}" for k in range(1, self.length)) + "))")
+        return "\n".join(lines)
 
     @staticmethod
     def eligible(message: Message) -> bool:
