@@ -4,15 +4,17 @@ Absolute figures on a shared machine move by tens of percent from one minute to 
 is compared (the fast codec against cantools, our scheduler against the naive loop) is measured
 side by side in the same run, and the machine's load at the start is part of the result.
 
-- ``cycle_us``: the gateway cycle (drain, decode, E2E and sample checks, observer, controller,
-  encode, send, record) as the gateway times it itself, over a lock-step run on the virtual bus.
+- ``cycle_us``: the gateway cycle (drain, decode, E2E and sample checks, supervisor and its
+  model, observer, controller, encode, send; the record after it is not in it) as the gateway
+  times it itself, over a lock-step run on the virtual bus.
 - ``cycle_parts_us``: pieces of that cycle alone, each the median of many calls, next to what
   they replace (cantools' CRC, strict encode and decode) and the controller step (ESO and
   backstepping, ``eha_hil.control``) alone.
 - ``lateness_us``: 1 kHz loops doing nothing, how late each wakes: ``naive`` (``time.sleep`` to
   absolute deadlines, default timer slack), ``ours`` (:func:`~eha_hil.scheduler.run_fixed_rate`
   with the clock settings ``run`` uses), ``ours_rt`` (the same under SCHED_FIFO, pinned to the
-  last core, spinning the last ``RT_SPIN_S``; null where the kernel refuses SCHED_FIFO).
+  last core, spinning the last ``RT_SPIN_S``; null where the kernel refuses SCHED_FIFO), taking
+  turns in slices of ``SLICE_S`` so that all three see the same load (:func:`lateness`).
 - ``lockstep_x_realtime``, ``simulate_x_realtime``: simulated seconds per wall second.
 """
 
@@ -34,6 +36,7 @@ from eha_hil.scheduler import run_fixed_rate, timer_slack_ns
 
 RT_PRIORITY = 50
 RT_SPIN_S = 0.0002
+SLICE_S = 0.25           # the lateness loops take turns in slices this long
 
 
 def machine() -> dict:
@@ -221,18 +224,52 @@ def _realtime(fn: Callable[[], np.ndarray]) -> tuple[np.ndarray | None, str]:
 
 
 def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
+    """The three loops side by side: ``seconds`` each, run in turn in slices of ``SLICE_S``
+    (the order rotating), so that each sees the same minutes of the host.
+
+    On a shared machine the load changes from one second to the next; a p99 is the 1 % worst
+    wake-ups, which one burst of another process's work decides. Run one after the other for
+    whole seconds each, the same two loops gave p99 ratios from 0.2 to 4.7 (the ratio 1.96 the
+    bench printed twice was of that kind); in turn, each loop sees the same bursts."""
     period = gw_cfg.timing.period
     n = int(round(seconds / period))
-    out = {}
-    out["naive"] = _us(_in_thread(lambda: _naive_loop(period, n, time.monotonic() + 0.01)))
-    out["ours"] = _us(_in_thread(lambda: _ours_loop(period, n, time.monotonic() + 0.01,
-                                                    gw_cfg.timing.spin_s)))
-    late, how = _in_thread(lambda: _realtime(
-        lambda: _ours_loop(period, n, time.monotonic() + 0.01, RT_SPIN_S)))
-    out["ours_rt"] = None if late is None else _us(late)
+    slices = max(1, int(round(seconds / SLICE_S)))
+    sizes = [n // slices + (i < n % slices) for i in range(slices)]
+    spin = gw_cfg.timing.spin_s
+
+    def naive(k):
+        return _naive_loop(period, k, time.monotonic() + 0.01)
+
+    def ours(k):
+        return _ours_loop(period, k, time.monotonic() + 0.01, spin)
+
+    def ours_rt(k):
+        return _realtime(lambda: _ours_loop(period, k, time.monotonic() + 0.01, RT_SPIN_S))
+
+    got: dict[str, list[np.ndarray]] = {"naive": [], "ours": [], "ours_rt": []}
+    how, order = "", ["naive", "ours", "ours_rt"]
+    for i, k in enumerate(sizes):
+        for name in order[i % 3:] + order[:i % 3]:
+            if name == "naive":
+                got[name].append(_in_thread(lambda: naive(k)))
+            elif name == "ours":
+                got[name].append(_in_thread(lambda: ours(k)))
+            elif i == 0 or got["ours_rt"]:           # once refused, not asked again
+                late, how = _in_thread(lambda: ours_rt(k))
+                if late is not None:
+                    got[name].append(late)
+    out = {name: _late_figures(np.concatenate(v), period) if v else None
+           for name, v in got.items()}
     out["settings"] = {"rate_hz": gw_cfg.timing.rate_hz, "seconds_each": seconds,
-                       "ours_spin_s": gw_cfg.timing.spin_s, "ours_timer_slack_ns": 1,
-                       "ours_rt": how}
+                       "slices_each": slices, "slice_s": seconds / slices,
+                       "ours_spin_s": spin, "ours_timer_slack_ns": 1, "ours_rt": how}
+    return out
+
+
+def _late_figures(late: np.ndarray, period: float) -> dict:
+    out = _us(late)
+    # the deadlines a host stall put beyond a whole period: where the p99 of a shared host lies
+    out["beyond_period_pct"] = float(np.mean(late > period) * 100.0)
     return out
 
 
@@ -252,14 +289,16 @@ def simulate_speed(duration: float) -> dict:
 
 
 ABOUT = {
-    "cycle_us": "gateway cycle as the gateway times it (drain .. record), lock-step run on the "
-                "virtual bus; p50/p99 over n cycles",
+    "cycle_us": "gateway cycle as the gateway times it (drain .. send; the record after it is "
+                "not in it), lock-step run on the virtual bus; p50/p99 over n cycles",
     "cycle_parts_us": "median time of one call of each piece alone, next to the cantools call "
                       "it replaces; control_step_*: the observer and control law alone",
     "lateness_us": "1 kHz loop doing nothing, wake-up minus deadline per deadline: naive = "
                    "time.sleep to absolute deadlines; ours = eha_hil.scheduler with the "
                    "settings run uses; ours_rt = the same with SCHED_FIFO, one core and spin "
-                   "(null where refused); a deadline ours skipped counts as late as the wake-up",
+                   "(null where refused); a deadline ours skipped counts as late as the wake-up; "
+                   "the three take turns in slices (settings.slices_each), so that each sees "
+                   "the same load; beyond_period_pct: deadlines more than a period late",
     "lockstep_x_realtime": "simulated seconds per wall second of a lock-step run, start-up "
                            "(schema, stability check) included",
     "simulate_x_realtime": "simulated seconds per wall second of eha-hil simulate (see "
@@ -327,13 +366,14 @@ def report(r: dict) -> str:
         f"x{q['encode_cantools_over_ours']:.1f}, decode x{q['decode_cantools_over_ours']:.1f}; "
         f"control step = {q['control_step_share_of_cycle'] * 100:.0f} % of the cycle",
         "",
-        f"1 kHz loop lateness, {lat['settings']['seconds_each']:g} s each "
-        f"(p50 / p99 / max, us):",
+        f"1 kHz loop lateness, {lat['settings']['seconds_each']:g} s each in "
+        f"{lat['settings']['slices_each']} turns (p50 / p99 / max us, % beyond a period):",
     ]
     for k in ("naive", "ours", "ours_rt"):
         v = lat[k]
         lines.append(f"    {k:8s} " + ("null: " + lat["settings"]["ours_rt"] if v is None else
-                                       f"{v['p50']:8.1f} {v['p99']:8.1f} {v['max']:8.1f}"))
+                                       f"{v['p50']:8.1f} {v['p99']:8.1f} {v['max']:8.1f} "
+                                       f"{v['beyond_period_pct']:6.2f} %"))
     lines += [
         f"  ours_rt: {lat['settings']['ours_rt']}",
         f"  p99 ours/naive = {q['lateness_p99_ours_over_naive']:.2f}"

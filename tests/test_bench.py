@@ -44,3 +44,37 @@ def test_a_bad_config_is_refused_with_exit_2(tmp_path, capsys):
     bad.write_text("[timing]\nspin_s = -1\n")
     assert main(["bench", "--quick", "--config", str(bad)]) == 2
     assert "spin_s" in capsys.readouterr().err
+
+
+def test_lateness_loops_take_turns_and_cover_every_deadline(monkeypatch):
+    """The three loops run in turn, slice by slice with the order rotating, so that a burst of
+    the host's load falls on each alike; together the slices are every deadline of each."""
+    import numpy as np
+
+    from eha_hil import bench
+
+    calls = []
+
+    def fake(kind):
+        def loop(period, n, t0, *spin):
+            calls.append((kind, n))
+            return np.full(n, 2e-3 if kind == "ours" else 1e-4)
+        return loop
+
+    monkeypatch.setattr(bench, "_naive_loop", fake("naive"))
+    monkeypatch.setattr(bench, "_ours_loop", fake("ours"))
+
+    def realtime(fn):
+        calls.append(("rt", 0))
+        return fn(), "granted"
+
+    monkeypatch.setattr(bench, "_realtime", realtime)
+    lat = bench.lateness(GatewayConfig(), 1.0)
+    assert lat["settings"]["slices_each"] == 4
+    turns = " ".join(k for k, _ in calls).replace("rt ours", "ours_rt").split()
+    assert turns == ["naive", "ours", "ours_rt", "ours", "ours_rt", "naive",
+                     "ours_rt", "naive", "ours", "naive", "ours", "ours_rt"]
+    assert [n for k, n in calls if k != "rt"] == [250] * 12
+    for name in ("naive", "ours", "ours_rt"):
+        assert lat[name]["n"] == 1000
+    assert lat["ours"]["beyond_period_pct"] == 100.0 and lat["naive"]["beyond_period_pct"] == 0.0
