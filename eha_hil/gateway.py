@@ -309,7 +309,10 @@ class Gateway:
             self.state = _WAIT_FEEDBACK
         self._faulted_at_entry = self.state == _FAULT
         self._estimates = None
-        self._count_skipped(t)
+        t_prev = self._t_prev
+        if t_prev is not None and (t - t_prev) / self.ts >= 1.5:   # a deadline was skipped
+            self._count_skipped(t)
+        self._t_prev = t
         # receive
         bus_deadline = (bus_now - lateness) if bus_now is not None else t
         sample = self._receive(t, bus_deadline)

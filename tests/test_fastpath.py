@@ -189,3 +189,24 @@ def test_frames_carry_the_counter_and_a_crc_cantools_accepts(proto):
         assert frame.data[0] == compute_profile2_crc(bytes(frame.data),
                                                      codec.spec.data_ids[k % 16])
         assert codec.decode(frame.data)["Position"] == pytest.approx(1e-4 * k, abs=1e-7)
+
+
+def test_frames_are_messages_with_can_defaults_and_copies_share_the_payload(proto):
+    """A codec frame is the can.Message python-can would make of it; its deepcopy (what the
+    virtual bus hands each receiver) equals it in every field and shares the bytes."""
+    import copy
+
+    import can
+
+    frame = proto.speed_cmd.frame({"Enable": 1, "MotorSpeedCmd": 2.5, "GwCycle": 9}, 1.25)
+    ref = can.Message(arbitration_id=proto.speed_cmd.frame_id, data=frame.data,
+                      is_extended_id=False, timestamp=1.25)
+    assert isinstance(frame, can.Message) and type(frame.data) is bytes
+    fields = [s for s in can.Message.__slots__ if s != "__weakref__"]
+    assert {s: getattr(frame, s) for s in fields} == {s: getattr(ref, s) for s in fields}
+    frame.channel = "eha-x"
+    dup = copy.deepcopy(frame)
+    assert dup is not frame and type(dup) is type(frame) and dup.data is frame.data
+    assert {s: getattr(dup, s) for s in fields} == {s: getattr(frame, s) for s in fields}
+    dup.timestamp, dup.is_rx = 9.0, False              # what the virtual bus sets on its copy
+    assert frame.timestamp == 1.25 and frame.is_rx

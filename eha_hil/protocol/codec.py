@@ -54,6 +54,25 @@ class Frame(can.Message):
 
     __slots__ = ()
 
+    @staticmethod
+    def standard(arbitration_id: int, data: bytes, timestamp: float) -> "Frame":
+        """A data frame with an 11-bit identifier: ``can.Message``'s defaults for the rest,
+        set without its constructor's keyword handling (once per frame sent)."""
+        new = _new_frame(Frame)
+        new.timestamp = timestamp
+        new.arbitration_id = arbitration_id
+        new.is_extended_id = False
+        new.is_remote_frame = False
+        new.is_error_frame = False
+        new.channel = None
+        new.dlc = len(data)
+        new.data = data
+        new.is_fd = False
+        new.is_rx = True
+        new.bitrate_switch = False
+        new.error_state_indicator = False
+        return new
+
     def __deepcopy__(self, memo: dict | None) -> "Frame":
         new = _new_frame(Frame)
         new.timestamp = self.timestamp
@@ -129,12 +148,9 @@ class MessageCodec:
         """The next frame of this sender: the alive counter advances by one per frame."""
         data = self.encode(values, self._tx_counter)
         self._tx_counter = (self._tx_counter + 1) & 0x0F
-        msg = Frame(arbitration_id=self.frame_id, dlc=len(data), is_extended_id=False,
-                    timestamp=timestamp)
         # Immutable data: a sent frame cannot change afterwards, and the copy that python-can's
         # virtual bus makes for every receiver shares it (Frame).
-        msg.data = data
-        return msg
+        return Frame.standard(self.frame_id, data, timestamp)
 
     def decode(self, data: bytes | bytearray) -> dict[str, float] | Rejection:
         """Signal values of a protected payload, or the reason it is rejected."""

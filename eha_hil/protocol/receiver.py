@@ -12,6 +12,7 @@ the good frame after it.
 
 from __future__ import annotations
 
+import functools
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -26,6 +27,10 @@ class Received(NamedTuple):
     values: dict
     timestamp: float
     msg: can.Message
+
+
+# Received(...) through its generated __new__ is a Python call per frame; _make's tuple.__new__
+_received = functools.partial(tuple.__new__, Received)
 
 
 @dataclass
@@ -89,7 +94,7 @@ class FrameReceiver:
             if verdict is not None:
                 return self._reject(name, verdict)
         self.accepted[name] += 1
-        return Received(name, decoded, msg.timestamp, msg)
+        return _received((name, decoded, msg.timestamp, msg))
 
     def _check_counter(self, name: str, counter: int) -> Rejection | None:
         last, jump = self._last_counter[name], self._jump_counter[name]
