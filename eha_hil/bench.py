@@ -11,10 +11,11 @@ side by side in the same run, and the machine's load at the start is part of the
   they replace (cantools' CRC, strict encode and decode) and the controller step (ESO and
   backstepping, ``eha_hil.control``) alone.
 - ``lateness_us``: 1 kHz loops doing nothing, how late each wakes: ``naive`` (``time.sleep`` to
-  absolute deadlines, default timer slack), ``ours`` (:func:`~eha_hil.scheduler.run_fixed_rate`
-  with the clock settings ``run`` uses), ``ours_rt`` (the same under SCHED_FIFO, pinned to the
-  last core, spinning the last ``RT_SPIN_S``; null where the kernel refuses SCHED_FIFO), taking
-  turns in slices of ``SLICE_S`` so that all three see the same load (:func:`lateness`).
+  absolute deadlines, default timer slack and time slice), ``ours``
+  (:func:`~eha_hil.scheduler.run_fixed_rate` with the clock settings ``run`` uses: 1 ns timer
+  slack, 0.1 ms time slice), ``ours_rt`` (the same under SCHED_FIFO, pinned to the last core,
+  spinning the last ``RT_SPIN_S``; null where the kernel refuses SCHED_FIFO), taking turns in
+  slices of ``SLICE_S`` so that all three see the same load (:func:`lateness`).
 - ``lockstep_x_realtime``, ``simulate_x_realtime``: simulated seconds per wall second.
 """
 
@@ -32,7 +33,7 @@ import numpy as np
 from eha_hil import realtime
 from eha_hil.clock import MonotonicClock
 from eha_hil.gateway import GatewayConfig
-from eha_hil.scheduler import run_fixed_rate, timer_slack_ns
+from eha_hil.scheduler import run_fixed_rate, short_slice, time_slice_ns, timer_slack_ns
 
 RT_PRIORITY = 50
 RT_SPIN_S = 0.0002
@@ -262,8 +263,14 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
            for name, v in got.items()}
     out["settings"] = {"rate_hz": gw_cfg.timing.rate_hz, "seconds_each": seconds,
                        "slices_each": slices, "slice_s": seconds / slices,
-                       "ours_spin_s": spin, "ours_timer_slack_ns": 1, "ours_rt": how}
+                       "ours_spin_s": spin, "ours_timer_slack_ns": 1,
+                       "ours_time_slice_ns": _granted_slice(), "ours_rt": how}
     return out
+
+
+def _granted_slice() -> int | None:
+    """The time slice the scheduler's thread gets (None: the kernel took no request)."""
+    return _in_thread(lambda: time_slice_ns() if short_slice() else None)
 
 
 def _late_figures(late: np.ndarray, period: float) -> dict:
@@ -295,7 +302,8 @@ ABOUT = {
                       "it replaces; control_step_*: the observer and control law alone",
     "lateness_us": "1 kHz loop doing nothing, wake-up minus deadline per deadline: naive = "
                    "time.sleep to absolute deadlines; ours = eha_hil.scheduler with the "
-                   "settings run uses; ours_rt = the same with SCHED_FIFO, one core and spin "
+                   "settings run uses (settings: timer slack, time slice); ours_rt = the same "
+                   "with SCHED_FIFO, one core and spin "
                    "(null where refused); a deadline ours skipped counts as late as the wake-up; "
                    "the three take turns in slices (settings.slices_each), so that each sees "
                    "the same load; beyond_period_pct: deadlines more than a period late",

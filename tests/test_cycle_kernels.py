@@ -80,4 +80,5 @@ def test_model_predict_and_correct_follow_the_numpy_reference():
     assert len(got) == len(want) == 999
     for g, w in zip(got, want):
         assert np.allclose(g, w, rtol=1e-12, atol=1e-12 * np.abs(w).max())
-    assert np.allclose(model.estimate, want_final, rtol=1e-12, atol=1e-12 * np.abs(want_final).max())
+    assert np.allclose(model.estimate, want_final, rtol=1e-12,
+                       atol=1e-12 * np.abs(want_final).max())
