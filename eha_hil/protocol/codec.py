@@ -135,8 +135,9 @@ class MessageCodec:
     def encode(self, values: dict[str, Any], counter: int) -> bytes:
         """Payload with counter and CRC; raises cantools' EncodeError on a bad value."""
         data_id = self._data_ids[counter & 0x0F]
-        payload = (self._layout.encode_protected(values, counter, data_id)
-                   if self._layout is not None and 0 <= counter <= 15 else None)
+        protected = self._layout.encode_protected if self._layout is not None else None
+        payload = (protected(values, counter, data_id)
+                   if protected is not None and 0 <= counter <= 15 else None)
         if payload is None:  # cantools: every value the layout does not take, and the errors
             values = {**values, "E2E_CRC": 0, "E2E_Counter": counter}
             payload = bytearray(self.message.encode(values, strict=True))

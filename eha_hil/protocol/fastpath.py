@@ -7,8 +7,10 @@ replays what cantools does, for the messages it can replay exactly:
   import from ``crccheck.crc.Crc8Autosar``, the very routine behind
   ``cantools.autosar.compute_profile2_crc``: one table lookup per byte instead of eight shifts.
 - :class:`PackedLayout`, a message whose signals are all little-endian integers in at most 8
-  bytes (both per-cycle messages): the payload as one integer, each signal a shift and a mask,
-  scaled with the signal's own cantools conversion, range-checked by cantools' own rule.
+  bytes (all five of the schema): each signal packed into and taken out of the payload byte
+  by byte, shifts and masks of small integers, scaled with the signal's own cantools
+  conversion, range-checked by cantools' own rule; for an E2E profile 2 message the counter and
+  the CRC written by the same generated function.
   Anything it is not sure to encode exactly as cantools does (a value outside the DBC range, a
   choice name, a missing or unknown signal, NaN) it hands back to cantools, which raises its
   usual error: the checks are cantools', the fast path only skips its bookkeeping.
@@ -71,7 +73,7 @@ def _shifted(name: str, shift: int) -> str:
 
 
 class PackedLayout:
-    """Encode/decode of one message as shifts and masks of its payload taken as an integer.
+    """Encode/decode of one message as shifts and masks of its signals' raw values.
 
     The two functions are generated at load for the message's signals (as ``namedtuple`` and
     ``dataclasses`` generate theirs): no loop over signals, no per-signal tuple unpacking.
@@ -148,8 +150,9 @@ class PackedLayout:
 
         every = list(range(len(message.signals)))
         encode_src = encode_source("encode", every)
-        if e2e_profile2:
-            encode_src += "\n\n" + self._protected_source(encode_source, in_byte)
+        protected = self._protected_source(encode_source, in_byte) if e2e_profile2 else None
+        if protected is not None:
+            encode_src += "\n\n" + protected
         index = {s.name: i for i, s in enumerate(message.signals)}
         decode_checks = []
         for name, lo, hi in ranges:
@@ -173,15 +176,20 @@ class PackedLayout:
         # None: ``values`` names every signal but E2E_CRC and E2E_Counter exactly
         self.encode_protected = ns.get("encode_protected")
 
-    def _protected_source(self, encode_source, in_byte) -> str:
+    def _protected_source(self, encode_source, in_byte) -> str | None:
         """``encode_protected``: the application's signals checked as :meth:`encode` checks
         them and packed byte by byte, the counter (0..15, the caller's) in the low nibble of
-        byte 1, the profile 2 CRC of bytes 1.. and the data ID in byte 0."""
+        byte 1, the profile 2 CRC of bytes 1.. and the data ID in byte 0; None for a message
+        not laid out so (the codec then encodes it through cantools)."""
         sig = self.message.signals
-        crc, counter = (self.message.get_signal_by_name(n) for n in ("E2E_CRC", "E2E_Counter"))
-        if (crc.start, crc.length, counter.start, counter.length) != (0, 8, 8, 4):
-            raise ValueError(f"{self.message.name} does not follow the profile 2 layout")
+        try:
+            crc, counter = (self.message.get_signal_by_name(n)
+                            for n in ("E2E_CRC", "E2E_Counter"))
+        except KeyError:
+            return None
         app = [i for i, s in enumerate(sig) if s.name not in ("E2E_CRC", "E2E_Counter")]
+        if (crc.start, crc.length, counter.start, counter.length) != (0, 8, 8, 4) or not app:
+            return None
         head = encode_source("encode_protected", app).split("\n")
         head[0] = "def encode_protected(values, counter, data_id):"
         lines = head[:-1]
