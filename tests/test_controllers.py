@@ -92,8 +92,10 @@ def test_design_rule():
     p1, p2 = design_for_rate(1000.0), design_for_rate(2000.0)
     for p, fs in ((p1, 1000.0), (p2, 2000.0)):
         assert p.eso.wo == 450.0 and p.eso.k1 == p.eso.k2 == p.eso.k3 == pytest.approx(80.0)
-        assert (p.eso.k3 + p.eso.kd_max) / fs == pytest.approx(0.65)
-        assert p.eso.observer == "discrete"
+        assert p.eso.observer == "discrete" and p.eso.limited_damping_rest
+    # the e3 loop at the cap: 0.65 of the rate, and no more than 1080/s (the command limits)
+    assert (p1.eso.k3 + p1.eso.kd_max) / 1000.0 == pytest.approx(0.65)
+    assert p2.eso.k3 + p2.eso.kd_max == pytest.approx(1080.0)
     assert design_for_rate(500.0).eso.wo == pytest.approx(225.0)   # wo*Ts capped at 0.45
 
 

@@ -92,3 +92,35 @@ def test_check_covers_the_whole_range_of_the_damping_gain():
     assert min(kds) == pytest.approx(eso.damping_gain(0.0, 0.0))
     assert max(kds) == pytest.approx(eso.kd_max)
     assert not math.isinf(max(kds))
+
+
+@pytest.mark.parametrize("preset, rate", [("1khz", 1000.0), ("2khz", 2000.0),
+                                          ("2khz-basic", 2000.0)])
+def test_rate_presets_come_to_rest_after_a_step_with_the_bulk_modulus_at_1_5(preset, rate):
+    # The defect: kd2*|d| drove the damping to its cap while the command was at its limits, and
+    # with the real input gain x1.5 the loop locked into +-300 rad/s, 730 um peak to peak.
+    r = simulate(_cfg(gains=preset, rate_hz=rate, scenario="step", duration=2.5,
+                      plant=PlantConfig.preset("paper", beta=1.5 * 1.8e9)))
+    late = r.t >= 1.5
+    assert np.ptp(r.xp[late]) < 10e-6
+    assert np.max(np.abs(r.command[late])) < 50.0
+
+
+def test_large_signal_probe_refuses_the_limit_cycle_the_linearisation_misses():
+    import dataclasses
+
+    from eha_hil.control.factory import check_loop
+    from eha_hil.control.stability import hydraulic_plant
+    from sim_target.plant import EHAPlant
+
+    base = PRESETS["2khz"]
+    old = dataclasses.replace(base, name="old", eso=dataclasses.replace(
+        base.eso, limited_damping_rest=False, kd_max=0.65 * 2000.0 - 80.0, kd2=1.22))
+    cfg = _cfg(rate_hz=2000.0)
+    hydraulic = hydraulic_plant(*EHAPlant(cfg.plant).linearise(0.0))
+    for preset, expected in ((old, False), (base, True)):
+        report = check_loop("eso", preset, 2000.0, cfg.g0, 0.0, cfg.limits, hydraulic)
+        assert report.spectral_radius < 1.0           # the linearisation sees no difference
+        assert report.stable is expected, report.summary()
+    assert "limit cycle" in check_loop("eso", old, 2000.0, cfg.g0, 0.0, cfg.limits,
+                                       hydraulic).summary()

@@ -22,6 +22,18 @@ With kd frozen and perfect estimates the tracking errors obey a triangular syste
 
 and is capped at ``kd_max``: a sampled loop tolerates ``(k3 + kd)*Ts`` only up to a bound (the
 preset design rule in :mod:`eha_hil.control.gains` says which).
+
+Damping while limited (option ``limited_damping_rest``, on in the rate presets)
+    While the last command was cut by the limits (speed or slew rate), the damping gain is
+    taken with the disturbance part at rest (``d = 0``). Why: the disturbance estimate of a
+    saturated loop is large (the command the loop wanted is not what moves the piston), so
+    ``kd2*|d|`` drove kd to its cap exactly when the command could not follow it. With a real
+    input gain above ``g0`` (bulk modulus x1.5) the loop then locked into a limit cycle between
+    the limits (+-300 rad/s, 62 Hz, 730 um peak to peak after a 10 mm step) that no frozen-gain
+    linearisation shows: the limits are open there. The same anti-windup reasoning as for the
+    observer (it sees the limited command): a gain acting on a command that is not sent only
+    stores trouble. The large-signal part of the stability check
+    (:func:`eha_hil.control.stability.large_signal_probe`) is what catches the limit cycle.
 """
 
 from __future__ import annotations
@@ -64,6 +76,7 @@ class ESOGains:
     command_filter_hz: float = 0.0   # first-order command low-pass while moving [Hz] (0: none)
     innovation_deadband: float = 0.0  # ESO innovation within +-this is quantisation [m] (0: off)
     kd2_moving: float | None = None   # kd2 while the reference moves (None: kd2 always)
+    limited_damping_rest: bool = False  # kd with d = 0 while the command is cut by the limits
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
@@ -127,12 +140,14 @@ class ESOBacksteppingController(PositionController):
         # Share of the step towards the law's command each period (1: no filter).
         self._filter_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * ts) if fc > 0 else 1.0
         self._forced_moving: bool | None = None
+        self._limited = False   # the last command was cut by the limits
 
     def reset(self, y0: float, u0: float = 0.0) -> None:
         self.observer.reset(y0, u0)
         self.last_command = u0
         self.kd = self.gains.damping_gain(0.0, -self.g0 * u0)
         self.unlimited_command = u0
+        self._limited = False
 
     def law(self, xhat, ref: RefSample, known_jerk: float = 0.0) -> tuple[float, float]:
         """Eq. 28: the unlimited command and the damping gain used.
@@ -151,7 +166,11 @@ class ESOBacksteppingController(PositionController):
         x2d_ddot = -k1 * (x3 - r2) + r3
         x3d_dot = -k2 * (x3 - x2d_dot) + x2d_ddot
         moving = _moving(ref) if self._forced_moving is None else self._forced_moving
-        kd = g.damping_gain(e1, d, moving) if self._frozen_kd is None else self._frozen_kd
+        if self._frozen_kd is not None:
+            kd = self._frozen_kd
+        else:
+            kd = g.damping_gain(e1, 0.0 if self._limited and g.limited_damping_rest else d,
+                                moving)
         return (-(g.k3 + kd) * e3 + x3d_dot - d - known_jerk) / self.g0, kd
 
     def step(self, y: float | None, ref: RefSample, age: float = 0.0) -> float:
@@ -168,6 +187,7 @@ class ESOBacksteppingController(PositionController):
             # leaves no margin at one period of delay.
             w = self.last_command + self._filter_alpha * (w - self.last_command)
         u = self._limit(w, float(xhat[0]))
+        self._limited = u != w
         # The observer's input is the command plus the known jerk in command units: it
         # predicts with both, so its d estimates only what the model misses.
         self.observer.commit(u + known / self.g0)

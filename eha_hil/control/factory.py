@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from .backstepping import ESOBacksteppingController
 from .base import PositionController
 from .gains import PRESETS, GainPreset, preset_for
 from .limits import CommandLimits
 from .pid import PIDController
-from .stability import LinearPlant, StabilityReport, assess, chain_plant
+from .stability import LinearPlant, StabilityReport, assess, assess_large_signal, chain_plant
 
 CONTROLLERS = ("eso", "pid")
 
@@ -50,10 +52,17 @@ def check_plants(kind: str, g0: float, hydraulic: LinearPlant | None) -> list[Li
 def check_loop(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay: float,
                limits: CommandLimits, hydraulic: LinearPlant | None,
                model_delay: float | None = None, sample_age: float = 0.0) -> StabilityReport:
-    """Spectral radius of this configuration's loop (does not raise)."""
+    """Spectral radius of this configuration's loop (does not raise); for the ESO loops of
+    the rate designs also the large-signal probe, on the hydraulic model when there is one."""
     controller = make_controller(kind, preset, rate_hz, g0, limits,
                                  delay if model_delay is None else model_delay)
-    return assess(controller, check_plants(kind, g0, hydraulic), delay, sample_age)
+    plants = check_plants(kind, g0, hydraulic)
+    report = assess(controller, plants, delay, sample_age)
+    if kind == "eso" and preset.rate_hz is not None:
+        undelayed = make_controller(kind, preset, rate_hz, g0, limits, 0.0)
+        report = dataclasses.replace(report, large_signal=assess_large_signal(
+            controller, undelayed, plants[-1], delay, sample_age))
+    return report
 
 
 def require_stable(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay: float,

@@ -51,6 +51,13 @@ DAMPING_D_AT_CAP = 1000.0     # m/s^3: kd reaches its cap at this lumped disturb
 # hydraulic mode in the loop the bound drops to about 0.8. 0.65 keeps a margin at every delay up
 # to one sample; the stability check verifies the loop over the whole range of kd up to the cap.
 DAMPING_CAP_TS = 0.65
+# ... and (k3 + kd_max) <= 1080/s whatever the rate: the drive's speed and slew limits
+# (CommandLimits), not the rate, bound what a faster e3 loop can do. With the rate bound alone
+# the 2 kHz cap was 1300/s; beside the limits and a real input gain 1.5x g0 its step response
+# was the edge of the large-signal check (a limit cycle before the damping rule below, and 6.7 %
+# step overshoot with it); at 1080/s every figure of 2 kHz is at least that of 1 kHz
+# (docs/control-quality.md). At 1 kHz the rate bound (650/s) is the smaller one.
+DAMPING_CAP_MAX = 1080.0      # 1/s
 # Quantisation-aware update (issue 12): an innovation within half the 1 um encoder count of
 # plant-spec.md is what the quantiser hides, not news about the state; correcting with it is
 # what put 2 rad/s of content above 20 Hz on the command. Sine HF 2.07 -> 1.1 rad/s with the
@@ -86,10 +93,13 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
     fs = rate_hz
     wo = min(OBSERVER_WO_MAX, OBSERVER_WO_TS_MAX * fs)
     k = wo / BACKSTEPPING_WO_OVER_K
-    kd_max = DAMPING_CAP_TS * fs - k      # > 0 at every rate: k <= 0.08*fs
+    kd_max = min(DAMPING_CAP_TS * fs, DAMPING_CAP_MAX) - k   # > 0 at every rate: k <= 0.08*fs
+    # limited_damping_rest: the d part of kd off while the limits cut the command (see
+    # eha_hil.control.backstepping); without it a real input gain 1.5x g0 limit-cycles.
     eso = ESOGains(observer="discrete", wo=wo, k1=k, k2=k, k3=k,
                    kd1=DAMPING_KD1, nu1=DAMPING_NU1, kd2=kd_max / DAMPING_D_AT_CAP, nu2=1.0,
-                   kd_max=kd_max, damping="sqrt", innovation_deadband=INNOVATION_DEADBAND)
+                   kd_max=kd_max, damping="sqrt", innovation_deadband=INNOVATION_DEADBAND,
+                   limited_damping_rest=True)
     name = f"{rate_hz / 1000:g}khz" if rate_hz % 1000 == 0 else f"{rate_hz:g}hz"
     if variant == "":
         return GainPreset(name, eso, PAPER.pid, rate_hz,

@@ -20,10 +20,27 @@ Plant models:
 
 The nonlinear damping gain is frozen at several values over its range and the worst point counts.
 A frozen-gain check is a necessary condition for the time-varying loop, not a proof.
+
+Large-signal probe (:func:`large_signal_probe`, the rate presets' ESO loops). The linearisation
+opens the command limits, and a loop can be stable about rest yet lock into a limit cycle
+between the limits once a large step drives it there: the nonlinear damping gain rises with the
+disturbance estimate, which is large while the command is cut, and a real input gain above
+``g0`` does the rest. Found so on the 1 and 2 kHz presets with the bulk modulus at x1.5 (+-300
+rad/s, 730 um peak to peak after a 10 mm step; the frozen-gain radius stayed 0.99). The probe
+runs the controller itself, limits on, against the sampled plant model, steps it by
+``PROBE_STEP`` and requires the second half of ``PROBE_DURATION`` to be at rest: no command at
+a limit and the position within ``PROBE_RESIDUAL`` of the step. Like tools/robustness.py it
+varies one thing at a time: the input gain over ``INPUT_GAIN_RANGE`` (what the bulk modulus, a
+held chamber or a drive's gain changes) without delay, and the loop's own delay and sample age
+at the nominal gain. Both together are not covered: the 1 kHz presets limit-cycle with the
+input gain x1.25-1.5 and a delay of 0.5-1 period (2 kHz does not; docs/control-quality.md).
+It is a test at points, not a proof; a loop it passes may still limit-cycle elsewhere.
 """
 
 from __future__ import annotations
 
+import copy
+import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
 
@@ -112,10 +129,24 @@ class LoopPoint:
 
 
 @dataclass(frozen=True)
+class LargeSignalPoint:
+    plant: str
+    input_gain: float           # real input gain over the model's
+    delay_s: float              # from the sample to the command acting
+    residual_pp: float          # position peak to peak over the second half [m]
+    limited: bool               # a command at a limit in the second half
+
+    @property
+    def settled(self) -> bool:
+        return not self.limited and self.residual_pp <= PROBE_RESIDUAL * PROBE_STEP
+
+
+@dataclass(frozen=True)
 class StabilityReport:
     rate_hz: float
     delay_s: float
     points: tuple[LoopPoint, ...] = field(default_factory=tuple)
+    large_signal: tuple[LargeSignalPoint, ...] = field(default_factory=tuple)
 
     @property
     def worst(self) -> LoopPoint:
@@ -127,13 +158,21 @@ class StabilityReport:
 
     @property
     def stable(self) -> bool:
-        return self.spectral_radius < 1.0
+        return self.spectral_radius < 1.0 and all(p.settled for p in self.large_signal)
 
     def summary(self) -> str:
         w = self.worst
         verdict = "stable" if self.stable else "UNSTABLE"
-        return (f"{verdict}: spectral radius {w.spectral_radius:.4f} (worst: {w.plant} plant, "
+        text = (f"{verdict}: spectral radius {w.spectral_radius:.4f} (worst: {w.plant} plant, "
                 f"{w.operating_point}) at {self.rate_hz:g} Hz, delay {self.delay_s * 1e3:.3g} ms")
+        failed = [p for p in self.large_signal if not p.settled]
+        if failed:
+            f = max(failed, key=lambda p: p.residual_pp)
+            text += (f"; limit cycle after a {PROBE_STEP * 1e3:g} mm step with the input gain "
+                     f"x{f.input_gain:g}, delay {f.delay_s * 1e3:.3g} ms ({f.plant} plant): "
+                     f"{f.residual_pp * 1e6:.0f} um peak "
+                     f"to peak{', command at its limit' if f.limited else ''}")
+        return text
 
 
 def assess(controller: PositionController, plants: list[LinearPlant], delay: float,
@@ -150,3 +189,52 @@ def assess(controller: PositionController, plants: list[LinearPlant], delay: flo
             m = closed_loop_matrix(plant, model, controller.ts, delay + sample_age)
             points.append(LoopPoint(plant.label, model.label, spectral_radius(m)))
     return StabilityReport(1.0 / controller.ts, delay, tuple(points))
+
+
+# The large-signal probe (see the module docstring).
+INPUT_GAIN_RANGE = (0.5, 1.5)   # real input gain over g0: robustness's bulk modulus range
+PROBE_STEP = 0.010              # m: the step scenario's size
+PROBE_DURATION = 1.0            # s: steps settle within 0.15 s; a limit cycle is there by 0.5 s
+PROBE_RESIDUAL = 0.01           # peak to peak over the second half, share of the step
+
+
+def large_signal_probe(controller: PositionController, plant: LinearPlant, delay: float,
+                       input_gain: float, sample_age: float = 0.0) -> LargeSignalPoint:
+    """A step of ``PROBE_STEP`` of a copy of ``controller`` (limits on, its real nonlinear gains)
+    on ``plant`` sampled with the loop's delay, the plant's input gain scaled by ``input_gain``."""
+    from .references import RefSample   # noqa: PLC0415 (kept beside its only use)
+
+    ctl = copy.deepcopy(controller)
+    ctl.reset(0.0, 0.0)
+    ts = ctl.ts
+    phi, gammas = zoh_delayed(plant.a, plant.b * input_gain, ts, delay + sample_age)
+    gammas = [g[:, 0] for g in gammas]
+    c_out = plant.c[0]
+    w_max = ctl.limits.w_max
+    n = int(round(PROBE_DURATION / ts))
+    ref = RefSample(PROBE_STEP, 0.0, 0.0, 0.0)
+    x = np.zeros(phi.shape[0])
+    commands = [0.0] * len(gammas)              # u[k], u[k-1], ...
+    lo, hi, limited = math.inf, -math.inf, False
+    for k in range(n):
+        y = float(c_out @ x)
+        u = ctl.step(y, ref, sample_age)
+        commands = [u] + commands[:-1]
+        x = phi @ x + sum(g * cj for g, cj in zip(gammas, commands))
+        if k >= n // 2:
+            lo, hi = min(lo, y), max(hi, y)
+            limited = limited or abs(u) >= w_max or ctl.saturated
+        if not math.isfinite(y):
+            return LargeSignalPoint(plant.label, input_gain, delay + sample_age, math.inf, True)
+    return LargeSignalPoint(plant.label, input_gain, delay + sample_age, hi - lo, limited)
+
+
+def assess_large_signal(controller: PositionController, undelayed: PositionController,
+                        plant: LinearPlant, delay: float, sample_age: float = 0.0
+                        ) -> tuple[LargeSignalPoint, ...]:
+    """The probe over the input-gain range with ``undelayed`` (the same design for a loop
+    without delay), and at the loop's delay and sample age with ``controller``."""
+    points = [large_signal_probe(undelayed, plant, 0.0, g) for g in INPUT_GAIN_RANGE]
+    if delay + sample_age > 0.0:
+        points.append(large_signal_probe(controller, plant, delay, 1.0, sample_age))
+    return tuple(points)
