@@ -40,6 +40,7 @@ It is a test at points, not a proof; a loop it passes may still limit-cycle else
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -205,6 +206,10 @@ def large_signal_probe(controller: PositionController, plant: LinearPlant, delay
     from .references import RefSample   # noqa: PLC0415 (kept beside its only use)
 
     ctl = copy.deepcopy(controller)
+    # Speed and slew limits only: the soft position limits' brake is a stop, not a loop
+    # dynamic, and the probe's step may end within its zone.
+    ctl.limits = dataclasses.replace(ctl.limits, soft_min=-math.inf, soft_max=math.inf,
+                                     brake_zone=0.0)
     ctl.reset(0.0, 0.0)
     ts = ctl.ts
     phi, gammas = zoh_delayed(plant.a, plant.b * input_gain, ts, delay + sample_age)
