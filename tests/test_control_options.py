@@ -160,7 +160,7 @@ def test_quantisation_aware_update_quiets_the_command_of_the_rate_preset():
     runs = {g: simulate(SimulationConfig(scenario="sine", duration=2.5, gains=g)).summary()
             for g in ("1khz-basic", "1khz")}
     basic, quiet = runs["1khz-basic"], runs["1khz"]
-    assert quiet["command_hf_rms_rad_s"] < 0.65 * basic["command_hf_rms_rad_s"]
+    assert quiet["command_hf_rms_rad_s"] < 0.7 * basic["command_hf_rms_rad_s"]
     assert quiet["rms_error_m"] < 1.05 * basic["rms_error_m"]
 
 

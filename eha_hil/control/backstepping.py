@@ -34,6 +34,23 @@ Damping while limited (option ``limited_damping_rest``, on in the rate presets)
     observer (it sees the limited command): a gain acting on a command that is not sent only
     stores trouble. The large-signal part of the stability check
     (:func:`eha_hil.control.stability.large_signal_probe`) is what catches the limit cycle.
+
+In-position window (option ``in_position``, :class:`InPositionGains`, on in the rate presets)
+    While the reference stands still and the estimated error is within the window, the law
+    uses its own backstepping gains (and the damping cap that keeps ``k3 + kd`` where the
+    rule put it), as an industrial drive switches to its in-position gains. Why: at rest the
+    piston sits in the stick band, where Coulomb friction acts as a viscous damper of
+    ``(a0 + a1)/v_sign`` = 5e5 N s/m and chamber B is held by the charge circuit; with the
+    moving gains the loop about that plant has a mode at 1.4 Hz with a damping ratio of 0.05
+    (a decay rate of 0.45/s): the hunting of the hold scenario, decaying over seconds from
+    every start or step, kept alive by the encoder quantum. The window's gains (a slow
+    position loop, k1 = 5/s, behind fast velocity and acceleration loops) are chosen by
+    ``tools/in_position_design.py`` on that linearisation: fastest slowest mode, stable over
+    the input-gain range x0.5..x1.5 and with up to one period of delay (1.9/s at 1 kHz, 7.5/s
+    at 2 kHz). Entering also needs the estimated speed within ``speed_window`` (a pass
+    through the target is not being in position); leaving needs twice the window
+    (hysteresis: no switching on the quantum), and any reference motion leaves at once. The
+    stability check probes the window's gains as a mode of their own.
 """
 
 from __future__ import annotations
@@ -53,6 +70,22 @@ from .limits import CommandLimits
 from .references import RefSample
 
 DAMPING_READINGS = ("sqrt", "quadratic", "none")
+
+
+@dataclass(frozen=True)
+class InPositionGains:
+    """Backstepping gains within ``window`` of a standing reference (see the module doc)."""
+
+    k1: float
+    k2: float
+    k3: float
+    window: float = 20e-6      # [m] |x1_hat - r| to enter; leaving takes twice this
+    speed_window: float = 5e-4  # [m/s] |x2_hat| to enter (a pass through the target is not
+                                # being in position)
+
+    def __post_init__(self) -> None:
+        for name in ("window", "speed_window", "k1", "k2", "k3"):
+            require_positive(f"in_position.{name}", getattr(self, name))
 
 
 @dataclass(frozen=True)
@@ -77,6 +110,7 @@ class ESOGains:
     innovation_deadband: float = 0.0  # ESO innovation within +-this is quantisation [m] (0: off)
     kd2_moving: float | None = None   # kd2 while the reference moves (None: kd2 always)
     limited_damping_rest: bool = False  # kd with d = 0 while the command is cut by the limits
+    in_position: InPositionGains | None = None  # own gains within a window at rest (None: off)
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
@@ -141,6 +175,12 @@ class ESOBacksteppingController(PositionController):
         self._filter_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * ts) if fc > 0 else 1.0
         self._forced_moving: bool | None = None
         self._limited = False   # the last command was cut by the limits
+        self.in_position = False
+        self._forced_in_position: bool | None = None
+        ip = gains.in_position
+        # within the window k3 + kd stays within what the rule allowed the moving gains
+        self._kd_max_in_position = (max(0.0, gains.k3 + gains.kd_max - ip.k3)
+                                    if ip is not None else gains.kd_max)
 
     def reset(self, y0: float, u0: float = 0.0) -> None:
         self.observer.reset(y0, u0)
@@ -148,6 +188,7 @@ class ESOBacksteppingController(PositionController):
         self.kd = self.gains.damping_gain(0.0, -self.g0 * u0)
         self.unlimited_command = u0
         self._limited = False
+        self.in_position = False
 
     def law(self, xhat, ref: RefSample, known_jerk: float = 0.0) -> tuple[float, float]:
         """Eq. 28: the unlimited command and the damping gain used.
@@ -158,20 +199,29 @@ class ESOBacksteppingController(PositionController):
         g = self.gains
         x1, x2, x3, d = xhat[:4]
         r, r1, r2, r3 = ref
-        k1, k2 = g.k1, g.k2
         e1 = x1 - r
+        moving = _moving(ref) if self._forced_moving is None else self._forced_moving
+        ip = g.in_position
+        if ip is not None and self._forced_in_position is None:
+            limit = ip.window if not self.in_position else 2.0 * ip.window
+            self.in_position = not moving and abs(e1) <= limit and (
+                self.in_position or abs(x2) <= ip.speed_window)
+        in_position = self.in_position if self._forced_in_position is None \
+            else self._forced_in_position
+        k1, k2, k3 = (ip.k1, ip.k2, ip.k3) if in_position else (g.k1, g.k2, g.k3)
         e2 = x2 - (-k1 * e1 + r1)
         x2d_dot = -k1 * (x2 - r1) + r2
         e3 = x3 - (-k2 * e2 + x2d_dot)
         x2d_ddot = -k1 * (x3 - r2) + r3
         x3d_dot = -k2 * (x3 - x2d_dot) + x2d_ddot
-        moving = _moving(ref) if self._forced_moving is None else self._forced_moving
         if self._frozen_kd is not None:
             kd = self._frozen_kd
         else:
             kd = g.damping_gain(e1, 0.0 if self._limited and g.limited_damping_rest else d,
                                 moving)
-        return (-(g.k3 + kd) * e3 + x3d_dot - d - known_jerk) / self.g0, kd
+            if in_position:
+                kd = min(kd, self._kd_max_in_position)
+        return (-(k3 + kd) * e3 + x3d_dot - d - known_jerk) / self.g0, kd
 
     def step(self, y: float | None, ref: RefSample, age: float = 0.0) -> float:
         moving = _moving(ref) if self._forced_moving is None else self._forced_moving
@@ -224,22 +274,34 @@ class ESOBacksteppingController(PositionController):
                              count: int = 6) -> list[tuple[str, contextlib.AbstractContextManager]]:
         g = self.gains
         if not (g.disturbance_rate or g.kd2_moving is not None or g.command_filter_hz):
-            return [(f"kd={kd:.4g}", self._frozen(kd))
-                    for kd in _kd_values(*self.kd_range(e1_bound, d_bound), count)]
-        # Each mode over its own range: moving (rate state, kd2_moving, command filter), at rest.
-        return [(f"kd={kd:.4g}, {'moving' if moving else 'at rest'}", self._frozen(kd, moving))
-                for moving in (True, False)
-                for kd in _kd_values(*self.kd_range(e1_bound, d_bound, moving), count)]
+            points = [(f"kd={kd:.4g}", self._frozen(kd))
+                      for kd in _kd_values(*self.kd_range(e1_bound, d_bound), count)]
+        else:
+            # Each mode over its own range: moving (rate state, kd2_moving, command filter),
+            # at rest.
+            points = [(f"kd={kd:.4g}, {'moving' if moving else 'at rest'}",
+                       self._frozen(kd, moving))
+                      for moving in (True, False)
+                      for kd in _kd_values(*self.kd_range(e1_bound, d_bound, moving), count)]
+        if g.in_position is not None:
+            # the window's gains at rest, kd over its range there (|e1| within the window)
+            lo, hi = self.kd_range(2.0 * g.in_position.window, d_bound, False)
+            points += [(f"kd={kd:.4g}, in position", self._frozen(kd, False, True))
+                       for kd in _kd_values(lo, min(hi, self._kd_max_in_position), count)]
+        return points
 
     @contextlib.contextmanager
-    def _frozen(self, kd: float, moving: bool | None = None):
-        """The linear part: kd frozen, the observer mode fixed, and the innovation deadband
-        open, as it is for innovations beyond it."""
-        saved = self._frozen_kd, self._forced_moving, self.observer.deadband
+    def _frozen(self, kd: float, moving: bool | None = None, in_position: bool = False):
+        """The linear part: kd frozen, the observer mode and the gain set (in position or
+        not) fixed, and the innovation deadband open, as it is for innovations beyond it."""
+        saved = (self._frozen_kd, self._forced_moving, self.observer.deadband,
+                 self._forced_in_position)
         self._frozen_kd = float(kd)
         self._forced_moving = moving
+        self._forced_in_position = in_position
         self.observer.deadband = 0.0
         try:
             yield
         finally:
-            self._frozen_kd, self._forced_moving, self.observer.deadband = saved
+            (self._frozen_kd, self._forced_moving, self.observer.deadband,
+             self._forced_in_position) = saved

@@ -11,7 +11,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from .backstepping import ESOGains
+from .backstepping import ESOGains, InPositionGains
 from .friction import FrictionFeedforward
 from .pid import PIDGains
 
@@ -75,6 +75,13 @@ INNOVATION_DEADBAND = 0.5e-6  # m
 # rest (plain steps, hold) it keeps the rule's value, which holds step overshoot at 3 % (12 %
 # with 1 % there too). Cap and e1 part as above. The innovation deadband is off there: with
 # the rate state it raised the HF (2.07 -> 2.86 rad/s).
+# In-position gains of the rate presets (eha_hil.control.backstepping, InPositionGains), from
+# tools/in_position_design.py at each rate: k1 5/s, k3 480/s, k2 the search's best at that
+# rate (a velocity loop at 480/s is past one period of delay at 1 kHz). Other rates: off.
+IN_POSITION_K1 = 5.0
+IN_POSITION_K3 = 480.0
+IN_POSITION_K2 = {1000.0: 80.0, 2000.0: 480.0}
+
 PLUS_COMMAND_FILTER_HZ = 200.0
 PLUS_KD2_SHARE = 0.01
 
@@ -102,6 +109,9 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
                    limited_damping_rest=True)
     name = f"{rate_hz / 1000:g}khz" if rate_hz % 1000 == 0 else f"{rate_hz:g}hz"
     if variant == "":
+        if rate_hz in IN_POSITION_K2:
+            eso = dataclasses.replace(eso, in_position=InPositionGains(
+                IN_POSITION_K1, IN_POSITION_K2[rate_hz], IN_POSITION_K3))
         return GainPreset(name, eso, PAPER.pid, rate_hz,
                           f"designed for {rate_hz:g} Hz by the rate design rule")
     if variant == "basic":
