@@ -185,3 +185,47 @@ def test_plus_preset_over_the_bus_tracks_the_offline_loop():
     s = can.summary()
     assert s["gains"] == "1khz-plus" and s["fault_events"] == []
     assert s["rms_error_m"] == pytest.approx(offline.summary()["rms_error_m"], rel=0.05)
+
+
+def test_in_position_window_enters_at_rest_near_the_target_and_leaves_with_hysteresis():
+    eso = PRESETS["1khz"].eso
+    ip = eso.in_position
+    ctl = ESOBacksteppingController(eso, G0, TS, UNLIMITED)
+    ctl.reset(0.0)
+    at = RefSample(0.0, 0.0, 0.0, 0.0)
+    ctl.law((0.5 * ip.window, 0.0, 0.0, 0.0), at)
+    assert ctl.in_position
+    ctl.law((1.5 * ip.window, 0.0, 0.0, 0.0), at)        # within twice the window: stays
+    assert ctl.in_position
+    ctl.law((2.5 * ip.window, 0.0, 0.0, 0.0), at)        # beyond: leaves
+    assert not ctl.in_position
+    ctl.law((1.5 * ip.window, 0.0, 0.0, 0.0), at)        # and re-enters only within the window
+    assert not ctl.in_position
+    ctl.law((0.0, 2.0 * ip.speed_window, 0.0, 0.0), at)  # passing through the target
+    assert not ctl.in_position
+    ctl.law((0.0, 0.0, 0.0, 0.0), RefSample(0.0, 1e-3, 0.0, 0.0))  # the reference moves
+    assert not ctl.in_position
+    # the window's gains act: the same small error gives another command
+    ctl.law((0.5 * ip.window, 0.0, 0.0, 0.0), at)
+    w_in, _ = ctl.law((0.5 * ip.window, 0.0, 0.0, 0.0), at)
+    plain = ESOBacksteppingController(dataclasses.replace(eso, in_position=None), G0, TS,
+                                      UNLIMITED)
+    w_out, _ = plain.law((0.5 * ip.window, 0.0, 0.0, 0.0), at)
+    assert ctl.in_position and w_in != pytest.approx(w_out, rel=0.1)
+
+
+def test_in_position_window_stops_the_hunting_at_rest():
+    runs = {g: simulate(SimulationConfig(scenario="hold", duration=4.0, gains=g))
+            for g in ("1khz-basic", "1khz")}
+    pp = {g: position_peak_to_peak(r.t, r.xp) for g, r in runs.items()}
+    assert pp["1khz"] < 3e-6 < 2.0 * pp["1khz"] < pp["1khz-basic"]
+
+
+def test_stability_check_probes_the_in_position_gains():
+    ctl = ESOBacksteppingController(PRESETS["2khz"].eso, G0, 5e-4, UNLIMITED)
+    labels = [label for label, _ in ctl.linearisation_points()]
+    assert any("in position" in label for label in labels)
+    models = {m.label: m for m in ctl.linear_models()}
+    inside = next(m for label, m in models.items() if "in position" in label)
+    outside = next(m for label, m in models.items() if "in position" not in label)
+    assert not np.allclose(inside.c, outside.c)   # another law, not a relabelled copy
