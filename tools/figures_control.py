@@ -2,7 +2,8 @@
 """Before/after figure of issue 12: the sine on the realistic plant at 1 kHz, ``1khz-basic``
 (the paper's structure, the rule before issue 12) against ``1khz`` (with the quantisation-aware
 update) and ``1khz-plus`` (friction feedforward, disturbance-rate state, command filter): the
-tracking error around the velocity reversal at 3 s, and the spectrum of the command.
+tracking error around the velocity reversal at 3 s, and the spectrum of the command; and the
+``hold`` scenario (6 s), ``-basic`` against the default with its in-position window.
 
     python tools/figures_control.py            # writes docs/control-quality.png
     python tools/figures_control.py --out f.png --rate 2000
@@ -32,7 +33,7 @@ def main() -> int:
     import matplotlib.pyplot as plt
 
     khz = f"{args.rate / 1000:g}khz"
-    fig, (ax_e, ax_s) = plt.subplots(1, 2, figsize=(10, 3.6))
+    fig, (ax_e, ax_s, ax_h) = plt.subplots(1, 3, figsize=(15, 3.6))
     for gains in (f"{khz}-basic", khz, f"{khz}-plus"):
         r = simulate(SimulationConfig(scenario="sine", rate_hz=args.rate, gains=gains,
                                       duration=10.0, plant=PlantConfig.preset("realistic")))
@@ -49,6 +50,15 @@ def main() -> int:
     ax_s.set(xlabel="f [Hz]", ylabel="command [rad/s/sqrt(Hz)]",
              title="command spectrum after 1 s (dashed: 20 Hz)")
     ax_s.legend(fontsize=7)
+    for gains in (f"{khz}-basic", khz):
+        r = simulate(SimulationConfig(scenario="hold", rate_hz=args.rate, gains=gains,
+                                      duration=6.0, plant=PlantConfig.preset("realistic")))
+        pp = r.summary()["position_pp_m"]
+        ax_h.plot(r.t, r.error * 1e6, label=f"{gains}: peak to peak after 1 s {pp * 1e6:.1f} um")
+    ax_h.axvline(1.0, color="grey", lw=0.8, ls="--")
+    ax_h.set(xlabel="t [s]", ylabel="position - start [um]", ylim=(-15, 15),
+             title="hold: hunting at rest (dashed: 1 s)")
+    ax_h.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(args.out, dpi=90)
     print(args.out)
