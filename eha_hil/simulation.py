@@ -50,6 +50,9 @@ class SimulationConfig:
     seed: int = 0
     check: bool = True
     record_truth: bool = False         # true acceleration and lumped disturbance (plots, figures)
+    # the controller starts with the plant's holding command in force, as the plant does
+    # (False: with 0, the first round's start, which the paper reproduction keeps)
+    start_at_holding_command: bool = True
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
@@ -205,7 +208,7 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
     u_hold = plant.holding_command(state)
     # The plant starts at rest with the holding command in force (commands below): so does
     # the controller, else its first command is a 5 rad/s step that starts the hunting.
-    controller.reset(encoder.read(state.xp), u_hold)
+    controller.reset(encoder.read(state.xp), u_hold if cfg.start_at_holding_command else 0.0)
     # commands[j] is u[k-j]; the plant sees u[k-whole-1] early in a period, u[k-whole] late.
     commands: deque[float] = deque([u_hold] * (whole + 2), maxlen=whole + 2)
     stroke = DIVERGED_STROKE_FACTOR * cfg.plant.xp_lim

@@ -223,7 +223,7 @@ def test_in_position_window_stops_the_hunting_at_rest():
 
 def test_stability_check_probes_the_in_position_gains():
     ctl = ESOBacksteppingController(PRESETS["2khz"].eso, G0, 5e-4, UNLIMITED)
-    labels = [label for label, _ in ctl.linearisation_points()]
+    labels = [label for label, _ in ctl.check_points()]
     assert any("in position" in label for label in labels)
     models = {m.label: m for m in ctl.linear_models()}
     inside = next(m for label, m in models.items() if "in position" in label)

@@ -48,7 +48,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 def _runs(args: argparse.Namespace) -> list[tuple[str, SimulationConfig]]:
     plant = PlantConfig.preset("paper", step_hz=max(args.rate, 10_000.0))
     base = SimulationConfig(rate_hz=args.rate, duration=args.duration, gains="paper", plant=plant,
-                            limits=command_limits(args), record_truth=True)
+                            limits=command_limits(args), record_truth=True,
+                            start_at_holding_command=False)   # the recorded figures' start
     no_damping = dataclasses.replace(gain_presets.PAPER.eso, damping="none")
     gain_presets.PRESETS.setdefault(NO_DAMPING, dataclasses.replace(
         gain_presets.PAPER, name=NO_DAMPING, eso=no_damping,

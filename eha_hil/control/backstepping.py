@@ -283,11 +283,17 @@ class ESOBacksteppingController(PositionController):
                        self._frozen(kd, moving))
                       for moving in (True, False)
                       for kd in _kd_values(*self.kd_range(e1_bound, d_bound, moving), count)]
-        if g.in_position is not None:
-            # the window's gains at rest, kd over its range there (|e1| within the window)
-            lo, hi = self.kd_range(2.0 * g.in_position.window, d_bound, False)
+        return points
+
+    def check_points(self) -> list[tuple[str, contextlib.AbstractContextManager]]:
+        """The law's points, then the in-position window's: its gains at rest, kd over its
+        range there (|e1| within the window)."""
+        points = self.linearisation_points()
+        ip = self.gains.in_position
+        if ip is not None:
+            lo, hi = self.kd_range(2.0 * ip.window, 1000.0, False)
             points += [(f"kd={kd:.4g}, in position", self._frozen(kd, False, True))
-                       for kd in _kd_values(lo, min(hi, self._kd_max_in_position), count)]
+                       for kd in _kd_values(lo, min(hi, self._kd_max_in_position), 6)]
         return points
 
     @contextlib.contextmanager

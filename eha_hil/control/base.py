@@ -83,6 +83,11 @@ class PositionController(ABC):
     def linearisation_points(self) -> list[tuple[str, contextlib.AbstractContextManager]]:
         """Operating points as (label, context that freezes the controller's nonlinearity)."""
 
+    def check_points(self) -> list[tuple[str, contextlib.AbstractContextManager]]:
+        """Every operating point the stability check probes: the linearisation points, and
+        whatever other mode a controller has (the ESO controller's in-position window)."""
+        return self.linearisation_points()
+
     @contextlib.contextmanager
     def _without_limits(self) -> Iterator[None]:
         saved = self._limits_on, self.last_command
@@ -99,7 +104,7 @@ class PositionController(ABC):
         """
         probe = copy.deepcopy(self)
         models = []
-        for label, frozen in probe.linearisation_points():
+        for label, frozen in probe.check_points():
             with frozen, probe._without_limits():
                 models.append(DiscreteLinearModel(*probe.probed_matrices(age), label))
         return models
