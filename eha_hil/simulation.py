@@ -207,7 +207,8 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
     state = plant.initial_state()
     u_hold = plant.holding_command(state)
     # The plant starts at rest with the holding command in force (commands below): so does
-    # the controller, else its first command is a 5 rad/s step that starts the hunting.
+    # the controller, else its first command drops the leakage flow (4.5 rad/s on the realistic
+    # plant): a step that starts the hunting.
     controller.reset(encoder.read(state.xp), u_hold if cfg.start_at_holding_command else 0.0)
     # commands[j] is u[k-j]; the plant sees u[k-whole-1] early in a period, u[k-whole] late.
     commands: deque[float] = deque([u_hold] * (whole + 2), maxlen=whole + 2)

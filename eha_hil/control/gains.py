@@ -55,8 +55,9 @@ DAMPING_CAP_TS = 0.65
 # (CommandLimits), not the rate, bound what a faster e3 loop can do. With the rate bound alone
 # the 2 kHz cap was 1300/s; beside the limits and a real input gain 1.5x g0 its step response
 # was the edge of the large-signal check (a limit cycle before the damping rule below, and 6.7 %
-# step overshoot with it); at 1080/s every figure of 2 kHz is at least that of 1 kHz
-# (docs/control-quality.md). At 1 kHz the rate bound (650/s) is the smaller one.
+# step overshoot with it); at 1080/s 2 kHz kept 2.5 % with the first round's start (its 20 mm
+# step is bistable, see docs/control-quality.md). At 1 kHz the rate bound (650/s) is the
+# smaller one.
 DAMPING_CAP_MAX = 1080.0      # 1/s
 # Quantisation-aware update (issue 12): an innovation within half the 1 um encoder count of
 # plant-spec.md is what the quantiser hides, not news about the state; correcting with it is
@@ -65,6 +66,13 @@ DAMPING_CAP_MAX = 1080.0      # 1/s
 # ``innovation_deadband`` to half its count.
 INNOVATION_DEADBAND = 0.5e-6  # m
 
+
+# In-position gains of the rate presets (eha_hil.control.backstepping, InPositionGains), from
+# tools/in_position_design.py at each rate: k1 5/s, k3 480/s, k2 the search's best at that
+# rate (a velocity loop at 480/s is past one period of delay at 1 kHz). Other rates: off.
+IN_POSITION_K1 = 5.0
+IN_POSITION_K3 = 480.0
+IN_POSITION_K2 = {1000.0: 80.0, 2000.0: 480.0}
 
 # The ``-plus`` presets (issue 12) add the options beyond the paper's structure: friction
 # feedforward with plant-spec.md's model, the disturbance-rate state while the reference moves,
@@ -75,13 +83,6 @@ INNOVATION_DEADBAND = 0.5e-6  # m
 # rest (plain steps, hold) it keeps the rule's value, which holds step overshoot at 3 % (12 %
 # with 1 % there too). Cap and e1 part as above. The innovation deadband is off there: with
 # the rate state it raised the HF (2.07 -> 2.86 rad/s).
-# In-position gains of the rate presets (eha_hil.control.backstepping, InPositionGains), from
-# tools/in_position_design.py at each rate: k1 5/s, k3 480/s, k2 the search's best at that
-# rate (a velocity loop at 480/s is past one period of delay at 1 kHz). Other rates: off.
-IN_POSITION_K1 = 5.0
-IN_POSITION_K3 = 480.0
-IN_POSITION_K2 = {1000.0: 80.0, 2000.0: 480.0}
-
 PLUS_COMMAND_FILTER_HZ = 200.0
 PLUS_KD2_SHARE = 0.01
 

@@ -33,7 +33,8 @@ a limit and the position within ``PROBE_RESIDUAL`` of the step. Like tools/robus
 varies one thing at a time: the input gain over ``INPUT_GAIN_RANGE`` (what the bulk modulus, a
 held chamber or a drive's gain changes) without delay, and the loop's own delay and sample age
 at the nominal gain. Both together are not covered: the 1 kHz presets limit-cycle with the
-input gain x1.25-1.5 and a delay of 0.5-1 period (2 kHz does not; docs/control-quality.md).
+input gain x1.5 at half a period of delay and from x1.25 at one period (2 kHz does not up to
+x1.5 at one period; docs/control-quality.md).
 It is a test at points, not a proof; a loop it passes may still limit-cycle elsewhere.
 """
 
@@ -49,6 +50,7 @@ import numpy as np
 
 from .base import DiscreteLinearModel, PositionController
 from .discretise import integrator_chain, zoh_delayed
+from .references import RefSample
 
 
 class LinearPlant(NamedTuple):
@@ -203,8 +205,6 @@ def large_signal_probe(controller: PositionController, plant: LinearPlant, delay
                        input_gain: float, sample_age: float = 0.0) -> LargeSignalPoint:
     """A step of ``PROBE_STEP`` of a copy of ``controller`` (limits on, its real nonlinear gains)
     on ``plant`` sampled with the loop's delay, the plant's input gain scaled by ``input_gain``."""
-    from .references import RefSample   # noqa: PLC0415 (kept beside its only use)
-
     ctl = copy.deepcopy(controller)
     # Speed and slew limits only: the soft position limits' brake is a stop, not a loop
     # dynamic, and the probe's step may end within its zone.
