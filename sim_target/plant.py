@@ -22,6 +22,7 @@ import numpy as np
 # The parameters and the nominal model live on the gateway side; the simulator builds on them
 # (and re-exports them: ``from sim_target.plant import PlantConfig`` keeps working).
 from eha_hil.model import FIDELITIES, PlantConfig, friction, linearise
+from sim_target import compiled as compiled_kernels
 
 __all__ = ["FIDELITIES", "PlantConfig", "friction", "linearise", "PlantState",
            "PlantDiagnostics", "EHAPlant"]
@@ -61,12 +62,16 @@ class PlantDiagnostics(NamedTuple):
 class EHAPlant:
     """The EHA of one :class:`PlantConfig`; pure functions of a :class:`PlantState`."""
 
-    def __init__(self, config: PlantConfig):
+    def __init__(self, config: PlantConfig, compiled: bool | None = None):
+        """``compiled``: the numba kernels (:mod:`sim_target.compiled`); default where numba is
+        installed. False: the pure-Python ones, the reference."""
         self.config = config
         self.realistic = config.fidelity == "realistic"
         self.h_max = 1.0 / config.step_hz
         self._derivative = self._derivative_realistic if self.realistic else self._derivative_paper
-        self._kernel = _realistic_kernel(config) if self.realistic else _paper_kernel(config)
+        self.compiled = compiled_kernels.available() if compiled is None else compiled
+        make = _realistic_kernel if self.realistic else _paper_kernel
+        self._kernel = make(config, self.compiled)
 
     # -- states -------------------------------------------------------------------------------
     def initial_state(self) -> PlantState:
@@ -385,19 +390,21 @@ def _stages(template: str, motor: str = "") -> dict:
     return out
 
 
-def _compile(source: str, c: PlantConfig, name: str):
+def _compile(source: str, c: PlantConfig, name: str, compiled: bool):
+    if compiled:
+        return compiled_kernels.kernel(name.replace(" ", "_"), source, _constants(c))
     namespace = _constants(c)
     exec(compile(source, f"<{name} kernel>", "exec"), namespace)   # noqa: S102 (our own text)
     return namespace["kernel"]
 
 
-def _realistic_kernel(c: PlantConfig):
+def _realistic_kernel(c: PlantConfig, compiled: bool = False):
     lagged = c.tau_w > 0.0
     source = _REALISTIC_LOOP.format(
         **_stages(_REALISTIC_STAGE, _LAGGED_MOTOR if lagged else _IDEAL_MOTOR),
         wm_update="wm + h6 * (dw1 + 2.0 * (dw2 + dw3) + dw4)" if lagged else "w")
-    return _compile(source, c, "realistic plant")
+    return _compile(source, c, "realistic plant" + (" lagged" if lagged else " ideal"), compiled)
 
 
-def _paper_kernel(c: PlantConfig):
-    return _compile(_PAPER_LOOP.format(**_stages(_PAPER_STAGE)), c, "paper plant")
+def _paper_kernel(c: PlantConfig, compiled: bool = False):
+    return _compile(_PAPER_LOOP.format(**_stages(_PAPER_STAGE)), c, "paper plant", compiled)

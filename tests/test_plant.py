@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from eha_hil.config import ConfigError
+from sim_target import compiled as compiled_kernels
 from sim_target.plant import EHAPlant, PlantConfig, PlantState
 
 
@@ -181,17 +182,22 @@ def _reference_advance(plant, state, w, duration, load=None):
     return state
 
 
+@pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=pytest.mark.skipif(
+    not compiled_kernels.available(), reason="numba not installed (pip install 'eha-hil[fast]')"))],
+    ids=["python", "numba"])
 @pytest.mark.parametrize("fidelity", ["realistic", "paper"])
-def test_compiled_kernel_equals_the_readable_rk4_to_the_last_bit(fidelity):
+def test_compiled_kernel_equals_the_readable_rk4_to_the_last_bit(fidelity, compiled):
     """Random states across the stroke, pressures from cavitation to relief, end stops, loads:
-    the kernel behind step/advance gives exactly the numbers of _derivative_*/_rk4."""
+    the kernel behind step/advance, generated Python or numba, gives exactly the numbers of
+    _derivative_*/_rk4."""
     rng = np.random.Generator(np.random.PCG64(7))
     variants = [PlantConfig.preset(fidelity)]
     if fidelity == "realistic":
         variants.append(PlantConfig.preset(fidelity, tau_w=0.0))
     compared = 0
     for cfg in variants:
-        plant = EHAPlant(cfg)
+        plant = EHAPlant(cfg, compiled=compiled)
+        assert plant.compiled is compiled
         for _ in range(150):
             state = PlantState(rng.uniform(-0.104, 0.104), rng.uniform(-0.3, 0.3),
                                rng.uniform(-1e5, 27e6), rng.uniform(-1e5, 27e6),
@@ -204,3 +210,28 @@ def test_compiled_kernel_equals_the_readable_rk4_to_the_last_bit(fidelity):
                                                                              1e-3, load)
             compared += 1
     assert compared == 150 * len(variants)
+
+
+needs_numba = pytest.mark.skipif(not compiled_kernels.available(),
+                                 reason="numba not installed (pip install 'eha-hil[fast]')")
+
+
+@needs_numba
+def test_numba_and_python_plants_give_the_same_trajectory_with_the_same_arguments():
+    """A drive-like sequence: whole milliseconds and fractions, integer commands and loads (the
+    compiled kernel has one signature: ints are converted, not refused)."""
+    cfg = PlantConfig.preset("realistic")
+    fast, ref = EHAPlant(cfg, compiled=True), EHAPlant(cfg, compiled=False)
+    a = b = fast.initial_state()
+    for k in range(400):
+        w = 0 if k % 50 == 0 else 120.0 * math.sin(k * 0.03)
+        load = 500 if k > 200 else None
+        a, b = fast.advance(a, w, 1e-3, load), ref.advance(b, w, 1e-3, load)
+        a, b = fast.advance(a, w, 3.7e-4), ref.advance(b, w, 3.7e-4)
+    assert a == b and a.xp != cfg.xp0
+
+
+def test_pure_python_is_chosen_by_the_environment(monkeypatch):
+    monkeypatch.setenv(compiled_kernels.ENV_PURE_PYTHON, "1")
+    assert not compiled_kernels.available()
+    assert EHAPlant(PlantConfig.preset("paper")).compiled is False
