@@ -195,8 +195,10 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
     rec = {k: np.zeros(n) for k in ("t", "ref", "y", "xp", "xv", "pa", "pb", "u", "w")}
     xhat_rec = np.zeros((n, 4)) if controller.name == "eso" else None
     kd_rec = np.zeros(n) if controller.name == "eso" else None
-    accel_rec = np.zeros(n) if cfg.record_truth else None
-    dist_rec = np.zeros(n) if cfg.record_truth else None
+    # the truth (acceleration, disturbance) is evaluated over the whole record after the loop,
+    # from the state and the command held at each sample
+    wm_rec = np.zeros(n) if cfg.record_truth else None
+    truth_w_rec = np.zeros(n) if cfg.record_truth else None
     progress_every = max(1, n // 100)
     t_rec, ref_rec, y_rec, xp_rec, xv_rec = rec["t"], rec["ref"], rec["y"], rec["xp"], rec["xv"]
     pa_rec, pb_rec, u_rec, w_rec = rec["pa"], rec["pb"], rec["u"], rec["w"]
@@ -204,6 +206,12 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
     state = plant.initial_state()
     u_hold = plant.holding_command(state)
     controller.reset(encoder.read(state.xp), 0.0)
+    # The loop keeps the state as plain floats and advances it by the period's two fixed spans.
+    xp, xv, pa, pb, wm = state
+    advance_early = plant.advancer(frac_ts) if frac_ts > 0.0 else None
+    advance_late = plant.advancer(ts - frac_ts)
+    read, sample, step = encoder.read, reference.sample, controller.step
+    isfinite = math.isfinite
     # commands[j] is u[k-j]; the plant sees u[k-whole-1] early in a period, u[k-whole] late.
     commands: deque[float] = deque([u_hold] * (whole + 2), maxlen=whole + 2)
     stroke = DIVERGED_STROKE_FACTOR * cfg.plant.xp_lim
@@ -213,13 +221,13 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(n):
             t = k * ts
-            y = encoder.read(state.xp)
-            ref = reference.sample(t)
-            u = controller.step(y, ref)
+            y = read(xp)
+            ref = sample(t)
+            u = step(y, ref)
             commands.appendleft(u)
             early, late = commands[whole + 1], commands[whole]
             t_rec[k], ref_rec[k], y_rec[k] = t, ref.x, y
-            xp_rec[k], xv_rec[k], pa_rec[k], pb_rec[k] = state.xp, state.xv, state.PA, state.PB
+            xp_rec[k], xv_rec[k], pa_rec[k], pb_rec[k] = xp, xv, pa, pb
             u_rec[k] = u
             if xhat_rec is not None:
                 xhat_rec[k] = controller.estimates()
@@ -227,16 +235,14 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
                 w_rec[k] = controller.unlimited_command
             else:
                 w_rec[k] = u
-            if dist_rec is not None:
-                truth = plant.diagnostics(state, early if frac_ts > 0 else late, g0=g0)
-                accel_rec[k], dist_rec[k] = truth.accel, truth.disturbance
+            if wm_rec is not None:
+                wm_rec[k], truth_w_rec[k] = wm, early if frac_ts > 0 else late
             if progress is not None and k % progress_every == 0:
                 progress(k / n)
-            if frac_ts > 0.0:
-                state = plant.advance(state, early, frac_ts)
-            state = plant.advance(state, late, ts - frac_ts)
-            if not (abs(state.xp) < stroke and math.isfinite(state.PA) and math.isfinite(state.PB)
-                    and math.isfinite(u)):
+            if advance_early is not None:
+                xp, xv, pa, pb, wm = advance_early(xp, xv, pa, pb, wm, early)
+            xp, xv, pa, pb, wm = advance_late(xp, xv, pa, pb, wm, late)
+            if not (abs(xp) < stroke and isfinite(pa) and isfinite(pb) and isfinite(u)):
                 diverged_at = t + ts
                 n = k + 1
                 break
@@ -246,6 +252,12 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
 
     def cut(a):
         return None if a is None else a[:n]
+
+    accel_rec = dist_rec = None
+    if wm_rec is not None:
+        with np.errstate(over="ignore", invalid="ignore"):
+            accel_rec, dist_rec = plant.truth(cut(xp_rec), cut(xv_rec), cut(pa_rec), cut(pb_rec),
+                                              cut(wm_rec), cut(truth_w_rec), g0=g0)
 
     return SimulationResult(
         cfg, stability, cut(t_rec), cut(ref_rec), cut(y_rec), cut(xp_rec), cut(xv_rec),

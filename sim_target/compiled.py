@@ -16,13 +16,14 @@ The numbers are those of the reference to the last bit (tests/test_plant.py): wi
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 
 import numpy as np
 
 ENV_PURE_PYTHON = "EHA_HIL_PURE_PYTHON"
-SIGNATURE = "UniTuple(f8, 5)(f8, f8, f8, f8, f8, f8, f8, f8, i8, f8[::1])"
+SIGNATURE = "UniTuple(f8, 5)(f8[::1], f8, f8, i8, f8, f8, f8, f8, f8, f8)"
 
 try:
     import numba
@@ -38,7 +39,7 @@ def available() -> bool:
 
 
 def kernel(name: str, loop_source: str, constants: dict):
-    """``loop_source`` (a ``def kernel(x, v, pa, pb, wm, w, fl, h, steps):`` whose body reads
+    """``loop_source`` (a ``def kernel(fl, h, steps, x, v, pa, pb, wm, w):`` whose body reads
     the names of ``constants``) compiled, as a function of the same arguments.
 
     ``constants`` holds floats and the math functions the body calls; the floats are passed as
@@ -48,21 +49,17 @@ def kernel(name: str, loop_source: str, constants: dict):
     fn = _compiled.get(name)
     if fn is None:
         fn = _compiled[name] = _compile(name, loop_source, floats, constants)
-    params = np.array([float(constants[k]) for k in floats])
-
-    def compiled_kernel(x, v, pa, pb, wm, w, fl, h, steps, _fn=fn, _p=params):
-        return _fn(x, v, pa, pb, wm, w, fl, h, steps, _p)
-
-    return compiled_kernel
+    # a partial, not a wrapper function: no Python frame between the caller and the dispatch
+    return functools.partial(fn, np.array([float(constants[k]) for k in floats]))
 
 
 def _compile(name: str, loop_source: str, floats: list[str], constants: dict):
-    header = "def kernel(x, v, pa, pb, wm, w, fl, h, steps):"
+    header = "def kernel(fl, h, steps, x, v, pa, pb, wm, w):"
     if header not in loop_source:
         raise ValueError(f"{name}: kernel source without {header!r}")
     unpack = "".join(f"    {k} = p[{i}]\n" for i, k in enumerate(floats))
     source = loop_source.replace(
-        header, f"def {name}(x, v, pa, pb, wm, w, fl, h, steps, p):\n{unpack}", 1)
+        header, f"def {name}(p, fl, h, steps, x, v, pa, pb, wm, w):\n{unpack}", 1)
     namespace = {k: v for k, v in constants.items() if callable(v)}
     namespace.update(math=math, __name__=__name__)
     # Named after this file, so that numba's disk cache has a source file to sit next to; the

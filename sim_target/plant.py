@@ -14,6 +14,7 @@ lives in :mod:`sim_target.encoder`).
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -161,7 +162,7 @@ class EHAPlant:
         and the integration stays deterministic. (:meth:`step_reference` in plain terms.)
         """
         fl = self.config.FL if load is None else load
-        return PlantState(*self._kernel(*state, self.motor_command(w_cmd), fl, h, 1))
+        return PlantState(*self._kernel(fl, h, 1, *state, w_cmd))
 
     def step_reference(self, state: PlantState, w_cmd: float, h: float,
                        load: float | None = None) -> PlantState:
@@ -215,9 +216,20 @@ class EHAPlant:
         """Integrate over ``duration`` in equal RK4 steps no longer than ``1/step_hz``."""
         if duration <= 0.0:
             return state
-        n = max(1, math.ceil(duration / self.h_max - 1e-9))
+        n = self._steps(duration)
         fl = self.config.FL if load is None else load
-        return PlantState(*self._kernel(*state, self.motor_command(w_cmd), fl, duration / n, n))
+        return PlantState(*self._kernel(fl, duration / n, n, *state, w_cmd))
+
+    def advancer(self, duration: float, load: float | None = None):
+        """:meth:`advance` by one fixed ``duration`` (> 0) on plain floats, for a loop that
+        advances by the same time every period: ``f(xp, xv, PA, PB, wm, w_cmd)`` returns the
+        new state as a tuple, with no per-call step count or state object."""
+        n = self._steps(duration)
+        return functools.partial(self._kernel, self.config.FL if load is None else load,
+                                 duration / n, n)
+
+    def _steps(self, duration: float) -> int:
+        return max(1, math.ceil(duration / self.h_max - 1e-9))
 
     # -- validation ---------------------------------------------------------------------------
     def diagnostics(self, state: PlantState, w_cmd: float, load: float | None = None,
@@ -259,6 +271,55 @@ class EHAPlant:
             q_cv_a=qa_cv, q_cv_b=qb_cv, q_relief_a=ra, q_relief_b=rb, VA=va, VB=vb,
             dPA=dpa, dPB=dpb)
 
+    def truth(self, xp: np.ndarray, xv: np.ndarray, pa: np.ndarray, pb: np.ndarray,
+              wm: np.ndarray, w_cmd: np.ndarray, g0: float | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
+        """``diagnostics().accel`` and ``.disturbance`` over a whole record at once (numpy).
+
+        The same equations as :meth:`diagnostics` with the branches as ``np.where``: a run that
+        records the truth evaluates it after the loop, not once per period of a 100 kHz loop
+        (tests/test_plant.py compares the two at random states).
+        """
+        c = self.config
+        g0 = c.g0 if g0 is None else g0
+        xp, xv, pa, pb, wm, w_cmd = (np.asarray(a, dtype=float)
+                                     for a in (xp, xv, pa, pb, wm, w_cmd))
+        w = np.clip(w_cmd, -c.w_max, c.w_max) if self.realistic else w_cmd
+        u = xv / c.v0
+        th = np.tanh(xv / c.v_sign)
+        stribeck = c.a1 * np.exp(-u * u)
+        ff = (c.a0 + stribeck) * th + c.a2 * xv
+        dff_dv = ((c.a0 + stribeck) * (1.0 - th * th) / c.v_sign
+                  - 2.0 * u / c.v0 * stribeck * th + c.a2)
+        va = c.VA0 + c.SA * xp
+        vb = c.VB0 - c.SB * xp
+        leak = c.Cp * (pa - pb)
+        if self.realistic:
+            fs = np.where(xp > c.xp_lim,
+                          np.minimum(0.0, -c.stop_k * (xp - c.xp_lim) - c.stop_c * xv),
+                          np.where(xp < -c.xp_lim,
+                                   np.maximum(0.0, -c.stop_k * (xp + c.xp_lim) - c.stop_c * xv),
+                                   0.0))
+            q = c.Dp * (wm if c.tau_w > 0.0 else w)
+            share_a = 0.5 * (1.0 - np.tanh((pa - pb) / c.cv_band))
+            qa_cv = c.Kcv * share_a * (c.Pc - pa)
+            qb_cv = c.Kcv * (1.0 - share_a) * (c.Pc - pb)
+            ra = np.where(pa > c.P_relief, c.K_relief * (pa - c.P_relief), 0.0)
+            rb = np.where(pb > c.P_relief, c.K_relief * (pb - c.P_relief), 0.0)
+        else:
+            fs = np.zeros_like(xp)
+            q = c.Dp * w
+            qa_cv = qb_cv = ra = rb = 0.0
+        acc = (-c.k * xp - c.b * xv + c.SA * pa - c.SB * pb - c.FL - ff + fs) / c.m
+        dpa = c.beta / va * (q - c.SA * xv - leak + qa_cv - ra)
+        dpb = c.beta / vb * (-q + c.SB * xv + leak + qb_cv - rb)
+        if self.realistic:
+            dpa = np.where((pa <= 0.0) & (dpa < 0.0), 0.0, dpa)
+            dpb = np.where((pb <= 0.0) & (dpb < 0.0), 0.0, dpb)
+        dfs = np.where(fs != 0.0, -c.stop_k * xv - c.stop_c * acc, 0.0)
+        jerk = (-c.k * xv - c.b * acc + c.SA * dpa - c.SB * dpb - dff_dv * acc + dfs) / c.m
+        return acc, jerk - g0 * w_cmd
+
     def linearise(self, xp: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Eq. 1 linearised about rest at ``xp``: :func:`eha_hil.model.linearise`."""
         return linearise(self.config, xp)
@@ -270,9 +331,10 @@ class EHAPlant:
 # that is calls. The kernels are step() repeated as one function made at plant construction:
 # every parameter a constant of its namespace, the derivative written out in each RK4 stage, no
 # state tuple between steps. The stage below is _derivative_* with the same operations in the
-# same order, and the loop is _stiff_substeps and _rk4, so the numbers are the same to the last
-# bit (tests/test_plant.py compares them with step_reference). A change to the model goes into
-# the readable methods first, then here.
+# same order, and the loop is motor_command, _stiff_substeps and _rk4, so the numbers are the
+# same to the last bit (tests/test_plant.py compares them with step_reference). A change to the
+# model goes into the readable methods first, then here. The same text is compiled by numba
+# where it is installed (sim_target/compiled.py).
 _REALISTIC_STAGE = """
             va = VA0 + SA * {x}
             vb = VB0 - SB * {x}
@@ -303,7 +365,8 @@ _LAGGED_MOTOR = "dw{k} = (w - {wm}) / tau_w; q = Dp * {wm}"
 _IDEAL_MOTOR = "dw{k} = 0.0; q = Dp * w"
 
 _REALISTIC_LOOP = """
-def kernel(x, v, pa, pb, wm, w, fl, h, steps):
+def kernel(fl, h, steps, x, v, pa, pb, wm, w):
+    w = w_max if w > w_max else -w_max if w < -w_max else w
     for _ in range(steps):
         v_small = min(VA0 + SA * x, VB0 - SB * x)
         if v_small <= 0.0:
@@ -350,7 +413,7 @@ _PAPER_STAGE = """
 """
 
 _PAPER_LOOP = """
-def kernel(x, v, pa, pb, wm, w, fl, h, steps):
+def kernel(fl, h, steps, x, v, pa, pb, wm, w):
     hh = 0.5 * h
     h6 = h / 6.0
     for _ in range(steps):
@@ -377,7 +440,7 @@ def _constants(c: PlantConfig) -> dict:
             "Dp": c.Dp, "Cp": c.Cp, "beta": c.beta, "tau_w": c.tau_w, "a0": c.a0, "a1": c.a1,
             "v0": c.v0, "a2": c.a2, "v_sign": c.v_sign, "Pc": c.Pc, "Kcv": c.Kcv,
             "cv_band": c.cv_band, "P_relief": c.P_relief, "K_relief": c.K_relief,
-            "xp_lim": c.xp_lim, "stop_k": c.stop_k, "stop_c": c.stop_c,
+            "xp_lim": c.xp_lim, "w_max": c.w_max, "stop_k": c.stop_k, "stop_c": c.stop_c,
             "relief_check": 0.9 * c.P_relief, "RK4_SAFE_STEP": RK4_SAFE_STEP,
             "exp": math.exp, "tanh": math.tanh, "ceil": math.ceil}
 

@@ -235,3 +235,24 @@ def test_pure_python_is_chosen_by_the_environment(monkeypatch):
     monkeypatch.setenv(compiled_kernels.ENV_PURE_PYTHON, "1")
     assert not compiled_kernels.available()
     assert EHAPlant(PlantConfig.preset("paper")).compiled is False
+
+
+@pytest.mark.parametrize("cfg", [PlantConfig.preset("paper"), PlantConfig.preset("realistic"),
+                                 PlantConfig.preset("realistic", tau_w=0.0)],
+                         ids=["paper", "realistic", "realistic-ideal-motor"])
+def test_truth_over_a_record_equals_diagnostics_at_each_state(cfg):
+    """Across the stroke and beyond the end stops, cavitation to relief, commands beyond the
+    motor limit: the vectorised truth gives diagnostics' numbers (numpy's exp and tanh may
+    differ from math's in the last bit)."""
+    rng = np.random.Generator(np.random.PCG64(11))
+    plant = EHAPlant(cfg)
+    n = 400
+    xp, xv = rng.uniform(-0.104, 0.104, n), rng.uniform(-0.3, 0.3, n)
+    pa, pb = rng.uniform(-1e5, 27e6, n), rng.uniform(-1e5, 27e6, n)
+    wm, w = rng.uniform(-300, 300, n), rng.uniform(-400, 400, n)
+    accel, dist = plant.truth(xp, xv, pa, pb, wm, w, g0=20.0)
+    for k in range(n):
+        d = plant.diagnostics(PlantState(xp[k], xv[k], pa[k], pb[k], wm[k]), float(w[k]), g0=20.0)
+        assert accel[k] == pytest.approx(d.accel, rel=1e-12, abs=1e-9)
+        assert dist[k] == pytest.approx(d.disturbance, rel=1e-12, abs=1e-6)
+    assert np.ptp(dist) > 1.0
