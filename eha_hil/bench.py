@@ -60,8 +60,11 @@ def _us(x: np.ndarray) -> dict:
 def lockstep(gw_cfg: GatewayConfig, duration: float) -> dict:
     from eha_hil.runner import run_lockstep
     from sim_target.node import DriveConfig
-    from sim_target.plant import PlantConfig
+    from sim_target.plant import EHAPlant, PlantConfig
 
+    # numba's one-off start in a process (about 0.2 s, where installed) is not the speed of a
+    # run: it is paid before the clock starts, as the imports are
+    EHAPlant(PlantConfig.preset("realistic"))
     r = run_lockstep(gw_cfg, PlantConfig.preset("realistic"),
                      DriveConfig(period_s=gw_cfg.timing.period), duration)
     s = r.summary()
@@ -239,7 +242,7 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
 # -- offline simulation ------------------------------------------------------------------------
 def simulate_speed(duration: float) -> dict:
     from eha_hil.simulation import SimulationConfig, simulate
-    from sim_target.plant import PlantConfig
+    from sim_target.plant import EHAPlant, PlantConfig
 
     cfg = SimulationConfig(scenario="sine", rate_hz=1000.0, duration=duration,
                            plant=PlantConfig.preset("realistic"))
@@ -248,7 +251,8 @@ def simulate_speed(duration: float) -> dict:
     wall = time.perf_counter() - t0
     return {"simulate_x_realtime": duration / wall,
             "simulate_case": "sine, 1 kHz ESO, realistic plant at 10 kHz",
-            "simulate_rms_error_m": r.summary()["rms_error_m"]}
+            "simulate_rms_error_m": r.summary()["rms_error_m"],
+            "plant_kernel": "numba" if EHAPlant(cfg.plant).compiled else "python"}
 
 
 ABOUT = {
@@ -264,6 +268,8 @@ ABOUT = {
                            "(schema, stability check) included",
     "simulate_x_realtime": "simulated seconds per wall second of eha-hil simulate (see "
                            "simulate_case)",
+    "plant_kernel": "the plant integration of both: numba-compiled, or pure Python where numba "
+                    "is not installed (pip install 'eha-hil[fast]') or EHA_HIL_PURE_PYTHON=1",
     "ratios": "the comparisons side by side, from the figures of this run",
     "machine": "where and under what load this ran: absolute figures move with the load",
 }
