@@ -172,20 +172,31 @@ class DriveNode:
         self._integrate_to(t_end)
 
     def _next_event(self) -> tuple[float, str]:
+        """The earliest event; at equal times the first by name, as ``min`` of the tuples."""
         c = self.config
-        events = [(self._t0 + self._status_index * c.status_period_s, "status")]
+        event = (self._t0 + self._status_index * c.status_period_s, "status")
+        # three calls a period in every run: compared one by one, no list built
         if self._pending:
-            events.append((self._pending[0][0], "command"))
+            other = (self._pending[0][0], "command")
+            if other < event:
+                event = other
         if c.timing == "free":
-            events.append((self._t0 + c.sample_phase_s + self._sample_index * c.period_s,
-                           "sample"))
+            other = (self._t0 + c.sample_phase_s + self._sample_index * c.period_s, "sample")
+            if other < event:
+                event = other
         if self.drive_state != DriveState.FAULT and self.last_valid_command is not None:
-            events.append((self.last_valid_command + c.watchdog_s, "watchdog"))
+            other = (self.last_valid_command + c.watchdog_s, "watchdog")
+            if other < event:
+                event = other
         if self._delayed:
-            events.append((self._delayed[0][0], "tx"))
+            other = (self._delayed[0][0], "tx")
+            if other < event:
+                event = other
         if self._fault_times:
-            events.append((self._fault_times[0], "fault"))
-        return min(events)
+            other = (self._fault_times[0], "fault")
+            if other < event:
+                event = other
+        return event
 
     def _injected_faults(self) -> None:
         inj = self.injector

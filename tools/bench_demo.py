@@ -3,7 +3,10 @@
 runs it: how many faulted, whether every fault carries its cause, and the RMS error of each run
 without fault against the lock-step run (the same scenario in simulated time).
 
-    python tools/bench_demo.py [--runs 20] [--json]
+    python tools/bench_demo.py [--runs 20] [--json] [--keep DIR]
+
+``--keep DIR`` writes each run's whole ``demo --json`` summary there (``run-NN.json``), for a
+look at an odd run afterwards.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 
 def demo(*extra: str) -> dict:
@@ -26,12 +30,18 @@ def main() -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                    help="write each run's demo --json summary into DIR")
     args = ap.parse_args()
+    if args.keep is not None:
+        args.keep.mkdir(parents=True, exist_ok=True)
     load = list(os.getloadavg())
     lockstep = demo("--lockstep")["rms_error_m"]
     runs = []
     for i in range(args.runs):
         s = demo()
+        if args.keep is not None:
+            (args.keep / f"run-{i + 1:02d}.json").write_text(json.dumps(s, indent=1) + "\n")
         own = s.get("drive", {}).get("own_timing", {})
         row = {"run": i + 1, "faults": [{k: e.get(k) for k in ("code", "detail", "cause")}
                                         for e in s["fault_events"]],
