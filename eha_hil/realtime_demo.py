@@ -52,7 +52,7 @@ from eha_hil.record import RecordSink
 from eha_hil.runner import (LOG_SETTLE_S, RunResult, _finished, _injector, _open_record,
                             _start_log, drain, gateway_cycle, realtime_gc, virtual_channel)
 from eha_hil.scheduler import run_fixed_rate
-from eha_hil.states import FaultCode
+from eha_hil.states import FaultCode, GatewayState
 from sim_target.faults import FaultSpec
 from sim_target.node import DriveConfig, DriveNode
 from sim_target.plant import EHAPlant, PlantConfig
@@ -155,6 +155,28 @@ def _describe(grant: realtime.RealtimeGrant) -> str:
     return f"{grant.policy} priority {grant.priority}, CPU {','.join(map(str, grant.cpu))}{refused}"
 
 
+def samples_after_deadline(rows: dict[str, np.ndarray]) -> dict:
+    """Cycles in RUNNING that woke so late that the newest sample was taken after their
+    deadline (age < 0), and the longest stretch of such cycles within 10 periods of each other.
+
+    The gateway takes such a sample as taken at its deadline: the observer is corrected with a
+    position up to half a period newer than it assumes (12 um at the sine's peak speed), the
+    damping gain follows the disturbance estimate it disturbs, and over a stretch of late
+    wake-ups the command chatters and the tracking error grows past 0.1 mm with no fault
+    (measured: 113 um where the run's other peaks were 69 um). It is the host's doing (the
+    gateway was not scheduled on time); on a drive PC of its own it does not happen.
+    """
+    running = rows["state"] == int(GatewayState.RUNNING)
+    late = np.flatnonzero(running & (rows["age"] < 0.0))
+    if late.size == 0:
+        return {"cycles": 0, "longest_stretch_s": 0.0}
+    breaks = np.flatnonzero(np.diff(late) > 10)
+    starts = np.r_[late[0], late[breaks + 1]]
+    ends = np.r_[late[breaks], late[-1]]
+    t = rows["t"]
+    return {"cycles": int(late.size), "longest_stretch_s": float(np.max(t[ends] - t[starts]))}
+
+
 class _DriveThread(threading.Thread):
     def __init__(self, drive_factory: Callable[[float], DriveNode], bus: can.BusABC,
                  clock: MonotonicClock, period: float, stop: threading.Event,
@@ -202,6 +224,7 @@ class RealtimeDemoResult(RunResult):
                                        cfg.safety.encoder_timeout_periods,
                                        cfg.safety.tracking_error_time_s)
         out["timing"]["gateway_priority"] = self.gateway_priority
+        out["timing"]["samples_after_deadline"] = samples_after_deadline(self.rows)
         if "drive" in out:
             out["drive"]["own_timing"] = {"priority": self.drive_priority,
                                           **lateness.summary()}

@@ -2,15 +2,34 @@
 
 import time
 
+import numpy as np
 import pytest
 
 from eha_hil.gateway import FaultEvent, GatewayConfig, SafetyConfig
-from eha_hil.realtime_demo import DriveLateness, Stall, fault_cause, run_realtime_demo
-from eha_hil.states import FaultCode
+from eha_hil.realtime_demo import (DriveLateness, Stall, fault_cause, run_realtime_demo,
+                                   samples_after_deadline)
+from eha_hil.states import FaultCode, GatewayState
 from sim_target.node import DriveConfig, DriveNode
 from sim_target.plant import PlantConfig
 
 TS = 1e-3
+
+
+def test_samples_taken_after_the_deadline_are_counted_while_running_only():
+    """Ages of a late-waking gateway: negative while RUNNING count, in two stretches (cycles
+    within 10 periods belong together); a negative age while arming does not count."""
+    n = 200
+    running, arming = int(GatewayState.RUNNING), int(GatewayState.ARMING)
+    rows = {"t": np.arange(n) * TS, "age": np.full(n, 5e-4),
+            "state": np.full(n, running, dtype=np.int8)}
+    rows["state"][:20] = arming
+    rows["age"][[5, 50, 53, 58, 150]] = -5e-4
+    rows["age"][[60, 61]] = np.nan     # no sample these cycles
+    got = samples_after_deadline(rows)
+    assert got["cycles"] == 4
+    assert got["longest_stretch_s"] == pytest.approx(8 * TS)
+    rows["age"][:] = 5e-4
+    assert samples_after_deadline(rows) == {"cycles": 0, "longest_stretch_s": 0.0}
 
 
 def test_lateness_counts_from_the_first_deadline_missed():

@@ -50,13 +50,17 @@ def main() -> int:
                                      if s["rms_error_m"] and not s["fault_events"] else None),
                "drive_priority": own.get("priority"),
                "drive_longest_stall_s": own.get("longest_stall_s"),
-               "gateway_lateness_p99_s": s["timing"]["lateness_p99_s"]}
+               "gateway_lateness_p99_s": s["timing"]["lateness_p99_s"],
+               "samples_after_deadline": s["timing"].get("samples_after_deadline")}
         runs.append(row)
         if not args.json:
             faults = "; ".join(f"{f['code']} ({f['cause']})" for f in row["faults"]) or "none"
             ratio = row["rms_over_lockstep"]
+            after = row["samples_after_deadline"] or {"cycles": 0, "longest_stretch_s": 0.0}
             print(f"run {i + 1:2d}: faults {faults}; rms x"
-                  + ("n/a" if ratio is None else f"{ratio:.2f}") + " lock-step", flush=True)
+                  + ("n/a" if ratio is None else f"{ratio:.2f}") + " lock-step; "
+                  f"{after['cycles']} cycles used a sample taken after their deadline "
+                  f"(longest stretch {after['longest_stretch_s']:.2f} s)", flush=True)
     clean = [r["rms_over_lockstep"] for r in runs if r["rms_over_lockstep"] is not None]
     result = {
         "runs": args.runs, "load_average_at_start": load, "lockstep_rms_error_m": lockstep,

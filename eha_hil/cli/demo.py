@@ -134,6 +134,11 @@ def finish(args: argparse.Namespace, result: RunResult) -> None:
         print(f"  simulated drive: {own['priority']}, its own lateness p99 "
               f"{own['lateness_p99_s'] * 1e6:.0f} us, {own['stalls']} stalls beyond a period"
               + (f" (longest {longest * 1e3:.1f} ms)" if longest else ""))
+    after = summary["timing"].get("samples_after_deadline")
+    if after and after["cycles"]:
+        print(f"  gateway woke late: {after['cycles']} cycles used a sample taken after their "
+              f"deadline, as if taken at it (stretches up to {after['longest_stretch_s']:.2f} s): "
+              "the host, not the drive; tracking suffers without a fault")
 
 
 def plot(path: str, r: RunResult) -> None:
