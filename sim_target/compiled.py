@@ -17,6 +17,7 @@ The numbers are those of the reference to the last bit (tests/test_plant.py): wi
 from __future__ import annotations
 
 import functools
+import importlib.util
 import math
 import os
 
@@ -25,17 +26,15 @@ import numpy as np
 ENV_PURE_PYTHON = "EHA_HIL_PURE_PYTHON"
 SIGNATURE = "UniTuple(f8, 5)(f8[::1], f8, f8, i8, f8, f8, f8, f8, f8, f8)"
 
-try:
-    import numba
-except ImportError:       # the optional extra is not installed: pure Python it is
-    numba = None
-
+# numba is imported when the first plant is made, not with this module: 0.3 s that a command
+# which never integrates a plant (run, log, monitor) should not pay.
+_INSTALLED = importlib.util.find_spec("numba") is not None
 _compiled: dict[str, object] = {}
 
 
 def available() -> bool:
     """numba is installed and not switched off by ``EHA_HIL_PURE_PYTHON``."""
-    return numba is not None and os.environ.get(ENV_PURE_PYTHON, "") in ("", "0")
+    return _INSTALLED and os.environ.get(ENV_PURE_PYTHON, "") in ("", "0")
 
 
 def kernel(name: str, loop_source: str, constants: dict):
@@ -65,4 +64,6 @@ def _compile(name: str, loop_source: str, floats: list[str], constants: dict):
     # Named after this file, so that numba's disk cache has a source file to sit next to; the
     # cache entry itself is keyed on the bytecode, which changes with any change to the text.
     exec(compile(source, __file__, "exec"), namespace)    # noqa: S102 (our own text)
+    import numba
+
     return numba.njit(SIGNATURE, cache=True)(namespace[name])
