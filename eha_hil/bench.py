@@ -60,11 +60,11 @@ def _us(x: np.ndarray) -> dict:
 def lockstep(gw_cfg: GatewayConfig, duration: float) -> dict:
     from eha_hil.runner import run_lockstep
     from sim_target.node import DriveConfig
-    from sim_target.plant import EHAPlant, PlantConfig
+    from sim_target.plant import PlantConfig, load_kernel
 
-    # numba's one-off start in a process (about 0.2 s, where installed) is not the speed of a
-    # run: it is paid before the clock starts, as the imports are
-    EHAPlant(PlantConfig.preset("realistic"))
+    # numba's one-off start in a process is not the speed of a run: paid before the clock
+    # starts, as the imports are
+    load_kernel(PlantConfig.preset("realistic"))
     r = run_lockstep(gw_cfg, PlantConfig.preset("realistic"),
                      DriveConfig(period_s=gw_cfg.timing.period), duration)
     s = r.summary()

@@ -55,7 +55,7 @@ from eha_hil.scheduler import run_fixed_rate
 from eha_hil.states import FaultCode, GatewayState
 from sim_target.faults import FaultSpec
 from sim_target.node import DriveConfig, DriveNode
-from sim_target.plant import EHAPlant, PlantConfig
+from sim_target.plant import PlantConfig, load_kernel
 
 RT_PRIORITY = 10
 # A tick later than this many periods is a stall worth naming (shorter ones the gateway's
@@ -265,9 +265,9 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         if on_start is not None:
             on_start(gateway)
         drive_clock, gw_clock = MonotonicClock(spin_s), MonotonicClock(spin_s)
-        # The drive's clock starts when it is made: whatever is slow to make once (the numba
-        # kernels load in 0.2 s) must be made before, or the drive begins a burst behind.
-        EHAPlant(plant_cfg)
+        # The drive's clock starts when it is made: made after a slow first plant, the drive
+        # would begin 0.2 s behind, with a burst of stale samples (an E2E_COUNTER fault).
+        load_kernel(plant_cfg)
         drive_thread = _DriveThread(
             lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,
                                  start_time=t0, injector=_injector(faults, drive_cfg)),

@@ -44,7 +44,7 @@ from eha_hil.scheduler import run_fixed_rate  # noqa: F401  (re-exported)
 from eha_hil.states import GatewayState
 from sim_target.faults import FaultInjector, FaultSpec, injection_report
 from sim_target.node import DriveConfig, DriveNode
-from sim_target.plant import EHAPlant, PlantConfig
+from sim_target.plant import PlantConfig, load_kernel
 
 GATEWAY_RX = ("EHA_ENCODER", "EHA_DRIVE_STATUS", "EHA_RESET_REQ")
 # A log's reader thread (python-can Notifier) polls every 50 ms: wait that long after the
@@ -408,7 +408,7 @@ def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig
     with ExitStack() as stack:
         bus = open_bus(bus_cfg, protocol.ids_of(DRIVE_RX))
         stack.callback(bus.shutdown)
-        EHAPlant(plant_cfg)   # slow once (numba): before the drive's clock starts, not after
+        load_kernel(plant_cfg)     # before the drive's clock starts (sim_target.plant)
         drive = DriveNode(plant_cfg, drive_cfg, protocol, bus.send, start_time=clock.now(),
                           injector=_injector(faults, drive_cfg))
 

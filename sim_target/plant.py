@@ -26,7 +26,7 @@ from eha_hil.model import FIDELITIES, PlantConfig, friction, linearise
 from sim_target import compiled as compiled_kernels
 
 __all__ = ["FIDELITIES", "PlantConfig", "friction", "linearise", "PlantState",
-           "PlantDiagnostics", "EHAPlant"]
+           "PlantDiagnostics", "EHAPlant", "load_kernel"]
 
 # RK4 is stable on a real decay rate for h*rate < 2.785; keep a margin below it.
 RK4_SAFE_STEP = 2.5
@@ -324,6 +324,14 @@ class EHAPlant:
         """Eq. 1 linearised about rest at ``xp``: :func:`eha_hil.model.linearise`."""
         return linearise(self.config, xp)
 
+
+
+def load_kernel(config: PlantConfig) -> None:
+    """Make the kernel of ``config``'s plant now: where numba is installed, its first plant in a
+    process takes about 0.2 s (numba's start, the kernel from its cache), every later one
+    nothing. A clock that starts after this call does not count that time: a drive's first
+    tick, a benchmark's run."""
+    EHAPlant(config)
 
 
 # -- compiled kernels --------------------------------------------------------------------------

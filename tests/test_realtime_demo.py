@@ -94,3 +94,29 @@ def test_a_stalled_drive_is_reported_as_the_cause_of_its_timeout(monkeypatch):
     assert own["stalls"] >= 1 and own["longest_stall_s"] >= 0.011
     # the motor was commanded to stop from the cycle the fault was detected
     assert s["max_abs_command_after_fault_rad_s"] == 0.0
+
+
+def test_a_plant_slow_to_make_once_does_not_put_the_drive_behind(monkeypatch):
+    """numba's first plant in a process takes 0.2 s: made after the drive's clock started, it
+    put the drive 0.2 s behind at its first tick, a burst of 200 stale samples and an
+    E2E_COUNTER fault at every demo start. Here the first plant made sleeps 0.25 s."""
+    import sim_target.node
+    import sim_target.plant
+
+    real = sim_target.plant.EHAPlant
+    made = []
+
+    class SlowOnce(real):
+        def __init__(self, *args, **kwargs):
+            if not made:
+                time.sleep(0.25)
+            made.append(1)
+            super().__init__(*args, **kwargs)
+
+    monkeypatch.setattr(sim_target.plant, "EHAPlant", SlowOnce)
+    monkeypatch.setattr(sim_target.node, "EHAPlant", SlowOnce)
+    r = run_realtime_demo(GatewayConfig(), PlantConfig.preset("realistic"), DriveConfig(), 0.6)
+    s = r.summary()
+    stale = s["frames"]["gateway_rx"]["rejected"].get("EHA_ENCODER:sample_stale", 0)
+    assert stale < 100, s["frames"]
+    assert not [e for e in s["fault_events"] if e["code"] == "E2E_COUNTER"], s["fault_events"]
