@@ -265,24 +265,28 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         if on_start is not None:
             on_start(gateway)
         drive_clock, gw_clock = MonotonicClock(spin_s), MonotonicClock(spin_s)
-        # The drive's clock starts when it is made: made after a slow first plant, the drive
-        # would begin 0.2 s behind, with a burst of stale samples (an E2E_COUNTER fault).
+        # The drive's clock starts when it is made, and its first tick catches up from there:
+        # it is made last, after every slow set-up (the first plant, numba's 0.2 s; the
+        # collection realtime_gc makes, 0.1 s in a big process), or it would begin that far
+        # behind, with a burst of stale samples (an E2E_COUNTER fault).
         load_kernel(plant_cfg)
-        drive_thread = _DriveThread(
-            lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,
-                                 start_time=t0, injector=_injector(faults, drive_cfg)),
-            drive_bus, drive_clock, drive_cfg.period_s, drive_stop, lateness, real_time)
-        # The two threads share one interpreter: start the gateway's deadlines half a drive
-        # period after the drive's, so that their cycles interleave instead of contending.
-        t0 = drive_thread.drive.t + 0.5 * drive_cfg.period_s + 0.01
-        # Fault times count from the drive's start, the instant its injection times count from.
-        gateway.t_origin = drive_thread.drive.t
         with realtime_gc(), realtime.realtime_thread(
-                "auto" if real_time else "off", RT_PRIORITY, drive_thread.core, False,
+                "auto" if real_time else "off", RT_PRIORITY,
+                _shared_core() if real_time else None, False,
                 who="the demo's gateway") as grant:
             gateway_priority = _describe(grant)
             if record is not None:
                 record.start_writer()
+            drive_thread = _DriveThread(
+                lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,
+                                     start_time=t0, injector=_injector(faults, drive_cfg)),
+                drive_bus, drive_clock, drive_cfg.period_s, drive_stop, lateness, real_time)
+            # The two threads share one interpreter: start the gateway's deadlines half a drive
+            # period after the drive's, so that their cycles interleave instead of contending.
+            t0 = drive_thread.drive.t + 0.5 * drive_cfg.period_s + 0.01
+            # Fault times count from the drive's start, the instant its injection times count
+            # from.
+            gateway.t_origin = drive_thread.drive.t
             drive_thread.start()
             stack.callback(drive_thread.join, 2.0)
             stack.callback(drive_stop.set)
