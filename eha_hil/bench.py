@@ -64,8 +64,11 @@ def _us(x: np.ndarray) -> dict:
 def lockstep(gw_cfg: GatewayConfig, duration: float) -> dict:
     from eha_hil.runner import run_lockstep
     from sim_target.node import DriveConfig
-    from sim_target.plant import PlantConfig
+    from sim_target.plant import PlantConfig, load_kernel
 
+    # numba's one-off start in a process is not the speed of a run: paid before the clock
+    # starts, as the imports are
+    load_kernel(PlantConfig.preset("realistic"))
     r = run_lockstep(gw_cfg, PlantConfig.preset("realistic"),
                      DriveConfig(period_s=gw_cfg.timing.period), duration)
     s = r.summary()
@@ -283,7 +286,7 @@ def _late_figures(late: np.ndarray, period: float) -> dict:
 # -- offline simulation ------------------------------------------------------------------------
 def simulate_speed(duration: float) -> dict:
     from eha_hil.simulation import SimulationConfig, simulate
-    from sim_target.plant import PlantConfig
+    from sim_target.plant import EHAPlant, PlantConfig
 
     cfg = SimulationConfig(scenario="sine", rate_hz=1000.0, duration=duration,
                            plant=PlantConfig.preset("realistic"))
@@ -292,7 +295,8 @@ def simulate_speed(duration: float) -> dict:
     wall = time.perf_counter() - t0
     return {"simulate_x_realtime": duration / wall,
             "simulate_case": "sine, 1 kHz ESO, realistic plant at 10 kHz",
-            "simulate_rms_error_m": r.summary()["rms_error_m"]}
+            "simulate_rms_error_m": r.summary()["rms_error_m"],
+            "plant_kernel": "numba" if EHAPlant(cfg.plant).compiled else "python"}
 
 
 ABOUT = {
@@ -311,6 +315,8 @@ ABOUT = {
                            "(schema, stability check) included",
     "simulate_x_realtime": "simulated seconds per wall second of eha-hil simulate (see "
                            "simulate_case)",
+    "plant_kernel": "the plant integration of both: numba-compiled, or pure Python where numba "
+                    "is not installed (pip install 'eha-hil[fast]') or EHA_HIL_PURE_PYTHON=1",
     "ratios": "the comparisons side by side, from the figures of this run",
     "machine": "where and under what load this ran: absolute figures move with the load",
 }

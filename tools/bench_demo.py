@@ -3,7 +3,10 @@
 runs it: how many faulted, whether every fault carries its cause, and the RMS error of each run
 without fault against the lock-step run (the same scenario in simulated time).
 
-    python tools/bench_demo.py [--runs 20] [--json]
+    python tools/bench_demo.py [--runs 20] [--json] [--keep DIR]
+
+``--keep DIR`` writes each run's whole ``demo --json`` summary there (``run-NN.json``), for a
+look at an odd run afterwards.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 
 def demo(*extra: str) -> dict:
@@ -26,12 +30,18 @@ def main() -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--keep", type=Path, default=None, metavar="DIR",
+                    help="write each run's demo --json summary into DIR")
     args = ap.parse_args()
+    if args.keep is not None:
+        args.keep.mkdir(parents=True, exist_ok=True)
     load = list(os.getloadavg())
     lockstep = demo("--lockstep")["rms_error_m"]
     runs = []
     for i in range(args.runs):
         s = demo()
+        if args.keep is not None:
+            (args.keep / f"run-{i + 1:02d}.json").write_text(json.dumps(s, indent=1) + "\n")
         own = s.get("drive", {}).get("own_timing", {})
         row = {"run": i + 1, "faults": [{k: e.get(k) for k in ("code", "detail", "cause")}
                                         for e in s["fault_events"]],
@@ -40,13 +50,17 @@ def main() -> int:
                                      if s["rms_error_m"] and not s["fault_events"] else None),
                "drive_priority": own.get("priority"),
                "drive_longest_stall_s": own.get("longest_stall_s"),
-               "gateway_lateness_p99_s": s["timing"]["lateness_p99_s"]}
+               "gateway_lateness_p99_s": s["timing"]["lateness_p99_s"],
+               "samples_after_deadline": s["timing"].get("samples_after_deadline")}
         runs.append(row)
         if not args.json:
             faults = "; ".join(f"{f['code']} ({f['cause']})" for f in row["faults"]) or "none"
             ratio = row["rms_over_lockstep"]
+            after = row["samples_after_deadline"] or {"cycles": 0, "longest_stretch_s": 0.0}
             print(f"run {i + 1:2d}: faults {faults}; rms x"
-                  + ("n/a" if ratio is None else f"{ratio:.2f}") + " lock-step", flush=True)
+                  + ("n/a" if ratio is None else f"{ratio:.2f}") + " lock-step; "
+                  f"{after['cycles']} cycles used a sample taken after their deadline "
+                  f"(longest stretch {after['longest_stretch_s']:.2f} s)", flush=True)
     clean = [r["rms_over_lockstep"] for r in runs if r["rms_over_lockstep"] is not None]
     result = {
         "runs": args.runs, "load_average_at_start": load, "lockstep_rms_error_m": lockstep,
