@@ -145,3 +145,22 @@ def test_reset_starts_at_rest_with_the_command_in_force():
         obs.update(0.004)
         obs.commit(2.0)
     assert np.allclose(obs.xhat, [0.004, 0.0, 0.0, -G0 * 2.0], atol=1e-9)
+
+
+@pytest.mark.parametrize("delay", [0.0, 1.5e-5, 2e-5])
+def test_continuous_observer_update_is_its_matrices_in_plain_floats(delay):
+    """The generated update and the numpy matrices it is written from agree to rounding, over
+    corrected and open-loop periods and the delayed commands."""
+    fast = make_observer(G0, 5000.0, 1e-5, delay, "continuous")
+    reference = make_observer(G0, 5000.0, 1e-5, delay, "continuous")
+    rng = np.random.default_rng(7)
+    worst, scale = np.zeros(4), np.zeros(4)
+    for k in range(2000):
+        y = None if k % 50 == 7 else float(0.01 * np.sin(k * 1e-3) + 1e-6 * rng.normal())
+        got, want = np.array(fast.update(y)), reference.update_reference(y)
+        worst, scale = np.maximum(worst, np.abs(got - want)), np.maximum(scale, np.abs(want))
+        u = float(rng.normal())
+        fast.commit(u)
+        reference.commit(u)
+    assert np.all(scale > 0)
+    assert np.all(worst <= 1e-12 * scale)

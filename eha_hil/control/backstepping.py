@@ -248,7 +248,8 @@ class ESOBacksteppingController(PositionController):
         self.observer.skip(periods)
 
     def estimates(self) -> tuple[float, float, float, float]:
-        return tuple(float(v) for v in self.observer.xhat[:4])
+        x = self.observer.xhat
+        return float(x[0]), float(x[1]), float(x[2]), float(x[3])
 
     # -- linearisation ------------------------------------------------------------------------
     def state_vector(self) -> np.ndarray:

@@ -282,29 +282,46 @@ class ContinuousESO:
         self.f, g_list = zoh_delayed(a_cl, b, ts, delay)
         self.g = np.hstack(g_list + [np.zeros((4, 1))] * (len(gammas) - len(g_list)))
         self.h0, self.h1 = first_order_hold(a_cl, self.gain, ts)
+        # The same matrices written out as plain-float products: at the paper's 100 kHz this
+        # update runs a million times a simulated second, and numpy's per-call cost on 4x4
+        # products was most of it. The numpy matrices stay the definition (update_reference).
+        self._open = _products(np.hstack([self.phi, self.gamma]), "open loop")
+        self._closed = _products(np.hstack([self.f, self.g, self.h0[:, None], self.h1[:, None]]),
+                                 "corrected")
         self.reset(0.0)
 
     def reset(self, y: float, u: float = 0.0) -> None:
-        self.xhat = np.array([y, 0.0, 0.0, -self.g0 * u])
-        self.u_hist = np.full(self.gamma.shape[1], u)
+        self.xhat = (float(y), 0.0, 0.0, -self.g0 * u)
+        self.u_hist = [float(u)] * self.gamma.shape[1]
         self.y_prev = y
 
-    def update(self, y: float | None, age: float = 0.0) -> np.ndarray:
+    def update(self, y: float | None, age: float = 0.0) -> tuple[float, float, float, float]:
         if age != 0.0:
             raise ValueError("the continuous observer takes fresh samples only (age 0); "
                              "use the discrete observer for a loop with sample ages")
         if y is None:
-            self.xhat = self.phi @ self.xhat + self.gamma @ self.u_hist
-            self.y_prev = float(self.xhat[0])
+            self.xhat = self._open(*self.xhat, *self.u_hist)
+            self.y_prev = self.xhat[0]
         else:
-            self.xhat = (self.f @ self.xhat + self.g @ self.u_hist + self.h0 * self.y_prev
-                         + self.h1 * y)
+            self.xhat = self._closed(*self.xhat, *self.u_hist, self.y_prev, y)
             self.y_prev = y
         return self.xhat
 
+    def update_reference(self, y: float | None) -> np.ndarray:
+        """:meth:`update` in numpy, from the matrices themselves (what the tests compare with)."""
+        x, u = np.array(self.xhat), np.array(self.u_hist)
+        if y is None:
+            out = self.phi @ x + self.gamma @ u
+            self.y_prev = float(out[0])
+        else:
+            out = self.f @ x + self.g @ u + self.h0 * self.y_prev + self.h1 * y
+            self.y_prev = y
+        self.xhat = tuple(map(float, out))
+        return out
+
     def commit(self, u: float) -> None:
-        self.u_hist[1:] = self.u_hist[:-1]
-        self.u_hist[0] = u
+        self.u_hist.pop()
+        self.u_hist.insert(0, float(u))
 
     def skip(self, periods: int) -> None:
         raise ValueError("the continuous observer runs at a fixed rate and cannot skip periods")
@@ -320,9 +337,20 @@ class ContinuousESO:
         return np.concatenate([self.xhat, self.u_hist, [self.y_prev]])
 
     def load_state_vector(self, v: np.ndarray) -> None:
-        self.xhat = np.array(v[:4], dtype=float)
-        self.u_hist = np.array(v[4:-1], dtype=float)
+        self.xhat = tuple(float(x) for x in v[:4])
+        self.u_hist = [float(x) for x in v[4:-1]]
         self.y_prev = float(v[-1])
+
+
+def _products(m: np.ndarray, what: str):
+    """``v -> m @ v`` for a fixed matrix, generated as plain-float arithmetic (the constants
+    written with ``repr``, which round-trips a float exactly)."""
+    args = [f"v{j}" for j in range(m.shape[1])]
+    rows = [" + ".join(f"{float(c)!r} * {a}" for c, a in zip(row, args)) for row in m]
+    src = f"def products({', '.join(args)}):\n    return ({', '.join(rows)},)\n"
+    ns: dict = {}
+    exec(compile(src, f"<continuous ESO, {what}>", "exec"), ns)   # noqa: S102 (our text)
+    return ns["products"]
 
 
 def make_observer(g0: float, wo: float, ts: float, delay: float = 0.0,
