@@ -6,7 +6,7 @@ in a config file), TIME in seconds of the drive's clock since the run started:
 ==================  ===========================================================================
 ``drop@T,p=P``      each encoder frame is lost with probability P (from T on, ``for=S`` ends it)
 ``drop@T,n=N``      the next N encoder frames are lost (a burst)
-``delay@T,ms=D``    encoder frames leave D ms late, plus uniform jitter ``jitter=J`` ms
+``delay@T,ms=D``    encoder frames leave D ms late, plus uniform jitter ``jitter=J`` ms, in order
 ``crc@T,n=N``       N encoder frames with a corrupted CRC byte
 ``counter-freeze@T,n=N``  N encoder frames repeat the alive counter of the last good one
 ``counter-skip@T,by=K,n=N``  N encoder frames whose alive counter advances by K per frame
@@ -122,6 +122,7 @@ class FaultInjector:
         self._left = {id(f): int(f.params.get("n", 0)) for f in self.faults}
         self._stuck_at: dict[int, float] = {}
         self._last_counter: int | None = None
+        self._last_send_at = -math.inf
         self.injected: dict[str, int] = {}
 
     def _count(self, kind: str) -> None:
@@ -159,6 +160,7 @@ class FaultInjector:
     def encoder_frame(self, msg: can.Message, t: float, crc: Callable[[bytes, int], int]
                       ) -> tuple[can.Message, float] | None:
         """The encoder frame as it leaves (maybe altered) and when; None if it is lost.
+        Frames leave in the order they were sampled (FIFO), however each one is delayed.
 
         ``crc(payload, counter)`` protects a payload whose counter the fault changed: a sender
         stuck on its counter still sends correctly protected frames.
@@ -197,6 +199,10 @@ class FaultInjector:
         if len(msg.data) >= 2 and not any(f.kind == "counter-freeze" and f.t <= t
                                           and self._left[id(f)] > 0 for f in self.faults):
             self._last_counter = msg.data[1] & 0x0F
+        # A CAN controller sends the frames of one identifier in the order they were queued: a
+        # frame held back (jitter, or the end of a delay) holds back the ones behind it too.
+        send_at = max(send_at, self._last_send_at)
+        self._last_send_at = send_at
         return msg, send_at
 
     def _take(self, f: FaultSpec) -> bool:
