@@ -130,6 +130,27 @@ def test_encoder_timeout_from_silence_within_n_plus_one_periods():
     assert r.gateway.fault_events[0].t - T_INJECT >= N_TIMEOUT * TS - 1e-9
 
 
+@pytest.mark.parametrize("spec", ["delay@0,ms=1,jitter=2", "delay@0,ms=3,for=0.01"])
+def test_injected_delay_keeps_the_frames_in_order(spec):
+    """A CAN bus keeps the order of one identifier's frames: jitter, or the end of a delay,
+    holds later frames back behind earlier ones instead of letting them overtake."""
+    from sim_target.faults import FaultInjector
+
+    inj = FaultInjector([parse_fault(spec)])
+    msg = can.Message(arbitration_id=0x101, data=bytes(8), is_extended_id=False)
+    sends = [inj.encoder_frame(msg, k * TS, lambda data, counter: 0)[1] for k in range(40)]
+    assert all(b >= a for a, b in zip(sends, sends[1:])), sends
+    assert all(s >= k * TS + 1e-3 - 1e-12 for k, s in enumerate(sends[:10]))   # still late
+
+
+def test_delay_with_jitter_and_an_end_is_no_sequence_fault():
+    r = run(["delay@1.5,ms=1,jitter=2,for=0.5"], safety=SafetyConfig(encoder_timeout_periods=6))
+    s = r.summary()
+    assert s["fault_events"] == [], s["fault_events"]
+    assert s["frames"]["gateway_rx"]["rejected_total"] == 0, s["frames"]["gateway_rx"]
+    assert s["injected"]["delay"] == 500
+
+
 def test_single_dropped_frames_below_the_bound_cause_no_fault():
     r = run(["drop@1.2,n=2", "drop@1.5,n=3", "crc@1.8,n=2", "dlc@2.0,n=1"])
     assert r.gateway.fault_events == []
