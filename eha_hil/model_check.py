@@ -274,13 +274,15 @@ class FeedbackModel:
             x = phi @ x + gam[:, 0] * u + gam[:, 1] * self._fl
         return x
 
-    def correct(self, y: float, t: float, predicted: np.ndarray | None = None) -> None:
+    def correct(self, y: float, t: float, predicted: np.ndarray | None = None,
+                gain: np.ndarray | None = None) -> None:
         """Trust the sample ``y`` taken at ``t``: the Kalman correction there (``predicted``:
-        :meth:`predict` at ``t``, where the caller has it already)."""
+        :meth:`predict` at ``t``, where the caller has it already; ``gain``: in place of the
+        steady one, after a gap)."""
         if t < self._t:
             return
         x = self.predict(t) if predicted is None else predicted
-        self._xs = x + self._gain * (y - x[0])
+        self._xs = x + (self._gain if gain is None else gain) * (y - x[0])
         self._t = t
         while self._schedule and self._schedule[0][0] <= t:
             self._u_before = self._schedule.popleft()[1]

@@ -29,6 +29,8 @@ from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
+
 from eha_hil.config import ConfigError, require_positive
 from eha_hil.control.gains import DAMPING_D_AT_CAP
 from eha_hil.model import PlantConfig
@@ -170,6 +172,18 @@ class ModelCheck:
             k_sigma=safety.innovation_k_sigma, design=design)
         gain = design[1]
         self.model = FeedbackModel(plant, gain, delay)
+        self.ts = ts
+        # Beyond one period (samples that never arrived, or were not trusted) the prediction
+        # is n periods old: its covariance is propagated from the last correction, the bound
+        # and the gain follow it (ModelCheck.horizon), back to the steady ones once converged.
+        self._phi, self._p_steady, self._q = design[0], design[3], design[4]
+        self._r = noise**2 + resolution**2 / 12.0
+        self._cov: np.ndarray | None = None       # None: the steady state
+        self._delay_cap = (2.0 * plant.w_max * plant.Dp / plant.SA
+                           * safety.delay_uncertainty_periods * ts)
+        self._last_arrival: float | None = None
+        self._blind_until = -math.inf
+        self.resyncs = 0           # samples after a gap taken as the new start (not evidence)
         self.test = WindowTest(safety.innovation_window, safety.innovation_hits)
         self.active = False
         # The largest force the hydraulics can oppose: relief pressure on the piston.
@@ -180,6 +194,7 @@ class ModelCheck:
     def start(self, y: float, t_sample: float) -> None:
         self.model.reset(y, t_sample)
         self.test.reset()
+        self._cov, self._last_arrival, self._blind_until = None, t_sample, -math.inf
         self._frozen, self._frozen_at = 0, y
         self.active = True
 
@@ -198,14 +213,32 @@ class ModelCheck:
             return None
         x = self.model.predict(t_sample)
         innovation = y - x[0]
-        ratio = abs(innovation) / self.bound.total
-        stat = self.test.add(Evidence(t_sample, y, innovation, ratio,
-                                      self.model.command_at(t_sample)))
-        if trusted and ratio <= 1.0:
-            self.model.correct(y, t_sample, x)
+        n = max(1, round((t_sample - self.model.t) / self.ts))
+        bound, gain, cov = self.horizon(n)
+        ratio = abs(innovation) / bound
+        # Samples that never arrived (a host stall, drops) leave a prediction the linear model
+        # cannot carry through a fast step (its valves and cavitation are beyond the derived
+        # bound): for as many periods after a gap as the gap lasted, a sample off even its
+        # n-period bound re-synchronises the model (counted): it is evidence of the gap, not
+        # of a lie. (A rejected sample is no gap: it arrived.)
+        if self._last_arrival is not None:
+            missed = round((t_sample - self._last_arrival) / self.ts)
+            if missed >= 2:
+                self._blind_until = t_sample + missed * self.ts
+        self._last_arrival = t_sample
+        resync = trusted and ratio > 1.0 and t_sample <= self._blind_until + 1e-9
+        stat = 0.0
+        if resync:
+            self.resyncs += 1
+        else:
+            stat = self.test.add(Evidence(t_sample, y, innovation, ratio,
+                                          self.model.command_at(t_sample)))
+        if trusted and (ratio <= 1.0 or resync):
+            self.model.correct(y, t_sample, x, gain)
+            self._corrected(gain, cov)
             self._frozen = self._frozen + 1 if abs(y - self._frozen_at) <= self.count * 1.001 else 0
-            if not self._frozen:
-                self._frozen_at = y
+            if not self._frozen or resync:
+                self._frozen, self._frozen_at = 0, y
         if stat > 1.0:
             return self._classify()
         force = abs(self.model.estimate[5])
@@ -224,6 +257,29 @@ class ModelCheck:
                                              f"{force:.0f} N on the model, beyond the "
                                              f"{self.force_limit:.0f} N of the relief valves")
         return None
+
+    def horizon(self, n: int) -> tuple[float, np.ndarray | None, np.ndarray | None]:
+        """(innovation bound, gain, predicted covariance) of a sample ``n`` periods after the
+        last correction; gain and covariance None in the steady state (one period)."""
+        if n == 1 and self._cov is None:
+            return self.bound.total, None, None
+        p = self._p_steady if self._cov is None else self._cov
+        for _ in range(n):
+            p = self._phi @ p @ self._phi.T + self._q
+        var = p[0, 0] + self._r
+        b = self.bound
+        # A delay off by a constant shifts the flow by (u_now - u_then)*delay: it adds up
+        # over the periods to at most the command's whole range.
+        delay = min(n * b.delay, self._delay_cap)
+        return b.k_sigma * math.sqrt(var) + delay + b.age, p[:, 0] / var, p
+
+    def _corrected(self, gain: np.ndarray | None, cov: np.ndarray | None) -> None:
+        if gain is None:
+            return
+        p = cov - np.outer(gain, cov[0])
+        nxt = self._phi @ p @ self._phi.T + self._q
+        # back to the steady state once the next prediction is as certain as the steady one
+        self._cov = None if nxt[0, 0] + self._r <= 1.0001 * self.bound.innovation_std**2 else p
 
     def _classify(self) -> tuple[FaultCode, str]:
         out = self.test.out_of_bound()
