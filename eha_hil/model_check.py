@@ -58,9 +58,47 @@ beyond it, with the reading within one count for ``window`` samples, the reading
 the reading moves the force is no test: in fast steps the valves and the cavitation floor the
 linear model does not know put it past the chambers' whole range.)
 
+Gaps
+----
+A sample ``n`` periods after the last correction (samples lost or not trusted, a host stall) is
+held against the ``n``-period bound: the covariance propagated ``n`` periods from the last
+correction with the same process noise, ``P_n = Phi P_{n-1} Phi' + Q``, its ``k_sigma`` standard
+deviations, plus the delay term ``n`` times (a delay off by a constant shifts the flow by
+``(u_now - u_then)*delay``: at most the command's whole range ``2*w_max``) and the age term.
+The correction uses that covariance's gain, and the covariance is carried on until the next
+prediction is as certain as the steady one (4 to 23 samples). Through a long gap in a fast step
+the linear model loses the plant by more than that (the valves and the cavitation it does not
+know: 1.1 mm off after 16 periods, and the samples after it, the velocity still 0.1 m/s off,
+leave even the widened bound): for as many periods
+after a gap as it lasted, a sample off even its ``n``-period bound re-synchronises the model
+(``ModelCheck.resyncs``), evidence of the gap, not of a lie. A rejected sample is no gap: it
+arrived.
+
+Stuck readings
+--------------
+On the sine at 4 s the piston passes mid-stroke at 23.5 mm/s; the reading freezes, the
+controller slews 200 rad/s onto it within 2 ms and holds 100-155 rad/s. The force test latches
+at 18 ms with the piston at 122 mm/s (1.1 mm travelled); after the latch (Enable off, zero
+speed, the motor down within ``tau_w``) it runs 2.4 mm on: with the pump stopped chamber A falls
+to the charge pressure and is refilled through its check valve, so only chamber B's oil
+(``beta*SB^2/VB`` = 0.63 MN/m, 88 rad/s on the 80 kg) brakes it. A trip forced at 2, 4, 6, 8, 10,
+12 ms leaves 0.37, 1.00, 1.18, 1.47, 1.86, 2.22 mm: 2 mm needs the fault named within 10 ms.
+These numbers cannot name it that soon. Whether a velocity and an acceleration error within
+``k_sigma`` of the filter's (9.7 mm/s, 8.1 m/s^2 at 1 kHz), a disturbance within ``D`` and a
+friction change within ``2*(a0 + a1)`` can keep the piston within one count and ``k_sigma``
+noise under the commands sent is a two-variable linear programme: it stays feasible, at 0.94 to
+0.98 of its bound, over the first 10 ms. Holding this piston takes a force growing by about
+80 N/ms, just the ``m*D`` the filter is designed to follow. A force-change test without the
+acceleration's uncertainty named it in 6 ms (1.2 mm) and tripped on healthy 2 kHz step starts
+(a piston accelerated from rest stays within a count for 2-4 ms while its force builds); it was
+not kept. An independent witness at the loop rate would decide it: holding the reading puts
+6 MPa into chamber A within 5 ms here, but ``EHA_DRIVE_STATUS`` carries the pressures (20 kPa)
+at 50 Hz only.
+
 Measured (``tests/test_safety.py``, ``tools/supervisor_margin.py``): a 2 mm or 0.3 mm jump is
-caught on its third sample (2 ms), a 5000 N load in 5 ms, a stuck reading on the sine at 4 s
-in 18 ms (3.5 mm of true travel), one revealed by the next step within 10 ms of its start.
+caught on its third sample (2 ms), a 5000 N load in 4 ms, a stuck reading on the sine at 4 s in
+18 ms (3.5 mm of true travel), during a step's motion in 3 ms, at rest when the next step
+reveals it 8 ms into the step.
 """
 
 from __future__ import annotations

@@ -122,10 +122,9 @@ def test_realtime_threads_on_the_virtual_bus():
 def test_two_processes_over_python_can_remote(remote_server, tmp_path):
     cfg = tmp_path / "gateway.toml"
     cfg.write_text(f'[bus]\ninterface = "remote"\nchannel = "{remote_server}"\n'
-                   # the loopback websocket delivers commands milliseconds late, at random,
-                   # and the processes stall on this shared host: the model check (whose
-                   # timing model that breaks) is off here; its tests are in test_safety.py
-                   "[safety]\nencoder_timeout_periods = 20\nmodel_check = false\n")
+                   # the processes stall on this shared host: a wide encoder timeout (the model
+                   # check stays on: a gap re-synchronises its model, test_safety.py)
+                   "[safety]\nencoder_timeout_periods = 20\n")
     drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface", "remote",
                               "--channel", remote_server, "--duration", "4.5", "--watchdog", "0.5"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

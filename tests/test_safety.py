@@ -56,7 +56,7 @@ def bus_refuses_sends(gateway, drive):
 # Largest true piston travel from the injection to standstill after the fault [m] (the sine
 # moves at 20 mm/s at 1.5 s: its own motion until the stop counts), for the
 # faults of a lying encoder (from the simulated drive's true state, the "injections" report).
-TRAVEL = {"jump@1.5,mm=5": 0.3e-3, "jump@1.5,mm=0.3": 1e-3, "stuck@1.5": 4e-3}
+TRAVEL = {"jump@1.5,mm=5": 0.3e-3, "jump@1.5,mm=0.3": 1e-3, "stuck@1.5": 3.2e-3}
 
 MATRIX = [
     # (injection, expected fault, latest detection after the injection [s])
@@ -430,11 +430,12 @@ def test_bad_injection_spec_is_refused(capsys):
 # model-based checks, with the travel measured on the simulated drive's true state.
 INJECTION_BOUNDS = [
     # (scenario, duration, injection, code, latest detection [s], largest true travel [m])
-    ("sine", 4.3, "stuck@4,for=1", "ENCODER_STUCK", 0.020, 4e-3),
+    ("sine", 4.3, "stuck@4,for=1", "ENCODER_STUCK", 0.020, 3.6e-3),
     ("sine", 5.2, "jump@5,mm=2", "ENCODER_IMPLAUSIBLE", 0.010, 0.5e-3),
     ("sine", 5.2, "jump@5,mm=0.3", "ENCODER_IMPLAUSIBLE", 0.010, 0.6e-3),
     ("step", 4.5, "jump@4.3,mm=-2", "ENCODER_IMPLAUSIBLE", 0.010, 4.5e-3),
-    ("step", 4.3, "stuck@3.5,for=1", "ENCODER_STUCK", 0.520, 4e-3),
+    ("step", 4.3, "stuck@3.5,for=1", "ENCODER_STUCK", 0.520, 4e-3),     # at rest: the step
+    ("step", 4.3, "stuck@4.05,for=1", "ENCODER_STUCK", 0.004, 2.4e-3),   # the step moving
     ("sine", 3.2, "load@3,newtons=5000", "OVERLOAD", 0.010, None),
 ]
 
@@ -466,6 +467,75 @@ def test_no_false_alarm_from_the_model_check_short_sweep():
                          faults=[parse_fault(f) for f in faults])
         assert r.gateway.fault_events == [], (scenario, plant, r.summary()["fault_events"])
         assert r.gateway.supervisor.model_check.test.peak < 1.0
+
+
+def _stall(k0, periods):
+    """An on_cycle hook: the gateway's host stands still for ``periods`` deadlines from k0 (the
+    drive runs on, holding the last command; the samples wait in the queue)."""
+    def hook(k, gateway, drive):
+        if k == k0:
+            gateway.cycle = lambda *args, **kwargs: None
+        elif k == k0 + periods:
+            del gateway.cycle
+    return hook
+
+
+@pytest.mark.parametrize("stalled, inject, timeout", [(5, [], 3), (10, [], 3),
+                                                     (0, ["drop@4.01,n=10"], 15)],
+                         ids=["stall-5", "stall-10", "drop-burst-10"])
+def test_a_gap_in_a_fast_step_is_no_lying_encoder(stalled, inject, timeout):
+    """A gap of several periods in the middle of a step (the host stalled, a burst lost) is no
+    ENCODER_IMPLAUSIBLE: the bound follows the prediction's age, and a sample after the gap
+    that the linear model cannot explain re-synchronises it (it tripped at 5 periods before)."""
+    gw = GatewayConfig(scenario="step", safety=SafetyConfig(encoder_timeout_periods=timeout))
+    r = run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), 4.2,
+                     on_cycle=_stall(4010, stalled) if stalled else None,
+                     faults=[parse_fault(f) for f in inject])
+    assert r.gateway.fault_events == [], r.summary()["fault_events"]
+    assert r.gateway.overruns == stalled
+    assert r.summary()["rms_error_m"] < 3e-3
+
+
+def test_a_lying_encoder_is_still_caught_among_random_drops():
+    for inject, code in (("jump@3,mm=0.3", "ENCODER_IMPLAUSIBLE"), ("stuck@3", "ENCODER_STUCK")):
+        s = run(["drop@0,p=0.01", inject], duration=3.2).summary()
+        rep = s["injections"][1]
+        assert rep["detected_code"] == code, s["fault_events"]
+        assert rep["detected_after_s"] <= 0.11
+
+
+def test_innovation_bound_after_a_gap_against_numbers():
+    from eha_hil.model_check import kalman_design
+    from eha_hil.supervisor import ModelCheck
+
+    plant = PlantConfig()
+    mc = ModelCheck(SafetyConfig(), plant, TS, 2e-4, 1e5, 1e-6)
+    b = mc.bound
+    assert mc.horizon(1) == (b.total, None, None)        # the steady state: one period
+    phi, _, _, p_steady, q = kalman_design(plant, TS, noise=2e-6, resolution=1e-6,
+                                           d_bound=1000.0)
+    r = 2e-6**2 + 1e-6**2 / 12
+    for n in (2, 3, 6):
+        p = p_steady
+        for _ in range(n):
+            p = phi @ p @ phi.T + q
+        total, gain, _ = mc.horizon(n)
+        # k_sigma std of the n-period prediction, the delay term n times, the stamp's age term
+        assert total == pytest.approx(5 * math.sqrt(p[0, 0] + r) + n * b.delay + b.age,
+                                      rel=1e-9)
+        assert gain[0] == pytest.approx(p[0, 0] / (p[0, 0] + r), rel=1e-9)
+    assert mc.horizon(2)[0] == pytest.approx(146.1e-6, rel=2e-3)     # 1.9x the steady bound
+    assert mc.horizon(6)[0] == pytest.approx(515.5e-6, rel=2e-3)
+    # the delay term stops at the command's whole range, 2*w_max, over the delay's uncertainty
+    cap = 2 * 300.0 * plant.Dp / plant.SA * 0.5 * TS
+    grown = mc.horizon(40)[0] - mc.horizon(39)[0]
+    p = p_steady
+    for _ in range(39):
+        p = phi @ p @ phi.T + q
+    std39 = math.sqrt(p[0, 0] + r)
+    p = phi @ p @ phi.T + q
+    assert grown == pytest.approx(5 * (math.sqrt(p[0, 0] + r) - std39), rel=1e-6)
+    assert 40 * b.delay > cap
 
 
 def test_innovation_bound_derivation_against_numbers():
