@@ -69,10 +69,10 @@ The correction uses that covariance's gain, and the covariance is carried on unt
 prediction is as certain as the steady one (4 to 23 samples). Through a long gap in a fast step
 the linear model loses the plant by more than that (the valves and the cavitation it does not
 know: 1.1 mm off after 16 periods, and the samples after it, the velocity still 0.1 m/s off,
-leave even the widened bound): for as many periods
-after a gap as it lasted, a sample off even its ``n``-period bound re-synchronises the model
-(``ModelCheck.resyncs``), evidence of the gap, not of a lie. A rejected sample is no gap: it
-arrived.
+leave even the widened bound): for as many periods after a gap as it lasted, a sample off even
+its ``n``-period bound re-synchronises the model (``ModelCheck.resyncs``), evidence of the gap,
+not of a lie. A rejected sample is no gap: it arrived. No threshold of its own: the bound is
+the one above, carried ``n`` periods.
 
 Stuck readings
 --------------

@@ -11,7 +11,9 @@ the safety settings (:class:`SafetyConfig`) and decides every fault the gateway 
   a reading within one count while the model moves (``ENCODER_STUCK``), readings or an offset
   the plant cannot have produced (``ENCODER_IMPLAUSIBLE``, implausible samples included: a
   rejected sample is evidence, not a gap), a piston moving against the command with a
-  growing innovation (``OVERLOAD``);
+  growing innovation (``OVERLOAD``); after a gap (samples lost, a host stall) the bound widens
+  with the prediction's age, and a sample the linear model could not carry through the gap
+  re-synchronises it rather than counting as a lie;
 - estimates: the controller's lumped disturbance (or, for a controller without one, the model's
   unknown force over the mass) beyond ``g0*w_max`` (what a steady speed puts into the chain's
   ``d``) plus ``estimate_bound_factor`` design bounds, for ``estimate_bound_time_s``
