@@ -213,6 +213,8 @@ def _kernels(n: int):
     - ``zoh(x, u, load, m)``: ``Phi x + Gamma [u, load]``, the transition ``m`` flattened as
       :meth:`_Transitions.flat` gives it, summed in the order of the numpy expression
       (:meth:`FeedbackModel.advance_reference`);
+    - ``zoh2(x, u0, u1, load, m)``: two spans, ``u0`` then ``u1``, in one map ``m``
+      (:meth:`_Transitions.pair`): a sample period crosses one command change;
     - ``correct(x, gain, y)``: ``x + gain*(y - x[0])``.
     """
     a = [f"a{i}{j}" for i in range(n) for j in range(n)]
@@ -221,13 +223,18 @@ def _kernels(n: int):
     k = ", ".join(f"k{j}" for j in range(n))
     rows = [" + ".join(f"a{i}{j} * x{j}" for j in range(n)) + f" + g{i}0 * u + g{i}1 * load"
             for i in range(n)]
+    c = [f"c{i}{j}" for i in range(n) for j in range(3)]
+    rows2 = [" + ".join(f"a{i}{j} * x{j}" for j in range(n))
+             + f" + c{i}0 * u0 + c{i}1 * u1 + c{i}2 * load" for i in range(n)]
     src = (f"def zoh(x, u, load, m):\n    {', '.join(a + g)} = m\n    {x}, = x\n"
            f"    return ({', '.join(f'({r})' for r in rows)},)\n\n"
+           f"def zoh2(x, u0, u1, load, m):\n    {', '.join(a + c)} = m\n    {x}, = x\n"
+           f"    return ({', '.join(f'({r})' for r in rows2)},)\n\n"
            f"def correct(x, gain, y):\n    {x}, = x\n    {k}, = gain\n    i = y - x0\n"
            f"    return ({', '.join(f'x{j} + k{j} * i' for j in range(n))},)\n")
     ns: dict = {}
     exec(compile(src, f"<model kernels, {n} states>", "exec"), ns)   # noqa: S102 (our text)
-    return ns["zoh"], ns["correct"]
+    return ns["zoh"], ns["zoh2"], ns["correct"]
 
 
 class _Transitions:
@@ -248,7 +255,8 @@ class _Transitions:
         self._a, self._b = a, np.column_stack([b, b_load])
         self._cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._flat: dict[int, tuple[tuple[float, ...], ...]] = {}
-        self.zoh, self.correct = _kernels(a.shape[0])
+        self._pairs: dict[tuple[int, int], tuple[float, ...]] = {}
+        self.zoh, self.zoh2, self.correct = _kernels(a.shape[0])
 
     def pieces(self, h: float) -> list[tuple[np.ndarray, np.ndarray]]:
         """The transitions that make up ``h`` seconds, in order (rounded to 1 us)."""
@@ -273,6 +281,25 @@ class _Transitions:
                 self._flat[us] = got
         return got
 
+    def pair(self, h0: float, h1: float) -> tuple[float, ...]:
+        """``h0`` seconds under one command then ``h1`` under the next, as one map flattened
+        for ``zoh2``: Phi(h1) Phi(h0) row by row, then per row the columns of ``u0``, ``u1``
+        and the load (the composition of :meth:`pieces` of both)."""
+        key = (round(h0 * 1e6), round(h1 * 1e6))
+        got = self._pairs.get(key)
+        if got is None:
+            n = self._a.shape[0]
+            m, c = np.eye(n), np.zeros((n, 3))
+            for col, h in ((0, h0), (1, h1)):
+                for phi, gam in self.pieces(h):
+                    m, c = phi @ m, phi @ c
+                    c[:, col] += gam[:, 0]
+                    c[:, 2] += gam[:, 1]
+            got = tuple(m.ravel().tolist()) + tuple(c.ravel().tolist())
+            if len(self._pairs) < self.MAX_LENGTHS:
+                self._pairs[key] = got
+        return got
+
     def _exact(self, us: int) -> tuple[np.ndarray, np.ndarray]:
         got = self._cache.get(us)
         if got is None:
@@ -293,7 +320,7 @@ class FeedbackModel:
         self.plant, self.delay = plant, delay
         a, b, b_load = plant_matrices(plant)
         self._phi = _Transitions(a, b, b_load)
-        self._zoh, self._correct = self._phi.zoh, self._phi.correct
+        self._zoh, self._zoh2, self._correct = self._phi.zoh, self._phi.zoh2, self._phi.correct
         self._gain = tuple(float(g) for g in gain)
         self._fl = plant.FL
         self.reset(0.0, 0.0)
@@ -337,17 +364,24 @@ class FeedbackModel:
 
     def predict(self, t: float) -> tuple[float, ...]:
         """The model from the last trusted sample to ``t`` under the commands on the way."""
-        u, tt, x = self._u_before, self._t, self._xs
+        u, tt = self._u_before, self._t
+        spans = []      # (command, length)
         for t_act, u_next in self._schedule:
             if t_act <= tt:
                 u = u_next
                 continue
             if t_act >= t:
                 break
-            x = self._advance(x, u, t_act - tt)
+            spans.append((u, t_act - tt))
             tt, u = t_act, u_next
         if t > tt:
-            x = self._advance(x, u, t - tt)
+            spans.append((u, t - tt))
+        if len(spans) == 2:     # a sample period that crosses one command change: one map
+            (u0, h0), (u1, h1) = spans
+            return self._zoh2(self._xs, u0, u1, self._fl, self._phi.pair(h0, h1))
+        x = self._xs
+        for u, h in spans:
+            x = self._advance(x, u, h)
         return x
 
     def _advance(self, x: tuple[float, ...], u: float, h: float) -> tuple[float, ...]:
@@ -383,17 +417,21 @@ class WindowTest:
     def __init__(self, window: int, hits: int):
         self.hits = hits
         self._window: deque[Evidence] = deque(maxlen=window)
+        self._ratios: deque[float] = deque(maxlen=window)   # the same samples' ratios
         self.peak = 0.0        # largest statistic seen (for the margin)
 
     def reset(self) -> None:
         self._window.clear()
+        self._ratios.clear()
 
     def add(self, ev: Evidence) -> float:
         """The statistic after ``ev``: > 1 trips."""
         self._window.append(ev)
-        if len(self._window) < self.hits:
+        ratios = self._ratios
+        ratios.append(ev.ratio)
+        if len(ratios) < self.hits:
             return 0.0
-        s = sorted((e.ratio for e in self._window), reverse=True)[self.hits - 1]
+        s = sorted(ratios)[-self.hits]      # the hits-th largest
         if s > self.peak:
             self.peak = s
         return s

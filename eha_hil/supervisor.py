@@ -172,6 +172,7 @@ class ModelCheck:
             slew_max=slew_max, delay_uncertainty=safety.delay_uncertainty_periods * ts,
             v_max=safety.max_speed_m_s, age_resolution=age_resolution,
             k_sigma=safety.innovation_k_sigma, design=design)
+        self._steady_bound = self.bound.total
         gain = design[1]
         self.model = FeedbackModel(plant, gain, delay)
         self.ts = ts
@@ -264,7 +265,7 @@ class ModelCheck:
         """(innovation bound, gain, predicted covariance) of a sample ``n`` periods after the
         last correction; gain and covariance None in the steady state (one period)."""
         if n == 1 and self._cov is None:
-            return self.bound.total, None, None
+            return self._steady_bound, None, None
         p = self._p_steady if self._cov is None else self._cov
         for _ in range(n):
             p = self._phi @ p @ self._phi.T + self._q

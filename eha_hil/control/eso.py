@@ -192,7 +192,12 @@ class DiscreteESO:
                 db = self.deadband
                 innovation = innovation - db if innovation > db else (
                     innovation + db if innovation < -db else 0.0)
-            self._xs = tuple(xi + li * innovation for xi, li in zip(x, self._l))
+            if self.n == 4:     # written out: the generator cost as much as the arithmetic
+                l1, l2, l3, l4 = self._l
+                self._xs = (x[0] + l1 * innovation, x[1] + l2 * innovation,
+                            x[2] + l3 * innovation, x[3] + l4 * innovation)
+            else:
+                self._xs = tuple(xi + li * innovation for xi, li in zip(x, self._l))
             self._t_sample = t_sample
             self._forget_before(t_sample)
         self.xhat = self._propagate(self._xs, self._t_sample, self._now)
