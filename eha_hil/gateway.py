@@ -482,7 +482,7 @@ class Gateway:
         ref: RefSample = self._reference.sample(t - self._t_arm)
         y, age = (None, 0.0) if sample is None else sample
         r_then = math.nan if sample is None else (
-            ref.x if age == 0.0 else self._reference.sample(t - self._t_arm - age).x)
+            ref.x if age == 0.0 else self._reference.position(t - self._t_arm - age))
         # A sample taken after the deadline (the cycle woke late) counts as taken at it.
         u = self.controller.step(y, ref, max(age, 0.0))
         est = self._estimates = self.controller.estimates()

@@ -416,7 +416,7 @@ class WindowTest:
 
     def __init__(self, window: int, hits: int):
         self.hits = hits
-        self._window: deque[Evidence] = deque(maxlen=window)
+        self._window: deque[Evidence | None] = deque(maxlen=window)   # None: within bound
         self._ratios: deque[float] = deque(maxlen=window)   # the same samples' ratios
         self.peak = 0.0        # largest statistic seen (for the margin)
 
@@ -426,9 +426,17 @@ class WindowTest:
 
     def add(self, ev: Evidence) -> float:
         """The statistic after ``ev``: > 1 trips."""
+        return self._add(ev.ratio, ev)
+
+    def add_within(self, ratio: float) -> float:
+        """:meth:`add` for a sample within its bound (``ratio`` <= 1): it counts in the
+        statistic but is no evidence to keep (the cycle's common case, made without one)."""
+        return self._add(ratio, None)
+
+    def _add(self, ratio: float, ev: Evidence | None) -> float:
         self._window.append(ev)
         ratios = self._ratios
-        ratios.append(ev.ratio)
+        ratios.append(ratio)
         if len(ratios) < self.hits:
             return 0.0
         s = sorted(ratios)[-self.hits]      # the hits-th largest
@@ -437,4 +445,4 @@ class WindowTest:
         return s
 
     def out_of_bound(self) -> list[Evidence]:
-        return [e for e in self._window if e.ratio > 1.0]
+        return [e for e in self._window if e is not None and e.ratio > 1.0]

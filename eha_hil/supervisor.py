@@ -233,9 +233,11 @@ class ModelCheck:
         stat = 0.0
         if resync:
             self.resyncs += 1
-        else:
+        elif ratio > 1.0:
             stat = self.test.add(Evidence(t_sample, y, innovation, ratio,
                                           self.model.command_at(t_sample)))
+        else:
+            stat = self.test.add_within(ratio)
         if trusted and (ratio <= 1.0 or resync):
             self.model.correct(y, t_sample, x, gain)
             self._corrected(gain, cov)

@@ -39,6 +39,11 @@ class Reference:
     def sample(self, t: float) -> RefSample:
         raise NotImplementedError
 
+    def position(self, t: float) -> float:
+        """``sample(t).x`` (the gateway's every cycle, for the instant its sample was taken:
+        the cheap profiles override it)."""
+        return self.sample(t).x
+
     def steps(self, t_final: float | None = None) -> list[StepSegment]:
         return []
 
@@ -57,6 +62,9 @@ class Shifted(Reference):
         r = self.inner.sample(t)
         return RefSample(r.x + self.shift, r.dx, r.ddx, r.dddx)
 
+    def position(self, t: float) -> float:
+        return self.inner.position(t) + self.shift
+
     def steps(self, t_final: float | None = None) -> list[StepSegment]:
         return [s._replace(start=s.start + self.shift, target=s.target + self.shift)
                 for s in self.inner.steps(t_final)]
@@ -74,6 +82,11 @@ class Blended(Reference):
     inner: Reference
     start: float
     duration_s: float
+
+    def position(self, t: float) -> float:
+        if t >= self.duration_s:
+            return self.inner.position(t)
+        return self.sample(t).x
 
     def sample(self, t: float) -> RefSample:
         if t >= self.duration_s:
@@ -104,6 +117,9 @@ class Sine(Reference):
     amplitude: float = 0.015
     omega: float = 0.5 * math.pi
     duration: float = 10.0
+
+    def position(self, t: float) -> float:
+        return self.amplitude * math.sin(self.omega * t)
 
     def sample(self, t: float) -> RefSample:
         a, w = self.amplitude, self.omega

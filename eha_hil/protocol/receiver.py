@@ -56,6 +56,7 @@ class FrameReceiver:
         self._last_time: dict[str, float] = {}
         self._counter_checked = {n: n not in self.node_sequenced for n in self.consumes}
         self._rejected_total = sum(self.rejected.values())
+        self._counter_steps = frozenset(range(1, self.max_counter_delta + 1))
 
     @property
     def rejected_total(self) -> int:
@@ -98,7 +99,7 @@ class FrameReceiver:
 
     def _check_counter(self, name: str, counter: int) -> Rejection | None:
         last, jump = self._last_counter[name], self._jump_counter[name]
-        ok = range(1, self.max_counter_delta + 1)
+        ok = self._counter_steps
         if last is None or (counter - last) & 0x0F in ok or \
                 (jump is not None and (counter - jump) & 0x0F in ok):
             self._last_counter[name] = counter
