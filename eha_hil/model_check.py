@@ -97,8 +97,8 @@ at 50 Hz only.
 
 Measured (``tests/test_safety.py``, ``tools/supervisor_margin.py``): a 2 mm or 0.3 mm jump is
 caught on its third sample (2 ms), a 5000 N load in 4 ms, a stuck reading on the sine at 4 s in
-18 ms (3.5 mm of true travel), during a step's motion in 3 ms, at rest when the next step
-reveals it 8 ms into the step.
+19 ms (3.4 mm of true travel), during a step's motion in 3 ms, at rest when the next step
+reveals it 10 ms into the step.
 """
 
 from __future__ import annotations
