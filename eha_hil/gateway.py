@@ -483,8 +483,10 @@ class Gateway:
         y, age = (None, 0.0) if sample is None else sample
         r_then = math.nan if sample is None else (
             ref.x if age == 0.0 else self._reference.position(t - self._t_arm - age))
-        # A sample taken after the deadline (the cycle woke late) counts as taken at it.
-        u = self.controller.step(y, ref, max(age, 0.0))
+        if y is not None and age < 0.0:
+            y = self._at_deadline(y, age)
+            age = 0.0
+        u = self.controller.step(y, ref, age)
         est = self._estimates = self.controller.estimates()
         if not math.isfinite(u) or (est is not None and not all(map(math.isfinite, est))):
             self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"controller output {u!r}")
@@ -495,6 +497,16 @@ class Gateway:
                 t, sample, r_then, self.controller.saturated):
             return 0.0, False, ref.x, r_then
         return u, True, ref.x, r_then
+
+    def _at_deadline(self, y: float, age: float) -> float:
+        """A sample taken ``-age`` after the deadline (the cycle woke late, the drive sampled
+        meanwhile), taken back to the deadline along the estimated velocity: the controller's
+        time runs on deadlines. Taken as it was, the observer would be corrected with a
+        position up to a period newer than it assumes (12 um at the sine's peak speed), and
+        its disturbance estimate, the damping gain and the command would swing with every late
+        cycle. A controller without estimates (PID) takes the sample as it is."""
+        est = self.controller.estimates()
+        return y if est is None else y + est[1] * age
 
     # -- send and record ---------------------------------------------------------------------
     def _send_command(self, t: float, speed: float, enable: bool) -> bool:

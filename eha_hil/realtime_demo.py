@@ -159,12 +159,13 @@ def samples_after_deadline(rows: dict[str, np.ndarray]) -> dict:
     """Cycles in RUNNING that woke so late that the newest sample was taken after their
     deadline (age < 0), and the longest stretch of such cycles within 10 periods of each other.
 
-    The gateway takes such a sample as taken at its deadline: the observer is corrected with a
-    position up to half a period newer than it assumes (12 um at the sine's peak speed), the
-    damping gain follows the disturbance estimate it disturbs, and over a stretch of late
-    wake-ups the command chatters and the tracking error grows past 0.1 mm with no fault
-    (measured: 113 um where the run's other peaks were 69 um). It is the host's doing (the
-    gateway was not scheduled on time); on a drive PC of its own it does not happen.
+    The gateway takes such a sample back to its deadline along the estimated velocity
+    (``Gateway._at_deadline``). Taken as if at the deadline, as it once was, the observer was
+    corrected with a position up to half a period newer than it assumed, and over a stretch of
+    late wake-ups the command chattered and the error grew past 0.1 mm without a fault
+    (lock-step with every fifth cycle 0.7 ms late: 48 um RMS against 15 um on time; now 14 um).
+    The count stays: it is the host's doing (the gateway was not scheduled on time), the
+    command of such a cycle leaves late, and on a drive PC of its own it does not happen.
     """
     running = rows["state"] == int(GatewayState.RUNNING)
     late = np.flatnonzero(running & (rows["age"] < 0.0))

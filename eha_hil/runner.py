@@ -237,13 +237,16 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                  faults: list[FaultSpec] | None = None,
                  after_cycle: Callable[[Gateway], None] | None = None,
                  reference: Reference | None = None,
-                 record: RecordSink | None = None) -> RunResult:
+                 record: RecordSink | None = None,
+                 late_wakeup: Callable[[int], float] | None = None) -> RunResult:
     """Gateway and drive over the virtual bus in simulated time (see the module docstring).
 
     ``transport_delay`` (default: the gateway's model of it) is from a deadline to the command
     acting in the drive. ``on_cycle`` is called before each gateway cycle (fault injection),
     ``after_cycle`` after it (event log). ``reference`` replaces the configured scenario
-    (:class:`~eha_hil.gateway.Gateway`).
+    (:class:`~eha_hil.gateway.Gateway`). ``late_wakeup(k)`` (< one period) makes cycle ``k``
+    wake that late, as a loaded host does in real time: the drive runs on meanwhile (a sample
+    it takes then is newer than the deadline) and the command leaves and acts that much later.
     """
     ts = gw_cfg.timing.period
     delay = gw_cfg.timing.transport_delay_s if transport_delay is None else transport_delay
@@ -271,19 +274,22 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                           reference=reference)
         stability = gateway.check_stability()
         _open_record(stack, record, gateway, stability, "lockstep")
-        t = 0.0
+        t = late = 0.0
         try:
             for k in range(n):
                 if stop is not None and stop.is_set():
                     break
                 t = k * ts
-                clock.sleep_until(t)
-                for msg in drain(drive_bus):
-                    drive.on_frame(msg, msg.timestamp + delay)
-                drive.advance_to(t)
+                for msg in drain(drive_bus):    # sent ``late`` after their stamp, the deadline
+                    drive.on_frame(msg, msg.timestamp + late + delay)
+                late = 0.0 if late_wakeup is None else late_wakeup(k)
+                if not 0.0 <= late < ts:
+                    raise ValueError(f"late_wakeup({k}) must be in [0, {ts}) s, got {late}")
+                clock.sleep_until(t + late)
+                drive.advance_to(t + late)
                 if on_cycle is not None:
                     on_cycle(k, gateway, drive)
-                gateway.cycle(t, 0.0, clock.bus_time())
+                gateway.cycle(t, late, clock.bus_time())
                 if after_cycle is not None:
                     after_cycle(gateway)
                 if log is not None:
@@ -295,7 +301,7 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
             t_end = t + ts
             gateway.shutdown(t_end)
             for msg in drain(drive_bus):
-                drive.on_frame(msg, msg.timestamp + delay)
+                drive.on_frame(msg, msg.timestamp + late + delay)
             drive.advance_to(t_end + ts)
             if log is not None:
                 for msg in drain(log_bus):

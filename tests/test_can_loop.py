@@ -42,6 +42,29 @@ def test_lockstep_matches_the_offline_loop_with_the_same_transport_delay(scenari
     assert can_run["rms_error_m"] == pytest.approx(offline["rms_error_m"], rel=0.05)
 
 
+def test_a_late_wakeup_takes_the_newer_sample_back_to_its_deadline():
+    """A cycle that wakes late (a loaded host) finds a sample the drive took after its
+    deadline. Taken as if at the deadline it pulled the observer half a period off and tripled
+    the RMS (48 against 15 um); taken back along the estimated velocity, tracking stays as on
+    time. The drive samples half a period after the deadlines; every fifth cycle is 0.7 ms late."""
+    gw = GatewayConfig()
+    drive = DriveConfig(sample_phase_s=0.5e-3)
+    on_time = run_lockstep(gw, PlantConfig.preset("realistic"), drive, 4.0).summary()
+    late = run_lockstep(gw, PlantConfig.preset("realistic"), drive, 4.0,
+                        late_wakeup=lambda k: 0.7e-3 if k % 5 == 0 else 0.0)
+    s = late.summary()
+    running = late.rows["state"] == GatewayState.RUNNING
+    assert np.count_nonzero(running & (late.rows["age"] < 0.0)) > 500   # the case is exercised
+    assert s["fault_events"] == [] and on_time["fault_events"] == []
+    assert s["rms_error_m"] == pytest.approx(on_time["rms_error_m"], rel=0.1)
+    assert s["max_error_m"] < 1.2 * on_time["max_error_m"]
+
+
+def test_a_late_wakeup_of_a_period_or_more_is_refused():
+    with pytest.raises(ValueError, match="late_wakeup"):
+        lockstep(0.1, late_wakeup=lambda k: 1e-3)
+
+
 @pytest.mark.parametrize("controller, bound", [("eso", 40e-6), ("pid", 10e-3)])
 def test_closed_loop_over_the_bus_on_both_controllers(controller, bound):
     r = lockstep(3.0, controller=controller)

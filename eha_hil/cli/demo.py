@@ -137,8 +137,9 @@ def finish(args: argparse.Namespace, result: RunResult) -> None:
     after = summary["timing"].get("samples_after_deadline")
     if after and after["cycles"]:
         print(f"  gateway woke late: {after['cycles']} cycles used a sample taken after their "
-              f"deadline, as if taken at it (stretches up to {after['longest_stretch_s']:.2f} s): "
-              "the host, not the drive; tracking suffers without a fault")
+              f"deadline, taken back to it along the estimated velocity (stretches up to "
+              f"{after['longest_stretch_s']:.2f} s): the host, not the drive; their commands "
+              "left late")
 
 
 def plot(path: str, r: RunResult) -> None:
