@@ -110,6 +110,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.linalg import expm
 
+from eha_hil.control.commands import CommandSchedule
 from eha_hil.model import PlantConfig, linearise
 
 # Scaling of the states for the Riccati equation: m, m/s, MPa, MPa, 100 rad/s, kN.
@@ -332,13 +333,12 @@ class FeedbackModel:
         pa = (c.FL + c.SB * pb + c.k * y) / c.SA
         self._xs = (float(y), 0.0, pa, pb, 0.0, 0.0)
         self._t = t
-        self._u_before = 0.0
-        self._schedule: deque[tuple[float, float]] = deque()
+        self._commands = CommandSchedule()
 
     def copy(self) -> "FeedbackModel":
         other = object.__new__(FeedbackModel)
         other.__dict__.update(self.__dict__)
-        other._schedule = deque(self._schedule)
+        other._commands = self._commands.copy()
         return other
 
     @property
@@ -352,30 +352,14 @@ class FeedbackModel:
 
     def commit(self, t: float, u: float) -> None:
         """The command sent at deadline ``t`` (zero when disabled): it acts from t + delay."""
-        self._schedule.append((t + self.delay, u))
+        self._commands.add(t + self.delay, u)
 
     def command_at(self, t: float) -> float:
-        u = self._u_before
-        for t_act, u_next in self._schedule:
-            if t_act > t:
-                break
-            u = u_next
-        return u
+        return self._commands.at(t)
 
     def predict(self, t: float) -> tuple[float, ...]:
         """The model from the last trusted sample to ``t`` under the commands on the way."""
-        u, tt = self._u_before, self._t
-        spans = []      # (command, length)
-        for t_act, u_next in self._schedule:
-            if t_act <= tt:
-                u = u_next
-                continue
-            if t_act >= t:
-                break
-            spans.append((u, t_act - tt))
-            tt, u = t_act, u_next
-        if t > tt:
-            spans.append((u, t - tt))
+        spans = self._commands.spans(self._t, t)
         if len(spans) == 2:     # a sample period that crosses one command change: one map
             (u0, h0), (u1, h1) = spans
             return self._zoh2(self._xs, u0, u1, self._fl, self._phi.pair(h0, h1))
@@ -407,8 +391,7 @@ class FeedbackModel:
         x = self.predict(t) if predicted is None else predicted
         self._xs = self._correct(x, self._gain if gain is None else tuple(map(float, gain)), y)
         self._t = t
-        while self._schedule and self._schedule[0][0] <= t:
-            self._u_before = self._schedule.popleft()[1]
+        self._commands.forget_before(t)
 
 
 class WindowTest:

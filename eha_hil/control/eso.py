@@ -56,8 +56,7 @@ import math
 import numpy as np
 from scipy.linalg import expm
 
-from collections import deque
-
+from .commands import CommandSchedule
 from .discretise import integrator_chain, zoh_delayed
 
 OBSERVER_FORMS = ("discrete", "continuous")
@@ -172,8 +171,7 @@ class DiscreteESO:
         self._xs = (y, 0.0, 0.0, -self.g0 * u) + (0.0,) * (self.n - 4)
         self._t_sample = 0.0
         self._now = 0.0
-        self._u_before = u                       # command in force before the schedule
-        self._schedule: deque[tuple[float, float]] = deque()   # (time it acts, command)
+        self._commands = CommandSchedule(u)
         self._regular_pattern = False
         self.xhat = self._xs
 
@@ -199,13 +197,13 @@ class DiscreteESO:
             else:
                 self._xs = tuple(xi + li * innovation for xi, li in zip(x, self._l))
             self._t_sample = t_sample
-            self._forget_before(t_sample)
+            self._commands.forget_before(t_sample)
         self.xhat = self._propagate(self._xs, self._t_sample, self._now)
         return self.xhat
 
     def commit(self, u: float) -> None:
         """Record the command sent this period (after the limits: no windup); next period."""
-        self._schedule.append((self._now + self.delay, u))
+        self._commands.add(self._now + self.delay, u)
         self._now += self.ts
 
     def skip(self, periods: int) -> None:
@@ -214,29 +212,14 @@ class DiscreteESO:
 
     @property
     def last_command(self) -> float:
-        return self._schedule[-1][1] if self._schedule else self._u_before
+        return self._commands.last
 
     def _propagate(self, x: tuple, t0: float, t1: float) -> tuple:
         """The chain from ``t0`` to ``t1`` under the commands in force on the way."""
-        u = self._u_before
-        t = t0
         g0, step = self.g0, self._step
-        for t_act, u_next in self._schedule:
-            if t_act <= t:
-                u = u_next
-                continue
-            if t_act >= t1:
-                break
-            x = step(*x, u, g0, t_act - t)
-            t, u = t_act, u_next
-        if t1 > t:
-            x = step(*x, u, g0, t1 - t)
+        for u, h in self._commands.spans(t0, t1):
+            x = step(*x, u, g0, h)
         return x
-
-    def _forget_before(self, t: float) -> None:
-        """Commands acting by ``t`` are history: the last of them is the one in force."""
-        while self._schedule and self._schedule[0][0] <= t:
-            self._u_before = self._schedule.popleft()[1]
 
     def error_poles(self) -> np.ndarray:
         """Eigenvalues of the estimation-error dynamics ``(I - L C) Phi(Ts)`` (z-plane)."""
@@ -247,8 +230,8 @@ class DiscreteESO:
     # first. Times follow the regular pattern of a loop whose samples all have the same age:
     # last sample one period before this step's sample, commands at (now - j*Ts + delay).
     def state_vector(self) -> np.ndarray:
-        commands = [u for _, u in reversed(self._schedule)][: self.PROBE_COMMANDS]
-        commands += [self._u_before] * (self.PROBE_COMMANDS - len(commands))
+        commands = [u for _, u in reversed(self._commands.pending)][: self.PROBE_COMMANDS]
+        commands += [self._commands.before] * (self.PROBE_COMMANDS - len(commands))
         return np.array([*self._xs, *commands])
 
     def load_state_vector(self, v: np.ndarray) -> None:
@@ -261,9 +244,10 @@ class DiscreteESO:
         self._now = 0.0
         self._t_sample = -self.ts - age
         n = len(self._probe_commands)
-        self._schedule = deque((-(j + 1) * self.ts + self.delay, self._probe_commands[j])
-                               for j in reversed(range(n)))
-        self._u_before = self._probe_commands[-1]
+        self._commands = CommandSchedule(
+            self._probe_commands[-1],
+            ((-(j + 1) * self.ts + self.delay, self._probe_commands[j])
+             for j in reversed(range(n))))
 
 
 class ContinuousESO:

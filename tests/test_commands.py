@@ -1,0 +1,34 @@
+"""The command schedule both observers integrate over (eha_hil.control.commands)."""
+
+import pytest
+
+from eha_hil.control.commands import CommandSchedule
+
+
+def _schedule():
+    # 1.0 before; 2.0 from 1 ms, 3.0 from 2 ms
+    return CommandSchedule(1.0, [(1e-3, 2.0), (2e-3, 3.0)])
+
+
+def test_spans_cut_an_interval_where_the_commands_change():
+    got = _schedule().spans(0.5e-3, 2.5e-3)
+    assert [u for u, _ in got] == [1.0, 2.0, 3.0]
+    assert [h for _, h in got] == pytest.approx([0.5e-3, 1e-3, 0.5e-3])
+
+
+def test_a_command_acting_at_an_end_of_the_interval():
+    s = _schedule()
+    # acting at the start: in force over the whole piece; acting at the end: not yet
+    assert s.spans(1e-3, 2e-3) == [(2.0, pytest.approx(1e-3))]
+    assert s.spans(0.0, 1e-3) == [(1.0, pytest.approx(1e-3))]
+    assert s.spans(1.5e-3, 1.5e-3) == []
+
+
+def test_the_command_in_force_and_forgetting_history():
+    s = _schedule()
+    assert [s.at(t) for t in (0.0, 1e-3, 1.9e-3, 5e-3)] == [1.0, 2.0, 2.0, 3.0]
+    copy = s.copy()
+    s.forget_before(1.5e-3)
+    assert s.before == 2.0 and list(s.pending) == [(2e-3, 3.0)] and s.last == 3.0
+    assert s.spans(1.5e-3, 2.5e-3) == [(2.0, pytest.approx(0.5e-3)), (3.0, pytest.approx(0.5e-3))]
+    assert len(copy.pending) == 2      # a copy keeps its own history
