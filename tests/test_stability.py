@@ -89,8 +89,9 @@ def test_check_covers_the_whole_range_of_the_damping_gain():
     ctrl = ESOBacksteppingController(eso, 24.69, 1e-3, UNLIMITED)
     labels = [label for label, _ in ctrl.linearisation_points()]
     kds = [float(label.split("=")[1].split(",")[0]) for label in labels]
-    assert min(kds) == pytest.approx(eso.damping_gain(0.0, 0.0))
-    assert max(kds) == pytest.approx(eso.kd_max)
+    # the labels carry 4 significant digits
+    assert min(kds) == pytest.approx(eso.damping_gain(0.0, 0.0), rel=1e-3)
+    assert max(kds) == pytest.approx(eso.kd_max, rel=1e-3)
     assert not math.isinf(max(kds))
 
 
@@ -124,3 +125,34 @@ def test_large_signal_probe_refuses_the_limit_cycle_the_linearisation_misses():
         assert report.stable is expected, report.summary()
     assert "limit cycle" in check_loop("eso", old, 2000.0, cfg.g0, 0.0, cfg.limits,
                                        hydraulic).summary()
+
+
+def test_probe_covers_input_gain_and_delay_together():
+    # The first rounds' 1 kHz design (e1 part of the damping at 3e4, d part at the cap by 1000
+    # m/s^3) limit-cycled with the input gain x1.5 at half a period of delay; the probe varied
+    # one thing at a time and passed it.
+    import dataclasses
+
+    from eha_hil.control.factory import check_loop
+    from eha_hil.control.gains import DAMPING_D_AT_CAP, DAMPING_KD1
+    from eha_hil.control.stability import hydraulic_plant
+    from sim_target.plant import EHAPlant
+
+    base = PRESETS["1khz"]
+    old = dataclasses.replace(base, name="old", eso=dataclasses.replace(
+        base.eso, kd1=DAMPING_KD1, kd2=base.eso.kd_max / DAMPING_D_AT_CAP))
+    cfg = _cfg(rate_hz=1000.0)
+    hydraulic = hydraulic_plant(*EHAPlant(cfg.plant).linearise(0.0))
+    report = check_loop("eso", old, 1000.0, cfg.g0, 0.5e-3, cfg.limits, hydraulic)
+    assert not report.stable and "input gain x1.5, delay 0.5 ms" in report.summary()
+    assert check_loop("eso", base, 1000.0, cfg.g0, 0.5e-3, cfg.limits, hydraulic).stable
+
+
+def test_default_1khz_comes_to_rest_with_the_bulk_modulus_at_1_5_and_half_a_period_of_delay():
+    # eha-hil simulate --rate 1000 --plant paper --beta-scale 1.5 --delay 0.0005 --scenario step
+    # ended in +-300 rad/s between the limits (steady-state errors 1763 / 554 / 407 um).
+    r = simulate(_cfg(gains="1khz", rate_hz=1000.0, scenario="step", duration=2.5, delay=0.5e-3,
+                      plant=PlantConfig.preset("paper", beta=1.5 * 1.8e9)))
+    late = r.t >= 1.5
+    assert np.ptp(r.xp[late]) < 50e-6
+    assert np.max(np.abs(r.command[late])) < 50.0

@@ -9,7 +9,8 @@ from .base import PositionController
 from .gains import PRESETS, GainPreset, preset_for
 from .limits import CommandLimits
 from .pid import PIDController
-from .stability import LinearPlant, StabilityReport, assess, assess_large_signal, chain_plant
+from .stability import (LinearPlant, StabilityReport, assess, assess_large_signal, chain_plant,
+                        combined_delay)
 
 CONTROLLERS = ("eso", "pid")
 
@@ -60,8 +61,11 @@ def check_loop(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay: 
     report = assess(controller, plants, delay, sample_age)
     if kind == "eso" and preset.rate_hz is not None:
         undelayed = make_controller(kind, preset, rate_hz, g0, limits, 0.0)
+        both = combined_delay(delay, sample_age, 1.0 / rate_hz)
+        combined = None if both == delay + sample_age else make_controller(
+            kind, preset, rate_hz, g0, limits, both)
         report = dataclasses.replace(report, large_signal=assess_large_signal(
-            controller, undelayed, plants[-1], delay, sample_age))
+            controller, undelayed, plants[-1], delay, sample_age, combined))
     return report
 
 

@@ -46,6 +46,16 @@ BACKSTEPPING_WO_OVER_K = 5.625  # k1 = k2 = k3 = wo/5.625: 80 rad/s beside wo = 
 DAMPING_KD1 = 3e4             # 1/(m s): the e1 part adds 3/s at zero error, 300/s at 10 mm
 DAMPING_NU1 = 1e-8            # m^2: (0.1 mm)^2, so that sqrt(e1^2 + nu1) follows |e1| past 0.1 mm
 DAMPING_D_AT_CAP = 1000.0     # m/s^3: kd reaches its cap at this lumped disturbance
+# The rate presets since issue 12's third round (``1khz``, ``2khz``, ``-plus``; ``-basic`` keeps
+# the two values above): no e1 part, and the d part reaching the cap at 667 m/s^3. Why: after a
+# large step the e1 part held kd at its cap for as long as the error was large, which is while
+# the limits cut the command; with a real input gain x1.5 and half a period of delay that locked
+# the 1 kHz loop into a limit cycle between the limits (+-300 rad/s, 1.8 mm steady-state error:
+# the large-signal probe now covers gain and delay together), and on the 2 kHz realistic 20 mm
+# step it made the 6.7 % overshoot. The d part, 1.5x steeper, gives back the step settling the
+# e1 part gave (1 kHz realistic step 0.152 -> 0.147 s) and some sine error (12.7 -> 11.5 um).
+RATE_DAMPING_KD1 = 0.0        # 1/(m s)
+RATE_DAMPING_D_AT_CAP = 667.0  # m/s^3
 # (k3 + kd_max)*Ts = 0.65. With a one-sample transport delay the e3 loop alone is
 # e3[k+1] = e3[k] - g*e3[k-1], g = (k3 + kd)*Ts, stable only for g < 1; with the observer and the
 # hydraulic mode in the loop the bound drops to about 0.8. 0.65 keeps a margin at every delay up
@@ -81,8 +91,10 @@ IN_POSITION_K2 = {1000.0: 80.0, 2000.0: 480.0}
 # disturbance part of the nonlinear damping is cut to 1 % of its rule value: with the rate
 # state d is estimated well, and kd driven by it only amplified the quantisation noise; at
 # rest (plain steps, hold) it keeps the rule's value, which holds step overshoot at 3 % (12 %
-# with 1 % there too). Cap and e1 part as above. The innovation deadband is off there: with
-# the rate state it raised the HF (2.07 -> 2.86 rad/s).
+# with 1 % there too). Cap and damping as above. The innovation deadband is on: with the rate
+# state it raises the HF (2.07 -> 2.86 rad/s), but without it the loop at rest limit-cycled
+# after a 10 mm step with the input gain x1.5 at half a period of delay (the large-signal
+# probe's combined point, which the gateway's free-running sample age reaches).
 PLUS_COMMAND_FILTER_HZ = 200.0
 PLUS_KD2_SHARE = 0.01
 
@@ -109,6 +121,8 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
                    kd_max=kd_max, damping="sqrt", innovation_deadband=INNOVATION_DEADBAND,
                    limited_damping_rest=True)
     name = f"{rate_hz / 1000:g}khz" if rate_hz % 1000 == 0 else f"{rate_hz:g}hz"
+    if variant != "basic":
+        eso = dataclasses.replace(eso, kd1=RATE_DAMPING_KD1, kd2=kd_max / RATE_DAMPING_D_AT_CAP)
     if variant == "":
         if rate_hz in IN_POSITION_K2:
             eso = dataclasses.replace(eso, in_position=InPositionGains(
@@ -120,7 +134,6 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
                           PAPER.pid, rate_hz, f"designed for {rate_hz:g} Hz, the paper's "
                           "structure only (x1 and g0 known, every innovation used)")
     eso = dataclasses.replace(eso, kd2_moving=eso.kd2 * PLUS_KD2_SHARE, disturbance_rate=True,
-                              innovation_deadband=0.0,
                               friction=FrictionFeedforward(),
                               command_filter_hz=PLUS_COMMAND_FILTER_HZ)
     return GainPreset(f"{name}-plus", eso, PAPER.pid, rate_hz,

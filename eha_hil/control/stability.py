@@ -32,9 +32,10 @@ runs the controller itself, limits on, against the sampled plant model, steps it
 a limit and the position within ``PROBE_RESIDUAL`` of the step. Like tools/robustness.py it
 varies one thing at a time: the input gain over ``INPUT_GAIN_RANGE`` (what the bulk modulus, a
 held chamber or a drive's gain changes) without delay, and the loop's own delay and sample age
-at the nominal gain. Both together are not covered: the 1 kHz presets limit-cycle with the
-input gain x1.5 at half a period of delay and from x1.25 at one period (2 kHz does not up to
-x1.5 at one period; docs/control-quality.md).
+at the nominal gain, and the input-gain range at the loop's delay up to half a period
+(``COMBINED_DELAY_MAX_TS``; gain and delay together: the first-round 1 kHz presets
+limit-cycled with the input gain x1.5 at half a period of delay, which a probe varying one
+thing at a time passed; docs/control-quality.md).
 It is a test at points, not a proof; a loop it passes may still limit-cycle elsewhere.
 """
 
@@ -234,12 +235,33 @@ def large_signal_probe(controller: PositionController, plant: LinearPlant, delay
     return LargeSignalPoint(plant.label, input_gain, delay + sample_age, hi - lo, limited)
 
 
+# Gain and delay together: the input-gain range is probed at the loop's delay up to this share
+# of a period (tools/robustness.py's delay of 0.5 Ts beside its bulk modulus x1.5: the 1 kHz
+# limit cycle of the first rounds sat there), beyond it at the nominal gain. With a whole
+# period of delay the 1 kHz design still limit-cycles at x1.5 (docs/control-quality.md).
+COMBINED_DELAY_MAX_TS = 0.5
+
+
+def combined_delay(delay: float, sample_age: float, ts: float) -> float:
+    """The delay at which the input-gain range is probed (see COMBINED_DELAY_MAX_TS)."""
+    return min(delay + sample_age, COMBINED_DELAY_MAX_TS * ts)
+
+
 def assess_large_signal(controller: PositionController, undelayed: PositionController,
-                        plant: LinearPlant, delay: float, sample_age: float = 0.0
+                        plant: LinearPlant, delay: float, sample_age: float = 0.0,
+                        combined: PositionController | None = None
                         ) -> tuple[LargeSignalPoint, ...]:
     """The probe over the input-gain range with ``undelayed`` (the same design for a loop
-    without delay), and at the loop's delay and sample age with ``controller``."""
+    without delay), at the loop's delay and sample age with ``controller``, and over the
+    range again with ``combined`` (the design for :func:`combined_delay`; None: the loop's
+    own delay is within it, ``controller`` serves)."""
     points = [large_signal_probe(undelayed, plant, 0.0, g) for g in INPUT_GAIN_RANGE]
     if delay + sample_age > 0.0:
         points.append(large_signal_probe(controller, plant, delay, 1.0, sample_age))
+        if combined is None:
+            points += [large_signal_probe(controller, plant, delay, g, sample_age)
+                       for g in INPUT_GAIN_RANGE]
+        else:
+            both = combined_delay(delay, sample_age, controller.ts)
+            points += [large_signal_probe(combined, plant, both, g) for g in INPUT_GAIN_RANGE]
     return tuple(points)
