@@ -229,3 +229,43 @@ def test_stability_check_probes_the_in_position_gains():
     inside = next(m for label, m in models.items() if "in position" in label)
     outside = next(m for label, m in models.items() if "in position" not in label)
     assert not np.allclose(inside.c, outside.c)   # another law, not a relabelled copy
+
+
+def test_flow_feedforward_takes_the_piston_speed_out_of_the_disturbance():
+    base = PRESETS["1khz"]
+    flow = dataclasses.replace(base, name="flow", eso=dataclasses.replace(
+        base.eso, flow_feedforward=7.94226e-5 / 8.43521e-8))
+    runs = []
+    for preset in (base, flow):
+        PRESETS[preset.name] = preset
+        try:
+            runs.append(simulate(SimulationConfig(scenario="sine", duration=3.5,
+                                                  gains=preset.name)))
+        finally:
+            if preset is flow:
+                del PRESETS[preset.name]
+    (rms_b, _), (rms_f, _) = runs[0].tracking(), runs[1].tracking()
+    assert rms_f < 0.55 * rms_b                      # 11.4 -> 4.9 um over 10 s
+    late = runs[0].t >= 1.0
+    d_b, d_f = (np.sqrt(np.mean(r.xhat[late, 3] ** 2)) for r in runs)
+    assert d_f < 0.5 * d_b        # the ESO no longer carries the flow as its disturbance
+
+
+def test_disturbance_rate_state_is_unstable_on_the_held_chamber_plant_at_half_the_bulk_modulus():
+    # Why 1khz-plus oscillates on the realistic plant at beta x0.5 (1366 um RMS) while the
+    # check on eq. 1 at nominal beta accepts it.
+    from eha_hil.control.factory import make_controller
+    from eha_hil.control.stability import closed_loop_matrix, held_chamber_plant, spectral_radius
+
+    plant_cfg = PlantConfig.preset("realistic")
+    cfg = SimulationConfig(plant=plant_cfg)
+
+    def worst_moving(preset, beta_scale):
+        ctl = make_controller("eso", PRESETS[preset], 1000.0, cfg.g0, cfg.limits)
+        plant = held_chamber_plant(plant_cfg, beta_scale)
+        return max(spectral_radius(closed_loop_matrix(plant, m, TS, 0.0))
+                   for m in ctl.linear_models() if "at rest" not in m.label)
+
+    assert worst_moving("1khz-plus", 0.5) > 1.0
+    assert worst_moving("1khz-plus", 1.0) < 1.0
+    assert all(worst_moving("1khz", s) < 1.0 for s in (0.5, 1.0, 1.5))

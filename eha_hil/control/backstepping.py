@@ -23,6 +23,20 @@ With kd frozen and perfect estimates the tracking errors obey a triangular syste
 and is capped at ``kd_max``: a sampled loop tolerates ``(k3 + kd)*Ts`` only up to a bound (the
 preset design rule in :mod:`eha_hil.control.gains` says which).
 
+Flow feedforward (option ``flow_feedforward``, in the ``-plus`` presets)
+    The pump flow that moves the piston at the reference's speed, ``flow_feedforward*dx1d``
+    (rad/s; the value is the loaded chamber's area over the pump displacement, ``SA/Dp``, when
+    chamber B is held by the charge circuit), added to the command and kept out of the
+    observer's input: that flow fills the chamber as the piston moves, it makes no jerk.
+    Why: without it the ESO carries the whole flow as its disturbance, ``-g0*SA/Dp*x2``
+    (about 550 m/s^3 at the sine's peak speed), and a constant-d model lags that ramp: most of
+    the sine error of the 4-state design. The ratio SA/Dp is geometry, not the bulk modulus,
+    so it does not change with beta as ``g0`` does. Measured (docs/control-quality.md): on the
+    4-state ``1khz`` it halves the sine error (11.4 -> 4.9 um RMS) but takes the realistic
+    plant without load from 35 to 41 um (the loaded chamber switches at each reversal there,
+    and the other area applies): above the 40 um of the robustness bound, so it is not in the
+    default. A feedforward along the reference: the linearised loop does not change.
+
 Damping while limited (option ``limited_damping_rest``, on in the rate presets)
     While the last command was cut by the limits (speed or slew rate), the damping gain is
     taken with the disturbance part at rest (``d = 0``). Why: the disturbance estimate of a
@@ -111,6 +125,7 @@ class ESOGains:
     kd2_moving: float | None = None   # kd2 while the reference moves (None: kd2 always)
     limited_damping_rest: bool = False  # kd with d = 0 while the command is cut by the limits
     in_position: InPositionGains | None = None  # own gains within a window at rest (None: off)
+    flow_feedforward: float = 0.0   # pump angle per piston travel [rad/m] along the reference
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
@@ -122,7 +137,7 @@ class ESOGains:
         for name in ("wo", "k1", "k2", "k3"):
             require_positive(name, getattr(self, name))
         for name in ("kd1", "kd2", "nu1", "nu2", "command_filter_hz",
-                     "innovation_deadband"):
+                     "innovation_deadband", "flow_feedforward"):
             require_non_negative(name, getattr(self, name))
         if not self.kd_max >= 0:
             raise ConfigError("kd_max", f"must be >= 0 (inf for no cap), got {self.kd_max!r}")
@@ -230,6 +245,8 @@ class ESOBacksteppingController(PositionController):
         xhat = self.observer.update(y, age)
         known = self.gains.friction.jerk(ref) if self.gains.friction is not None else 0.0
         w, self.kd = self.law(xhat, ref, known)
+        flow = self.gains.flow_feedforward * ref.dx   # kept out of the observer's input
+        w += flow
         if self._filter_alpha < 1.0 and moving:
             # The filter's state is the command sent last: the observer sees what is sent,
             # so it knows the filter and the limits after it (no windup). Only while the
@@ -238,9 +255,9 @@ class ESOBacksteppingController(PositionController):
             w = self.last_command + self._filter_alpha * (w - self.last_command)
         u = self._limit(w, float(xhat[0]))
         self._limited = u != w
-        # The observer's input is the command plus the known jerk in command units: it
-        # predicts with both, so its d estimates only what the model misses.
-        self.observer.commit(u + known / self.g0)
+        # The observer's input is the command less the flow feedforward, plus the known jerk
+        # in command units: it predicts with both, so its d estimates only what the models miss.
+        self.observer.commit(u - flow + known / self.g0)
         self.last_command = u
         return u
 

@@ -97,6 +97,10 @@ IN_POSITION_K2 = {1000.0: 80.0, 2000.0: 480.0}
 # probe's combined point, which the gateway's free-running sample age reaches).
 PLUS_COMMAND_FILTER_HZ = 200.0
 PLUS_KD2_SHARE = 0.01
+# Flow feedforward of the ``-plus`` presets (eha_hil.control.backstepping): chamber A's area
+# over the pump displacement of plant-spec.md (SA/Dp, chamber B on the charge circuit), the pump
+# angle per metre of piston travel. Sine 2.90 -> 2.72 um RMS there; set it from a rig's geometry.
+PLUS_FLOW_FEEDFORWARD = 7.94226e-5 / 8.43521e-8   # rad/m
 
 
 VARIANTS = ("", "basic", "plus")
@@ -135,10 +139,11 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
                           "structure only (x1 and g0 known, every innovation used)")
     eso = dataclasses.replace(eso, kd2_moving=eso.kd2 * PLUS_KD2_SHARE, disturbance_rate=True,
                               friction=FrictionFeedforward(),
-                              command_filter_hz=PLUS_COMMAND_FILTER_HZ)
+                              command_filter_hz=PLUS_COMMAND_FILTER_HZ,
+                              flow_feedforward=PLUS_FLOW_FEEDFORWARD)
     return GainPreset(f"{name}-plus", eso, PAPER.pid, rate_hz,
-                      f"designed for {rate_hz:g} Hz with friction feedforward, the "
-                      "disturbance-rate state and a command filter")
+                      f"designed for {rate_hz:g} Hz with friction and flow feedforward, "
+                      "the disturbance-rate state and a command filter")
 
 
 PRESETS: dict[str, GainPreset] = {p.name: p for p in (

@@ -77,6 +77,30 @@ def hydraulic_plant(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> LinearPlant:
     return LinearPlant(a_r, b_r, c_r, "hydraulic")
 
 
+def held_chamber_plant(c, beta_scale: float = 1.0) -> LinearPlant:
+    """Eq. 1 about mid-stroke while the piston moves on the realistic plant: chamber B on the
+    charge circuit (its check valve's conductance ``Kcv``), the drive's speed lag ``tau_w``,
+    viscous friction only, the bulk modulus scaled by ``beta_scale``. States [xp, xv, PA, PB,
+    motor speed]; ``c`` is a :class:`eha_hil.model.PlantConfig`.
+
+    Why: with chamber B held only chamber A is a spring, so the real input gain is about half
+    of g0, a quarter at beta x0.5 (the hydraulic mode at 12 Hz): the plant the ``-plus``
+    presets' disturbance-rate state oscillates on (spectral radius 1.01 at beta x0.5, 0.996
+    for ``1khz``; docs/control-quality.md). The paper's eq. 1, which the run's check uses,
+    has neither the held chamber nor the lag."""
+    beta = c.beta * beta_scale
+    va, vb = c.VA0, c.VB0
+    a = np.array([
+        [0.0, 1.0, 0.0, 0.0, 0.0],
+        [-c.k / c.m, -(c.b + c.a2) / c.m, c.SA / c.m, -c.SB / c.m, 0.0],
+        [0.0, -beta * c.SA / va, -beta * c.Cp / va, beta * c.Cp / va, beta * c.Dp / va],
+        [0.0, beta * c.SB / vb, beta * c.Cp / vb, -beta * (c.Cp + c.Kcv) / vb, -beta * c.Dp / vb],
+        [0.0, 0.0, 0.0, 0.0, -1.0 / c.tau_w]])
+    b = np.array([[0.0], [0.0], [0.0], [0.0], [1.0 / c.tau_w]])
+    return LinearPlant(a, b, np.array([[1.0, 0.0, 0.0, 0.0, 0.0]]),
+                       f"held chamber, beta x{beta_scale:g}")
+
+
 def controllable_part(a: np.ndarray, b: np.ndarray, c: np.ndarray, rtol: float = 1e-9
                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Project (A, B, C) on its controllable subspace (Kalman decomposition, orthonormal basis).
