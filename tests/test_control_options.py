@@ -269,3 +269,20 @@ def test_disturbance_rate_state_is_unstable_on_the_held_chamber_plant_at_half_th
     assert worst_moving("1khz-plus", 0.5) > 1.0
     assert worst_moving("1khz-plus", 1.0) < 1.0
     assert all(worst_moving("1khz", s) < 1.0 for s in (0.5, 1.0, 1.5))
+
+
+def test_plus_preset_at_rest_is_its_rate_preset_and_drops_the_deadband_while_moving():
+    plus, base = PRESETS["1khz-plus"].eso, PRESETS["1khz"].eso
+    assert plus.in_position == base.in_position
+    assert plus.innovation_deadband == base.innovation_deadband > 0.0
+    ctl = ESOBacksteppingController(plus, G0, TS, UNLIMITED)
+    ctl.reset(0.0)
+    ctl.step(0.0, RefSample(0.0, 1e-3, 0.0, 0.0))
+    assert ctl.observer.deadband == 0.0 and ctl.observer.rate_active
+    ctl.step(0.0, RefSample(0.0, 0.0, 0.0, 0.0))
+    assert ctl.observer.deadband == base.innovation_deadband and not ctl.observer.rate_active
+    # the linearisation opens the band in either mode
+    for _, frozen in ctl.check_points():
+        with frozen:
+            ctl.step(0.0, RefSample(0.0, 0.0, 0.0, 0.0))
+            assert ctl.observer.deadband == 0.0

@@ -2,8 +2,10 @@
 """Before/after figure of issue 12: the sine on the realistic plant at 1 kHz, ``1khz-basic``
 (the paper's structure, the rule before issue 12) against ``1khz`` (with the quantisation-aware
 update) and ``1khz-plus`` (friction feedforward, disturbance-rate state, command filter): the
-tracking error around the velocity reversal at 3 s, and the spectrum of the command; and the
-``hold`` scenario (6 s), ``-basic`` against the default with its in-position window.
+tracking error around the velocity reversal at 3 s, and the spectrum of the command; the
+``hold`` scenario (6 s), ``-basic`` against the default with its in-position window; and the
+step on the paper plant with the bulk modulus x1.5 and half a period of delay, where the
+first rounds' damping (``-basic`` keeps it) limit-cycles between the command limits.
 
     python tools/figures_control.py            # writes docs/control-quality.png
     python tools/figures_control.py --out f.png --rate 2000
@@ -33,7 +35,7 @@ def main() -> int:
     import matplotlib.pyplot as plt
 
     khz = f"{args.rate / 1000:g}khz"
-    fig, (ax_e, ax_s, ax_h) = plt.subplots(1, 3, figsize=(15, 3.6))
+    fig, (ax_e, ax_s, ax_h, ax_l) = plt.subplots(1, 4, figsize=(19, 3.6))
     for gains in (f"{khz}-basic", khz, f"{khz}-plus"):
         r = simulate(SimulationConfig(scenario="sine", rate_hz=args.rate, gains=gains,
                                       duration=10.0, plant=PlantConfig.preset("realistic")))
@@ -59,6 +61,15 @@ def main() -> int:
     ax_h.set(xlabel="t [s]", ylabel="position - start [um]", ylim=(-15, 15),
              title="hold: hunting at rest (dashed: 1 s)")
     ax_h.legend(fontsize=7)
+    for gains in (f"{khz}-basic", khz):
+        # check=False: the check refuses -basic here (the limit cycle drawn)
+        r = simulate(SimulationConfig(scenario="step", rate_hz=args.rate, gains=gains,
+                                      duration=5.0, delay=0.5 / args.rate, check=False,
+                                      plant=PlantConfig.preset("paper", beta=1.5 * 1.8e9)))
+        ax_l.plot(r.t, r.xp * 1e3, label=gains, lw=0.8)
+    ax_l.set(xlabel="t [s]", ylabel="position [mm]",
+             title="step, paper plant, beta x1.5, delay 0.5 Ts")
+    ax_l.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(args.out, dpi=90)
     print(args.out)

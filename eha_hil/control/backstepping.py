@@ -126,6 +126,8 @@ class ESOGains:
     limited_damping_rest: bool = False  # kd with d = 0 while the command is cut by the limits
     in_position: InPositionGains | None = None  # own gains within a window at rest (None: off)
     flow_feedforward: float = 0.0   # pump angle per piston travel [rad/m] along the reference
+    innovation_deadband_moving: float | None = None  # the deadband while the reference moves
+                                                     # (None: innovation_deadband always)
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
@@ -141,8 +143,11 @@ class ESOGains:
             require_non_negative(name, getattr(self, name))
         if not self.kd_max >= 0:
             raise ConfigError("kd_max", f"must be >= 0 (inf for no cap), got {self.kd_max!r}")
-        if self.kd2_moving is not None:
-            require_non_negative("kd2_moving", self.kd2_moving)
+        for name in ("kd2_moving", "innovation_deadband_moving"):
+            if getattr(self, name) is not None:
+                require_non_negative(name, getattr(self, name))
+        if self.innovation_deadband_moving is not None and self.observer != "discrete":
+            raise ConfigError("innovation_deadband_moving", "is an option of the discrete observer")
 
     def damping_gain(self, e1: float, d: float, moving: bool = False) -> float:
         """The nonlinear damping gain kd(e1, d), capped at ``kd_max``."""
@@ -189,6 +194,7 @@ class ESOBacksteppingController(PositionController):
         # Share of the step towards the law's command each period (1: no filter).
         self._filter_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * ts) if fc > 0 else 1.0
         self._forced_moving: bool | None = None
+        self._deadband_moving = gains.innovation_deadband_moving
         self._limited = False   # the last command was cut by the limits
         self.in_position = False
         self._forced_in_position: bool | None = None
@@ -242,6 +248,9 @@ class ESOBacksteppingController(PositionController):
         moving = _moving(ref) if self._forced_moving is None else self._forced_moving
         if self.gains.disturbance_rate:
             self.observer.use_rate(moving)
+        if self._deadband_moving is not None and self._frozen_kd is None:
+            self.observer.deadband = (self._deadband_moving if moving
+                                      else self.gains.innovation_deadband)
         xhat = self.observer.update(y, age)
         known = self.gains.friction.jerk(ref) if self.gains.friction is not None else 0.0
         w, self.kd = self.law(xhat, ref, known)

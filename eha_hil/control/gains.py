@@ -91,10 +91,12 @@ IN_POSITION_K2 = {1000.0: 80.0, 2000.0: 480.0}
 # disturbance part of the nonlinear damping is cut to 1 % of its rule value: with the rate
 # state d is estimated well, and kd driven by it only amplified the quantisation noise; at
 # rest (plain steps, hold) it keeps the rule's value, which holds step overshoot at 3 % (12 %
-# with 1 % there too). Cap and damping as above. The innovation deadband is on: with the rate
-# state it raises the HF (2.07 -> 2.86 rad/s), but without it the loop at rest limit-cycled
-# after a 10 mm step with the input gain x1.5 at half a period of delay (the large-signal
-# probe's combined point, which the gateway's free-running sample age reaches).
+# with 1 % there too). At rest a -plus preset is its rate preset (``1khz``): damping,
+# in-position window and innovation deadband. The deadband is off while the reference moves:
+# with the rate state it raised the HF (2.0 -> 2.7 rad/s; 0.3 -> 4.8 on the paper plant's
+# ideal encoder); at rest it is needed: without it the loop limit-cycled after a 10 mm step
+# with the input gain x1.5 at half a period of delay (the large-signal probe's combined point,
+# which the gateway's free-running sample age reaches).
 PLUS_COMMAND_FILTER_HZ = 200.0
 PLUS_KD2_SHARE = 0.01
 # Flow feedforward of the ``-plus`` presets (eha_hil.control.backstepping): chamber A's area
@@ -137,7 +139,11 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
         return GainPreset(f"{name}-basic", dataclasses.replace(eso, innovation_deadband=0.0),
                           PAPER.pid, rate_hz, f"designed for {rate_hz:g} Hz, the paper's "
                           "structure only (x1 and g0 known, every innovation used)")
+    if rate_hz in IN_POSITION_K2:
+        eso = dataclasses.replace(eso, in_position=InPositionGains(
+            IN_POSITION_K1, IN_POSITION_K2[rate_hz], IN_POSITION_K3))
     eso = dataclasses.replace(eso, kd2_moving=eso.kd2 * PLUS_KD2_SHARE, disturbance_rate=True,
+                              innovation_deadband_moving=0.0,
                               friction=FrictionFeedforward(),
                               command_filter_hz=PLUS_COMMAND_FILTER_HZ,
                               flow_feedforward=PLUS_FLOW_FEEDFORWARD)
