@@ -45,7 +45,8 @@ OBSERVER_WO_TS_MAX = 0.45     # wo*Ts: discrete observer poles at z >= exp(-0.45
 BACKSTEPPING_WO_OVER_K = 5.625  # k1 = k2 = k3 = wo/5.625: 80 rad/s beside wo = 450 rad/s
 DAMPING_KD1 = 3e4             # 1/(m s): the e1 part adds 3/s at zero error, 300/s at 10 mm
 DAMPING_NU1 = 1e-8            # m^2: (0.1 mm)^2, so that sqrt(e1^2 + nu1) follows |e1| past 0.1 mm
-DAMPING_D_AT_CAP = 1000.0     # m/s^3: kd reaches its cap at this lumped disturbance
+DAMPING_D_AT_CAP = 1000.0     # m/s^3: kd reaches its cap at this lumped disturbance (-basic);
+                              # the design bound of d (the check's range, the supervisor's)
 # The rate presets since issue 12's third round (``1khz``, ``2khz``, ``-plus``; ``-basic`` keeps
 # the two values above): no e1 part, and the d part reaching the cap at 667 m/s^3. Why: after a
 # large step the e1 part held kd at its cap for as long as the error was large, which is while
@@ -53,7 +54,7 @@ DAMPING_D_AT_CAP = 1000.0     # m/s^3: kd reaches its cap at this lumped disturb
 # the 1 kHz loop into a limit cycle between the limits (+-300 rad/s, 1.8 mm steady-state error:
 # the large-signal probe now covers gain and delay together), and on the 2 kHz realistic 20 mm
 # step it made the 6.7 % overshoot. The d part, 1.5x steeper, gives back the step settling the
-# e1 part gave (1 kHz realistic step 0.152 -> 0.147 s) and some sine error (12.7 -> 11.5 um).
+# e1 part gave (1 kHz realistic step 0.152 -> 0.147 s) and some sine error (12.7 -> 11.4 um).
 RATE_DAMPING_KD1 = 0.0        # 1/(m s)
 RATE_DAMPING_D_AT_CAP = 667.0  # m/s^3
 # (k3 + kd_max)*Ts = 0.65. With a one-sample transport delay the e3 loop alone is
@@ -129,19 +130,16 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
     name = f"{rate_hz / 1000:g}khz" if rate_hz % 1000 == 0 else f"{rate_hz:g}hz"
     if variant != "basic":
         eso = dataclasses.replace(eso, kd1=RATE_DAMPING_KD1, kd2=kd_max / RATE_DAMPING_D_AT_CAP)
-    if variant == "":
         if rate_hz in IN_POSITION_K2:
             eso = dataclasses.replace(eso, in_position=InPositionGains(
                 IN_POSITION_K1, IN_POSITION_K2[rate_hz], IN_POSITION_K3))
+    if variant == "":
         return GainPreset(name, eso, PAPER.pid, rate_hz,
                           f"designed for {rate_hz:g} Hz by the rate design rule")
     if variant == "basic":
         return GainPreset(f"{name}-basic", dataclasses.replace(eso, innovation_deadband=0.0),
                           PAPER.pid, rate_hz, f"designed for {rate_hz:g} Hz, the paper's "
                           "structure only (x1 and g0 known, every innovation used)")
-    if rate_hz in IN_POSITION_K2:
-        eso = dataclasses.replace(eso, in_position=InPositionGains(
-            IN_POSITION_K1, IN_POSITION_K2[rate_hz], IN_POSITION_K3))
     eso = dataclasses.replace(eso, kd2_moving=eso.kd2 * PLUS_KD2_SHARE, disturbance_rate=True,
                               innovation_deadband_moving=0.0,
                               friction=FrictionFeedforward(),
