@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import errno
 import queue
+import time
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -75,10 +76,25 @@ def open_bus(cfg: BusConfig, receive_ids: list[int], **extra: Any) -> can.BusABC
 
 
 def _virtual_queue(bus: can.BusABC) -> queue.Queue | None:
-    """The receive queue of a python-can virtual bus (each receiver's frames wait in a
-    ``queue.Queue`` that senders put copies into), else None."""
+    """The receive queue of a python-can virtual bus (each receiver's frames wait in an
+    unbounded ``queue.Queue`` that senders put copies into), else None: a bounded queue, or a
+    virtual bus whose internals are not what this module knows, goes through recv and send."""
     q = getattr(bus, "queue", None) if isinstance(bus, VirtualBus) else None
-    return q if isinstance(q, queue.Queue) else None
+    if (type(q) is not queue.Queue or q.maxsize > 0 or type(bus).send is not VirtualBus.send
+            or not isinstance(getattr(bus, "channel", None), list)):
+        return None
+    return q
+
+
+def _hand_over(q: queue.Queue, msg: can.Message) -> None:
+    """``q.put(msg)`` for an unbounded queue, without the parts that cannot apply: no wait
+    for room, and the condition notified only when a reader waits on it (a thread in
+    ``recv(timeout)``). 0.3 against 1.2 us for put and get_nowait together."""
+    with q.mutex:
+        q.queue.append(msg)
+        q.unfinished_tasks += 1
+        if q.not_empty._waiters:
+            q.not_empty.notify()
 
 
 class BusIO:
@@ -89,6 +105,9 @@ class BusIO:
         # say "nothing": 1.2 us for the empty read that ends every drain, 2 us a frame. Its
         # queue is read directly instead (qsize, get_nowait: what recv does without the
         # timeout), while the bus is open and filters nothing; otherwise recv as on any bus.
+        # Sending, python-can's virtual bus deep-copies the frame for each other receiver and
+        # puts it into its queue (2.5 us of the 3.4 us that a frame costs from send to drain);
+        # the same is done here without deepcopy's dispatch and put's locking rounds.
         self._virtual_queue = _virtual_queue(bus)
         self.sent = 0
         self.send_failures = 0
@@ -102,13 +121,13 @@ class BusIO:
         """Everything received since the last call (at most ``max_drain`` frames)."""
         q = self._virtual_queue
         if q is not None and not self.bus._is_shutdown and self.bus.filters is None:
-            out = []
-            while len(out) < self.max_drain and q.qsize():
-                try:
-                    out.append(q.get_nowait())
-                except queue.Empty:       # another reader took it (never in this project)
-                    break
             self.consecutive_receive_failures = 0
+            pending = q.queue
+            if not pending:      # read without the lock: a deque's length is atomic
+                return []
+            with q.mutex:        # what get_nowait does, for all of them at once
+                out = [pending.popleft() for _ in range(min(len(pending), self.max_drain))]
+                q.unfinished_tasks -= len(out)
             return out
         out = []
         try:
@@ -131,7 +150,11 @@ class BusIO:
             self.backed_off += 1
             return False
         try:
-            self.bus.send(msg, timeout=0.0)
+            # (a send put on the bus object itself, a wrapper or a fault injected, is called)
+            if self._virtual_queue is not None and "send" not in self.bus.__dict__:
+                self._send_virtual(msg)
+            else:
+                self.bus.send(msg, timeout=0.0)
         except SEND_ERRORS as err:
             self.send_failures += 1
             if essential:
@@ -144,3 +167,21 @@ class BusIO:
         if essential:
             self.consecutive_failures = 0
         return True
+
+    def _send_virtual(self, msg: can.Message) -> None:
+        """``VirtualBus.send`` (python-can 4): a copy stamped with the send time (or the
+        frame's own, ``preserve_timestamps``), the channel and is_rx, to every other queue of
+        the channel (its own too with ``receive_own_messages``). The queues are unbounded: a
+        put never fails."""
+        bus = self.bus
+        bus._check_if_open()
+        timestamp = msg.timestamp if bus.preserve_timestamps else time.time()
+        own = self._virtual_queue
+        for q in bus.channel:
+            if q is own and not bus.receive_own_messages:
+                continue
+            dup = msg.__deepcopy__(None)     # what deepcopy calls, without its dispatch
+            dup.timestamp = timestamp
+            dup.channel = bus.channel_id
+            dup.is_rx = q is not own
+            _hand_over(q, dup)
