@@ -203,10 +203,16 @@ class SampleSequence:
 
     def accept(self, seq: int, counter: int, t: float, may_restart: bool) -> Rejection | None:
         frame = (seq, counter, t)
-        if self.last is None:
+        last = self.last
+        if last is None:
             self.last = frame
             return None
-        verdict = self._continues(self.last, frame)
+        # the next sample of the stream, which nearly every call is: _continues inline
+        d = (seq - last[0]) & 0xFF
+        if d == 1 and t > last[2] and (counter - last[1]) & 0x0F == 1:
+            self.last, self._candidate = frame, None
+            return None
+        verdict = self._continues(last, frame)
         if verdict is None:
             self.last, self._candidate = frame, None
             return None
@@ -320,11 +326,11 @@ class Gateway:
         if sample is not None:
             y, age = sample
         # supervise
-        self.supervisor.feedback(t, sample, self._controlling, self.io)
+        self.supervisor.feedback(t, sample, self.state in _CONTROLLING, self.io)
         self._advance_state(t, sample)
         # control
         command, enable, ref, ref_sample = 0.0, False, math.nan, math.nan
-        if self._controlling:
+        if self.state in _CONTROLLING:
             command, enable, ref, ref_sample = self._control(t, sample)
         if not enable:
             command = 0.0
@@ -426,7 +432,7 @@ class Gateway:
             self.receiver.count(got.name, Rejection.SAMPLE_STALE)
             return None
         seq, counter = int(v["SampleSeq"]), int(v["E2E_Counter"])
-        verdict = self._sequence.accept(seq, counter, t - age, may_restart=not self._controlling)
+        verdict = self._sequence.accept(seq, counter, t - age, not self.state in _CONTROLLING)
         if verdict is not None:
             return verdict
         return float(v["Position"]), age
@@ -488,7 +494,9 @@ class Gateway:
             age = 0.0
         u = self.controller.step(y, ref, age)
         est = self._estimates = self.controller.estimates()
-        if not math.isfinite(u) or (est is not None and not all(map(math.isfinite, est))):
+        isfinite = math.isfinite
+        if not isfinite(u) or (est is not None and not (
+                isfinite(est[0]) and isfinite(est[1]) and isfinite(est[2]) and isfinite(est[3]))):
             self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"controller output {u!r}")
             return 0.0, False, ref.x, r_then
         if self.supervisor.estimates(t, est):

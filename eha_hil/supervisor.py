@@ -212,12 +212,16 @@ class ModelCheck:
                ) -> tuple[FaultCode, str] | None:
         """One sample taken at ``t_sample`` (``trusted``: passed the frame checks); a fault if
         the window test trips."""
-        if not self.active or t_sample < self.model.t:
+        model = self.model
+        t_model = model.t
+        if not self.active or t_sample < t_model:
             return None
-        x = self.model.predict(t_sample)
+        x = model.predict(t_sample)
         innovation = y - x[0]
-        n = max(1, round((t_sample - self.model.t) / self.ts))
-        bound, gain, cov = self.horizon(n)
+        n = max(1, round((t_sample - t_model) / self.ts))
+        # the steady state, nearly every sample: horizon(1) without the call
+        bound, gain, cov = ((self._steady_bound, None, None) if n == 1 and self._cov is None
+                            else self.horizon(n))
         ratio = abs(innovation) / bound
         # Samples that never arrived (a host stall, drops) leave a prediction the linear model
         # cannot carry through a fast step (its valves and cavitation are beyond the derived
@@ -239,14 +243,15 @@ class ModelCheck:
         else:
             stat = self.test.add_within(ratio)
         if trusted and (ratio <= 1.0 or resync):
-            self.model.correct(y, t_sample, x, gain)
-            self._corrected(gain, cov)
+            model.correct(y, t_sample, x, gain)
+            if gain is not None:
+                self._corrected(gain, cov)
             self._frozen = self._frozen + 1 if abs(y - self._frozen_at) <= self.count * 1.001 else 0
             if not self._frozen or resync:
                 self._frozen, self._frozen_at = 0, y
         if stat > 1.0:
             return self._classify()
-        force = abs(self.model.estimate[5])
+        force = abs(model.estimate[5])
         # Frozen for a whole window: a healthy piston turning round sits within a count for a
         # few samples, with the model's force high where the plant is off the nominal one.
         frozen = self._frozen >= self.safety.innovation_window
