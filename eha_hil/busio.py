@@ -109,6 +109,8 @@ class BusIO:
         # puts it into its queue (2.5 us of the 3.4 us that a frame costs from send to drain);
         # the same is done here without deepcopy's dispatch and put's locking rounds.
         self._virtual_queue = _virtual_queue(bus)
+        # A bus that can hand over everything waiting at once (eha_hil.localbus) does so.
+        self._drain_nowait = getattr(bus, "drain_nowait", None)
         self.sent = 0
         self.send_failures = 0
         self.consecutive_failures = 0
@@ -131,11 +133,14 @@ class BusIO:
             return out
         out = []
         try:
-            for _ in range(self.max_drain):
-                msg = self.bus.recv(0.0)
-                if msg is None:
-                    break
-                out.append(msg)
+            if self._drain_nowait is not None and self.bus.filters is None:
+                out = self._drain_nowait(self.max_drain)
+            else:
+                for _ in range(self.max_drain):
+                    msg = self.bus.recv(0.0)
+                    if msg is None:
+                        break
+                    out.append(msg)
         except SEND_ERRORS as err:
             self.receive_failures += 1
             self.consecutive_receive_failures += 1

@@ -44,6 +44,7 @@ import numpy as np
 
 from eha_hil import realtime
 from eha_hil.clock import MonotonicClock
+from eha_hil.config import require_choice
 from eha_hil.control.references import Reference
 from eha_hil.gateway import FaultEvent, Gateway, GatewayConfig
 from eha_hil.protocol import Protocol, load_schema
@@ -58,6 +59,7 @@ from sim_target.node import DriveConfig, DriveNode
 from sim_target.plant import PlantConfig, load_kernel
 
 RT_PRIORITY = 10
+DRIVE_IN = ("process", "thread")
 # A tick later than this many periods is a stall worth naming (shorter ones the gateway's
 # sample-age handling absorbs).
 STALL_PERIODS = 1.0
@@ -150,7 +152,12 @@ def _shared_core() -> int | None:
         return None
 
 
-def _describe(grant: realtime.RealtimeGrant) -> str:
+def _drive_core() -> int | None:
+    """The core of the drive's own process: the gateway's (see the module docstring)."""
+    return _shared_core()
+
+
+def describe_grant(grant: realtime.RealtimeGrant) -> str:
     refused = f" (refused: {'; '.join(grant.refused)})" if grant.refused else ""
     return f"{grant.policy} priority {grant.priority}, CPU {','.join(map(str, grant.cpu))}{refused}"
 
@@ -194,7 +201,7 @@ class _DriveThread(threading.Thread):
     def run(self) -> None:
         if self.real_time:
             # never undone: the thread ends with the run
-            self.priority = _describe(realtime.request("auto", RT_PRIORITY, self.core, False,
+            self.priority = describe_grant(realtime.request("auto", RT_PRIORITY, self.core, False,
                                                        who="the simulated drive"))
 
         def tick(deadline: float, late: float) -> None:
@@ -240,14 +247,22 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
                       after_cycle: Callable[[Gateway], None] | None = None,
                       reference: Reference | None = None,
                       on_start: Callable[[Gateway], None] | None = None,
-                      record: RecordSink | None = None) -> RealtimeDemoResult:
-    """Gateway and simulated drive in two threads, each on its own clock, virtual bus;
-    ``real_time``: both threads SCHED_FIFO where granted (see the module docstring);
+                      record: RecordSink | None = None,
+                      drive_in: str = "process") -> RealtimeDemoResult:
+    """Gateway and simulated drive, each on its own clock: the drive in a process of its own
+    over a socket-pair bus (``drive_in="process"``), or in a thread beside the gateway on
+    python-can's virtual bus (``"thread"``); ``real_time``: both SCHED_FIFO where granted
+    (see the module docstring);
     ``after_cycle(gateway)`` after each gateway cycle (the event log); ``reference`` replaces
     the configured scenario; ``on_start(gateway)`` once the stability check has passed;
     ``record`` streams the cycles to disk from a writer thread."""
     from eha_hil.busio import BusIO
 
+    require_choice("drive_in", drive_in, DRIVE_IN)
+    if drive_in == "process":
+        return _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, dbc,
+                                       stop, spin_s, faults, real_time, after_cycle, reference,
+                                       on_start, record)
     schema = load_schema(dbc)
     channel = virtual_channel()
     stop = stop or threading.Event()
@@ -275,7 +290,7 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
                 "auto" if real_time else "off", RT_PRIORITY,
                 _shared_core() if real_time else None, False,
                 who="the demo's gateway") as grant:
-            gateway_priority = _describe(grant)
+            gateway_priority = describe_grant(grant)
             if record is not None:
                 record.start_writer()
             drive_thread = _DriveThread(
@@ -307,5 +322,74 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
                                 drive=drive_thread.drive, log=log,
                                 extra={"drive_timing": drive_cfg.timing},
                                 drive_lateness=lateness, drive_priority=drive_thread.priority,
+                                gateway_priority=gateway_priority)
+    return _finished(result, record)
+
+
+def _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, dbc, stop,
+                            spin_s, faults, real_time, after_cycle, reference, on_start,
+                            record) -> RealtimeDemoResult:
+    """:func:`run_realtime_demo` with the drive in a process of its own (module docstring)."""
+    from eha_hil.busio import BusIO
+    from eha_hil.localbus import SocketPairBus, socket_pair
+    from sim_target.process import DriveJob, DriveProcess, DriveView
+
+    schema = load_schema(dbc)
+    stop = stop or threading.Event()
+    n = int(round(duration * gw_cfg.timing.rate_hz))
+    wall0 = time.perf_counter()
+    capacity = int(duration / drive_cfg.period_s) + 1024
+    with ExitStack() as stack:
+        channel = virtual_channel()      # the frame log's: a copy of every frame
+        log = _start_log(stack, lambda: can.Bus(interface="virtual", channel=channel), log_path)
+        mirror = (stack.enter_context(can.Bus(interface="virtual", channel=channel,
+                                              preserve_timestamps=True))
+                  if log is not None else None)
+        gw_end, drive_end = socket_pair()
+        gw_bus = stack.enter_context(SocketPairBus(gw_end, channel="gateway", mirror=mirror))
+        # started first: it imports and prepares while the gateway checks its stability
+        drive = DriveProcess(DriveJob(plant_cfg, drive_cfg, None if dbc is None else str(dbc),
+                                      tuple(faults or ()), spin_s, real_time, RT_PRIORITY,
+                                      _drive_core() if real_time else None, capacity),
+                             drive_end)
+        stack.callback(drive.kill)
+        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
+                          reference=reference)
+        stability = gateway.check_stability()
+        _open_record(stack, record, gateway, stability, "realtime")
+        if on_start is not None:
+            on_start(gateway)
+        gw_clock = MonotonicClock(spin_s)
+        with realtime_gc(), realtime.realtime_thread(
+                "auto" if real_time else "off", RT_PRIORITY,
+                _shared_core() if real_time else None, False,
+                who="the demo's gateway") as grant:
+            gateway_priority = describe_grant(grant)
+            if record is not None:
+                record.start_writer()
+            # The drive's clock starts when it is made (made last, as in the thread mode); the
+            # gateway's deadlines half a drive period after the drive's.
+            t_drive, drive_priority = drive.start()
+            t0 = t_drive + 0.5 * drive_cfg.period_s + 0.01
+            gateway.t_origin = t_drive
+            try:
+                run_fixed_rate(gw_clock, gw_cfg.timing.period,
+                               gateway_cycle(gateway, gw_clock, after_cycle), stop, cycles=n,
+                               t0=t0)
+            finally:
+                gateway.shutdown(gw_clock.now())
+                time.sleep(max(LOG_SETTLE_S, 3 * drive_cfg.period_s))
+                outcome = drive.stop()
+                # what the drive sent after the gateway's last cycle, into the log
+                gateway.io.drain()
+        if outcome.error is not None:
+            raise RuntimeError(f"the simulated drive failed: {outcome.error}")
+    result = RealtimeDemoResult(gateway, gateway.recorder.rows(), stability, "realtime",
+                                missed_cycles=gateway.overruns,
+                                wall_time_s=time.perf_counter() - wall0,
+                                drive=DriveView(outcome), log=log,
+                                extra={"drive_timing": drive_cfg.timing,
+                                       "drive_in": "process (socket-pair bus)"},
+                                drive_lateness=outcome.lateness, drive_priority=drive_priority,
                                 gateway_priority=gateway_priority)
     return _finished(result, record)

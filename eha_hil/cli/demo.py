@@ -1,6 +1,8 @@
-"""``eha-hil demo``: gateway and simulated drive on python-can's virtual bus, no hardware.
+"""``eha-hil demo``: gateway and simulated drive, no hardware.
 
-By default both run in real time, each in its own thread on its own clock, as on hardware.
+By default both run in real time, each on its own clock, as on hardware: the drive in a
+process of its own over a socket-pair bus (``--drive-in thread``: a thread of the gateway's
+process on python-can's virtual bus).
 ``--lockstep`` runs them in simulated time instead: the drive advances one period per gateway
 cycle, deterministic and faster than real time (what CI relies on).
 """
@@ -40,7 +42,7 @@ fault injection (--inject SPEC, repeatable), in the simulated drive:
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="gateway and simulated drive on the virtual bus",
+    p = sub.add_parser("demo", help="gateway and simulated drive, no hardware",
                        description=__doc__, epilog=EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     add_loop_options(p)
@@ -65,6 +67,10 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="real time: keep both threads at normal priority (by default they run "
                         "SCHED_FIFO where the kernel grants it, as the drive's own processor "
                         "and a drive PC would)")
+    p.add_argument("--drive-in", choices=("process", "thread"), default="process",
+                   help="real time: the simulated drive in a process of its own over a "
+                        "socket-pair bus (default: it never waits for the gateway's "
+                        "interpreter lock), or in a thread beside the gateway on the virtual bus")
     add_record_options(p)
     # Unset unless given, so that a --config file's values stand (defaults: GatewayConfig's).
     p.set_defaults(func=run, controller=None, scenario=None, rate=None, gains=None, w_max=None,
@@ -114,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
         result = run_realtime_demo(gw, plant, drive, args.duration, log_path=args.log, stop=stop,
                                    faults=faults, spin_s=gw.timing.spin_s,
                                    real_time=not args.normal_priority,
-                                   after_cycle=events.observe, record=record)
+                                   after_cycle=events.observe, record=record,
+                                   drive_in=args.drive_in)
     events.close(result.gateway)
     finish(args, result)
     return 0
