@@ -81,7 +81,8 @@ def _stalled_once(at_s: float, for_s: float):
 def test_a_stalled_drive_is_reported_as_the_cause_of_its_timeout(monkeypatch):
     monkeypatch.setattr(DriveNode, "advance_to", _stalled_once(1.0, 0.012))
     gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=3))
-    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 1.5)
+    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 1.5,
+                          drive_in="thread")
     s = r.summary()
     # the 12 ms it slept, or a stall the host made before it (a busy machine): a sample fault
     # (timeout, or the sample sequence after it) that names the drive stall, beyond the timeout
@@ -115,8 +116,62 @@ def test_a_plant_slow_to_make_once_does_not_put_the_drive_behind(monkeypatch):
 
     monkeypatch.setattr(sim_target.plant, "EHAPlant", SlowOnce)
     monkeypatch.setattr(sim_target.node, "EHAPlant", SlowOnce)
-    r = run_realtime_demo(GatewayConfig(), PlantConfig.preset("realistic"), DriveConfig(), 0.6)
+    r = run_realtime_demo(GatewayConfig(), PlantConfig.preset("realistic"), DriveConfig(), 0.6,
+                          drive_in="thread")
     s = r.summary()
     stale = s["frames"]["gateway_rx"]["rejected"].get("EHA_ENCODER:sample_stale", 0)
     assert stale < 100, s["frames"]
     assert not [e for e in s["fault_events"] if e["code"] == "E2E_COUNTER"], s["fault_events"]
+
+
+def _children() -> list[int]:
+    import os
+    from pathlib import Path
+    return [int(p) for f in Path(f"/proc/{os.getpid()}/task").glob("*/children")
+            for p in f.read_text().split()]
+
+
+def test_the_drive_process_stopped_by_the_host_is_named_as_the_cause(tmp_path):
+    """The drive in its own process (the default), stopped for 12 ms as a host stalls it
+    (SIGSTOP, SIGCONT): the gateway's timeout names the drive's stall; the motor was commanded
+    to stop; the summary carries the drive's own figures from the other process, and the
+    frame log has both ends' frames."""
+    import os
+    import signal
+
+    import threading
+
+    state = {"k": 0}
+
+    def stall(pid):
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(0.012)
+        os.kill(pid, signal.SIGCONT)
+
+    def after_cycle(gateway):
+        state["k"] += 1
+        if state["k"] == 1000:    # from another thread: the gateway's loop runs on
+            (pid,) = _children()
+            state["stall"] = threading.Thread(target=stall, args=(pid,))
+            state["stall"].start()
+
+    log = tmp_path / "run.log"
+    gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=3))
+    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 1.5,
+                          after_cycle=after_cycle, log_path=log)
+    state["stall"].join()
+    s = r.summary()
+    assert r.extra["drive_in"].startswith("process")
+    sample_faults = [e for e in s["fault_events"] if e["code"] in ("ENCODER_TIMEOUT",
+                                                                   "E2E_COUNTER")]
+    assert sample_faults, s["fault_events"]
+    assert sample_faults[0]["cause"].startswith("simulated drive not scheduled for ")
+    assert float(sample_faults[0]["cause"].split()[-2]) >= 3.0
+    own = s["drive"]["own_timing"]
+    assert own["stalls"] >= 1 and own["longest_stall_s"] >= 0.011
+    assert s["max_abs_command_after_fault_rad_s"] == 0.0
+    assert s["drive"]["samples_sent"] > 1000 and s["drive"]["rx"]["accepted"]["EHA_SPEED_CMD"] > 900
+    lines = log.read_text().splitlines()
+    # EHA_SPEED_CMD (0x100) sent here, EHA_ENCODER (0x120) from the other process
+    assert {x.split()[2].split("#")[0] for x in lines} >= {"100", "120"}
+    assert not _children()          # the drive's process ended with the run

@@ -1,11 +1,17 @@
 #!/usr/bin/env python3
-"""One-way frame latency across processes over python-can-remote on 127.0.0.1, at 1 kHz.
+"""Frame latency across processes at 1 kHz: python-can-remote on 127.0.0.1 beside the demo's
+socket-pair bus (``eha_hil.localbus``), in one run.
 
-The question it answers: could the demo's simulated drive run in a process of its own, off the
-gateway's interpreter lock, over the one cross-process transport python-can has here? A frame
-goes from client A through the server (its own process, a thread per client) to client B;
-both clients live in this process, so one clock times the trip. ``--nodelay`` sets
-TCP_NODELAY on every socket, the server's too (python-can-remote leaves Nagle's algorithm on).
+The question it answers: which transport can carry the demo's simulated drive in a process of
+its own, off the gateway's interpreter lock? Two figures per transport:
+
+- ``one_way_us`` (python-can-remote only): a frame from client A through the server (its own
+  process, a thread per client) to client B, both clients in this process, one clock;
+- ``round_trip_us``: a frame from this process to an echo in another process and back, the
+  path of a command and the sample it brings (for python-can-remote: through the server twice).
+
+``--nodelay`` sets TCP_NODELAY on every socket of python-can-remote, the server's too (it
+leaves Nagle's algorithm on).
 
     python tools/bench_remote.py [--frames 3000] [--nodelay] [--json]
 """
@@ -94,6 +100,82 @@ def measure(frames: int, nodelay: bool) -> dict:
             "over_1ms": int((got > 1000).sum()), "load_average": list(os.getloadavg())}
 
 
+# The echo of the round trip: every frame back as identifier 0x101, until 1 s without one.
+ECHO = """
+import sys, can
+{open_bus}
+first = True
+while True:
+    try:
+        msg = bus.recv(5.0 if first else 1.0)
+    except can.CanError:       # the other end closed
+        break
+    if msg is None:
+        break
+    first = False
+    bus.send(can.Message(arbitration_id=0x101, is_extended_id=False, data=msg.data))
+bus.shutdown()
+"""
+
+
+def round_trip(frames: int, transport: str, nodelay: bool = False) -> dict:
+    """This process sends at 1 kHz; an echo in another process sends each frame back."""
+    from eha_hil.localbus import SocketPairBus, socket_pair
+
+    server = None
+    if transport == "remote":
+        server, url = start_server(nodelay)
+        echo = subprocess.Popen([sys.executable, "-c", ECHO.format(
+            open_bus=f"bus = can.Bus(interface='remote', channel={url!r})")])
+        bus = can.Bus(interface="remote", channel=url)
+        if nodelay:
+            bus.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    else:
+        mine, theirs = socket_pair()
+        echo = subprocess.Popen([sys.executable, "-c", ECHO.format(
+            open_bus="from eha_hil.localbus import SocketPairBus\n"
+                     f"bus = SocketPairBus({theirs.fileno()})")], pass_fds=(theirs.fileno(),))
+        theirs.close()
+        bus = SocketPairBus(mine)
+    try:
+        time.sleep(1.0 if transport == "remote" else 0.3)      # the echo up and connected
+        sent = np.zeros(frames)
+        rtt = np.full(frames, np.nan)
+        t0 = time.perf_counter()
+        for i in range(frames):
+            while time.perf_counter() < t0 + i * 1e-3:
+                msg = bus.recv(0.0002)
+                now = time.perf_counter()
+                while msg is not None:
+                    if msg.arbitration_id == 0x101:
+                        j = int.from_bytes(msg.data[:4], "little")
+                        rtt[j] = now - sent[j]
+                    msg = bus.recv(0.0)
+                    now = time.perf_counter()
+            sent[i] = time.perf_counter()
+            bus.send(can.Message(arbitration_id=0x100, is_extended_id=False,
+                                 data=i.to_bytes(4, "little") + bytes(4)))
+        end = time.perf_counter() + 1.0
+        while time.perf_counter() < end and np.isnan(rtt).any():
+            msg = bus.recv(0.05)
+            if msg is not None and msg.arbitration_id == 0x101:
+                j = int.from_bytes(msg.data[:4], "little")
+                rtt[j] = time.perf_counter() - sent[j]
+    finally:
+        bus.shutdown()
+        echo.wait(10.0)
+        if server is not None:
+            server.terminate()
+            server.wait(5.0)
+    got = rtt[np.isfinite(rtt)] * 1e6
+    return {"transport": transport, "frames": frames, "received": int(got.size),
+            "round_trip_us": {"p50": float(np.percentile(got, 50)),
+                              "p99": float(np.percentile(got, 99)),
+                              "p99.9": float(np.percentile(got, 99.9)),
+                              "max": float(got.max())},
+            "over_1ms": int((got > 1000).sum())}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -103,15 +185,25 @@ def main() -> int:
     args = ap.parse_args()
     if args.frames < 10:
         ap.error("--frames: at least 10")
-    r = measure(args.frames, args.nodelay)
+    load = list(os.getloadavg())
+    r = {"load_average_at_start": load, "remote_one_way": measure(args.frames, args.nodelay),
+         "remote_round_trip": round_trip(args.frames, "remote", args.nodelay),
+         "socketpair_round_trip": round_trip(args.frames, "socketpair")}
     if args.json:
         print(json.dumps(r, indent=2))
-    else:
-        q = r["one_way_us"]
-        print(f"python-can-remote, TCP_NODELAY {'on' if r['nodelay'] else 'off'}: "
-              f"{r['received']}/{r['frames']} frames, one way p50 {q['p50']:.0f} us, p99 "
-              f"{q['p99']:.0f} us, p99.9 {q['p99.9']:.0f} us, max {q['max']:.0f} us; "
-              f"{r['over_1ms']} over 1 ms (load average {r['load_average'][0]:.2f})")
+        return 0
+    q = r["remote_one_way"]["one_way_us"]
+    print(f"python-can-remote, TCP_NODELAY {'on' if args.nodelay else 'off'}, one way "
+          f"(load average {load[0]:.2f}): p50 {q['p50']:.0f} us, p99 {q['p99']:.0f} us, "
+          f"p99.9 {q['p99.9']:.0f} us, max {q['max']:.0f} us; "
+          f"{r['remote_one_way']['over_1ms']} of {args.frames} over 1 ms")
+    for key, name in (("remote_round_trip", "python-can-remote"),
+                      ("socketpair_round_trip", "socket pair (eha_hil.localbus)")):
+        x = r[key]
+        q = x["round_trip_us"]
+        print(f"{name}, round trip: {x['received']}/{x['frames']} back, p50 {q['p50']:.0f} us, "
+              f"p99 {q['p99']:.0f} us, p99.9 {q['p99.9']:.0f} us, max {q['max']:.0f} us; "
+              f"{x['over_1ms']} over 1 ms")
     return 0
 
 
