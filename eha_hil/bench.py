@@ -37,7 +37,11 @@ from eha_hil.scheduler import run_fixed_rate, short_slice, time_slice_ns, timer_
 
 RT_PRIORITY = 50
 RT_SPIN_S = 0.0002
-SLICE_S = 0.25           # the lateness loops take turns in slices this long
+SPIN_PROBE_S = 0.0001    # ours_spin: the scheduler spinning this long before each deadline
+SLICE_S = 0.25           # the lateness loops take turns in slices this long (a SCHED_FIFO
+#                          probe spinning this long stays clear of the kernel's RT throttling)
+PROBE_GAP_S = 20e-6      # the host probe's resolution: gaps shorter than this are not stalls
+PERCENTILES = (50, 90, 95, 99)
 
 
 def machine() -> dict:
@@ -54,9 +58,9 @@ def machine() -> dict:
             "platform": platform.platform(), "timer_slack_ns_default": timer_slack_ns()}
 
 
-def _us(x: np.ndarray) -> dict:
+def _us(x: np.ndarray, percentiles=(50, 99)) -> dict:
     x = np.asarray(x) * 1e6
-    return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
+    return {**{f"p{q}": float(np.percentile(x, q)) for q in percentiles},
             "max": float(np.max(x)), "n": int(x.size)}
 
 
@@ -195,6 +199,28 @@ def _ours_loop(period: float, n: int, t0: float, spin_s: float) -> np.ndarray:
     return late[: i["k"]]
 
 
+def _host_probe(seconds: float) -> np.ndarray:
+    """The stalls of a thread that never sleeps: a tight loop on the wall clock and on the
+    thread's own CPU clock, every gap longer than ``PROBE_GAP_S`` as (start, end, CPU time
+    the thread was charged over it) in seconds.
+
+    A gap in which the thread was charged its whole length is the host's: the virtual CPU
+    was taken away while the guest believed the thread ran (a Firecracker guest sees no steal
+    time). A gap without CPU time is the guest's: the kernel ran something else (another
+    thread, an interrupt's work, under the normal policy another process)."""
+    wall, cpu = time.perf_counter_ns, time.thread_time_ns
+    gap = int(PROBE_GAP_S * 1e9)
+    out = []
+    w0, c0 = wall(), cpu()
+    end = w0 + int(seconds * 1e9)
+    while w0 < end:
+        w, c = wall(), cpu()
+        if w - w0 > gap:
+            out.append((w0, w, c - c0))
+        w0, c0 = w, c
+    return np.array(out, dtype=float).reshape(-1, 3) * 1e-9
+
+
 def _in_thread(fn: Callable[[], object]) -> object:
     """Run ``fn`` in a fresh thread: scheduling policy, affinity and timer slack are per
     thread on Linux, so each loop starts from the defaults and leaves nothing behind."""
@@ -250,25 +276,88 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
     def ours_rt(k):
         return _realtime(lambda: _ours_loop(period, k, time.monotonic() + 0.01, RT_SPIN_S))
 
-    got: dict[str, list[np.ndarray]] = {"naive": [], "ours": [], "ours_rt": []}
-    how, order = "", ["naive", "ours", "ours_rt"]
+    def ours_spin(k):
+        c0 = time.thread_time()
+        late = _ours_loop(period, k, time.monotonic() + 0.01, SPIN_PROBE_S)
+        cpu["ours_spin"] += time.thread_time() - c0
+        return late
+
+    def host(k):
+        # where granted as ours_rt is (SCHED_FIFO on its core): only the host and the
+        # kernel's own work can stop it there
+        if probe["fifo"]:
+            gaps, how = _realtime(lambda: _host_probe(k * period))
+            if gaps is not None:
+                probe["how"] = how
+                return gaps
+        probe["fifo"], probe["how"] = False, "normal priority (SCHED_FIFO refused), any core"
+        return _host_probe(k * period)
+
+    cpu = {"ours_spin": 0.0}
+    probe = {"how": "", "fifo": True}
+    got: dict[str, list[np.ndarray]] = {"naive": [], "ours": [], "ours_rt": [],
+                                        "ours_spin": [], "host": []}
+    how, order = "", list(got)
     for i, k in enumerate(sizes):
-        for name in order[i % 3:] + order[:i % 3]:
+        for name in order[i % len(order):] + order[:i % len(order)]:
             if name == "naive":
                 got[name].append(_in_thread(lambda: naive(k)))
             elif name == "ours":
                 got[name].append(_in_thread(lambda: ours(k)))
+            elif name == "ours_spin":
+                got[name].append(_in_thread(lambda: ours_spin(k)))
+            elif name == "host":
+                got[name].append((_in_thread(lambda: host(k)), k * period))
             elif i == 0 or got["ours_rt"]:           # once refused, not asked again
                 late, how = _in_thread(lambda: ours_rt(k))
                 if late is not None:
                     got[name].append(late)
+    host_slices = got.pop("host")
     out = {name: _late_figures(np.concatenate(v), period) if v else None
            for name, v in got.items()}
+    out["ours_spin"]["cpu_share_pct"] = 100.0 * cpu["ours_spin"] / (n * period)
+    out["host"] = host_figures(host_slices, period, probe["how"])
     out["settings"] = {"rate_hz": gw_cfg.timing.rate_hz, "seconds_each": seconds,
                        "slices_each": slices, "slice_s": seconds / slices,
                        "ours_spin_s": spin, "ours_timer_slack_ns": 1,
-                       "ours_time_slice_ns": _granted_slice(), "ours_rt": how}
+                       "ours_time_slice_ns": _granted_slice(), "ours_rt": how,
+                       "ours_spin": f"ours at normal priority, spinning the last "
+                                    f"{SPIN_PROBE_S * 1e6:.0f} us before each deadline"}
     return out
+
+
+def host_figures(slices: list[tuple[np.ndarray, float]], period: float, how: str) -> dict:
+    """What the host's stalls alone do to a 1 kHz loop (``_host_probe``'s gaps of each slice,
+    with the slice's length).
+
+    ``floor_us``: the lateness of a loop that did nothing but wait for its deadlines and were
+    never late on its own account, a deadline every period of the probe's time: one that
+    falls inside a gap is late by the rest of the gap. Its percentiles are what this host
+    leaves to any scheduler; where a loop's percentile lies at or below the floor's, it lies in
+    the host's stalls and does not measure the loop."""
+    gaps = np.concatenate([g for g, _ in slices]) if slices else np.zeros((0, 3))
+    wall = sum(w for _, w in slices)
+    length = gaps[:, 1] - gaps[:, 0]
+    away = gaps[:, 2] >= 0.9 * length                 # charged the whole gap: the host's
+    late = []
+    for (start, end, _), n_in in zip(gaps, np.floor(length / period).astype(int) + 1):
+        # the deadlines inside the gap, on a grid of the period anchored anywhere
+        d = start + (np.arange(n_in) + 0.5) * period
+        late.append(end - d[d < end])
+    n_deadlines = max(1, int(round(wall / period)))
+    inside = np.concatenate(late) if late else np.zeros(0)
+    floor = np.zeros(n_deadlines)
+    floor[: min(inside.size, n_deadlines)] = np.sort(inside)[::-1][:n_deadlines]
+    figures = _us(floor, PERCENTILES)
+    figures["beyond_period_pct"] = float(np.mean(floor > period) * 100.0)
+    return {"policy": how, "seconds": wall,
+            "gaps_over_100us_per_s": float(np.sum(length > 100e-6) / wall) if wall else 0.0,
+            "gaps_over_period_per_s": float(np.sum(length > period) / wall) if wall else 0.0,
+            "longest_gap_us": float(length.max() * 1e6) if length.size else 0.0,
+            "time_in_gaps_pct": float(length.sum() / wall * 100.0) if wall else 0.0,
+            "host_share_of_gap_time_pct": (float(length[away].sum() / length.sum() * 100.0)
+                                           if length.size else 0.0),
+            "floor_us": figures}
 
 
 def _granted_slice() -> int | None:
@@ -277,7 +366,7 @@ def _granted_slice() -> int | None:
 
 
 def _late_figures(late: np.ndarray, period: float) -> dict:
-    out = _us(late)
+    out = _us(late, PERCENTILES)
     # the deadlines a host stall put beyond a whole period: where the p99 of a shared host lies
     out["beyond_period_pct"] = float(np.mean(late > period) * 100.0)
     return out
@@ -308,16 +397,26 @@ ABOUT = {
                    "time.sleep to absolute deadlines; ours = eha_hil.scheduler with the "
                    "settings run uses (settings: timer slack, time slice); ours_rt = the same "
                    "with SCHED_FIFO, one core and spin "
-                   "(null where refused); a deadline ours skipped counts as late as the wake-up; "
-                   "the three take turns in slices (settings.slices_each), so that each sees "
-                   "the same load; beyond_period_pct: deadlines more than a period late",
+                   "(null where refused); ours_spin = ours spinning the last 100 us before "
+                   "each deadline at normal priority (cpu_share_pct: what that costs); a "
+                   "deadline ours skipped counts as late as the wake-up; "
+                   "the loops take turns in slices (settings.slices_each), so that each sees "
+                   "the same load; beyond_period_pct: deadlines more than a period late; "
+                   "host: the stalls of a thread that never sleeps (SCHED_FIFO where "
+                   "granted), in the same turns: gaps per second, the share of gap time the "
+                   "virtual CPU was away (charged to the thread: the hypervisor's, not the "
+                   "guest's), and floor_us, the lateness those gaps alone give a loop that is "
+                   "never late on its own: a loop's percentile at or below the floor's lies "
+                   "in the host's stalls",
     "lockstep_x_realtime": "simulated seconds per wall second of a lock-step run, start-up "
                            "(schema, stability check) included",
     "simulate_x_realtime": "simulated seconds per wall second of eha-hil simulate (see "
                            "simulate_case)",
     "plant_kernel": "the plant integration of both: numba-compiled, or pure Python where numba "
                     "is not installed (pip install 'eha-hil[fast]') or EHA_HIL_PURE_PYTHON=1",
-    "ratios": "the comparisons side by side, from the figures of this run",
+    "ratios": "the comparisons side by side, from the figures of this run; lateness at p90 "
+              "and p95 beside p99: the percentiles a host's stalls (lateness_us.host) leave "
+              "to the scheduler",
     "machine": "where and under what load this ran: absolute figures move with the load",
 }
 
@@ -331,7 +430,7 @@ def run_bench(gw_cfg: GatewayConfig, quick: bool, progress: Callable[[str], None
     out.update(lockstep(gw_cfg, (5.0 if quick else 10.0) * scale))
     progress("pieces of the cycle alone")
     out["cycle_parts_us"] = cycle_parts(gw_cfg, max(20, int((5000 if quick else 20000) * scale)))
-    progress("1 kHz loop lateness: naive, ours, ours_rt")
+    progress("1 kHz loop lateness: naive, ours, ours_rt, ours_spin; the host's own stalls")
     out["lateness_us"] = lateness(gw_cfg, (3.0 if quick else 10.0) * scale)
     progress("offline simulation")
     out.update(simulate_speed((5.0 if quick else 10.0) * scale))
@@ -354,9 +453,9 @@ def ratios(r: dict) -> dict:
         / parts["encode_command"],
         "decode_cantools_over_ours": parts["decode_encoder_cantools"] / parts["decode_encoder"],
         "control_step_share_of_cycle": step / r["cycle_us"]["p50"],
-        "lateness_p99_ours_over_naive": lat["ours"]["p99"] / lat["naive"]["p99"],
-        "lateness_p99_ours_rt_over_naive": (None if lat["ours_rt"] is None
-                                            else lat["ours_rt"]["p99"] / lat["naive"]["p99"]),
+        **{f"lateness_p{q}_{name}_over_naive": (None if lat[name] is None else
+                                               lat[name][f"p{q}"] / lat["naive"][f"p{q}"])
+           for q in PERCENTILES[1:] for name in ("ours", "ours_rt", "ours_spin")},
     }
 
 
@@ -383,16 +482,30 @@ def report(r: dict) -> str:
         f"1 kHz loop lateness, {lat['settings']['seconds_each']:g} s each in "
         f"{lat['settings']['slices_each']} turns (p50 / p99 / max us, % beyond a period):",
     ]
-    for k in ("naive", "ours", "ours_rt"):
+    lines.append("             p50      p90      p95      p99      max  beyond")
+    for k in ("naive", "ours", "ours_rt", "ours_spin"):
         v = lat[k]
-        lines.append(f"    {k:8s} " + ("null: " + lat["settings"]["ours_rt"] if v is None else
-                                       f"{v['p50']:8.1f} {v['p99']:8.1f} {v['max']:8.1f} "
-                                       f"{v['beyond_period_pct']:6.2f} %"))
+        lines.append(f"    {k:9s}" + ("null: " + lat["settings"]["ours_rt"] if v is None else
+                                       " ".join(f"{v[f'p{p}']:8.1f}" for p in PERCENTILES)
+                                       + f" {v['max']:8.1f} {v['beyond_period_pct']:6.2f} %"))
+    h = lat["host"]
+    f = h["floor_us"]
     lines += [
-        f"  ours_rt: {lat['settings']['ours_rt']}",
-        f"  p99 ours/naive = {q['lateness_p99_ours_over_naive']:.2f}"
+        f"    {'host':9s}" + " ".join(f"{f[f'p{p}']:8.1f}" for p in PERCENTILES)
+        + f" {f['max']:8.1f} {f['beyond_period_pct']:6.2f} %   (the floor its stalls leave)",
+        f"  ours_rt: {lat['settings']['ours_rt']}; ours_spin: "
+        f"{lat['ours_spin']['cpu_share_pct']:.0f} % of a core",
+        f"  host ({h['policy']}): {h['gaps_over_100us_per_s']:.1f} gaps > 100 us and "
+        f"{h['gaps_over_period_per_s']:.1f} > a period per second, longest "
+        f"{h['longest_gap_us']:.0f} us; the virtual CPU away in "
+        f"{h['host_share_of_gap_time_pct']:.0f} % of the gap time",
+        "  ours/naive at p90 / p95 / p99 = " + " / ".join(
+            f"{q[f'lateness_p{p}_ours_over_naive']:.2f}" for p in PERCENTILES[1:])
         + ("" if q["lateness_p99_ours_rt_over_naive"] is None else
-           f", ours_rt/naive = {q['lateness_p99_ours_rt_over_naive']:.2f}"),
+           "; ours_rt/naive = " + " / ".join(
+               f"{q[f'lateness_p{p}_ours_rt_over_naive']:.2f}" for p in PERCENTILES[1:]))
+        + "; ours_spin/naive = " + " / ".join(
+            f"{q[f'lateness_p{p}_ours_spin_over_naive']:.2f}" for p in PERCENTILES[1:]),
         "",
         f"lock-step x{r['lockstep_x_realtime']:.1f} real time; simulate "
         f"x{r['simulate_x_realtime']:.1f} real time ({r['simulate_case']})",

@@ -28,8 +28,16 @@ def test_every_figure_is_measured_and_reported():
         assert lat[kind]["p50"] <= lat[kind]["p99"] <= lat[kind]["max"]
     assert lat["ours_rt"] is None or lat["ours_rt"]["n"] == 150
     assert lat["settings"]["ours_rt"]                # what was granted, or why not
+    assert lat["ours_spin"]["n"] == 150 and 0 < lat["ours_spin"]["cpu_share_pct"] < 100
+    host = lat["host"]
+    assert host["policy"] and 0.1 < host["seconds"] < 1.0
+    assert host["floor_us"]["n"] == round(host["seconds"] * 1000)
+    assert 0 <= host["host_share_of_gap_time_pct"] <= 100
     q = r["ratios"]
-    assert q["lateness_p99_ours_over_naive"] == lat["ours"]["p99"] / lat["naive"]["p99"]
+    for p in (90, 95, 99):
+        for kind in ("ours", "ours_spin"):
+            assert (q[f"lateness_p{p}_{kind}_over_naive"]
+                    == lat[kind][f"p{p}"] / lat["naive"][f"p{p}"])
     m = r["machine"]
     assert m["cores"] >= 1 and m["python"].startswith("3.")
     json.dumps(r)                                     # --json prints it as it is
@@ -69,12 +77,30 @@ def test_lateness_loops_take_turns_and_cover_every_deadline(monkeypatch):
         return fn(), "granted"
 
     monkeypatch.setattr(bench, "_realtime", realtime)
+
+    def probe(seconds):
+        calls.append(("host", round(seconds * 1000)))
+        # one 2.5 ms gap the thread was charged for (the host's), one of 0.5 ms it was not
+        return np.array([[0.0, 2.5e-3, 2.5e-3], [0.1, 0.1005, 0.0]])
+
+    monkeypatch.setattr(bench, "_host_probe", probe)
     lat = bench.lateness(GatewayConfig(), 1.0)
     assert lat["settings"]["slices_each"] == 4
-    turns = " ".join(k for k, _ in calls).replace("rt ours", "ours_rt").split()
-    assert turns == ["naive", "ours", "ours_rt", "ours", "ours_rt", "naive",
-                     "ours_rt", "naive", "ours", "naive", "ours", "ours_rt"]
-    assert [n for k, n in calls if k != "rt"] == [250] * 12
-    for name in ("naive", "ours", "ours_rt"):
+    turns = " ".join(k for k, _ in calls).replace("rt ours", "ours_rt").replace(
+        "rt host", "host").split()
+    # ours_spin is _ours_loop too, spinning
+    assert turns == ["naive", "ours", "ours_rt", "ours", "host",
+                     "ours", "ours_rt", "ours", "host", "naive",
+                     "ours_rt", "ours", "host", "naive", "ours",
+                     "ours", "host", "naive", "ours", "ours_rt"]
+    assert [n for k, n in calls if k != "rt"] == [250] * 20
+    for name in ("naive", "ours", "ours_rt", "ours_spin"):
         assert lat[name]["n"] == 1000
+    host = lat["host"]
+    assert host["policy"] == "granted"
+    assert host["gaps_over_period_per_s"] == 4 / host["seconds"]
+    assert host["host_share_of_gap_time_pct"] == 100 * 2.5 / 3.0
+    # the deadlines inside the 2.5 ms gaps (at 0.5, 1.5 ms): 2 late by 2 and 1 ms, of 1000
+    assert host["floor_us"]["beyond_period_pct"] == 100 * 4 / 1000
+    assert host["floor_us"]["max"] == 2000.0
     assert lat["ours"]["beyond_period_pct"] == 100.0 and lat["naive"]["beyond_period_pct"] == 0.0

@@ -1,8 +1,8 @@
 """``eha-hil bench``: the speed and timing figures to quote, all measured in one run.
 
 The gateway cycle on the virtual bus and its pieces next to cantools, the lateness of a 1 kHz
-loop (naive sleep, the project's scheduler, and the same with SCHED_FIFO where granted),
-lock-step and offline simulation speed, and the machine they were measured on. On a shared
+loop (naive sleep, the project's scheduler, the same with SCHED_FIFO where granted, and with
+a short spin) beside the stalls the host itself makes (a thread that never sleeps), lock-step and offline simulation speed, and the machine they were measured on. On a shared
 machine the absolute figures move with the load; the ratios measured side by side do not.
 """
 
@@ -22,8 +22,9 @@ examples:
   eha-hil bench --json > bench.json   # the full run, about two minutes
   eha-hil bench --config tools/gateway.toml   # 'ours' with the timing settings of that file
 
-keys of --json: cycle_us {p50, p99, n}; cycle_parts_us; lateness_us {naive, ours, ours_rt:
-{p50, p99, max, n} or null, settings}; lockstep_x_realtime; simulate_x_realtime; machine
+keys of --json: cycle_us {p50, p99, n}; cycle_parts_us; lateness_us {naive, ours, ours_rt,
+ours_spin: {p50, p90, p95, p99, max, n, beyond_period_pct} or null; host: {gaps per second,
+host_share_of_gap_time_pct, floor_us {...}}; settings}; lockstep_x_realtime; simulate_x_realtime; machine
 {cores, cores_usable, load_average_at_start, python, ...}; ratios; wall_time_s
 """
 
