@@ -200,8 +200,8 @@ def _ours_loop(period: float, n: int, t0: float, spin_s: float) -> np.ndarray:
 
 
 def _host_probe(seconds: float) -> np.ndarray:
-    """The stalls of a thread that never sleeps: a tight loop on the wall clock and on the
-    thread's own CPU clock, every gap longer than ``PROBE_GAP_S`` as (start, end, CPU time
+    """The stalls of a thread that never sleeps (the caller's policy and core): a tight loop on
+    the wall clock and on the thread's own CPU clock, every gap longer than ``PROBE_GAP_S`` as (start, end, CPU time
     the thread was charged over it) in seconds.
 
     A gap in which the thread was charged its whole length is the host's: the virtual CPU
@@ -283,18 +283,12 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
         return late
 
     def host(k):
-        # where granted as ours_rt is (SCHED_FIFO on its core): only the host and the
-        # kernel's own work can stop it there
-        if probe["fifo"]:
-            gaps, how = _realtime(lambda: _host_probe(k * period))
-            if gaps is not None:
-                probe["how"] = how
-                return gaps
-        probe["fifo"], probe["how"] = False, "normal priority (SCHED_FIFO refused), any core"
-        return _host_probe(k * period)
+        # Normal priority, on the core ours_rt uses: a SCHED_FIFO spinner would hold that
+        # core from every real-time thread of lower priority (another run's demo) for the
+        # slice. The guest's own preemptions show as gaps without CPU time, told apart.
+        return _pinned_probe(k * period)
 
     cpu = {"ours_spin": 0.0}
-    probe = {"how": "", "fifo": True}
     got: dict[str, list[np.ndarray]] = {"naive": [], "ours": [], "ours_rt": [],
                                         "ours_spin": [], "host": []}
     how, order = "", list(got)
@@ -316,7 +310,7 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
     out = {name: _late_figures(np.concatenate(v), period) if v else None
            for name, v in got.items()}
     out["ours_spin"]["cpu_share_pct"] = 100.0 * cpu["ours_spin"] / (n * period)
-    out["host"] = host_figures(host_slices, period, probe["how"])
+    out["host"] = host_figures(host_slices, period, _probe_core())
     out["settings"] = {"rate_hz": gw_cfg.timing.rate_hz, "seconds_each": seconds,
                        "slices_each": slices, "slice_s": seconds / slices,
                        "ours_spin_s": spin, "ours_timer_slack_ns": 1,
@@ -332,15 +326,16 @@ def host_figures(slices: list[tuple[np.ndarray, float]], period: float, how: str
 
     ``floor_us``: the lateness of a loop that did nothing but wait for its deadlines and were
     never late on its own account, a deadline every period of the probe's time: one that
-    falls inside a gap is late by the rest of the gap. Its percentiles are what this host
-    leaves to any scheduler; where a loop's percentile lies at or below the floor's, it lies in
-    the host's stalls and does not measure the loop."""
+    falls inside a gap of the host's (the virtual CPU away) is late by the rest of the gap.
+    Its percentiles are what this host leaves to any scheduler of the guest, whatever its
+    priority; where a loop's percentile lies at or below the floor's, it lies in the host's
+    stalls and does not measure the loop."""
     gaps = np.concatenate([g for g, _ in slices]) if slices else np.zeros((0, 3))
     wall = sum(w for _, w in slices)
     length = gaps[:, 1] - gaps[:, 0]
     away = gaps[:, 2] >= 0.9 * length                 # charged the whole gap: the host's
     late = []
-    for (start, end, _), n_in in zip(gaps, np.floor(length / period).astype(int) + 1):
+    for (start, end, _), n_in in zip(gaps[away], np.floor(length[away] / period).astype(int) + 1):
         # the deadlines inside the gap, on a grid of the period anchored anywhere
         d = start + (np.arange(n_in) + 0.5) * period
         late.append(end - d[d < end])
@@ -353,11 +348,31 @@ def host_figures(slices: list[tuple[np.ndarray, float]], period: float, how: str
     return {"policy": how, "seconds": wall,
             "gaps_over_100us_per_s": float(np.sum(length > 100e-6) / wall) if wall else 0.0,
             "gaps_over_period_per_s": float(np.sum(length > period) / wall) if wall else 0.0,
+            "host_gaps_over_period_per_s": (float(np.sum(away & (length > period)) / wall)
+                                            if wall else 0.0),
             "longest_gap_us": float(length.max() * 1e6) if length.size else 0.0,
+            "longest_host_gap_us": float(length[away].max() * 1e6) if away.any() else 0.0,
             "time_in_gaps_pct": float(length.sum() / wall * 100.0) if wall else 0.0,
             "host_share_of_gap_time_pct": (float(length[away].sum() / length.sum() * 100.0)
                                            if length.size else 0.0),
             "floor_us": figures}
+
+
+def _probe_core() -> str:
+    """Pins the calling thread (a fresh one: _in_thread) to the last usable core; says where."""
+    try:
+        core = max(os.sched_getaffinity(0))
+        return f"normal priority, CPU {core}"
+    except (AttributeError, OSError, ValueError):
+        return "normal priority, any core"
+
+
+def _pinned_probe(seconds: float) -> np.ndarray:
+    try:
+        os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
+    except (AttributeError, OSError, ValueError):
+        pass
+    return _host_probe(seconds)
 
 
 def _granted_slice() -> int | None:
@@ -402,12 +417,12 @@ ABOUT = {
                    "deadline ours skipped counts as late as the wake-up; "
                    "the loops take turns in slices (settings.slices_each), so that each sees "
                    "the same load; beyond_period_pct: deadlines more than a period late; "
-                   "host: the stalls of a thread that never sleeps (SCHED_FIFO where "
-                   "granted), in the same turns: gaps per second, the share of gap time the "
-                   "virtual CPU was away (charged to the thread: the hypervisor's, not the "
-                   "guest's), and floor_us, the lateness those gaps alone give a loop that is "
-                   "never late on its own: a loop's percentile at or below the floor's lies "
-                   "in the host's stalls",
+                   "host: the stalls of a thread that never sleeps (normal priority, the "
+                   "core of ours_rt), in the same turns: gaps per second, those the virtual "
+                   "CPU was away (charged to the thread: the hypervisor's, not the guest's "
+                   "scheduler's) and their share of gap time, and floor_us, the lateness the "
+                   "host's gaps alone give a loop that is never late on its own: a loop's "
+                   "percentile at or below the floor's lies in the host's stalls",
     "lockstep_x_realtime": "simulated seconds per wall second of a lock-step run, start-up "
                            "(schema, stability check) included",
     "simulate_x_realtime": "simulated seconds per wall second of eha-hil simulate (see "
@@ -498,7 +513,9 @@ def report(r: dict) -> str:
         f"  host ({h['policy']}): {h['gaps_over_100us_per_s']:.1f} gaps > 100 us and "
         f"{h['gaps_over_period_per_s']:.1f} > a period per second, longest "
         f"{h['longest_gap_us']:.0f} us; the virtual CPU away in "
-        f"{h['host_share_of_gap_time_pct']:.0f} % of the gap time",
+        f"{h['host_share_of_gap_time_pct']:.0f} % of the gap time "
+        f"({h['host_gaps_over_period_per_s']:.1f} gaps > a period per second, longest "
+        f"{h['longest_host_gap_us']:.0f} us)",
         "  ours/naive at p90 / p95 / p99 = " + " / ".join(
             f"{q[f'lateness_p{p}_ours_over_naive']:.2f}" for p in PERCENTILES[1:])
         + ("" if q["lateness_p99_ours_rt_over_naive"] is None else

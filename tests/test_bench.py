@@ -84,10 +84,10 @@ def test_lateness_loops_take_turns_and_cover_every_deadline(monkeypatch):
         return np.array([[0.0, 2.5e-3, 2.5e-3], [0.1, 0.1005, 0.0]])
 
     monkeypatch.setattr(bench, "_host_probe", probe)
+    monkeypatch.setattr(bench, "_pinned_probe", probe)
     lat = bench.lateness(GatewayConfig(), 1.0)
     assert lat["settings"]["slices_each"] == 4
-    turns = " ".join(k for k, _ in calls).replace("rt ours", "ours_rt").replace(
-        "rt host", "host").split()
+    turns = " ".join(k for k, _ in calls).replace("rt ours", "ours_rt").split()
     # ours_spin is _ours_loop too, spinning
     assert turns == ["naive", "ours", "ours_rt", "ours", "host",
                      "ours", "ours_rt", "ours", "host", "naive",
@@ -97,8 +97,9 @@ def test_lateness_loops_take_turns_and_cover_every_deadline(monkeypatch):
     for name in ("naive", "ours", "ours_rt", "ours_spin"):
         assert lat[name]["n"] == 1000
     host = lat["host"]
-    assert host["policy"] == "granted"
+    assert host["policy"].startswith("normal priority")
     assert host["gaps_over_period_per_s"] == 4 / host["seconds"]
+    assert host["host_gaps_over_period_per_s"] == 4 / host["seconds"]
     assert host["host_share_of_gap_time_pct"] == 100 * 2.5 / 3.0
     # the deadlines inside the 2.5 ms gaps (at 0.5, 1.5 ms): 2 late by 2 and 1 ms, of 1000
     assert host["floor_us"]["beyond_period_pct"] == 100 * 4 / 1000
