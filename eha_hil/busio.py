@@ -128,7 +128,11 @@ class BusIO:
             if not pending:      # read without the lock: a deque's length is atomic
                 return []
             with q.mutex:        # what get_nowait does, for all of them at once
-                out = [pending.popleft() for _ in range(min(len(pending), self.max_drain))]
+                if len(pending) <= self.max_drain:
+                    out = list(pending)
+                    pending.clear()
+                else:
+                    out = [pending.popleft() for _ in range(self.max_drain)]
                 q.unfinished_tasks -= len(out)
             return out
         out = []

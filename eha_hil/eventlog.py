@@ -68,7 +68,7 @@ class EventLog:
     def _state_and_faults(self, gw) -> None:
         where = {"cycle": gw.cycle_index - 1}
         for ev in gw.fault_events[self._faults:]:
-            self.log.error("fault %s at t = %.4f s: %s", ev.code.name, ev.t, ev.detail,
+            self.log.error("fault %s at t = %.4f s: %s", ev.code.name, ev.t_run, ev.detail,
                            extra={**where, "fault": ev.code.name})
         self._faults = len(gw.fault_events)
         previous, self._state = self._state, gw.state

@@ -1,32 +1,33 @@
-"""The real-time demo: gateway and simulated drive in one process, each on its own clock.
+"""The real-time demo: gateway and simulated drive, each on its own clock.
 
-On hardware the drive has a processor of its own; here it is a thread of the gateway's process,
-and on a shared host it can be kept from running for milliseconds, by other processes or by the
-gateway holding the interpreter. Then the gateway rightly sees no feedback and stops the axis,
-and a newcomer reads "the product failed". So the demo
+On hardware the drive has a processor of its own. Here it runs in a process of its own by
+default (``drive_in="process"``, :mod:`sim_target.process`), over a socket-pair bus
+(:mod:`eha_hil.localbus`: AF_UNIX SOCK_SEQPACKET, one datagram a frame), so that it never
+waits for the gateway's interpreter lock: as a thread of the gateway's process (``"thread"``,
+python-can's virtual bus) it did whenever the gateway held the lock, and a gateway preempted
+while holding it stalled the drive too (measured: 18 ms stalls of a SCHED_FIFO drive behind a
+normal-priority gateway). python-can offers no loopback transport across processes with
+sub-millisecond latency here (python-can-remote: 0.5-5 ms at the p99; ``udp_multicast`` is
+ruled out by the project; socketcand and SocketCAN need AF_CAN, which this kernel lacks);
+``python tools/bench_remote.py`` measures the socket pair beside python-can-remote. On a
+shared host the drive can still be kept from running for milliseconds; then the gateway
+rightly sees no feedback and stops the axis, and a newcomer reads "the product failed". So
+the demo
 
-- gives the drive's thread what its hardware would have: SCHED_FIFO at a low real-time priority
-  where the kernel grants it (``RT_PRIORITY``; the thread sleeps between its 1 ms ticks, a few
-  percent of a core, and the kernel's real-time throttling bounds it anyway), else normal
-  priority. The gateway's thread gets the same for the run, as the README asks of a drive PC:
-  the two share the interpreter lock, and a gateway preempted while holding it stalls the drive
-  too (measured: 18 ms stalls of a SCHED_FIFO drive behind a normal-priority gateway). Both run
-  on one core: on a virtual machine whose virtual CPUs the hypervisor takes away for a few
-  milliseconds (measured on the development VM: 5-9 ms, several a second under load, whatever
-  the priority), a stall then stops the gateway with its drive, and the gateway counts it as a
+- gives the drive what its hardware would have: SCHED_FIFO at a low real-time priority where
+  the kernel grants it (``RT_PRIORITY``; it sleeps between its 1 ms ticks, a few percent of a
+  core, and the kernel's real-time throttling bounds it anyway), else normal priority. The
+  gateway gets the same for the run, as the README asks of a drive PC. Both run on one core:
+  on a virtual machine whose virtual CPUs the hypervisor takes away for a few milliseconds
+  (measured on the development VM: 5-9 ms, several a second under load, whatever the
+  priority), a stall then stops the gateway with its drive, and the gateway counts it as a
   stall of its own loop (overruns; beyond ``max_stall_periods`` a fault that says so) instead
-  of taking it for lost feedback;
+  of taking it for lost feedback (with the drive on the other core, 3 of 3 runs faulted on a
+  drive stall of 4-10 ms; on one core none of 3);
 - and, granted or not, lets the drive measure its own lateness: every tick knows how long after
   its deadline it ran. A gateway fault that a drive stall explains gets a ``cause`` in the
   summary and the JSON: ``"simulated drive not scheduled for 4.6 ms"``. On hardware such a
   fault is real; in the demo it is the host.
-
-Why not a second process: python-can has no loopback transport with sub-millisecond latency
-here. The kernel has no AF_CAN (no vcan), ``udp_multicast`` is ruled out by the project, and
-python-can-remote (websockets) shows 4-5 ms bursts, worse than the stalls it would avoid;
-socketcand needs SocketCAN behind it. A process of its own would not escape the host's
-scheduler either, and on a virtual machine the stall of one virtual CPU would stop one process
-and not the other: the false alarm again.
 """
 
 from __future__ import annotations
@@ -360,6 +361,7 @@ def _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, db
         if on_start is not None:
             on_start(gateway)
         gw_clock = MonotonicClock(spin_s)
+        drive.prepared()
         with realtime_gc(), realtime.realtime_thread(
                 "auto" if real_time else "off", RT_PRIORITY,
                 _shared_core() if real_time else None, False,

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import signal
 import subprocess
 import sys
 import threading
@@ -110,6 +111,9 @@ class DriveProcess:
                                      stdout=subprocess.PIPE)
         drive_end.close()         # the child has its copy
         self._send(job)
+
+    def prepared(self) -> None:
+        """Wait until the child has imported and prepared (meanwhile the parent does too)."""
         self._answer("prepared")
 
     @property
@@ -134,7 +138,7 @@ class DriveProcess:
             raise DriveProcessError(f"the simulated drive's process failed: {value}")
         return value
 
-    def start(self) -> tuple[float, str]:
+    def start(self) -> tuple[float, str]:  # after prepared()
         """Make the drive now: (its start on the shared clock, the priority it got)."""
         self._send("start")
         return self._answer("started")
@@ -177,6 +181,11 @@ def _child(fd: int) -> int:
     from sim_target.plant import load_kernel
 
     global _to_parent
+    # The parent stops the drive (its stdin): a Ctrl-C in the terminal reaches the whole
+    # process group, and a service manager's SIGTERM every process of the unit; the parent
+    # acts on them and ends the child in order, with its figures.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     # A stray print would break the answers: they get stdout to themselves.
     _to_parent = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)

@@ -133,7 +133,8 @@ def test_realtime_threads_on_the_virtual_bus():
     process can stall for tens of milliseconds; the defaults (3 periods, 50 ms) are for a drive
     PC. Their own tests are in test_safety.py, in lock-step."""
     gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=25))
-    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 2.0)
+    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 2.0,
+                          drive_in="thread")
     s = r.summary()
     assert s["fault_events"] == []
     assert GatewayState.RUNNING in set(r.rows["state"])
