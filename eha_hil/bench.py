@@ -101,6 +101,7 @@ def cycle_parts(gw_cfg: GatewayConfig, n: int) -> dict:
     import can
     from cantools.autosar import compute_profile2_crc
 
+    from eha_hil.busio import BusIO
     from eha_hil.control.factory import make_controller
     from eha_hil.control.gains import preset_for
     from eha_hil.control.references import RefSample
@@ -149,6 +150,12 @@ def cycle_parts(gw_cfg: GatewayConfig, n: int) -> dict:
             while b.recv(0.0) is not None:
                 pass
 
+        io_a, io_b = BusIO(a), BusIO(b)
+
+        def send_and_drain_busio():
+            io_a.send(frame)
+            io_b.drain()
+
         parts = {
             "crc_table": _median_call_us(lambda: enc.crc(data, 4), n),
             "crc_cantools": _median_call_us(lambda: compute_profile2_crc(data, data_id), n),
@@ -157,6 +164,7 @@ def cycle_parts(gw_cfg: GatewayConfig, n: int) -> dict:
             "decode_encoder": _median_call_us(lambda: enc.decode(data), n),
             "decode_encoder_cantools": _median_call_us(cantools_decode, n),
             "virtual_bus_send_and_drain": _median_call_us(send_and_drain, n),
+            "virtual_bus_send_and_drain_busio": _median_call_us(send_and_drain_busio, n),
             f"control_step_{gw_cfg.controller}": _median_call_us(control_step, n),
         }
     return parts
@@ -407,7 +415,9 @@ ABOUT = {
     "cycle_us": "gateway cycle as the gateway times it (drain .. send; the record after it is "
                 "not in it), lock-step run on the virtual bus; p50/p99 over n cycles",
     "cycle_parts_us": "median time of one call of each piece alone, next to the cantools call "
-                      "it replaces; control_step_*: the observer and control law alone",
+                      "it replaces; virtual_bus_send_and_drain: python-can's send and recv(0), "
+                      "*_busio: the gateway's (BusIO's direct path on the virtual bus); "
+                      "control_step_*: the observer and control law alone",
     "lateness_us": "1 kHz loop doing nothing, wake-up minus deadline per deadline: naive = "
                    "time.sleep to absolute deadlines; ours = eha_hil.scheduler with the "
                    "settings run uses (settings: timer slack, time slice); ours_rt = the same "

@@ -20,7 +20,7 @@ def test_every_figure_is_measured_and_reported():
     parts = r["cycle_parts_us"]
     assert {"crc_table", "crc_cantools", "encode_command", "encode_command_cantools_strict",
             "decode_encoder", "decode_encoder_cantools", "virtual_bus_send_and_drain",
-            "control_step_eso"} == set(parts)
+            "virtual_bus_send_and_drain_busio", "control_step_eso"} == set(parts)
     assert all(v > 0 for v in parts.values())
     lat = r["lateness_us"]
     for kind in ("naive", "ours"):

@@ -3,10 +3,12 @@
 runs it: how many faulted, whether every fault carries its cause, and the RMS error of each run
 without fault against the lock-step run (the same scenario in simulated time).
 
-    python tools/bench_demo.py [--runs 20] [--json] [--keep DIR]
+    python tools/bench_demo.py [--runs 20] [--json] [--keep DIR] [--drive-in both]
 
 ``--keep DIR`` writes each run's whole ``demo --json`` summary there (``run-NN.json``), for a
-look at an odd run afterwards.
+look at an odd run afterwards. ``--drive-in both`` alternates the drive in its own process
+(the default) and in a thread (``demo --drive-in thread``), run by run, so that both see the
+same minutes of the host: ``--runs`` of each.
 """
 
 from __future__ import annotations
@@ -32,19 +34,24 @@ def main() -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--keep", type=Path, default=None, metavar="DIR",
                     help="write each run's demo --json summary into DIR")
+    ap.add_argument("--drive-in", choices=("process", "thread", "both"), default="process",
+                    help="where the simulated drive runs (both: alternating, run by run)")
     args = ap.parse_args()
     if args.keep is not None:
         args.keep.mkdir(parents=True, exist_ok=True)
     load = list(os.getloadavg())
     lockstep = demo("--lockstep")["rms_error_m"]
     runs = []
-    for i in range(args.runs):
-        s = demo()
+    modes = ["process", "thread"] if args.drive_in == "both" else [args.drive_in]
+    for i, mode in ((i, m) for i in range(args.runs) for m in modes):
+        s = demo("--drive-in", mode)
         if args.keep is not None:
-            (args.keep / f"run-{i + 1:02d}.json").write_text(json.dumps(s, indent=1) + "\n")
+            (args.keep / f"run-{i + 1:02d}-{mode}.json").write_text(json.dumps(s, indent=1)
+                                                                    + "\n")
         own = s.get("drive", {}).get("own_timing", {})
-        row = {"run": i + 1, "faults": [{k: e.get(k) for k in ("code", "detail", "cause")}
-                                        for e in s["fault_events"]],
+        row = {"run": i + 1, "drive_in": mode,
+               "faults": [{k: e.get(k) for k in ("code", "detail", "cause")}
+                          for e in s["fault_events"]],
                "rms_error_m": s["rms_error_m"],
                "rms_over_lockstep": (s["rms_error_m"] / lockstep
                                      if s["rms_error_m"] and not s["fault_events"] else None),
@@ -57,26 +64,33 @@ def main() -> int:
             faults = "; ".join(f"{f['code']} ({f['cause']})" for f in row["faults"]) or "none"
             ratio = row["rms_over_lockstep"]
             after = row["samples_after_deadline"] or {"cycles": 0, "longest_stretch_s": 0.0}
-            print(f"run {i + 1:2d}: faults {faults}; rms x"
+            print(f"run {i + 1:2d} ({mode}): faults {faults}; rms x"
                   + ("n/a" if ratio is None else f"{ratio:.2f}") + " lock-step; "
                   f"{after['cycles']} cycles used a sample taken after their deadline "
                   f"(longest stretch {after['longest_stretch_s']:.2f} s)", flush=True)
-    clean = [r["rms_over_lockstep"] for r in runs if r["rms_over_lockstep"] is not None]
-    result = {
-        "runs": args.runs, "load_average_at_start": load, "lockstep_rms_error_m": lockstep,
-        "runs_with_fault": sum(1 for r in runs if r["faults"]),
-        "every_fault_has_a_cause": all(f["cause"] for r in runs for f in r["faults"]),
-        "worst_rms_over_lockstep_without_fault": max(clean) if clean else None,
-        "all_within_1_3x": all(x <= 1.3 for x in clean), "detail": runs}
+    result = {"runs": args.runs, "load_average_at_start": load,
+              "load_average_at_end": list(os.getloadavg()), "lockstep_rms_error_m": lockstep,
+              "by_drive_in": {m: totals([r for r in runs if r["drive_in"] == m]) for m in modes},
+              "detail": runs}
     if args.json:
         json.dump(result, sys.stdout, indent=2)
         print()
     else:
-        print(f"{result['runs_with_fault']} of {args.runs} runs faulted; every fault has a cause: "
-              f"{result['every_fault_has_a_cause']}; worst rms without fault "
-              f"x{result['worst_rms_over_lockstep_without_fault']:.2f} lock-step "
-              f"(load average at start {' '.join(f'{x:.2f}' for x in load)})")
+        for mode, t in result["by_drive_in"].items():
+            worst = t["worst_rms_over_lockstep_without_fault"]
+            print(f"drive in a {mode}: {t['runs_with_fault']} of {args.runs} runs faulted; every "
+                  f"fault has a cause: {t['every_fault_has_a_cause']}; worst rms without fault "
+                  + ("n/a" if worst is None else f"x{worst:.2f}") + " lock-step "
+                  f"(load average at start {' '.join(f'{x:.2f}' for x in load)})")
     return 0
+
+
+def totals(runs: list[dict]) -> dict:
+    clean = [r["rms_over_lockstep"] for r in runs if r["rms_over_lockstep"] is not None]
+    return {"runs_with_fault": sum(1 for r in runs if r["faults"]),
+            "every_fault_has_a_cause": all(f["cause"] for r in runs for f in r["faults"]),
+            "worst_rms_over_lockstep_without_fault": max(clean) if clean else None,
+            "all_within_1_3x": all(x <= 1.3 for x in clean)}
 
 
 if __name__ == "__main__":
