@@ -103,8 +103,8 @@ class BusIO:
         self.max_drain = max_drain
         # On the virtual bus, recv(0) is a timed wait on the queue that raises queue.Empty to
         # say "nothing": 1.2 us for the empty read that ends every drain, 2 us a frame. Its
-        # queue is read directly instead (qsize, get_nowait: what recv does without the
-        # timeout), while the bus is open and filters nothing; otherwise recv as on any bus.
+        # queue is read directly instead (under its lock, all at once: what get_nowait does
+        # frame by frame), while the bus is open and filters nothing; else recv as on any bus.
         # Sending, python-can's virtual bus deep-copies the frame for each other receiver and
         # puts it into its queue (2.5 us of the 3.4 us that a frame costs from send to drain);
         # the same is done here without deepcopy's dispatch and put's locking rounds.

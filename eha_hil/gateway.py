@@ -432,7 +432,7 @@ class Gateway:
             self.receiver.count(got.name, Rejection.SAMPLE_STALE)
             return None
         seq, counter = int(v["SampleSeq"]), int(v["E2E_Counter"])
-        verdict = self._sequence.accept(seq, counter, t - age, not self.state in _CONTROLLING)
+        verdict = self._sequence.accept(seq, counter, t - age, self.state not in _CONTROLLING)
         if verdict is not None:
             return verdict
         return float(v["Position"]), age
