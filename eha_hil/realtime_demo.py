@@ -47,6 +47,8 @@ from eha_hil import realtime
 from eha_hil.clock import MonotonicClock
 from eha_hil.config import require_choice
 from eha_hil.control.references import Reference
+from eha_hil.drive_timing import (STALL_PERIODS, DriveLateness, Stall,  # noqa: F401
+                                  describe_grant)
 from eha_hil.gateway import FaultEvent, Gateway, GatewayConfig
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.recorder import CycleRecorder
@@ -61,58 +63,6 @@ from sim_target.plant import PlantConfig, load_kernel
 
 RT_PRIORITY = 10
 DRIVE_IN = ("process", "thread")
-# A tick later than this many periods is a stall worth naming (shorter ones the gateway's
-# sample-age handling absorbs).
-STALL_PERIODS = 1.0
-
-
-@dataclass(frozen=True)
-class Stall:
-    """The drive's tick due at ``due`` ran at ``ran`` (drive clock = gateway clock here)."""
-
-    due: float
-    ran: float
-
-    @property
-    def late_s(self) -> float:
-        return self.ran - self.due
-
-
-class DriveLateness:
-    """How late each tick of the simulated drive ran, and the stalls among them.
-
-    Lateness is measured from the tick's deadline on the drive's own schedule: a tick that
-    skipped deadlines (woke more than a period late) counts from the first one it missed.
-    """
-
-    def __init__(self, period: float, capacity: int):
-        self.period = period
-        self.late = np.zeros(capacity)   # preallocated: ring of the last ``capacity`` ticks
-        self.count = 0
-        self.stalls: list[Stall] = []
-        self._next_due: float | None = None
-
-    def tick(self, deadline: float, now: float) -> None:
-        due = deadline if self._next_due is None else min(deadline, self._next_due)
-        late = now - due
-        self.late[self.count % self.late.size] = late
-        self.count += 1
-        if late > STALL_PERIODS * self.period:
-            self.stalls.append(Stall(due, now))
-        self._next_due = deadline + self.period
-
-    def summary(self) -> dict:
-        late = self.late[: min(self.count, self.late.size)]
-        if not late.size:
-            return {"ticks": 0}
-        longest = max(self.stalls, key=lambda s: s.late_s, default=None)
-        return {"ticks": self.count,
-                "lateness_p50_s": float(np.percentile(late, 50)),
-                "lateness_p99_s": float(np.percentile(late, 99)),
-                "lateness_max_s": float(np.max(late)),
-                "stalls": len(self.stalls),
-                "longest_stall_s": None if longest is None else longest.late_s}
-
 
 # Faults that missing or out-of-sequence samples raise: what a stalled drive looks like.
 SAMPLE_FAULTS = (FaultCode.ENCODER_TIMEOUT, FaultCode.E2E_COUNTER)
@@ -156,11 +106,6 @@ def _shared_core() -> int | None:
 def _drive_core() -> int | None:
     """The core of the drive's own process: the gateway's (see the module docstring)."""
     return _shared_core()
-
-
-def describe_grant(grant: realtime.RealtimeGrant) -> str:
-    refused = f" (refused: {'; '.join(grant.refused)})" if grant.refused else ""
-    return f"{grant.policy} priority {grant.priority}, CPU {','.join(map(str, grant.cpu))}{refused}"
 
 
 def samples_after_deadline(rows: dict[str, np.ndarray]) -> dict:
@@ -349,9 +294,13 @@ def _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, db
         gw_end, drive_end = socket_pair()
         gw_bus = stack.enter_context(SocketPairBus(gw_end, channel="gateway", mirror=mirror))
         # started first: it imports and prepares while the gateway checks its stability
+        # The plant in pure Python there: numba's start (its import and the cached kernel's
+        # load, 1 s) would be the demo's start, and the pure kernel gives the same numbers to
+        # the last bit (tests/test_plant.py) at 38 us a 1 ms tick, 4 % of the core.
         drive = DriveProcess(DriveJob(plant_cfg, drive_cfg, None if dbc is None else str(dbc),
                                       tuple(faults or ()), spin_s, real_time, RT_PRIORITY,
-                                      _drive_core() if real_time else None, capacity),
+                                      _drive_core() if real_time else None, capacity,
+                                      pure_python_plant=True),
                              drive_end)
         stack.callback(drive.kill)
         gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),

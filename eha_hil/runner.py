@@ -40,7 +40,7 @@ from eha_hil.protocol import Protocol, load_schema
 from eha_hil.realtime import realtime_thread
 from eha_hil.record import RecordSink
 from eha_hil.recorder import CycleRecorder
-from eha_hil.scheduler import run_fixed_rate  # noqa: F401  (re-exported)
+from eha_hil.scheduler import realtime_gc, run_fixed_rate  # noqa: F401  (re-exported)
 from eha_hil.states import GatewayState
 from sim_target.faults import FaultInjector, FaultSpec, injection_report
 from sim_target.node import DriveConfig, DriveNode
@@ -79,23 +79,6 @@ class FrameLog:
 
 
 # -- fixed-rate loop: eha_hil.scheduler.run_fixed_rate ------------------------------------
-@contextlib.contextmanager
-def realtime_gc(bounded: bool = True):
-    """Short garbage-collector pauses in the loop: what exists at start is frozen out of the
-    collector's reach, and for a run of bounded length collection is off until it ends
-    (per-cycle garbage is freed by reference counting). An unbounded run (the service) keeps
-    collecting, over the few objects it makes."""
-    gc.collect()
-    gc.freeze()
-    if bounded:
-        gc.disable()
-    try:
-        yield
-    finally:
-        gc.enable()
-        gc.unfreeze()
-
-
 def drain(bus: can.BusABC, limit: int = 1024) -> list[can.Message]:
     out = []
     for _ in range(limit):

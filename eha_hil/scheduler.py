@@ -17,8 +17,10 @@ thread asks the kernel for two things, both unprivileged and per thread (elsewhe
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
+import gc
 import os
 import platform
 import sys
@@ -129,3 +131,20 @@ def run_fixed_rate(clock, period: float, cycle: Callable[[float, float], None],
         cycle(deadline, late)
         k += 1
     return missed
+
+
+@contextlib.contextmanager
+def realtime_gc(bounded: bool = True):
+    """Short garbage-collector pauses in the loop: what exists at start is frozen out of the
+    collector's reach, and for a run of bounded length collection is off until it ends
+    (per-cycle garbage is freed by reference counting). An unbounded run (the service) keeps
+    collecting, over the few objects it makes."""
+    gc.collect()
+    gc.freeze()
+    if bounded:
+        gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
+        gc.unfreeze()

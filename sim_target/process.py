@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from sim_target.compiled import ENV_PURE_PYTHON
 from sim_target.faults import FaultSpec
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
@@ -44,6 +45,7 @@ class DriveJob:
     priority: int
     core: int | None
     lateness_capacity: int
+    pure_python_plant: bool = False
 
 
 @dataclass
@@ -97,6 +99,13 @@ class DriveView:
         self.injector = None if out.injected is None else _Injector(out.injected, out.faults)
 
 
+def _child_environment(job: DriveJob) -> dict[str, str]:
+    env = dict(os.environ)
+    if job.pure_python_plant:
+        env[ENV_PURE_PYTHON] = "1"
+    return env
+
+
 class DriveProcessError(RuntimeError):
     pass
 
@@ -108,7 +117,7 @@ class DriveProcess:
         fd = drive_end.fileno()
         self.proc = subprocess.Popen([sys.executable, "-m", "sim_target.process", str(fd)],
                                      pass_fds=(fd,), stdin=subprocess.PIPE,
-                                     stdout=subprocess.PIPE)
+                                     stdout=subprocess.PIPE, env=_child_environment(job))
         drive_end.close()         # the child has its copy
         self._send(job)
 
@@ -170,13 +179,14 @@ def _reply(kind: str, value: Any) -> None:
 
 
 def _child(fd: int) -> int:
+    # what the drive needs and no more (not the gateway's modules): its start is the demo's
     from eha_hil import realtime
     from eha_hil.clock import MonotonicClock
+    from eha_hil.drive_timing import DriveLateness, describe_grant
     from eha_hil.localbus import SocketPairBus
     from eha_hil.protocol import Protocol, load_schema
-    from eha_hil.realtime_demo import DriveLateness, describe_grant
-    from eha_hil.runner import _injector, drain, realtime_gc
-    from eha_hil.scheduler import run_fixed_rate
+    from eha_hil.scheduler import realtime_gc, run_fixed_rate
+    from sim_target.faults import FaultInjector
     from sim_target.node import DriveNode
     from sim_target.plant import load_kernel
 
@@ -213,14 +223,15 @@ def _child(fd: int) -> int:
                      name="eha-drive-stop").start()
     error = None
     with realtime_gc():
+        injector = FaultInjector(list(job.faults), job.drive.seed) if job.faults else None
         drive = DriveNode(job.plant, job.drive, Protocol(schema), bus.send,
-                          start_time=clock.now(), injector=_injector(list(job.faults), job.drive))
+                          start_time=clock.now(), injector=injector)
         _reply("started", (drive.t, priority))
 
         def tick(deadline: float, late: float) -> None:
             now = clock.now()
             lateness.tick(deadline, now)
-            for msg in drain(bus):
+            for msg in bus.drain_nowait(1024):
                 drive.on_frame(msg, clock.to_local(msg.timestamp))
             drive.advance_to(now)
 
