@@ -103,11 +103,6 @@ def _shared_core() -> int | None:
         return None
 
 
-def _drive_core() -> int | None:
-    """The core of the drive's own process: the gateway's (see the module docstring)."""
-    return _shared_core()
-
-
 def samples_after_deadline(rows: dict[str, np.ndarray]) -> dict:
     """Cycles in RUNNING that woke so late that the newest sample was taken after their
     deadline (age < 0), and the longest stretch of such cycles within 10 periods of each other.
@@ -299,7 +294,7 @@ def _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, db
         # the last bit (tests/test_plant.py) at 38 us a 1 ms tick, 4 % of the core.
         drive = DriveProcess(DriveJob(plant_cfg, drive_cfg, None if dbc is None else str(dbc),
                                       tuple(faults or ()), spin_s, real_time, RT_PRIORITY,
-                                      _drive_core() if real_time else None, capacity,
+                                      _shared_core() if real_time else None, capacity,
                                       pure_python_plant=True),
                              drive_end)
         stack.callback(drive.kill)

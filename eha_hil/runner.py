@@ -6,17 +6,16 @@ what differs is who supplies the time:
 - :func:`run_lockstep`: one thread, simulated time. Each period the drive takes the commands
   that arrived (sent at the previous deadline, arriving ``transport_delay`` later), integrates
   to the deadline and publishes its sample; then the gateway runs its cycle. Deterministic.
-- :func:`run_realtime_demo` (:mod:`eha_hil.realtime_demo`): gateway and drive each in a thread
-  on its own :class:`~eha_hil.clock.MonotonicClock`, over python-can's virtual bus; the drive
-  measures its own lateness, so that a fault a drive stall caused says so.
+- :func:`run_realtime_demo` (:mod:`eha_hil.realtime_demo`): gateway and drive each on its own
+  :class:`~eha_hil.clock.MonotonicClock`, the drive in a process of its own over a socket-pair
+  bus (or in a thread, over python-can's virtual bus); the drive measures its own lateness, so
+  that a fault a drive stall caused says so.
 - :func:`run_gateway` and :func:`run_drive`: one node on a real bus (SocketCAN, remote, ...)
   until a duration passes or ``stop`` is set; the other node is whatever is on the bus.
 """
 
 from __future__ import annotations
 
-import contextlib
-import gc
 import math
 import threading
 import time
