@@ -505,7 +505,7 @@ def report(r: dict) -> str:
         f"control step = {q['control_step_share_of_cycle'] * 100:.0f} % of the cycle",
         "",
         f"1 kHz loop lateness, {lat['settings']['seconds_each']:g} s each in "
-        f"{lat['settings']['slices_each']} turns (p50 / p99 / max us, % beyond a period):",
+        f"{lat['settings']['slices_each']} turns (us; % of deadlines beyond a period):",
     ]
     lines.append("             p50      p90      p95      p99      max  beyond")
     for k in ("naive", "ours", "ours_rt", "ours_spin"):
