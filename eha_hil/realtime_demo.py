@@ -1,32 +1,33 @@
-"""The real-time demo: gateway and simulated drive in one process, each on its own clock.
+"""The real-time demo: gateway and simulated drive, each on its own clock.
 
-On hardware the drive has a processor of its own; here it is a thread of the gateway's process,
-and on a shared host it can be kept from running for milliseconds, by other processes or by the
-gateway holding the interpreter. Then the gateway rightly sees no feedback and stops the axis,
-and a newcomer reads "the product failed". So the demo
+On hardware the drive has a processor of its own. Here it runs in a process of its own by
+default (``drive_in="process"``, :mod:`sim_target.process`), over a socket-pair bus
+(:mod:`eha_hil.localbus`: AF_UNIX SOCK_SEQPACKET, one datagram a frame), so that it never
+waits for the gateway's interpreter lock: as a thread of the gateway's process (``"thread"``,
+python-can's virtual bus) it did whenever the gateway held the lock, and a gateway preempted
+while holding it stalled the drive too (measured: 18 ms stalls of a SCHED_FIFO drive behind a
+normal-priority gateway). python-can offers no loopback transport across processes with
+sub-millisecond latency here (python-can-remote: 0.5-5 ms at the p99; ``udp_multicast`` is
+ruled out by the project; socketcand and SocketCAN need AF_CAN, which this kernel lacks);
+``python tools/bench_remote.py`` measures the socket pair beside python-can-remote. On a
+shared host the drive can still be kept from running for milliseconds; then the gateway
+rightly sees no feedback and stops the axis, and a newcomer reads "the product failed". So
+the demo
 
-- gives the drive's thread what its hardware would have: SCHED_FIFO at a low real-time priority
-  where the kernel grants it (``RT_PRIORITY``; the thread sleeps between its 1 ms ticks, a few
-  percent of a core, and the kernel's real-time throttling bounds it anyway), else normal
-  priority. The gateway's thread gets the same for the run, as the README asks of a drive PC:
-  the two share the interpreter lock, and a gateway preempted while holding it stalls the drive
-  too (measured: 18 ms stalls of a SCHED_FIFO drive behind a normal-priority gateway). Both run
-  on one core: on a virtual machine whose virtual CPUs the hypervisor takes away for a few
-  milliseconds (measured on the development VM: 5-9 ms, several a second under load, whatever
-  the priority), a stall then stops the gateway with its drive, and the gateway counts it as a
+- gives the drive what its hardware would have: SCHED_FIFO at a low real-time priority where
+  the kernel grants it (``RT_PRIORITY``; it sleeps between its 1 ms ticks, a few percent of a
+  core, and the kernel's real-time throttling bounds it anyway), else normal priority. The
+  gateway gets the same for the run, as the README asks of a drive PC. Both run on one core:
+  on a virtual machine whose virtual CPUs the hypervisor takes away for a few milliseconds
+  (measured on the development VM: 5-9 ms, several a second under load, whatever the
+  priority), a stall then stops the gateway with its drive, and the gateway counts it as a
   stall of its own loop (overruns; beyond ``max_stall_periods`` a fault that says so) instead
-  of taking it for lost feedback;
+  of taking it for lost feedback (with the drive on the other core, 3 of 3 runs faulted on a
+  drive stall of 4-10 ms; on one core none of 3);
 - and, granted or not, lets the drive measure its own lateness: every tick knows how long after
   its deadline it ran. A gateway fault that a drive stall explains gets a ``cause`` in the
   summary and the JSON: ``"simulated drive not scheduled for 4.6 ms"``. On hardware such a
   fault is real; in the demo it is the host.
-
-Why not a second process: python-can has no loopback transport with sub-millisecond latency
-here. The kernel has no AF_CAN (no vcan), ``udp_multicast`` is ruled out by the project, and
-python-can-remote (websockets) shows 4-5 ms bursts, worse than the stalls it would avoid;
-socketcand needs SocketCAN behind it. A process of its own would not escape the host's
-scheduler either, and on a virtual machine the stall of one virtual CPU would stop one process
-and not the other: the false alarm again.
 """
 
 from __future__ import annotations
@@ -44,7 +45,10 @@ import numpy as np
 
 from eha_hil import realtime
 from eha_hil.clock import MonotonicClock
+from eha_hil.config import require_choice
 from eha_hil.control.references import Reference
+from eha_hil.drive_timing import (STALL_PERIODS, DriveLateness, Stall,  # noqa: F401
+                                  describe_grant)
 from eha_hil.gateway import FaultEvent, Gateway, GatewayConfig
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.recorder import CycleRecorder
@@ -58,58 +62,7 @@ from sim_target.node import DriveConfig, DriveNode
 from sim_target.plant import PlantConfig, load_kernel
 
 RT_PRIORITY = 10
-# A tick later than this many periods is a stall worth naming (shorter ones the gateway's
-# sample-age handling absorbs).
-STALL_PERIODS = 1.0
-
-
-@dataclass(frozen=True)
-class Stall:
-    """The drive's tick due at ``due`` ran at ``ran`` (drive clock = gateway clock here)."""
-
-    due: float
-    ran: float
-
-    @property
-    def late_s(self) -> float:
-        return self.ran - self.due
-
-
-class DriveLateness:
-    """How late each tick of the simulated drive ran, and the stalls among them.
-
-    Lateness is measured from the tick's deadline on the drive's own schedule: a tick that
-    skipped deadlines (woke more than a period late) counts from the first one it missed.
-    """
-
-    def __init__(self, period: float, capacity: int):
-        self.period = period
-        self.late = np.zeros(capacity)   # preallocated: ring of the last ``capacity`` ticks
-        self.count = 0
-        self.stalls: list[Stall] = []
-        self._next_due: float | None = None
-
-    def tick(self, deadline: float, now: float) -> None:
-        due = deadline if self._next_due is None else min(deadline, self._next_due)
-        late = now - due
-        self.late[self.count % self.late.size] = late
-        self.count += 1
-        if late > STALL_PERIODS * self.period:
-            self.stalls.append(Stall(due, now))
-        self._next_due = deadline + self.period
-
-    def summary(self) -> dict:
-        late = self.late[: min(self.count, self.late.size)]
-        if not late.size:
-            return {"ticks": 0}
-        longest = max(self.stalls, key=lambda s: s.late_s, default=None)
-        return {"ticks": self.count,
-                "lateness_p50_s": float(np.percentile(late, 50)),
-                "lateness_p99_s": float(np.percentile(late, 99)),
-                "lateness_max_s": float(np.max(late)),
-                "stalls": len(self.stalls),
-                "longest_stall_s": None if longest is None else longest.late_s}
-
+DRIVE_IN = ("process", "thread")
 
 # Faults that missing or out-of-sequence samples raise: what a stalled drive looks like.
 SAMPLE_FAULTS = (FaultCode.ENCODER_TIMEOUT, FaultCode.E2E_COUNTER)
@@ -148,11 +101,6 @@ def _shared_core() -> int | None:
         return max(os.sched_getaffinity(0))
     except (AttributeError, OSError, ValueError):
         return None
-
-
-def _describe(grant: realtime.RealtimeGrant) -> str:
-    refused = f" (refused: {'; '.join(grant.refused)})" if grant.refused else ""
-    return f"{grant.policy} priority {grant.priority}, CPU {','.join(map(str, grant.cpu))}{refused}"
 
 
 def samples_after_deadline(rows: dict[str, np.ndarray]) -> dict:
@@ -194,7 +142,7 @@ class _DriveThread(threading.Thread):
     def run(self) -> None:
         if self.real_time:
             # never undone: the thread ends with the run
-            self.priority = _describe(realtime.request("auto", RT_PRIORITY, self.core, False,
+            self.priority = describe_grant(realtime.request("auto", RT_PRIORITY, self.core, False,
                                                        who="the simulated drive"))
 
         def tick(deadline: float, late: float) -> None:
@@ -240,14 +188,22 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
                       after_cycle: Callable[[Gateway], None] | None = None,
                       reference: Reference | None = None,
                       on_start: Callable[[Gateway], None] | None = None,
-                      record: RecordSink | None = None) -> RealtimeDemoResult:
-    """Gateway and simulated drive in two threads, each on its own clock, virtual bus;
-    ``real_time``: both threads SCHED_FIFO where granted (see the module docstring);
+                      record: RecordSink | None = None,
+                      drive_in: str = "process") -> RealtimeDemoResult:
+    """Gateway and simulated drive, each on its own clock: the drive in a process of its own
+    over a socket-pair bus (``drive_in="process"``), or in a thread beside the gateway on
+    python-can's virtual bus (``"thread"``); ``real_time``: both SCHED_FIFO where granted
+    (see the module docstring);
     ``after_cycle(gateway)`` after each gateway cycle (the event log); ``reference`` replaces
     the configured scenario; ``on_start(gateway)`` once the stability check has passed;
     ``record`` streams the cycles to disk from a writer thread."""
     from eha_hil.busio import BusIO
 
+    require_choice("drive_in", drive_in, DRIVE_IN)
+    if drive_in == "process":
+        return _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, dbc,
+                                       stop, spin_s, faults, real_time, after_cycle, reference,
+                                       on_start, record)
     schema = load_schema(dbc)
     channel = virtual_channel()
     stop = stop or threading.Event()
@@ -275,7 +231,7 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
                 "auto" if real_time else "off", RT_PRIORITY,
                 _shared_core() if real_time else None, False,
                 who="the demo's gateway") as grant:
-            gateway_priority = _describe(grant)
+            gateway_priority = describe_grant(grant)
             if record is not None:
                 record.start_writer()
             drive_thread = _DriveThread(
@@ -307,5 +263,79 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
                                 drive=drive_thread.drive, log=log,
                                 extra={"drive_timing": drive_cfg.timing},
                                 drive_lateness=lateness, drive_priority=drive_thread.priority,
+                                gateway_priority=gateway_priority)
+    return _finished(result, record)
+
+
+def _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, dbc, stop,
+                            spin_s, faults, real_time, after_cycle, reference, on_start,
+                            record) -> RealtimeDemoResult:
+    """:func:`run_realtime_demo` with the drive in a process of its own (module docstring)."""
+    from eha_hil.busio import BusIO
+    from eha_hil.localbus import SocketPairBus, socket_pair
+    from sim_target.process import DriveJob, DriveProcess, DriveView
+
+    schema = load_schema(dbc)
+    stop = stop or threading.Event()
+    n = int(round(duration * gw_cfg.timing.rate_hz))
+    wall0 = time.perf_counter()
+    capacity = int(duration / drive_cfg.period_s) + 1024
+    with ExitStack() as stack:
+        channel = virtual_channel()      # the frame log's: a copy of every frame
+        log = _start_log(stack, lambda: can.Bus(interface="virtual", channel=channel), log_path)
+        mirror = (stack.enter_context(can.Bus(interface="virtual", channel=channel,
+                                              preserve_timestamps=True))
+                  if log is not None else None)
+        gw_end, drive_end = socket_pair()
+        gw_bus = stack.enter_context(SocketPairBus(gw_end, channel="gateway", mirror=mirror))
+        # started first: it imports and prepares while the gateway checks its stability
+        # The plant in pure Python there: numba's start (its import and the cached kernel's
+        # load, 1 s) would be the demo's start, and the pure kernel gives the same numbers to
+        # the last bit (tests/test_plant.py) at 38 us a 1 ms tick, 4 % of the core.
+        drive = DriveProcess(DriveJob(plant_cfg, drive_cfg, None if dbc is None else str(dbc),
+                                      tuple(faults or ()), spin_s, real_time, RT_PRIORITY,
+                                      _shared_core() if real_time else None, capacity,
+                                      pure_python_plant=True),
+                             drive_end)
+        stack.callback(drive.kill)
+        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
+                          reference=reference)
+        stability = gateway.check_stability()
+        _open_record(stack, record, gateway, stability, "realtime")
+        if on_start is not None:
+            on_start(gateway)
+        gw_clock = MonotonicClock(spin_s)
+        drive.prepared()
+        with realtime_gc(), realtime.realtime_thread(
+                "auto" if real_time else "off", RT_PRIORITY,
+                _shared_core() if real_time else None, False,
+                who="the demo's gateway") as grant:
+            gateway_priority = describe_grant(grant)
+            if record is not None:
+                record.start_writer()
+            # The drive's clock starts when it is made (made last, as in the thread mode); the
+            # gateway's deadlines half a drive period after the drive's.
+            t_drive, drive_priority = drive.start()
+            t0 = t_drive + 0.5 * drive_cfg.period_s + 0.01
+            gateway.t_origin = t_drive
+            try:
+                run_fixed_rate(gw_clock, gw_cfg.timing.period,
+                               gateway_cycle(gateway, gw_clock, after_cycle), stop, cycles=n,
+                               t0=t0)
+            finally:
+                gateway.shutdown(gw_clock.now())
+                time.sleep(max(LOG_SETTLE_S, 3 * drive_cfg.period_s))
+                outcome = drive.stop()
+                # what the drive sent after the gateway's last cycle, into the log
+                gateway.io.drain()
+        if outcome.error is not None:
+            raise RuntimeError(f"the simulated drive failed: {outcome.error}")
+    result = RealtimeDemoResult(gateway, gateway.recorder.rows(), stability, "realtime",
+                                missed_cycles=gateway.overruns,
+                                wall_time_s=time.perf_counter() - wall0,
+                                drive=DriveView(outcome), log=log,
+                                extra={"drive_timing": drive_cfg.timing,
+                                       "drive_in": "process (socket-pair bus)"},
+                                drive_lateness=outcome.lateness, drive_priority=drive_priority,
                                 gateway_priority=gateway_priority)
     return _finished(result, record)

@@ -6,17 +6,16 @@ what differs is who supplies the time:
 - :func:`run_lockstep`: one thread, simulated time. Each period the drive takes the commands
   that arrived (sent at the previous deadline, arriving ``transport_delay`` later), integrates
   to the deadline and publishes its sample; then the gateway runs its cycle. Deterministic.
-- :func:`run_realtime_demo` (:mod:`eha_hil.realtime_demo`): gateway and drive each in a thread
-  on its own :class:`~eha_hil.clock.MonotonicClock`, over python-can's virtual bus; the drive
-  measures its own lateness, so that a fault a drive stall caused says so.
+- :func:`run_realtime_demo` (:mod:`eha_hil.realtime_demo`): gateway and drive each on its own
+  :class:`~eha_hil.clock.MonotonicClock`, the drive in a process of its own over a socket-pair
+  bus (or in a thread, over python-can's virtual bus); the drive measures its own lateness, so
+  that a fault a drive stall caused says so.
 - :func:`run_gateway` and :func:`run_drive`: one node on a real bus (SocketCAN, remote, ...)
   until a duration passes or ``stop`` is set; the other node is whatever is on the bus.
 """
 
 from __future__ import annotations
 
-import contextlib
-import gc
 import math
 import threading
 import time
@@ -40,7 +39,7 @@ from eha_hil.protocol import Protocol, load_schema
 from eha_hil.realtime import realtime_thread
 from eha_hil.record import RecordSink
 from eha_hil.recorder import CycleRecorder
-from eha_hil.scheduler import run_fixed_rate  # noqa: F401  (re-exported)
+from eha_hil.scheduler import realtime_gc, run_fixed_rate  # noqa: F401  (re-exported)
 from eha_hil.states import GatewayState
 from sim_target.faults import FaultInjector, FaultSpec, injection_report
 from sim_target.node import DriveConfig, DriveNode
@@ -79,23 +78,6 @@ class FrameLog:
 
 
 # -- fixed-rate loop: eha_hil.scheduler.run_fixed_rate ------------------------------------
-@contextlib.contextmanager
-def realtime_gc(bounded: bool = True):
-    """Short garbage-collector pauses in the loop: what exists at start is frozen out of the
-    collector's reach, and for a run of bounded length collection is off until it ends
-    (per-cycle garbage is freed by reference counting). An unbounded run (the service) keeps
-    collecting, over the few objects it makes."""
-    gc.collect()
-    gc.freeze()
-    if bounded:
-        gc.disable()
-    try:
-        yield
-    finally:
-        gc.enable()
-        gc.unfreeze()
-
-
 def drain(bus: can.BusABC, limit: int = 1024) -> list[can.Message]:
     out = []
     for _ in range(limit):
