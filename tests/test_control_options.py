@@ -11,11 +11,11 @@ from eha_hil.control.backstepping import ESOBacksteppingController
 from eha_hil.control.discretise import zoh_delayed
 from eha_hil.control.eso import DiscreteESO
 from eha_hil.control.friction import FrictionFeedforward
-from eha_hil.control.gains import PRESETS, design_for_rate
+from eha_hil.control.gains import PRESETS, GainPreset, design_for_rate
 from eha_hil.control.limits import UNLIMITED
 from eha_hil.control.references import RefSample, Sine
 from eha_hil.metrics import command_hf_rms, position_peak_to_peak
-from eha_hil.simulation import SimulationConfig, simulate
+from eha_hil.simulation import SimulationConfig, SimulationResult, simulate
 from sim_target.plant import PlantConfig, friction
 
 G0 = 24.69
@@ -131,7 +131,7 @@ def test_plus_presets_are_accepted_by_the_check_at_their_rates(preset, rate):
 
 
 def test_plus_preset_sine_on_the_realistic_plant_halves_the_error():
-    basic = simulate(SimulationConfig(scenario="sine", duration=3.5, gains="1khz"))
+    basic = simulate(SimulationConfig(scenario="sine", duration=3.5, gains="1khz-basic"))
     plus = simulate(SimulationConfig(scenario="sine", duration=3.5, gains="1khz-plus"))
     rms_b, max_b = basic.tracking()
     rms_p, max_p = plus.tracking()
@@ -156,10 +156,25 @@ def test_innovation_deadband_ignores_what_the_quantum_hides_and_corrects_the_exc
     assert np.allclose(run(1.5e-6, 0.5e-6), run(1.0e-6, 0.0), rtol=1e-12, atol=1e-18)
 
 
+def _with_preset(preset: GainPreset, **cfg) -> tuple[SimulationResult, dict]:
+    """simulate() and its summary with a preset of the test's own, registered for the run."""
+    PRESETS[preset.name] = preset
+    try:
+        result = simulate(SimulationConfig(gains=preset.name, **cfg))
+        return result, result.summary()
+    finally:
+        del PRESETS[preset.name]
+
+
+def _variant(name: str, base: str = "1khz", **eso) -> GainPreset:
+    p = PRESETS[base]
+    return dataclasses.replace(p, name=name, eso=dataclasses.replace(p.eso, **eso))
+
+
 def test_quantisation_aware_update_quiets_the_command_of_the_rate_preset():
-    runs = {g: simulate(SimulationConfig(scenario="sine", duration=2.5, gains=g)).summary()
-            for g in ("1khz-basic", "1khz")}
-    basic, quiet = runs["1khz-basic"], runs["1khz"]
+    every_innovation = _variant("every-innovation", innovation_deadband=0.0)
+    _, basic = _with_preset(every_innovation, scenario="sine", duration=2.5)
+    quiet = simulate(SimulationConfig(scenario="sine", duration=2.5, gains="1khz")).summary()
     assert quiet["command_hf_rms_rad_s"] < 0.7 * basic["command_hf_rms_rad_s"]
     assert quiet["rms_error_m"] < 1.05 * basic["rms_error_m"]
 
@@ -232,18 +247,11 @@ def test_stability_check_probes_the_in_position_gains():
 
 
 def test_flow_feedforward_takes_the_piston_speed_out_of_the_disturbance():
-    base = PRESETS["1khz"]
-    flow = dataclasses.replace(base, name="flow", eso=dataclasses.replace(
-        base.eso, flow_feedforward=7.94226e-5 / 8.43521e-8))
-    runs = []
-    for preset in (base, flow):
-        PRESETS[preset.name] = preset
-        try:
-            runs.append(simulate(SimulationConfig(scenario="sine", duration=3.5,
-                                                  gains=preset.name)))
-        finally:
-            if preset is flow:
-                del PRESETS[preset.name]
+    # the third round's default (no moving options), without and with the flow feedforward
+    third = dict(k_moving=None, kd2_moving=None, friction=None)
+    runs = [_with_preset(_variant(name, **third, flow_feedforward=ff), scenario="sine",
+                         duration=3.5)[0]
+            for name, ff in (("no-flow", 0.0), ("flow", 7.94226e-5 / 8.43521e-8))]
     (rms_b, _), (rms_f, _) = runs[0].tracking(), runs[1].tracking()
     assert rms_f < 0.55 * rms_b                      # 11.4 -> 4.9 um over 10 s
     late = runs[0].t >= 1.0
@@ -286,3 +294,32 @@ def test_plus_preset_at_rest_is_its_rate_preset_and_drops_the_deadband_while_mov
         with frozen:
             ctl.step(0.0, RefSample(0.0, 0.0, 0.0, 0.0))
             assert ctl.observer.deadband == 0.0
+
+
+def test_default_preset_sine_meets_the_issue_bars_on_the_realistic_plant():
+    # fourth round: flow and friction feedforward with the moving gains (a reversal at 3 s)
+    third = _variant("third-round", k_moving=None, kd2_moving=None, friction=None,
+                     flow_feedforward=0.0)
+    before, _ = _with_preset(third, scenario="sine", duration=3.5)
+    now = simulate(SimulationConfig(scenario="sine", duration=3.5, gains="1khz"))
+    (rms_b, max_b), (rms, max_e) = before.tracking(), now.tracking()
+    assert rms < 6e-6 and max_e < 25e-6
+    assert rms < 0.4 * rms_b and max_e < 0.6 * max_b
+
+
+def test_moving_gains_apply_only_while_the_reference_moves():
+    g = PRESETS["1khz"].eso
+    assert g.k_moving is not None and g.k_moving < g.k1
+    assert PRESETS["paper"].eso.k_moving is None and PRESETS["1khz-basic"].eso.k_moving is None
+    xhat = (1e-4, 0.0, 0.0, 0.0)          # 100 um off: outside the in-position window
+
+    def command(gains, ref):
+        ctl = ESOBacksteppingController(gains, G0, TS, UNLIMITED)
+        ctl.reset(0.0)
+        return ctl.law(xhat, ref)[0]
+
+    plain = dataclasses.replace(g, k_moving=None)
+    at_rest = RefSample(0.0, 0.0, 0.0, 0.0)
+    moving = RefSample(0.0, 1e-9, 0.0, 0.0)   # a crawl: the gains switch, the law hardly moves
+    assert command(g, at_rest) == pytest.approx(command(plain, at_rest))
+    assert abs(command(g, moving)) < 0.9 * abs(command(plain, moving))

@@ -128,6 +128,7 @@ class ESOGains:
     flow_feedforward: float = 0.0   # pump angle per piston travel [rad/m] along the reference
     innovation_deadband_moving: float | None = None  # the deadband while the reference moves
                                                      # (None: innovation_deadband always)
+    k_moving: float | None = None   # k1 = k2 = k3 while the reference moves (None: k1, k2, k3)
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
@@ -146,6 +147,8 @@ class ESOGains:
         for name in ("kd2_moving", "innovation_deadband_moving"):
             if getattr(self, name) is not None:
                 require_non_negative(name, getattr(self, name))
+        if self.k_moving is not None:
+            require_positive("k_moving", self.k_moving)
         if self.innovation_deadband_moving is not None and self.observer != "discrete":
             raise ConfigError("innovation_deadband_moving", "is an option of the discrete observer")
 
@@ -229,7 +232,12 @@ class ESOBacksteppingController(PositionController):
                 self.in_position or abs(x2) <= ip.speed_window)
         in_position = self.in_position if self._forced_in_position is None \
             else self._forced_in_position
-        k1, k2, k3 = (ip.k1, ip.k2, ip.k3) if in_position else (g.k1, g.k2, g.k3)
+        if in_position:
+            k1, k2, k3 = ip.k1, ip.k2, ip.k3
+        elif moving and g.k_moving is not None:
+            k1 = k2 = k3 = g.k_moving
+        else:
+            k1, k2, k3 = g.k1, g.k2, g.k3
         e2 = x2 - (-k1 * e1 + r1)
         x2d_dot = -k1 * (x2 - r1) + r2
         e3 = x3 - (-k2 * e2 + x2d_dot)
@@ -300,12 +308,13 @@ class ESOBacksteppingController(PositionController):
     def linearisation_points(self, e1_bound: float = 1e-3, d_bound: float = 1000.0,
                              count: int = 6) -> list[tuple[str, contextlib.AbstractContextManager]]:
         g = self.gains
-        if not (g.disturbance_rate or g.kd2_moving is not None or g.command_filter_hz):
+        if not (g.disturbance_rate or g.kd2_moving is not None or g.command_filter_hz
+                or g.k_moving is not None):
             points = [(f"kd={kd:.4g}", self._frozen(kd))
                       for kd in _kd_values(*self.kd_range(e1_bound, d_bound), count)]
         else:
-            # Each mode over its own range: moving (rate state, kd2_moving, command filter),
-            # at rest.
+            # Each mode over its own range: moving (rate state, kd2_moving, command filter,
+            # k_moving), at rest.
             points = [(f"kd={kd:.4g}, {'moving' if moving else 'at rest'}",
                        self._frozen(kd, moving))
                       for moving in (True, False)

@@ -106,6 +106,23 @@ PLUS_KD2_SHARE = 0.01
 PLUS_FLOW_FEEDFORWARD = 7.94226e-5 / 8.43521e-8   # rad/m
 
 
+# While the reference moves, the default rate presets (issue 12's fourth round) add the flow and
+# friction feedforward and move the law to gains that keep the loop stable on the realistic
+# plant with chamber B held and the bulk modulus at half (stability.held_chamber_plant): the
+# flow feedforward takes the ramp of the flow out of the disturbance the ESO must follow, and
+# the slower backstepping gains (65/s against the rule's 80) with the d part of the damping
+# steeper (the cap reached at a smaller d: the ESO's d is small now, so kd follows what is left of
+# it) are what keeps every robustness row, the realistic plant without load the hardest (the
+# loaded chamber switches there). At rest (steps, hold) nothing changes: the rule's gains.
+# The friction model at twice plant-spec.md's Coulomb and Stribeck force: chamber B held by the
+# charge circuit halves the real input gain, so the flow the law plans with g0 for a force moves
+# half of it (the reversal's spike: sine max 42.6 -> 31.9 um on the feedforward alone).
+MOVING_K = 65.0                    # 1/s, k1 = k2 = k3 while the reference moves
+MOVING_D_AT_CAP = {1000.0: 66.7, 2000.0: 111.0}   # m/s^3, kd at its cap while moving
+MOVING_FRICTION = FrictionFeedforward(a0=2 * 30.0, a1=2 * 20.0)
+MOVING_FLOW_FEEDFORWARD = PLUS_FLOW_FEEDFORWARD   # SA/Dp (chamber B on the charge circuit)
+
+
 VARIANTS = ("", "basic", "plus")
 
 
@@ -134,6 +151,11 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
             eso = dataclasses.replace(eso, in_position=InPositionGains(
                 IN_POSITION_K1, IN_POSITION_K2[rate_hz], IN_POSITION_K3))
     if variant == "":
+        if rate_hz in MOVING_D_AT_CAP:
+            eso = dataclasses.replace(eso, k_moving=MOVING_K,
+                                      kd2_moving=kd_max / MOVING_D_AT_CAP[rate_hz],
+                                      flow_feedforward=MOVING_FLOW_FEEDFORWARD,
+                                      friction=MOVING_FRICTION)
         return GainPreset(name, eso, PAPER.pid, rate_hz,
                           f"designed for {rate_hz:g} Hz by the rate design rule")
     if variant == "basic":
