@@ -33,9 +33,17 @@ Flow feedforward (option ``flow_feedforward``, in the ``-plus`` presets)
     the sine error of the 4-state design. The ratio SA/Dp is geometry, not the bulk modulus,
     so it does not change with beta as ``g0`` does. Measured (docs/control-quality.md): on the
     4-state ``1khz`` it halves the sine error (11.4 -> 4.9 um RMS) but takes the realistic
-    plant without load from 35 to 41 um (the loaded chamber switches at each reversal there,
-    and the other area applies): above the 40 um of the robustness bound, so it is not in the
-    default. A feedforward along the reference: the linearised loop does not change.
+    plant without load from 35 to 41 um (the piston stick-slips after each reversal there,
+    both chambers at the charge pressure): above the 40 um of the robustness bound. Since the
+    fourth round it is in the default with the moving gains below. A feedforward along the
+    reference: the linearised loop does not change.
+
+Moving gains (option ``k_moving``, with ``kd2_moving``; on in ``1khz``, ``2khz``)
+    k1 = k2 = k3 while the reference moves; at rest the preset's own. Why: the stick-slip of the
+    unloaded plant with the flow feedforward needs a steeper d part of the damping, and with
+    it the rule's 80/s oscillates on the realistic plant at half the bulk modulus (chamber B
+    held, a quarter of g0); 65/s keeps it, while the steps need 80/s to settle in 0.15 s.
+    The check probes the moving mode with these gains beside the mode at rest.
 
 Damping while limited (option ``limited_damping_rest``, on in the rate presets)
     While the last command was cut by the limits (speed or slew rate), the damping gain is

@@ -106,17 +106,19 @@ PLUS_KD2_SHARE = 0.01
 PLUS_FLOW_FEEDFORWARD = 7.94226e-5 / 8.43521e-8   # rad/m
 
 
-# While the reference moves, the default rate presets (issue 12's fourth round) add the flow and
-# friction feedforward and move the law to gains that keep the loop stable on the realistic
-# plant with chamber B held and the bulk modulus at half (stability.held_chamber_plant): the
-# flow feedforward takes the ramp of the flow out of the disturbance the ESO must follow, and
-# the slower backstepping gains (65/s against the rule's 80) with the d part of the damping
-# steeper (the cap reached at a smaller d: the ESO's d is small now, so kd follows what is left of
-# it) are what keeps every robustness row, the realistic plant without load the hardest (the
-# loaded chamber switches there). At rest (steps, hold) nothing changes: the rule's gains.
-# The friction model at twice plant-spec.md's Coulomb and Stribeck force: chamber B held by the
-# charge circuit halves the real input gain, so the flow the law plans with g0 for a force moves
-# half of it (the reversal's spike: sine max 42.6 -> 31.9 um on the feedforward alone).
+# While the reference moves, the default rate presets (issue 12's fourth round) add the flow
+# and friction feedforward, and run the law at gains that keep every robustness row with them.
+# The flow feedforward takes the ramp of the pump flow out of the disturbance the ESO must
+# follow (most of the sine error), but without load the piston stick-slips after each
+# reversal (both chambers at the charge pressure), and that row (41 um) needs more damping
+# gain: the d part reaching the cap at a much smaller d (the ESO's d is small now). With it the
+# rule's 80/s oscillates on the realistic plant at half the bulk modulus (chamber B held: a
+# quarter of g0; 51-71 um at 72-75/s); 65/s keeps it at 14 um and the reversal's max under
+# 25 um. At rest (steps, hold) nothing changes: the steps need the rule's 80/s (settling
+# 0.155 s at 70/s). The friction model at twice plant-spec.md's Coulomb and Stribeck force:
+# with chamber B held the real input gain is half of g0, so what the law plans with g0 moves
+# half the force (sine max 34.2 um without it, 27.3 at x1.5, 24.4 at x2).
+# Realistic sine, 1 kHz: 11.44 / 58.5 -> 2.86 / 24.4 um RMS / max (docs/control-quality.md).
 MOVING_K = 65.0                    # 1/s, k1 = k2 = k3 while the reference moves
 MOVING_D_AT_CAP = {1000.0: 66.7, 2000.0: 111.0}   # m/s^3, kd at its cap while moving
 MOVING_FRICTION = FrictionFeedforward(a0=2 * 30.0, a1=2 * 20.0)
