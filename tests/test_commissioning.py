@@ -200,7 +200,9 @@ def test_sweep_measures_the_model_up_to_the_bandwidth(capsys):
             assert abs(p["gain_db"] - m["gain_db"]) < 2.0
             assert abs(p["phase_deg"] - m["phase_deg"]) < 15.0
         assert p["coherence"] > 0.95
-    assert out["bandwidth_hz"] is not None and 6 < out["bandwidth_hz"] < 12
+    # the default's flow feedforward keeps the reference path flat past the swept 12 Hz (about
+    # 27 Hz on this plant; 6-12 Hz before issue 12's fourth round): every point is compared
+    assert out["bandwidth_hz"] is None
     assert 0.5 < out["peak_db"] < 2.0
     # the plant estimate, command to position, beside the nominal model's
     for q in out["plant"]:

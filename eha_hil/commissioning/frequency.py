@@ -20,6 +20,7 @@ unit reference samples, limits off, the damping gain frozen).
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -84,7 +85,13 @@ def reference_model(controller: PositionController, age: float, disturbance: flo
     probe = copy.deepcopy(controller)
     n = probe.state_vector().size
     if isinstance(probe, ESOBacksteppingController):
-        _, frozen = probe.linearisation_points(0.0, abs(disturbance), 2)[-1]
+        points = probe.linearisation_points(0.0, abs(disturbance), 2)
+        # a sweep's reference moves: the law's moving mode where it has one of its own
+        moving = [p for p in points if p[0].endswith(", moving")]
+        _, frozen = (moving or points)[-1]
+        # the friction feedforward is no linear path: about zero speed its slope is the
+        # stick band's, (a0 + a1)/v_sign, where a sweep's reference hardly ever is
+        probe.gains = dataclasses.replace(probe.gains, friction=None)
     else:
         _, frozen = probe.linearisation_points()[0]
     with frozen, probe._without_limits():
