@@ -106,6 +106,25 @@ PLUS_KD2_SHARE = 0.01
 PLUS_FLOW_FEEDFORWARD = 7.94226e-5 / 8.43521e-8   # rad/m
 
 
+# While the reference moves, the default rate presets (issue 12's fourth round) add the flow
+# and friction feedforward, and run the law at gains that keep every robustness row with them.
+# The flow feedforward takes the ramp of the pump flow out of the disturbance the ESO must
+# follow (most of the sine error), but without load the piston stick-slips after each
+# reversal (both chambers at the charge pressure), and that row (41 um) needs more damping
+# gain: the d part reaching the cap at a much smaller d (the ESO's d is small now). With it the
+# rule's 80/s oscillates on the realistic plant at half the bulk modulus (chamber B held: a
+# quarter of g0; 51-71 um at 72-75/s); 65/s keeps it at 14 um and the reversal's max under
+# 25 um. At rest (steps, hold) nothing changes: the steps need the rule's 80/s (settling
+# 0.155 s at 70/s). The friction model at twice plant-spec.md's Coulomb and Stribeck force:
+# with chamber B held the real input gain is half of g0, so what the law plans with g0 moves
+# half the force (sine max 34.2 um without it, 27.3 at x1.5, 24.4 at x2).
+# Realistic sine, 1 kHz: 11.44 / 58.5 -> 2.86 / 24.4 um RMS / max (docs/control-quality.md).
+MOVING_K = 65.0                    # 1/s, k1 = k2 = k3 while the reference moves
+MOVING_D_AT_CAP = {1000.0: 66.7, 2000.0: 111.0}   # m/s^3, kd at its cap while moving
+MOVING_FRICTION = FrictionFeedforward(a0=2 * 30.0, a1=2 * 20.0)
+MOVING_FLOW_FEEDFORWARD = PLUS_FLOW_FEEDFORWARD   # SA/Dp (chamber B on the charge circuit)
+
+
 VARIANTS = ("", "basic", "plus")
 
 
@@ -134,6 +153,11 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
             eso = dataclasses.replace(eso, in_position=InPositionGains(
                 IN_POSITION_K1, IN_POSITION_K2[rate_hz], IN_POSITION_K3))
     if variant == "":
+        if rate_hz in MOVING_D_AT_CAP:
+            eso = dataclasses.replace(eso, k_moving=MOVING_K,
+                                      kd2_moving=kd_max / MOVING_D_AT_CAP[rate_hz],
+                                      flow_feedforward=MOVING_FLOW_FEEDFORWARD,
+                                      friction=MOVING_FRICTION)
         return GainPreset(name, eso, PAPER.pid, rate_hz,
                           f"designed for {rate_hz:g} Hz by the rate design rule")
     if variant == "basic":
