@@ -7,6 +7,7 @@ import math
 import numpy as np
 import pytest
 
+from eha_hil.config import ConfigError
 from eha_hil.control.backstepping import ESOBacksteppingController
 from eha_hil.control.discretise import zoh_delayed
 from eha_hil.control.eso import DiscreteESO
@@ -156,6 +157,47 @@ def test_innovation_deadband_ignores_what_the_quantum_hides_and_corrects_the_exc
     assert np.allclose(run(1.5e-6, 0.5e-6), run(1.0e-6, 0.0), rtol=1e-12, atol=1e-18)
 
 
+def test_soft_deadband_corrects_a_share_inside_the_band_and_is_continuous_at_its_edge():
+    def run(y, slope):
+        obs = DiscreteESO(G0, 450.0, TS, deadband=0.5e-6)
+        obs.deadband_slope = slope
+        obs.reset(0.0)
+        obs.commit(0.0)
+        return np.array(obs.update(y))
+
+    def exact(innovation):     # the plain observer corrected by this innovation
+        obs = DiscreteESO(G0, 450.0, TS)
+        obs.reset(0.0)
+        obs.commit(0.0)
+        return np.array(obs.update(innovation))
+
+    close = dict(rtol=1e-12, atol=1e-18)
+    assert np.array_equal(run(0.4e-6, 0.0), exact(0.0))                  # a hard band
+    assert np.allclose(run(0.4e-6, 0.1), exact(0.04e-6), **close)       # a tenth inside
+    assert np.allclose(run(-1.5e-6, 0.1), exact(-1.05e-6), **close)     # excess + a tenth
+    for y in (0.5e-6 - 1e-15, 0.5e-6 + 1e-15):                          # no jump at the edge
+        assert np.allclose(run(y, 0.1), exact(0.05e-6), rtol=1e-6)
+    assert np.allclose(run(0.4e-6, 1.0), exact(0.4e-6), **close)        # slope 1: no band
+
+
+def test_soft_deadband_only_while_the_reference_moves_and_named_when_invalid():
+    g = PRESETS["1khz"].eso
+    assert g.deadband_slope_moving == 0.1
+    assert PRESETS["paper"].eso.deadband_slope_moving == 0.0
+    assert PRESETS["1khz-basic"].eso.deadband_slope_moving == 0.0
+    ctl = ESOBacksteppingController(g, G0, TS, UNLIMITED)
+    ctl.reset(0.0)
+    ctl.step(0.0, RefSample(0.0, 1e-3, 0.0, 0.0))
+    assert ctl.observer.deadband_slope == 0.1
+    ctl.step(0.0, RefSample(0.0, 0.0, 0.0, 0.0))
+    assert ctl.observer.deadband_slope == 0.0      # at rest the band stays hard
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ConfigError, match="deadband_slope_moving"):
+            dataclasses.replace(g, deadband_slope_moving=bad)
+    with pytest.raises(ConfigError, match="discrete observer"):
+        dataclasses.replace(PRESETS["paper"].eso, deadband_slope_moving=0.1)
+
+
 def _with_preset(preset: GainPreset, **cfg) -> tuple[SimulationResult, dict]:
     """simulate() and its summary with a preset of the test's own, registered for the run."""
     PRESETS[preset.name] = preset
@@ -299,7 +341,7 @@ def test_plus_preset_at_rest_is_its_rate_preset_and_drops_the_deadband_while_mov
 def test_default_preset_sine_meets_the_issue_bars_on_the_realistic_plant():
     # fourth round: flow and friction feedforward with the moving gains (a reversal at 3 s)
     third = _variant("third-round", k_moving=None, kd2_moving=None, friction=None,
-                     flow_feedforward=0.0)
+                     flow_feedforward=0.0, deadband_slope_moving=0.0)
     before, _ = _with_preset(third, scenario="sine", duration=3.5)
     now = simulate(SimulationConfig(scenario="sine", duration=3.5, gains="1khz"))
     (rms_b, max_b), (rms, max_e) = before.tracking(), now.tracking()
@@ -323,3 +365,13 @@ def test_moving_gains_apply_only_while_the_reference_moves():
     moving = RefSample(0.0, 1e-9, 0.0, 0.0)   # a crawl: the gains switch, the law hardly moves
     assert command(g, at_rest) == pytest.approx(command(plain, at_rest))
     assert abs(command(g, moving)) < 0.9 * abs(command(plain, moving))
+
+
+def test_fifth_round_quiets_the_sine_command_at_equal_tracking():
+    # the fourth round's default: plant-spec's friction band at twice its force, a hard band
+    fourth = _variant("fourth-round", friction=FrictionFeedforward(a0=60.0, a1=40.0),
+                      deadband_slope_moving=0.0)
+    _, before = _with_preset(fourth, scenario="sine", duration=3.5)
+    now = simulate(SimulationConfig(scenario="sine", duration=3.5, gains="1khz")).summary()
+    assert now["command_hf_rms_rad_s"] < 0.85 * before["command_hf_rms_rad_s"]
+    assert now["max_error_m"] < 25e-6 and now["rms_error_m"] < 1.1 * before["rms_error_m"]

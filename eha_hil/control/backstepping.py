@@ -45,6 +45,15 @@ Moving gains (option ``k_moving``, with ``kd2_moving``; on in ``1khz``, ``2khz``
     held, a quarter of g0); 65/s keeps it, while the steps need 80/s to settle in 0.15 s.
     The check probes the moving mode with these gains beside the mode at rest.
 
+Soft deadband while moving (option ``deadband_slope_moving``; on in ``1khz``, ``2khz``)
+    While the reference moves, a tenth of an innovation inside the quantisation deadband
+    corrects the estimate (see :mod:`eha_hil.control.eso`); at rest the band stays hard. Why:
+    the hard band makes the estimate a relay between the edges of the count, whose jumps the
+    damping gain at its cap passes to the command; sine HF 1.41 -> 1.2 rad/s at 1 kHz, 1.03 ->
+    0.87 at 2 kHz, tracking unchanged. At rest the hard band is what holds still (hold,
+    steps: unchanged). The check takes the band open (gain 1), and a slope within [0, 1] keeps
+    the update between "no correction" and that.
+
 Damping while limited (option ``limited_damping_rest``, on in the rate presets)
     While the last command was cut by the limits (speed or slew rate), the damping gain is
     taken with the disturbance part at rest (``d = 0``). Why: the disturbance estimate of a
@@ -137,6 +146,8 @@ class ESOGains:
     innovation_deadband_moving: float | None = None  # the deadband while the reference moves
                                                      # (None: innovation_deadband always)
     k_moving: float | None = None   # k1 = k2 = k3 while the reference moves (None: k1, k2, k3)
+    deadband_slope_moving: float = 0.0  # share of an innovation inside the deadband that
+                                        # corrects while the reference moves (0: a hard band)
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
@@ -159,6 +170,11 @@ class ESOGains:
             require_positive("k_moving", self.k_moving)
         if self.innovation_deadband_moving is not None and self.observer != "discrete":
             raise ConfigError("innovation_deadband_moving", "is an option of the discrete observer")
+        if not 0.0 <= self.deadband_slope_moving <= 1.0:
+            raise ConfigError("deadband_slope_moving",
+                              f"must be within [0, 1], got {self.deadband_slope_moving!r}")
+        if self.deadband_slope_moving and self.observer != "discrete":
+            raise ConfigError("deadband_slope_moving", "is an option of the discrete observer")
 
     def damping_gain(self, e1: float, d: float, moving: bool = False) -> float:
         """The nonlinear damping gain kd(e1, d), capped at ``kd_max``."""
@@ -267,6 +283,8 @@ class ESOBacksteppingController(PositionController):
         if self._deadband_moving is not None and self._frozen_kd is None:
             self.observer.deadband = (self._deadband_moving if moving
                                       else self.gains.innovation_deadband)
+        if self.gains.deadband_slope_moving:
+            self.observer.deadband_slope = self.gains.deadband_slope_moving if moving else 0.0
         xhat = self.observer.update(y, age)
         known = self.gains.friction.jerk(ref) if self.gains.friction is not None else 0.0
         w, self.kd = self.law(xhat, ref, known)

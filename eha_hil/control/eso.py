@@ -32,6 +32,14 @@ Innovation deadband (option of the discrete form, ``deadband``)
     inputs", IEEE TAC 13(1), 1968). Why: with all four gains acting on every count, the 1 um
     quantum reached the command as about 2 rad/s RMS above 20 Hz. The stability check takes
     the linear part (innovations beyond the band, gain 1); inside it the observer predicts.
+    ``deadband_slope`` (0 by default) lets a share of an innovation inside the band correct
+    (and the band's edge is kept: beyond it the correction is the excess plus that share of
+    the band), a continuous piecewise-linear update with a slope in [0, 1] inside the band.
+    Why: with a hard band the estimate drifts unseen until it leaves the interval, and then
+    jumps back by the excess: a relay, which itself put command content at 20-200 Hz (with an
+    ideal encoder the hard band alone made 0.8 of the 1.05 rad/s above 20 Hz away from the
+    reversals). A tenth of the innovation inside the band pulls the estimate to the sample's
+    middle slowly instead (docs/control-quality.md, fifth round).
 
 Disturbance rate (option of the discrete form, ``disturbance_rate=True``)
     One state more, ``x = [x1, x2, x3, d, r]`` with ``dd = r, dr = 0``: the "generalized ESO" of
@@ -141,6 +149,7 @@ class DiscreteESO:
         _check_bandwidth(wo)
         self.g0, self.wo, self.ts, self.delay = g0, wo, ts, delay
         self.deadband = deadband
+        self.deadband_slope = 0.0   # share of an innovation inside the band that corrects
         self.n = 5 if disturbance_rate else 4
         a, b = integrator_chain(self.n, 2)
         self.phi, gammas = zoh_delayed(a, b * g0, ts, delay)
@@ -188,8 +197,9 @@ class DiscreteESO:
             innovation = y - x[0]
             if self.deadband:
                 db = self.deadband
-                innovation = innovation - db if innovation > db else (
-                    innovation + db if innovation < -db else 0.0)
+                edge = db * (1.0 - self.deadband_slope)
+                innovation = innovation - edge if innovation > db else (
+                    innovation + edge if innovation < -db else self.deadband_slope * innovation)
             if self.n == 4:     # written out: the generator cost as much as the arithmetic
                 l1, l2, l3, l4 = self._l
                 self._xs = (x[0] + l1 * innovation, x[1] + l2 * innovation,
@@ -258,6 +268,7 @@ class ContinuousESO:
 
     form = "continuous"
     deadband = 0.0      # no innovation deadband (an option of the discrete form)
+    deadband_slope = 0.0
 
     def __init__(self, g0: float, wo: float, ts: float, delay: float = 0.0):
         _check_bandwidth(wo)

@@ -121,7 +121,16 @@ PLUS_FLOW_FEEDFORWARD = 7.94226e-5 / 8.43521e-8   # rad/m
 # Realistic sine, 1 kHz: 11.44 / 58.5 -> 2.86 / 24.4 um RMS / max (docs/control-quality.md).
 MOVING_K = 65.0                    # 1/s, k1 = k2 = k3 while the reference moves
 MOVING_D_AT_CAP = {1000.0: 66.7, 2000.0: 111.0}   # m/s^3, kd at its cap while moving
-MOVING_FRICTION = FrictionFeedforward(a0=2 * 30.0, a1=2 * 20.0)
+# Fifth round (docs/control-quality.md): the friction model's sign band widened from plant-spec's
+# 0.1 to 0.3 mm/s, at 2.5x its force. The feedforward is a jerk pulse in the command as wide as
+# the reference takes to cross the band (2.7 ms on the sine at 0.1 mm/s: content far above
+# 20 Hz); 8 ms keeps the acceleration's flip where the piston's is and halves the pulse's HF; the
+# extra force makes up for what the wider band gives away before the reversal (max 26.5 um at
+# x2). And while moving, a tenth of an innovation inside the deadband corrects (a soft band:
+# the hard one is a relay whose jumps reach the command). Sine HF 1.41 -> 1.05 rad/s at 1 kHz,
+# 1.03 -> 0.68 at 2 kHz, RMS / max 2.87 / 23.9 and 2.59 / 21.4 um.
+MOVING_FRICTION = FrictionFeedforward(a0=2.5 * 30.0, a1=2.5 * 20.0, v_sign=3e-4)
+MOVING_DEADBAND_SLOPE = 0.1
 MOVING_FLOW_FEEDFORWARD = PLUS_FLOW_FEEDFORWARD   # SA/Dp (chamber B on the charge circuit)
 
 
@@ -157,7 +166,8 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
             eso = dataclasses.replace(eso, k_moving=MOVING_K,
                                       kd2_moving=kd_max / MOVING_D_AT_CAP[rate_hz],
                                       flow_feedforward=MOVING_FLOW_FEEDFORWARD,
-                                      friction=MOVING_FRICTION)
+                                      friction=MOVING_FRICTION,
+                                      deadband_slope_moving=MOVING_DEADBAND_SLOPE)
         return GainPreset(name, eso, PAPER.pid, rate_hz,
                           f"designed for {rate_hz:g} Hz by the rate design rule")
     if variant == "basic":
