@@ -1,7 +1,8 @@
 #!/usr/bin/env python3
 """Before/after figure of issue 12: the sine on the realistic plant at 1 kHz, ``1khz-basic``
 (the paper's structure, the rule before issue 12) against ``1khz`` (the quantisation-aware
-update; since the fourth round the flow and friction feedforward with the moving gains) and
+update; since the fourth round the flow and friction feedforward with the moving gains, since
+the fifth the wider friction band and the soft deadband while moving) and
 ``1khz-plus`` (friction feedforward, disturbance-rate state, command filter): the
 tracking error around the velocity reversal at 3 s, and the spectrum of the command; the
 ``hold`` scenario (6 s), ``-basic`` against the default with its in-position window; and the

@@ -117,7 +117,8 @@ PLUS_FLOW_FEEDFORWARD = 7.94226e-5 / 8.43521e-8   # rad/m
 # 25 um. At rest (steps, hold) nothing changes: the steps need the rule's 80/s (settling
 # 0.155 s at 70/s). The friction model at twice plant-spec.md's Coulomb and Stribeck force:
 # with chamber B held the real input gain is half of g0, so what the law plans with g0 moves
-# half the force (sine max 34.2 um without it, 27.3 at x1.5, 24.4 at x2).
+# half the force (sine max 34.2 um without it, 27.3 at x1.5, 24.4 at x2; x2.5 since the fifth
+# round, below).
 # Realistic sine, 1 kHz: 11.44 / 58.5 -> 2.86 / 24.4 um RMS / max (docs/control-quality.md).
 MOVING_K = 65.0                    # 1/s, k1 = k2 = k3 while the reference moves
 MOVING_D_AT_CAP = {1000.0: 66.7, 2000.0: 111.0}   # m/s^3, kd at its cap while moving
