@@ -46,13 +46,13 @@ Moving gains (option ``k_moving``, with ``kd2_moving``; on in ``1khz``, ``2khz``
     The check probes the moving mode with these gains beside the mode at rest.
 
 Soft deadband while moving (option ``deadband_slope_moving``; on in ``1khz``, ``2khz``)
-    While the reference moves, a tenth of an innovation inside the quantisation deadband
-    corrects the estimate (see :mod:`eha_hil.control.eso`); at rest the band stays hard. Why:
-    the hard band makes the estimate a relay between the edges of the count, whose jumps the
-    damping gain at its cap passes to the command; sine HF 1.41 -> 1.2 rad/s at 1 kHz, 1.03 ->
-    0.87 at 2 kHz, tracking unchanged. At rest the hard band is what holds still (hold,
-    steps: unchanged). The check takes the band open (gain 1), and a slope within [0, 1] keeps
-    the update between "no correction" and that.
+    While the reference moves, a share (0.05) of an innovation inside the quantisation
+    deadband corrects the estimate (see :mod:`eha_hil.control.eso`); at rest the band stays
+    hard. Why: the hard band makes the estimate a relay between the edges of the count, whose
+    jumps the damping gain at its cap passes to the command; alone it takes the sine HF 1.41
+    -> 1.24 rad/s at 1 kHz, 1.03 -> 0.87 at 2 kHz, tracking unchanged. At rest the hard band
+    is what holds still (hold, steps: unchanged). The check takes the band open (gain 1), and
+    a slope within [0, 1] keeps the update between "no correction" and that.
 
 Damping while limited (option ``limited_damping_rest``, on in the rate presets)
     While the last command was cut by the limits (speed or slew rate), the damping gain is

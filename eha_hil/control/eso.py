@@ -38,8 +38,8 @@ Innovation deadband (option of the discrete form, ``deadband``)
     Why: with a hard band the estimate drifts unseen until it leaves the interval, and then
     jumps back by the excess: a relay, which itself put command content at 20-200 Hz (with an
     ideal encoder the hard band alone made 0.8 of the 1.05 rad/s above 20 Hz away from the
-    reversals). A tenth of the innovation inside the band pulls the estimate to the sample's
-    middle slowly instead (docs/control-quality.md, fifth round).
+    reversals). A small share of the innovation inside the band pulls the estimate to the
+    sample's middle slowly instead (docs/control-quality.md, fifth round).
 
 Disturbance rate (option of the discrete form, ``disturbance_rate=True``)
     One state more, ``x = [x1, x2, x3, d, r]`` with ``dd = r, dr = 0``: the "generalized ESO" of

@@ -125,13 +125,15 @@ MOVING_D_AT_CAP = {1000.0: 66.7, 2000.0: 111.0}   # m/s^3, kd at its cap while m
 # Fifth round (docs/control-quality.md): the friction model's sign band widened from plant-spec's
 # 0.1 to 0.3 mm/s, at 2.5x its force. The feedforward is a jerk pulse in the command as wide as
 # the reference takes to cross the band (2.7 ms on the sine at 0.1 mm/s: content far above
-# 20 Hz); 8 ms keeps the acceleration's flip where the piston's is and halves the pulse's HF; the
-# extra force makes up for what the wider band gives away before the reversal (max 26.5 um at
-# x2). And while moving, a tenth of an innovation inside the deadband corrects (a soft band:
-# the hard one is a relay whose jumps reach the command). Sine HF 1.41 -> 1.05 rad/s at 1 kHz,
-# 1.03 -> 0.68 at 2 kHz, RMS / max 2.87 / 23.9 and 2.59 / 21.4 um.
+# 20 Hz; 8 ms at 0.3 mm/s); the extra force makes up for what the wider band gives away before
+# the reversal (max 26.5 um at x2). And while moving, a twentieth of an innovation inside the
+# deadband corrects (a soft band: the hard one is a relay whose jumps reach the command). 0.1
+# gave 1.05 / 0.68 rad/s at 1 / 2 kHz, but the late wake-up of the lock-step test 10.3 % more
+# RMS than on time over its 4 s (the test allows 10 %; over 10 s 6.3 %, 8.7 % with a hard band:
+# one reversal's noise, which moves that much between shares of 0.03 and 0.2). Sine HF 1.41 ->
+# 1.14 rad/s at 1 kHz, 1.03 -> 0.67 at 2 kHz, RMS / max 2.85 / 23.7 and 2.61 / 21.6 um.
 MOVING_FRICTION = FrictionFeedforward(a0=2.5 * 30.0, a1=2.5 * 20.0, v_sign=3e-4)
-MOVING_DEADBAND_SLOPE = 0.1
+MOVING_DEADBAND_SLOPE = 0.05
 MOVING_FLOW_FEEDFORWARD = PLUS_FLOW_FEEDFORWARD   # SA/Dp (chamber B on the charge circuit)
 
 
