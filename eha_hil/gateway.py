@@ -280,7 +280,9 @@ class Gateway:
         age_resolution = 1e-6 if cfg.timing.age_source == "stamp" else self._encoder_wire_s
         self.supervisor = Supervisor(cfg.safety, cfg.plant, self.ts,
                                      cfg.timing.transport_delay_s, self.limits.slew_max,
-                                     self.limits.w_max, age_resolution, self._trip)
+                                     self.limits.w_max, age_resolution, self._trip,
+                                     status_time_resolution=0.0 if cfg.timing.age_source == "stamp"
+                                     else self._encoder_wire_s)
         self._reset_requested = False
         self._faulted_at_entry = False
         self._t_prev: float | None = None
@@ -391,7 +393,7 @@ class Gateway:
                 elif fresh is not None:
                     candidate = fresh
             elif got.name == "EHA_DRIVE_STATUS":
-                self._on_drive_status(t, got.values)
+                self._on_drive_status(t, got, bus_now)
             elif got.name == "EHA_RESET_REQ" and int(got.values["Request"]) == 1:
                 # Only a fault that was already latched when this cycle began is reset: a
                 # request can never clear a fault detected in the same cycle.
@@ -431,9 +433,11 @@ class Gateway:
             return verdict
         return float(v["Position"]), age
 
-    def _on_drive_status(self, t: float, values: dict) -> None:
+    def _on_drive_status(self, t: float, got: Received, bus_now: float) -> None:
+        values = got.values
         self.drive_state = DriveState(int(values["DriveState"]))
-        self.supervisor.drive_status(t, values, self._controlling)
+        # taken when its bus timestamp says, on the gateway's clock (the witness's time_resolution)
+        self.supervisor.drive_status(t, values, self._controlling, t - (bus_now - got.timestamp))
 
     # -- states ------------------------------------------------------------------------------
     def _trip(self, code: FaultCode, t: float, detail: str) -> None:

@@ -33,6 +33,7 @@ class FaultCode(IntEnum):
     ENCODER_IMPLAUSIBLE = 11
     OVERLOAD = 12
     MODEL_MISMATCH = 13
+    DRIVE_STATUS_TIMEOUT = 14
 
 
 class DriveState(IntEnum):

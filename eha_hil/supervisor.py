@@ -14,6 +14,11 @@ the safety settings (:class:`SafetyConfig`) and decides every fault the gateway 
   growing innovation (``OVERLOAD``); after a gap (samples lost, a host stall) the bound widens
   with the prediction's age, and a sample the linear model could not carry through the gap
   re-synchronises it rather than counting as a lie;
+- a frozen reading against the drive's chamber pressures (:mod:`eha_hil.pressure_witness`):
+  the pump's flow not compressed in the delivering chamber went into a moving piston
+  (``ENCODER_STUCK``); a reading held with a chamber at the relief valves is a piston held
+  against the pump (``OVERLOAD``); ``EHA_DRIVE_STATUS`` no longer coming at its expected period
+  (``DRIVE_STATUS_TIMEOUT``);
 - estimates: the controller's lumped disturbance (or, for a controller without one, the model's
   unknown force over the mass) beyond ``g0*w_max`` (what a steady speed puts into the chain's
   ``d``) plus ``estimate_bound_factor`` design bounds, for ``estimate_bound_time_s``
@@ -38,6 +43,7 @@ from eha_hil.control.gains import DAMPING_D_AT_CAP
 from eha_hil.model import PlantConfig
 from eha_hil.model_check import (Evidence, FeedbackModel, InnovationBound, WindowTest,
                                  innovation_bound, kalman_design)
+from eha_hil.pressure_witness import PressureWitness
 from eha_hil.protocol import Rejection
 from eha_hil.states import DriveState, FaultCode
 
@@ -93,6 +99,14 @@ class SafetyConfig:
     # -g0*u) plus this many times the design bound DAMPING_D_AT_CAP ...
     estimate_bound_factor: float = 3.0
     estimate_bound_time_s: float = 0.05  # ... for this long
+    # The pressure witness (eha_hil.pressure_witness): EHA_DRIVE_STATUS is expected every
+    # drive_status_period_s (the drive's status PDO period); none for drive_status_timeout_periods
+    # of them while controlling is DRIVE_STATUS_TIMEOUT. The bulk modulus is known to
+    # +-bulk_modulus_tolerance (the design's robustness range).
+    pressure_witness: bool = True
+    drive_status_period_s: float = 0.001
+    drive_status_timeout_periods: int = 20
+    bulk_modulus_tolerance: float = 0.5
 
     def __post_init__(self) -> None:
         if self.encoder_timeout_periods < 1:
@@ -130,6 +144,18 @@ class SafetyConfig:
                                                         f"{self.innovation_window}")
         _require_range("safety.estimate_bound_factor", self.estimate_bound_factor, 1.0, 20.0)
         _require_range("safety.estimate_bound_time_s", self.estimate_bound_time_s, 0.001, 1.0)
+        _require_range("safety.drive_status_period_s", self.drive_status_period_s, 0.0005, 0.1)
+        if not (isinstance(self.drive_status_timeout_periods, int)
+                and 2 <= self.drive_status_timeout_periods <= 1000):
+            raise ConfigError("safety.drive_status_timeout_periods",
+                              f"must be an integer in 2..1000, got "
+                              f"{self.drive_status_timeout_periods!r}")
+        if self.drive_status_timeout_periods * self.drive_status_period_s > 1.0:
+            raise ConfigError("safety.drive_status_timeout_periods",
+                              f"{self.drive_status_timeout_periods} x "
+                              f"{self.drive_status_period_s:g} s: a drive silent for over a "
+                              f"second is no longer watched")
+        _require_range("safety.bulk_modulus_tolerance", self.bulk_modulus_tolerance, 0.0, 0.9)
 
 
 def _require_range(name: str, value: float, lo: float, hi: float) -> None:
@@ -310,7 +336,8 @@ class Supervisor:
 
     def __init__(self, safety: SafetyConfig, plant: PlantConfig, ts: float, delay: float,
                  slew_max: float, w_max: float, age_resolution: float,
-                 trip: Callable[[FaultCode, float, str], None]):
+                 trip: Callable[[FaultCode, float, str], None],
+                 status_time_resolution: float = 0.0):
         self.cfg = safety
         w = w_max if math.isfinite(w_max) else plant.w_max
         self.estimate_limit = plant.g0 * w + safety.estimate_bound_factor * DAMPING_D_AT_CAP
@@ -322,6 +349,18 @@ class Supervisor:
         self.missing = 0
         self.valid_streak = 0
         self.model_check = ModelCheck(safety, plant, ts, delay, slew_max, age_resolution)
+        self.witness = PressureWitness(plant, safety.drive_status_period_s, delay,
+                                       count=self.model_check.count,
+                                       noise=safety.encoder_noise_m,
+                                       k_sigma=safety.innovation_k_sigma,
+                                       tolerance=safety.bulk_modulus_tolerance,
+                                       time_resolution=status_time_resolution)
+        self._status_limit = safety.drive_status_timeout_periods * safety.drive_status_period_s
+        self._status_at: float | None = None     # instant of the last drive status (armed)
+        # The reading's own repeats, every valid sample (the model check counts only the ones
+        # it trusts): the witness's frozen reading, held since the instant of its first sample.
+        self._still_at, self._still_since = math.nan, math.inf
+        self._status: list[tuple[float, dict]] = []   # drive status frames awaiting a sample
         self._tracking_over_since: float | None = None
         self._saturated_since: float | None = None
         self._estimate_over_since: float | None = None
@@ -337,15 +376,21 @@ class Supervisor:
         self.encoder_rejections.clear()
         self._last_used = self._last_arrival = None
         self.valid_streak = 0
+        self._still_at, self._still_since = math.nan, math.inf
+        self._status.clear()
         self.model_check.stop()
 
     def arm(self, y0: float, t_sample: float) -> None:
         self._tracking_over_since = self._saturated_since = self._estimate_over_since = None
+        self._status_at = t_sample
+        self._status.clear()
+        self.witness.reset()
         if self.cfg.model_check:
             self.model_check.start(y0, t_sample)
 
     def disarm(self) -> None:
         self.model_check.stop()
+        self._status_at = None
 
     # -- frames --------------------------------------------------------------------------------
     def rejected(self, reason: Rejection, t: float, encoder: bool) -> None:
@@ -379,14 +424,52 @@ class Supervisor:
         self._reach_from = t_sample
         return True
 
-    def drive_status(self, t: float, values: dict, active: bool) -> None:
+    def drive_status(self, t: float, values: dict, active: bool,
+                     t_taken: float | None = None) -> None:
+        """A drive status frame taken at ``t_taken`` (default: ``t``), read at ``t``."""
         if not active:
             return
         # The chamber pressures are not a fault of their own: braking from full speed touches
         # the relief pressure for tens of milliseconds (and the paper's plant has no valves).
-        # An overload shows as the piston moving against the command (the model check).
+        # An overload shows as the piston moving against the command (the model check), or as
+        # a held reading whose pressures show the piston held too (the witness).
         if DriveState(int(values["DriveState"])) == DriveState.FAULT:
             self.trip(FaultCode.DRIVE_FAULT, t, f"drive reports fault {int(values['DriveFault'])}")
+            return
+        self._status_at = t
+        if self.cfg.pressure_witness and self.model_check.active:
+            # decided once a sample taken at or after it says whether the reading held
+            self._status.append((t if t_taken is None else t_taken, values))
+            if len(self._status) > 8:          # no samples for a while: the newest matter
+                del self._status[0]
+
+    def _witness(self, t: float, t_sample: float) -> None:
+        """The status frames taken by ``t_sample`` before the pressure witness."""
+        pending = self._status
+        while pending and pending[0][0] <= t_sample + 1e-9:
+            taken, values = pending.pop(0)
+            v = self.witness.status(taken, float(values["PressureA"]),
+                                    float(values["PressureB"]), float(values["MotorSpeed"]),
+                                    self._still_at, self._still_since)
+            if v is not None and v.statistic > 1.0:
+                self.trip(FaultCode.ENCODER_STUCK, t,
+                          f"reading held at {self._still_at:.6f} m while the pump displaced "
+                          f"{v.displacement * 1e3:.3f} mm of piston travel and chamber "
+                          f"{v.chamber} took only {v.compression * 1e3:.3f} mm of it (pressure "
+                          f"witness, statistic {v.statistic:.1f})")
+                return
+
+    def status_stale(self, t: float) -> bool:
+        """DRIVE_STATUS_TIMEOUT: no drive status for ``drive_status_timeout_periods`` of its
+        expected period while controlling (the witness and the drive's fault report blind)."""
+        since = self._status_at
+        if since is None or t - since <= self._status_limit:
+            return False
+        self.trip(FaultCode.DRIVE_STATUS_TIMEOUT, t,
+                  f"no EHA_DRIVE_STATUS for {t - since:.3f} s (expected every "
+                  f"{self.cfg.drive_status_period_s:g} s: [safety] drive_status_period_s is the "
+                  f"drive's status period)")
+        return True
 
     # -- feedback ------------------------------------------------------------------------------
     def feedback(self, t: float, sample: tuple[float, float] | None, active: bool,
@@ -415,6 +498,14 @@ class Supervisor:
         if io.consecutive_receive_failures >= bound:
             self.trip(FaultCode.BUS_ERROR, t, f"{io.consecutive_receive_failures} "
                                               f"receives failed in a row: {io.last_error}")
+        if active and self._status_at is not None and t - self._status_at > self._status_limit:
+            self.status_stale(t)
+        if sample is not None:
+            y, t_sample = sample[0], t - sample[1]
+            if not abs(y - self._still_at) <= self.model_check.count * 1.001:
+                self._still_at, self._still_since = y, t_sample
+            if self._status:
+                self._witness(t, t_sample)
         if sample is not None and active:
             y, age = sample
             lo, hi = self.cfg.soft_limits_m
@@ -430,12 +521,22 @@ class Supervisor:
 
     def _model_sample(self, y: float, t_sample: float, t: float, trusted: bool) -> None:
         got = self.model_check.sample(y, t_sample, trusted)
-        if got is not None:
-            self.trip(got[0], t, got[1])
+        if got is None:
+            return
+        code, detail = got
+        held = self.witness.held() if code == FaultCode.ENCODER_STUCK else None
+        if held is not None:
+            # The reading is held and so is the piston: the oil shows it pushed against.
+            how = (f"chamber {held.chamber} at the relief valves" if math.isnan(held.statistic)
+                   else f"chamber {held.chamber} compressed {held.compression * 1e3:.3f} of the "
+                        f"{held.displacement * 1e3:.3f} mm the pump displaced")
+            code, detail = FaultCode.OVERLOAD, f"piston held against the pump ({how}): {detail}"
+        self.trip(code, t, detail)
 
     def commit(self, t: float, command: float) -> None:
-        """The command sent at deadline ``t`` (zero when disabled), for the model."""
+        """The command sent at deadline ``t`` (zero when disabled), for the models."""
         self.model_check.commit(t, command)
+        self.witness.commit(t, command)
 
     # -- control -------------------------------------------------------------------------------
     def estimates(self, t: float, est: tuple | None) -> bool:
@@ -485,6 +586,7 @@ class Supervisor:
         mc = self.model_check
         return {"innovation": _ratio(1.0, mc.test.peak),
                 "force": _ratio(mc.force_limit, mc.peak_force),
+                "pressure": _ratio(1.0, self.witness.peak),
                 "estimate": _ratio(self.estimate_limit, self.peak_estimate)}
 
 

@@ -16,6 +16,7 @@ in a config file), TIME in seconds of the drive's clock since the run started:
 ``silence@T,for=S`` the drive sends nothing at all for S seconds (the default: to the end)
 ``drive-fault@T``   the drive trips itself (DriveFault INJECTED): motor stopped, FAULT reported
 ``load@T,newtons=F``  the load force steps to F newtons
+``block@T[,for=S]`` the piston jams where it is at T (a mechanical blockage: the encoder is right)
 ==================  ===========================================================================
 
 Examples: ``--inject drop@1,p=0.01`` (1 % random loss), ``--inject silence@2,for=0.05``,
@@ -46,6 +47,7 @@ KINDS = {
     "silence": {"for"},
     "drive-fault": set(),
     "load": {"newtons"},
+    "block": {"for"},
 }
 
 
@@ -135,6 +137,13 @@ class FaultInjector:
             if f.kind == "load" and t >= f.t:
                 value = f.params["newtons"]
         return value
+
+    def blocked(self, t: float, xp: float) -> float | None:
+        """Where a jam holds the piston at ``t`` (``xp``: where it is now), or None."""
+        for f in self.faults:
+            if f.kind == "block" and f.active(t):
+                return self._stuck_at.setdefault(id(f), xp)
+        return None
 
     def drive_fault(self, t: float) -> bool:
         return any(f.kind == "drive-fault" and t >= f.t for f in self.faults)

@@ -49,7 +49,8 @@ class DriveConfig:
     timing: str = "free"
     sample_phase_s: float = 0.0     # free timing: samples at phase + j*period on the drive clock
     watchdog_s: float = 0.05
-    status_period_s: float = 0.02
+    # EHA_DRIVE_STATUS: the pressures the gateway's witness needs (eha_hil.pressure_witness)
+    status_period_s: float = 0.001
     apply_latency_s: float = 0.0    # from a command's arrival to the motor acting on it
     max_counter_delta: int = 3
     seed: int = 0
@@ -211,8 +212,24 @@ class DriveNode:
 
     def _integrate_to(self, t: float) -> None:
         if t > self.t:
+            held = (None if self.injector is None
+                    else self.injector.blocked(self.t - self._t0, self.state.xp))
+            if held is not None:
+                self._integrate_blocked(t, held)
+                return
             self.state = self.plant.advance(self.state, self.motor_command, t - self.t, self.load)
             self.t = t
+
+    def _integrate_blocked(self, t: float, held: float) -> None:
+        """A jammed piston (injected ``block``): held still, one integration step at a time
+        (the oil is compressed by the pump as it would be against a rigid stop)."""
+        h = 1.0 / self.plant.config.step_hz
+        while self.t < t:
+            dt = min(h, t - self.t)
+            self.state = self.plant.advance(self.state._replace(xp=held, xv=0.0),
+                                            self.motor_command, dt, self.load)
+            self.t += dt
+        self.state = self.state._replace(xp=held, xv=0.0)
 
     @property
     def motor_command(self) -> float:

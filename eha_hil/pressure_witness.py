@@ -1,0 +1,200 @@
+"""The pressure witness: the drive's chamber pressures decide a frozen reading.
+
+The supervisor's model cannot tell in time whether a reading that stays within one count
+belongs to a piston that really stopped or to an encoder that froze on a moving one (the model
+check's "Stuck readings": holding the reading takes a force growing about as fast as the design's
+disturbance bound lets the filter follow). The oil can tell. The pump displaces ``Dp`` per
+radian from B into A; where the piston does not take that volume, the chamber compresses it:
+
+    SA*dx = Dp*dtheta - Cp*(PA - PB)*dt - (VA/beta)*dPA      (chamber A; B alike, with SB)
+
+so between two status frames the chamber's *compression* ``C = VA*dPA/(beta*SA)`` (in metres of
+piston travel, on the nominal ``beta``) and the pump's *displacement* ``D = (Dp*dtheta -
+leak*dt)/SA`` say how far the piston moved: ``D - C``. A held piston compresses (or, with the
+pump drawing from the chamber, expands) all of ``D``; a frozen reading on a freely moving piston
+shows little of it (the pressure plateaus once the piston takes up the flow). With ``theta``
+integrated exactly over the commands sent, through the drive's speed loop, from the motor speed
+the earlier status frame reports, ``D - C`` follows the true piston to a few micrometres on the
+nominal plant (on the sine at 4 s: 0.102 mm against the true 0.107 mm, 6 ms after the freeze).
+
+Bound
+-----
+Nothing is tuned; the terms are the design's numbers:
+
+- the bulk modulus is known to ``bulk_modulus_tolerance`` (the robustness range of the design,
+  x0.5 to x1.5): a held piston in oil of ``s*beta`` shows ``C = s*D``, so ``C >= (1 - tol)*|D|``
+  in the direction of ``D``;
+- the reading stays within one count ``q_x`` of where it froze: the true piston may have moved by
+  the reading's own quantum either side and one more, ``3*q_x``, plus ``2*k_sigma*sigma_n`` of
+  encoder noise, which the held piston's compression does not see;
+- the pressure signal's resolution ``q_p`` (20 kPa on ``EHA_DRIVE_STATUS``): two readings, each
+  within half a step, make ``dP`` known to ``q_p``: ``V*q_p/(beta*A)`` in C (1.7 um in chamber A);
+- the instant a status frame was taken is known to ``dt`` (its bus timestamp: exact in lock-step
+  and on a shared clock; one frame's wire time from receive timestamps, ``age_source =
+  "receive"``): the span's ends shift the pump angle by ``dt*(|w_first| + |w_last|)``.
+
+A frozen reading is stuck when ``(1 - tol)*(|D| - x_m) - C`` exceeds the last two terms, ``x_m``
+the motion term: the statistic is the left side over the right, > 1 trips. The span is one
+status period, between two frames of the frozen reading that came a period apart, to a tenth of
+it (a lost or late status frame restarts it).
+
+Where it does not decide
+------------------------
+The chamber is the higher one, by more than ``5*cv_band`` at both ends of the span: the lower
+chamber is joined to the charge accumulator by its pilot-operated check valve, which takes the
+flow (at ``5*cv_band`` the higher one's share is below 1e-4). Nor above ``0.9*P_relief``: there the
+relief valve takes it, and a piston held that hard is a mechanical overload, not a lie
+(:meth:`PressureWitness.held`). Below ``2*x_m`` of pump displacement the statistic cannot
+exceed 1.
+
+Cost: one closed-form speed-loop step per command span between two status frames and a few
+dozen float operations, once per status frame (not per cycle).
+
+Measured (1 ms status, realistic plant, ``tests/test_safety.py``, ``tools/supervisor_margin.py``):
+the stuck reading on the sine at 4 s is decided 8 ms after it froze.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from typing import NamedTuple
+
+from eha_hil.control.commands import CommandSchedule
+from eha_hil.model import PlantConfig
+
+PRESSURE_RESOLUTION_PA = 20e3     # EHA_DRIVE_STATUS PressureA/B: 20 kPa per bit
+CHECK_VALVE_BANDS = 5.0           # delivering chamber above the other by this many cv_band
+RELIEF_FRACTION = 0.9             # the relief valve takes flow from here on
+
+
+class WitnessBound(NamedTuple):
+    """The terms of the witness's decision (module docstring), in metres of piston travel."""
+
+    tolerance: float        # bulk modulus known to +-tolerance
+    motion: float           # x_m: what the piston may move while the reading stays frozen
+    quantum_a: float        # pressure resolution in C, chamber A delivering
+    quantum_b: float        # ... chamber B delivering
+
+
+def witness_bound(plant: PlantConfig, *, count: float, noise: float, k_sigma: float,
+                  tolerance: float, pressure_resolution: float = PRESSURE_RESOLUTION_PA,
+                  y: float = 0.0) -> WitnessBound:
+    """The bound's terms at position ``y`` (the chamber volumes)."""
+    va, vb = plant.VA0 + plant.SA * y, plant.VB0 - plant.SB * y
+    return WitnessBound(tolerance, 3.0 * count + 2.0 * k_sigma * noise,
+                        va * pressure_resolution / (plant.beta * plant.SA),
+                        vb * pressure_resolution / (plant.beta * plant.SB))
+
+
+class Frame(NamedTuple):
+    t: float
+    pa: float
+    pb: float
+    wm: float
+    pumped: float           # pump volume into A less the leakage A to B, since the span began
+
+
+class Verdict(NamedTuple):
+    statistic: float        # > 1: stuck
+    displacement: float     # |D| [m]
+    compression: float      # C in the direction of D [m]
+    chamber: str            # "A" or "B": the higher one, its check valve shut
+
+
+class PressureWitness:
+    """Status frames in, a verdict on the frozen reading out (module docstring)."""
+
+    def __init__(self, plant: PlantConfig, status_period: float, transport_delay: float, *,
+                 count: float, noise: float, k_sigma: float, tolerance: float,
+                 time_resolution: float = 0.0):
+        self.plant = plant
+        self.time_resolution = time_resolution
+        self.period = status_period
+        self.delay = transport_delay
+        self.bound = witness_bound(plant, count=count, noise=noise, k_sigma=k_sigma,
+                                   tolerance=tolerance)
+        self._commands = CommandSchedule()
+        self._frames: deque[Frame] = deque(maxlen=2)     # the span: two frames a period apart
+        self._relief = RELIEF_FRACTION * plant.P_relief
+        self._separation = CHECK_VALVE_BANDS * plant.cv_band
+        self.peak = 0.0            # largest statistic seen (for the margin)
+        self.decided: Verdict | None = None      # the last verdict on the current frozen reading
+
+    def reset(self) -> None:
+        self._frames.clear()
+        self.decided = None
+
+    def commit(self, t: float, u: float) -> None:
+        """The command sent at deadline ``t``: it acts from ``t + delay``."""
+        commands = self._commands
+        commands.add(t + self.delay, u)
+        if len(commands.pending) > 64:      # no status for a while: keep the recent ones
+            commands.forget_before(t - 4.0 * self.period)
+
+    def held(self) -> Verdict | None:
+        """The last verdict of the current frozen reading if the oil showed the piston held:
+        the higher chamber took at least what a held piston in the softest oil admitted would
+        (statistic <= 0). A held piston stays held when its chamber reaches the relief valves,
+        where the witness no longer decides."""
+        v = self.decided
+        return v if v is not None and v.statistic <= 0.0 else None
+
+    def status(self, t: float, pa: float, pb: float, wm: float, y: float, frozen_since: float
+               ) -> Verdict | None:
+        """The status frame taken at ``t``, the reading held at ``y`` by every sample since
+        ``frozen_since`` up to one at or after ``t`` (``inf``: not frozen); a verdict on the
+        span from the previous frame if the reading was frozen over all of it."""
+        frames = self._frames
+        self._commands.forget_before(t - 2.0 * self.period - self.delay)
+        if t < frozen_since:
+            frames.clear()          # the span starts at the first frame of a frozen reading
+            self.decided = None
+            return None
+        c = self.plant
+        prev = frames[-1] if frames else None
+        if prev is not None and (abs(t - prev.t - self.period) > 0.1 * self.period
+                                 or prev.t < frozen_since):
+            frames.clear()          # a status frame lost, late or twice, or before the freeze
+            prev = self.decided = None
+        pumped = 0.0
+        if prev is not None:
+            leak = 0.5 * c.Cp * ((prev.pa - prev.pb) + (pa - pb)) * (t - prev.t)
+            pumped = prev.pumped + c.Dp * self._angle(prev.t, t, prev.wm) - leak
+        frames.append(Frame(t, pa, pb, wm, pumped))
+        if prev is None:
+            return None
+        b = self.bound
+        if pa - pb > self._separation and prev.pa - prev.pb > self._separation:
+            if pa >= self._relief or prev.pa >= self._relief:
+                return None
+            chamber, area, volume, quantum = "A", c.SA, c.VA0 + c.SA * y, b.quantum_a
+            d, dp = (pumped - prev.pumped) / area, pa - prev.pa
+        elif pb - pa > self._separation and prev.pb - prev.pa > self._separation:
+            if pb >= self._relief or prev.pb >= self._relief:
+                return None
+            chamber, area, volume, quantum = "B", c.SB, c.VB0 - c.SB * y, b.quantum_b
+            d, dp = -(pumped - prev.pumped) / area, pb - prev.pb
+        else:
+            return None         # the chambers too close: the check valves share the flow
+        compression = volume * dp / (c.beta * area) * (1.0 if d >= 0.0 else -1.0)
+        timing = c.Dp * self.time_resolution * (abs(prev.wm) + abs(wm)) / area
+        stat = ((1.0 - b.tolerance) * (abs(d) - b.motion) - compression) / (quantum + timing)
+        verdict = self.decided = Verdict(stat, abs(d), compression, chamber)
+        if stat > self.peak:
+            self.peak = stat
+        return verdict
+
+    def _angle(self, t0: float, t1: float, w0: float) -> float:
+        """Pump angle over ``t0 .. t1`` from speed ``w0`` under the commands sent, through the
+        speed loop (first order, ``tau_w``; an ideal speed source without one)."""
+        tau = self.plant.tau_w
+        angle, w = 0.0, w0
+        for u, h in self._commands.spans(t0, t1):
+            if tau > 0.0:
+                e = math.exp(-h / tau)
+                angle += u * h + (w - u) * tau * (1.0 - e)
+                w = u + (w - u) * e
+            else:
+                angle += u * h
+        return angle
