@@ -63,7 +63,8 @@ from typing import NamedTuple
 from eha_hil.control.commands import CommandSchedule
 from eha_hil.model import PlantConfig
 
-PRESSURE_RESOLUTION_PA = 20e3     # EHA_DRIVE_STATUS PressureA/B: 20 kPa per bit
+PRESSURE_RESOLUTION_PA = 20e3     # EHA_DRIVE_STATUS PressureA/B: 20 kPa per bit ...
+PRESSURE_LIMIT_PA = 40.9e6        # ... saturated at +-40.96 MPa
 CHECK_VALVE_BANDS = 5.0           # delivering chamber above the other by this many cv_band
 RELIEF_FRACTION = 0.9             # the relief valve takes flow from here on
 
@@ -112,9 +113,9 @@ class PressureWitness:
         self.time_resolution = time_resolution
         self.period = status_period
         self.delay = transport_delay
+        self._commands = CommandSchedule()
         self.bound = witness_bound(plant, count=count, noise=noise, k_sigma=k_sigma,
                                    tolerance=tolerance)
-        self._commands = CommandSchedule()
         self._frames: deque[Frame] = deque(maxlen=2)     # the span: two frames a period apart
         self._relief = RELIEF_FRACTION * plant.P_relief
         self._separation = CHECK_VALVE_BANDS * plant.cv_band
@@ -147,7 +148,7 @@ class PressureWitness:
         span from the previous frame if the reading was frozen over all of it."""
         frames = self._frames
         self._commands.forget_before(t - 2.0 * self.period - self.delay)
-        if t < frozen_since:
+        if t < frozen_since or not (0.0 <= min(pa, pb) and max(pa, pb) < PRESSURE_LIMIT_PA):
             frames.clear()          # the span starts at the first frame of a frozen reading
             self.decided = None
             return None
@@ -157,10 +158,13 @@ class PressureWitness:
                                  or prev.t < frozen_since):
             frames.clear()          # a status frame lost, late or twice, or before the freeze
             prev = self.decided = None
-        pumped = 0.0
+        pumped = slip = 0.0
         if prev is not None:
-            leak = 0.5 * c.Cp * ((prev.pa - prev.pb) + (pa - pb)) * (t - prev.t)
-            pumped = prev.pumped + c.Dp * self._angle(prev.t, t, prev.wm) - leak
+            h = t - prev.t
+            leak = 0.5 * c.Cp * ((prev.pa - prev.pb) + (pa - pb)) * h
+            angle, w_end = self._angle(prev.t, t, prev.wm)
+            pumped = prev.pumped + c.Dp * angle - leak
+            slip = h * abs(w_end - wm)
         frames.append(Frame(t, pa, pb, wm, pumped))
         if prev is None:
             return None
@@ -178,16 +182,20 @@ class PressureWitness:
         else:
             return None         # the chambers too close: the check valves share the flow
         compression = volume * dp / (c.beta * area) * (1.0 if d >= 0.0 else -1.0)
-        timing = c.Dp * self.time_resolution * (abs(prev.wm) + abs(wm)) / area
-        stat = ((1.0 - b.tolerance) * (abs(d) - b.motion) - compression) / (quantum + timing)
+        # a speed loop off the nominal one: the model's speed reached w_end where the drive
+        # reports wm; a first-order lag against a speed source leaves the angle off by that
+        # difference over the span (exactly, for a span of tau_w); the frames' instants known
+        # to time_resolution
+        speed = c.Dp * (slip + self.time_resolution * (abs(prev.wm) + abs(wm))) / area
+        stat = ((1.0 - b.tolerance) * (abs(d) - b.motion) - compression) / (quantum + speed)
         verdict = self.decided = Verdict(stat, abs(d), compression, chamber)
         if stat > self.peak:
             self.peak = stat
         return verdict
 
-    def _angle(self, t0: float, t1: float, w0: float) -> float:
-        """Pump angle over ``t0 .. t1`` from speed ``w0`` under the commands sent, through the
-        speed loop (first order, ``tau_w``; an ideal speed source without one)."""
+    def _angle(self, t0: float, t1: float, w0: float) -> tuple[float, float]:
+        """(pump angle, speed at ``t1``) over ``t0 .. t1`` from speed ``w0`` under the commands
+        sent, through the nominal speed loop (first order, ``tau_w``; none: a speed source)."""
         tau = self.plant.tau_w
         angle, w = 0.0, w0
         for u, h in self._commands.spans(t0, t1):
@@ -196,5 +204,5 @@ class PressureWitness:
                 angle += u * h + (w - u) * tau * (1.0 - e)
                 w = u + (w - u) * e
             else:
-                angle += u * h
-        return angle
+                angle, w = angle + u * h, u
+        return angle, w
