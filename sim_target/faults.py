@@ -235,8 +235,9 @@ def _with_counter(msg: can.Message, counter: int, crc: Callable[[bytes, int], in
     return _with_data(msg, bytes(data))
 
 
-# A piston slower than this, with the motor commanded to zero, is at standstill.
-STANDSTILL_M_S = 1e-3
+# A motor commanded to zero and slower than this is at standstill: its pump then delivers less
+# than 1 mm/s of piston speed (Dp/SA = 1.06 mm per radian).
+STANDSTILL_RAD_S = 1.0
 
 
 def injection_report(faults: list[FaultSpec], events: list[tuple[str, float]],
@@ -247,26 +248,33 @@ def injection_report(faults: list[FaultSpec], events: list[tuple[str, float]],
     ``events`` are (code, run-relative time) of the latched faults; ``record`` is the drive's
     true state at each sample (:meth:`sim_target.node.DriveRecord.arrays`), on the drive clock
     whose run starts at ``t_origin``. ``true_travel_m`` is the largest |xp - xp(t)| from the
-    injection until the motor is at standstill after the fault (or the end of the run).
+    injection until the simulated motor is at standstill after the fault (or the end of the
+    run). What the piston did after that is its own: ``travel_to_end_m`` the largest |xp -
+    xp(t)| to the end of the run, ``creep_m_s`` its mean speed from the motor's standstill to
+    the end (a stopped pump does not hold a loaded piston: leakage lets it sink).
     """
     t_rec = record["t"] - t_origin
     out = []
     for f in faults:
         after = [(code, t) for code, t in events if t >= f.t - 1e-9]
         code, t_fault = after[0] if after else (None, None)
-        travel = None
+        travel = to_end = creep = None
         start = int(np.searchsorted(t_rec, f.t - 1e-9))
         if start < t_rec.size:
             end = t_rec.size
             if t_fault is not None:
                 still = np.flatnonzero((t_rec > t_fault) & (record["command"] == 0.0)
-                                       & (np.abs(record["xv"]) < STANDSTILL_M_S))
+                                       & (np.abs(record["wm"]) < STANDSTILL_RAD_S))
                 if still.size:
                     end = int(still[0]) + 1
-            xp = record["xp"][start:end]
-            travel = float(np.max(np.abs(xp - xp[0]))) if xp.size else 0.0
+            xp = record["xp"][start:]
+            travel = float(np.max(np.abs(xp[:end - start] - xp[0])))
+            to_end = float(np.max(np.abs(xp - xp[0])))
+            if end < t_rec.size:
+                creep = float(abs(record["xp"][-1] - record["xp"][end - 1])
+                              / (t_rec[-1] - t_rec[end - 1]))
         out.append({"spec": f.text or f"{f.kind}@{f.t:g}", "kind": f.kind, "t": f.t,
                     "detected_code": code,
                     "detected_after_s": None if t_fault is None else t_fault - f.t,
-                    "true_travel_m": travel})
+                    "true_travel_m": travel, "travel_to_end_m": to_end, "creep_m_s": creep})
     return out

@@ -75,25 +75,29 @@ class DriveRecord:
     xp: np.ndarray = field(init=False)
     xv: np.ndarray = field(init=False)
     command: np.ndarray = field(init=False)
+    wm: np.ndarray = field(init=False)      # the motor's true speed [rad/s]
     n: int = 0
+
+    FIELDS = ("t", "xp", "xv", "command", "wm")
 
     def __post_init__(self) -> None:
         self.t = np.zeros(self.capacity)
         self.xp = np.zeros(self.capacity)
         self.xv = np.zeros(self.capacity)
         self.command = np.zeros(self.capacity)
+        self.wm = np.zeros(self.capacity)
 
-    def add(self, t: float, xp: float, xv: float, command: float) -> None:
+    def add(self, t: float, xp: float, xv: float, command: float, wm: float = 0.0) -> None:
         i = self.n % self.capacity
-        self.t[i], self.xp[i], self.xv[i], self.command[i] = t, xp, xv, command
+        self.t[i], self.xp[i], self.xv[i], self.command[i], self.wm[i] = t, xp, xv, command, wm
         self.n += 1
 
     def arrays(self) -> dict[str, np.ndarray]:
         if self.n <= self.capacity:
             sl = slice(0, self.n)
-            return {k: getattr(self, k)[sl].copy() for k in ("t", "xp", "xv", "command")}
+            return {k: getattr(self, k)[sl].copy() for k in self.FIELDS}
         i = self.n % self.capacity
-        return {k: np.roll(getattr(self, k), -i) for k in ("t", "xp", "xv", "command")}
+        return {k: np.roll(getattr(self, k), -i) for k in self.FIELDS}
 
 
 class DriveNode:
@@ -262,7 +266,9 @@ class DriveNode:
         if self.injector is not None:
             reading = self.injector.reading(self.t - self._t0, reading)
         position = min(POSITION_RANGE, max(-POSITION_RANGE, reading))
-        self.record.add(self.t, xp, self.state.xv, self.motor_command)
+        # the motor's true speed: the speed loop's state, or the command of an ideal source
+        self.record.add(self.t, xp, self.state.xv, self.motor_command,
+                        self.state.wm if self.plant.realistic else self.motor_command)
         values = {"EncoderStatus": 0, "Position": position,
                   "SampleTime": int(round(self.t * 1e6)) & 0xFFFF, "SampleSeq": self._seq & 0xFF}
         self._seq += 1

@@ -318,7 +318,10 @@ def print_run_summary(s: dict) -> None:
         found = ("nothing detected" if inj["detected_code"] is None else
                  f"{inj['detected_code']} after {inj['detected_after_s'] * 1e3:.1f} ms")
         travel = "n/a" if inj["true_travel_m"] is None else f"{inj['true_travel_m'] * 1e3:.3f} mm"
-        out.write(f"  injected {inj['spec']} at {inj['t']:g} s: {found}, true travel {travel}\n")
+        creep = ("" if inj.get("creep_m_s") is None else
+                 f", then {inj['creep_m_s'] * 1e3:.2f} mm/s creep with the motor stopped")
+        out.write(f"  injected {inj['spec']} at {inj['t']:g} s: {found}, true travel {travel}"
+                  f"{creep}\n")
     for st in s.get("steps", []):
         settle = "never" if st["settling_time_s"] is None else f"{st['settling_time_s']:.3f} s"
         out.write(f"  step at {st['t_start']:g} s: overshoot {st['overshoot_pct']:.1f} %, "
