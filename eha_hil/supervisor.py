@@ -105,7 +105,7 @@ class SafetyConfig:
     # +-bulk_modulus_tolerance (the design's robustness range).
     pressure_witness: bool = True
     drive_status_period_s: float = 0.001
-    drive_status_timeout_periods: int = 20
+    drive_status_timeout_periods: int = 10
     bulk_modulus_tolerance: float = 0.5
 
     def __post_init__(self) -> None:
@@ -355,7 +355,9 @@ class Supervisor:
                                        k_sigma=safety.innovation_k_sigma,
                                        tolerance=safety.bulk_modulus_tolerance,
                                        time_resolution=status_time_resolution)
-        self._status_limit = safety.drive_status_timeout_periods * safety.drive_status_period_s
+        # (a drive gone silent altogether is the encoder's timeout: named first)
+        self._status_limit = max(safety.drive_status_timeout_periods * safety.drive_status_period_s,
+                                 (safety.encoder_timeout_periods + 2) * ts)
         self._status_at: float | None = None     # instant of the last drive status (armed)
         # The reading's own repeats, every valid sample (the model check counts only the ones
         # it trusts): the witness's frozen reading, held since the instant of its first sample.

@@ -53,10 +53,12 @@ def bus_refuses_sends(gateway, drive):
     gateway.io.bus.send = refuse
 
 
-# Largest true piston travel from the injection to standstill after the fault [m] (the sine
-# moves at 20 mm/s at 1.5 s: its own motion until the stop counts), for the
-# faults of a lying encoder (from the simulated drive's true state, the "injections" report).
-TRAVEL = {"jump@1.5,mm=5": 0.3e-3, "jump@1.5,mm=0.3": 1e-3, "stuck@1.5": 3.2e-3}
+# Largest true piston travel from the injection until the simulated motor is at standstill
+# after the fault [m] (the sine moves at 20 mm/s at 1.5 s: its own motion until the stop
+# counts), for the faults of a lying encoder and a jam (from the simulated drive's true state,
+# the "injections" report).
+TRAVEL = {"jump@1.5,mm=5": 0.15e-3, "jump@1.5,mm=0.3": 0.25e-3, "stuck@1.5": 1.1e-3,
+          "block@1.5": 1e-6}
 
 MATRIX = [
     # (injection, expected fault, latest detection after the injection [s])
@@ -69,8 +71,9 @@ MATRIX = [
     ("dlc@1.5,len=7,n=20", FaultCode.BAD_FRAME, (N_TIMEOUT + 1) * TS),
     ("jump@1.5,mm=5", FaultCode.ENCODER_IMPLAUSIBLE, 3 * TS),
     ("jump@1.5,mm=0.3", FaultCode.ENCODER_IMPLAUSIBLE, 3 * TS),
-    ("stuck@1.5", FaultCode.ENCODER_STUCK, 0.02),
+    ("stuck@1.5", FaultCode.ENCODER_STUCK, 0.015),
     ("load@1.5,newtons=5000", FaultCode.OVERLOAD, 0.01),
+    ("block@1.5", FaultCode.OVERLOAD, 0.02),       # a jam: the encoder is right
     ("drive-fault@1.5", FaultCode.DRIVE_FAULT, 0.025),
     (nan_in_observer, FaultCode.CONTROLLER_NONFINITE, TS),
     (bus_refuses_sends, FaultCode.BUS_ERROR, 11 * TS),
@@ -430,13 +433,19 @@ def test_bad_injection_spec_is_refused(capsys):
 # model-based checks, with the travel measured on the simulated drive's true state.
 INJECTION_BOUNDS = [
     # (scenario, duration, injection, code, latest detection [s], largest true travel [m])
-    ("sine", 4.3, "stuck@4,for=1", "ENCODER_STUCK", 0.020, 3.6e-3),
-    ("sine", 5.2, "jump@5,mm=2", "ENCODER_IMPLAUSIBLE", 0.010, 0.5e-3),
-    ("sine", 5.2, "jump@5,mm=0.3", "ENCODER_IMPLAUSIBLE", 0.010, 0.6e-3),
-    ("step", 4.5, "jump@4.3,mm=-2", "ENCODER_IMPLAUSIBLE", 0.010, 4.5e-3),
-    ("step", 4.3, "stuck@3.5,for=1", "ENCODER_STUCK", 0.520, 4e-3),     # at rest: the step
-    ("step", 4.3, "stuck@4.05,for=1", "ENCODER_STUCK", 0.004, 2.4e-3),   # the step moving
+    ("sine", 4.3, "stuck@4,for=1", "ENCODER_STUCK", 0.010, 0.65e-3),     # the pressure witness
+    ("sine", 5.2, "jump@5,mm=2", "ENCODER_IMPLAUSIBLE", 0.003, 0.05e-3),
+    ("sine", 5.2, "jump@5,mm=0.3", "ENCODER_IMPLAUSIBLE", 0.003, 0.1e-3),
+    ("step", 4.5, "jump@4.3,mm=-2", "ENCODER_IMPLAUSIBLE", 0.003, 0.05e-3),
+    # at rest, revealed by the next step: for its first 10 ms the piston really is nearly held
+    # while the pressure builds (0.03 of the 0.39 mm the pump displaced per ms went into it),
+    # which the oil cannot tell from a jam within the bulk modulus tolerance: named OVERLOAD
+    ("step", 4.3, "stuck@3.5,for=1", "OVERLOAD", 0.520, 1.0e-3),
+    ("step", 4.3, "stuck@4.05,for=1", "ENCODER_STUCK", 0.003, 2.2e-3),   # the step moving
+    ("step", 4.3, "stuck@4.02,for=1", "ENCODER_STUCK", 0.004, 3.5e-3),   # ... at full speed
     ("sine", 3.2, "load@3,newtons=5000", "OVERLOAD", 0.010, None),
+    ("sine", 4.2, "block@4", "OVERLOAD", 0.020, 1e-6),                   # a jam is no lie
+    ("step", 4.2, "block@4.05", "OVERLOAD", 0.004, 1e-6),
 ]
 
 

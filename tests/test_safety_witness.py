@@ -1,0 +1,170 @@
+"""The pressure witness (eha_hil.pressure_witness): its bound against numbers, its verdicts on
+frames whose physics is known, and the gateway's use of it (lock-step)."""
+
+import pytest
+
+from eha_hil.config import ConfigError
+from eha_hil.gateway import GatewayConfig, SafetyConfig
+from eha_hil.model import PlantConfig
+from eha_hil.pressure_witness import PressureWitness, witness_bound
+from eha_hil.runner import run_lockstep
+from eha_hil.states import FaultCode
+from sim_target.faults import parse_fault
+from sim_target.node import DriveConfig
+
+NOMINAL = PlantConfig()
+P = 1e-3          # status period
+
+
+def test_witness_bound_against_numbers():
+    b = witness_bound(NOMINAL, count=1e-6, noise=2e-6, k_sigma=5.0, tolerance=0.5)
+    # the piston may move 3 counts and 2*5 sigma of noise while the reading stays frozen
+    assert b.motion == pytest.approx(3e-6 + 20e-6, rel=1e-12)
+    # 20 kPa in each chamber, as metres of piston travel on the nominal oil:
+    # VA0*q/(beta*SA) = 1.2e-5*2e4/(1.8e9*7.94226e-5), VB0*q/(beta*SB) = 8.5e-6*2e4/(1.8e9*5.43251e-5)
+    assert b.quantum_a == pytest.approx(1.6788e-6, rel=1e-4)
+    assert b.quantum_b == pytest.approx(1.7385e-6, rel=1e-4)
+    assert b.tolerance == 0.5
+    # at the end of the stroke the chamber is bigger: the same 20 kPa is more travel
+    assert witness_bound(NOMINAL, count=1e-6, noise=0.0, k_sigma=5.0, tolerance=0.5,
+                         y=0.09).quantum_a == pytest.approx(
+        (1.2e-5 + 7.94226e-5 * 0.09) * 2e4 / (1.8e9 * 7.94226e-5), rel=1e-12)
+
+
+def _frames(beta_factor, x_rate, n=4, pa0=4e6, pb0=1e6, w=150.0):
+    """Status frames of a plant turning the pump at ``w`` (steady), the piston moving at
+    ``x_rate``, chamber A compressing the rest in oil of ``beta_factor`` times the nominal."""
+    c = NOMINAL
+    out, pa = [], pa0
+    for k in range(n):
+        out.append((k * P, pa, pb0, w))
+        va = c.VA0
+        flow = c.Dp * w - c.Cp * (pa - pb0) - c.SA * x_rate
+        pa += beta_factor * c.beta / va * flow * P
+    return out
+
+
+def _witness(w=150.0):
+    wit = PressureWitness(NOMINAL, P, 0.0, count=1e-6, noise=2e-6, k_sigma=5.0, tolerance=0.5)
+    wit.commit(-1.0, w)         # the pump has turned at w for a second
+    return wit
+
+
+@pytest.mark.parametrize("beta_factor", [0.5, 0.75, 1.0, 1.5])
+def test_a_held_piston_is_held_in_any_oil_the_design_admits(beta_factor):
+    wit = _witness()
+    verdicts = [wit.status(t, pa, pb, w, 0.0, frozen_since=-1.0)
+                for t, pa, pb, w in _frames(beta_factor, 0.0)]
+    assert verdicts[0] is None
+    frames = _frames(beta_factor, 0.0)
+    for k, v in enumerate(verdicts[1:], start=1):
+        assert v.statistic <= 0.0 and v.chamber == "A"
+        # the pump's displacement in one period, Dp*w*P/SA = 0.159 mm, less the leakage
+        leak = NOMINAL.Cp * 0.5 * (frames[k - 1][1] + frames[k][1] - 2e6) * P
+        assert v.displacement == pytest.approx((NOMINAL.Dp * 150.0 * P - leak) / NOMINAL.SA,
+                                               rel=1e-9)
+        # compressed in the nominal oil's terms: beta_factor times the displacement (to the
+        # frames' own Euler step of the leakage)
+        assert v.compression == pytest.approx(beta_factor * v.displacement, rel=0.03)
+    assert wit.held() is not None
+
+
+def test_a_frozen_reading_on_a_moving_piston_is_stuck():
+    """The pump at 150 rad/s, the piston taking half its flow (80 mm/s): in one period the
+    pump displaces 0.159 mm, chamber A compresses 0.080 mm; (1 - 0.5)*(0.159 - 0.023) - 0.080
+    < 0 would still pass in the softest oil admitted, but with the piston taking 90 % it is
+    0.5*(0.159 - 0.023) - 0.016 = 0.052 mm over the 1.7 um quantum: stuck."""
+    c = NOMINAL
+    d = c.Dp * 150.0 * P / c.SA
+    half = _witness()
+    got = [half.status(t, pa, pb, w, 0.0, -1.0)
+           for t, pa, pb, w in _frames(1.0, 0.5 * d / P)]
+    assert all(v.statistic <= 1.0 for v in got[1:])
+    most = _witness()
+    got = [most.status(t, pa, pb, w, 0.0, -1.0)
+           for t, pa, pb, w in _frames(1.0, 0.9 * d / P)]
+    v = got[-1]
+    leak = c.Cp * (4e6 - 1e6) * P / c.SA            # (nearly: PA moves a little)
+    expected = (0.5 * (d - leak - 23e-6) - v.compression) / (1.6788e-6)
+    assert v.statistic == pytest.approx(expected, rel=0.01)
+    assert v.statistic > 25.0 and most.held() is None
+
+
+def test_no_verdict_where_the_valves_take_the_flow_or_the_frames_do_not_fit():
+    wit = _witness()
+    # chambers within 5 cv_band: the check valves share the flow
+    assert [wit.status(t, pa, pa - 2e5, w, 0.0, -1.0) for t, pa, _, w in _frames(1.0, 0.0)
+            ] == [None] * 4
+    # at the relief valves
+    wit.reset()
+    assert all(wit.status(t, pa + 20e6, pb, w, 0.0, -1.0) is None
+               for t, pa, pb, w in _frames(1.0, 0.0))
+    # a reading that froze after the earlier frame; a lost frame in between
+    wit.reset()
+    f = _frames(1.0, 0.0)
+    assert wit.status(*f[0], 0.0, -1.0) is None
+    assert wit.status(*f[1], 0.0, f[1][0]) is None          # frozen only from this frame
+    assert wit.status(*f[3], 0.0, f[1][0]) is None          # frame 2 lost: starts anew
+    # pressures the signal saturates, or below vacuum
+    wit.reset()
+    assert all(wit.status(t, pa, -1e5, w, 0.0, -1.0) is None for t, pa, _, w in f)
+
+
+def _run(inject, duration, safety=None, drive=None, scenario="sine"):
+    gw = GatewayConfig(scenario=scenario, safety=safety or SafetyConfig())
+    return run_lockstep(gw, PlantConfig.preset("realistic"), drive or DriveConfig(), duration,
+                        faults=[parse_fault(f) for f in inject])
+
+
+def test_a_stuck_reading_on_the_sine_is_decided_by_the_pressures():
+    """Stuck at mid-stroke on the sine (23 mm/s, at 4 s): the witness names it within 10 ms,
+    where the model alone takes 19 ms."""
+    with_witness = _run(["stuck@4"], 4.1).summary()
+    (rep,) = with_witness["injections"]
+    first = with_witness["fault_events"][0]
+    assert first["code"] == "ENCODER_STUCK" and "pressure witness" in first["detail"]
+    assert rep["detected_after_s"] <= 0.010 + 1e-9
+    assert rep["true_travel_m"] <= 0.7e-3
+    without = _run(["stuck@4"], 4.1, SafetyConfig(pressure_witness=False)).summary()
+    assert without["fault_events"][0]["code"] == "ENCODER_STUCK"
+    assert without["injections"][0]["detected_after_s"] > rep["detected_after_s"]
+
+
+def test_a_jammed_piston_is_an_overload_not_a_stuck_encoder():
+    r = _run(["block@2.5"], 2.6)
+    first = r.gateway.fault_events[0]
+    assert first.code == FaultCode.OVERLOAD, first.detail
+    assert "piston held against the pump" in first.detail
+    assert r.summary()["injections"][0]["true_travel_m"] == 0.0
+    assert r.summary()["max_abs_command_after_fault_rad_s"] == 0.0
+
+
+def test_drive_status_freshness_follows_the_configured_period():
+    """A drive whose status comes at 50 Hz where 1 kHz is expected: DRIVE_STATUS_TIMEOUT within
+    drive_status_timeout_periods of arming; configured for it, no fault."""
+    slow = DriveConfig(status_period_s=0.02)
+    r = _run([], 1.0, drive=slow)
+    first = r.gateway.fault_events[0]
+    assert first.code == FaultCode.DRIVE_STATUS_TIMEOUT, first.detail
+    assert "drive_status_period_s" in first.detail
+    assert r.summary()["max_abs_command_after_fault_rad_s"] == 0.0
+    ok = _run([], 1.0, SafetyConfig(drive_status_period_s=0.02, drive_status_timeout_periods=3),
+              drive=slow)
+    assert ok.gateway.fault_events == []
+    # silence: the encoder's timeout names it first
+    r = _run(["silence@0.8"], 1.0)
+    assert r.gateway.fault_events[0].code == FaultCode.ENCODER_TIMEOUT
+
+
+@pytest.mark.parametrize("bad", [{"bulk_modulus_tolerance": 0.95},
+                                 {"bulk_modulus_tolerance": -0.1},
+                                 {"drive_status_period_s": 0.2},
+                                 {"drive_status_period_s": 1e-4},
+                                 {"drive_status_timeout_periods": 1},
+                                 {"drive_status_timeout_periods": 2.5},
+                                 {"drive_status_timeout_periods": 200,
+                                  "drive_status_period_s": 0.01}])
+def test_witness_settings_are_refused_out_of_range(bad):
+    with pytest.raises(ConfigError) as err:
+        SafetyConfig(**bad)
+    assert err.value.field.startswith("safety.")
