@@ -6,8 +6,8 @@ step, 1 kHz and 2 kHz, each under the variations of ``tools/robustness.py`` (bul
 x0.5..x1.5, load 0..1000 N, encoder noise, transport delay off the model), plus 1 % random
 encoder drops and the PID controller. Every run must end without a fault; the margin of each
 model-based check is its threshold over the largest healthy statistic of the run (innovation
-window test, the model's unknown force on a frozen reading, the controller's disturbance
-estimate). The table
+window test, the model's unknown force on a frozen reading, the pressure witness on a frozen
+reading, the controller's disturbance estimate). The table
 prints the smallest margin of each check per row.
 
     python tools/supervisor_margin.py                    # the full sweep, 2 processes
@@ -81,12 +81,13 @@ def main() -> int:
         sys.stdout.write("\n")
     else:
         print(f"{'rate':>6} {'fidelity':<9} {'scenario':<6} {'variation':<12} "
-              f"{'innovation':>10} {'force':>7} {'estimate':>8}  faults")
+              f"{'innovation':>10} {'force':>7} {'pressure':>8} {'estimate':>8}  faults")
         for r in results:
             print(f"{r['rate_hz']:>6g} {r['fidelity']:<9} {r['scenario']:<6} "
                   f"{r['variation']:<12} {_m(r['innovation']):>10} {_m(r['force']):>7} "
-                  f"{_m(r['estimate']):>8}  {', '.join(f['code'] for f in r['faults']) or '-'}")
-        for key in ("innovation", "force", "estimate"):
+                  f"{_m(r['pressure']):>8} {_m(r['estimate']):>8}  "
+                  f"{', '.join(f['code'] for f in r['faults']) or '-'}")
+        for key in ("innovation", "force", "pressure", "estimate"):
             worst = min(results, key=lambda r: r[key])
             print(f"smallest {key} margin: {_m(worst[key])} ({worst['rate_hz']:g} Hz "
                   f"{worst['fidelity']} {worst['scenario']} {worst['variation']})")
