@@ -101,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
     require_a_period(args.duration, gw.timing.rate_hz)
     overrides = {} if args.noise is None else {"encoder_noise": args.noise}
     plant = plant_config(args, **overrides)
-    drive = DriveConfig(period_s=gw.timing.period, timing=gw.timing.drive_timing, seed=args.seed)
+    drive = DriveConfig(period_s=gw.timing.period, timing=gw.timing.drive_timing, seed=args.seed,
+                        status_period_s=gw.safety.drive_status_period_s)
     faults = list(args.inject)
     record = record_sink(args)
     stop = threading.Event()

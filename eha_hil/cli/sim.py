@@ -49,7 +49,8 @@ def run(args: argparse.Namespace) -> int:
     axis = args.axis if args.axis is not None else s.axis
     plant = plant_config(args, **({} if args.noise is None else {"encoder_noise": args.noise}))
     drive_cfg = DriveConfig(period_s=1.0 / args.rate, timing=args.timing,
-                            watchdog_s=args.watchdog, seed=args.seed)
+                            watchdog_s=args.watchdog, seed=args.seed,
+                            status_period_s=s.gateway.safety.drive_status_period_s)
     stop = threading.Event()
     install_stop_signals(stop)
     drive = run_drive(plant, drive_cfg, s.bus, args.duration, stop, dbc=s.dbc, axis=axis,
