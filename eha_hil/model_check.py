@@ -91,14 +91,15 @@ noise under the commands sent is a two-variable linear programme: it stays feasi
 80 N/ms, just the ``m*D`` the filter is designed to follow. A force-change test without the
 acceleration's uncertainty named it in 6 ms (1.2 mm) and tripped on healthy 2 kHz step starts
 (a piston accelerated from rest stays within a count for 2-4 ms while its force builds); it was
-not kept. An independent witness at the loop rate would decide it: holding the reading puts
-6 MPa into chamber A within 5 ms here, but ``EHA_DRIVE_STATUS`` carries the pressures (20 kPa)
-at 50 Hz only.
+not kept. An independent witness decides it: :mod:`eha_hil.pressure_witness` holds the frozen
+reading against the drive's chamber pressures (``EHA_DRIVE_STATUS`` every 1 ms) and the pump's
+flow, and names this one 8 ms after the freeze (0.5 mm of true travel to the motor's standstill).
+The force test here stays as the model's own last word: on a piston that is really held (a
+jam) the supervisor names it ``OVERLOAD`` when the pressures show the piston held.
 
 Measured (``tests/test_safety.py``, ``tools/supervisor_margin.py``): a 2 mm or 0.3 mm jump is
-caught on its third sample (2 ms), a 5000 N load in 4 ms, a stuck reading on the sine at 4 s in
-19 ms (3.4 mm of true travel), during a step's motion in 3 ms, at rest when the next step
-reveals it 10 ms into the step.
+caught on its third sample (2 ms), a 5000 N load in 4 ms, a stuck reading during a step's
+motion in 2-3 ms; the model alone takes 19 ms on the sine at 4 s (the witness 8 ms).
 """
 
 from __future__ import annotations
