@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import logging.handlers
+import math
 import os
 import queue
 import sys
@@ -68,7 +69,9 @@ class EventLog:
     def _state_and_faults(self, gw) -> None:
         where = {"cycle": gw.cycle_index - 1}
         for ev in gw.fault_events[self._faults:]:
-            self.log.error("fault %s at t = %.4f s: %s", ev.code.name, ev.t, ev.detail,
+            # run-relative, as in the summary and the JSON (ev.t is on the gateway's clock)
+            t = ev.t if math.isnan(ev.t_run) else ev.t_run
+            self.log.error("fault %s at t = %.4f s: %s", ev.code.name, t, ev.detail,
                            extra={**where, "fault": ev.code.name})
         self._faults = len(gw.fault_events)
         previous, self._state = self._state, gw.state
