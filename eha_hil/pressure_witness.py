@@ -21,22 +21,25 @@ Bound
 -----
 Nothing is tuned; the terms are the design's numbers:
 
-- the bulk modulus is known to ``bulk_modulus_tolerance`` (the robustness range of the design,
-  x0.5 to x1.5): a held piston in oil of ``s*beta`` shows ``C = s*D``, so ``C >= (1 - tol)*|D|``
-  in the direction of ``D``;
 - the reading stays within one count ``q_x`` of where it froze: the true piston may have moved by
   the reading's own quantum either side and one more, ``3*q_x``, plus ``2*k_sigma*sigma_n`` of
-  encoder noise, which the held piston's compression does not see;
+  encoder noise: ``x_m`` (23 um), which the chamber's compression does not see;
+- the bulk modulus is known to ``bulk_modulus_tolerance`` (the robustness range of the design,
+  x0.5 to x1.5): a piston held to ``x_m`` in oil of ``s*beta`` shows ``C = s*(D - x)``, so in the
+  direction of ``D``: ``C >= (1 - tol)*(|D| - x_m)`` (``(1 + tol)*(|D| - x_m)`` below ``x_m``);
 - the pressure signal's resolution ``q_p`` (20 kPa on ``EHA_DRIVE_STATUS``): two readings, each
   within half a step, make ``dP`` known to ``q_p``: ``V*q_p/(beta*A)`` in C (1.7 um in chamber A);
+- the drive's speed loop against the nominal one: where the model's speed at the second frame
+  differs from the speed the drive reports by ``dw``, the angle is off by at most ``dw*h`` over
+  the span ``h`` (exactly that for a lag of ``tau_w`` behind a speed source, over ``tau_w``);
 - the instant a status frame was taken is known to ``dt`` (its bus timestamp: exact in lock-step
   and on a shared clock; one frame's wire time from receive timestamps, ``age_source =
   "receive"``): the span's ends shift the pump angle by ``dt*(|w_first| + |w_last|)``.
 
-A frozen reading is stuck when ``(1 - tol)*(|D| - x_m) - C`` exceeds the last two terms, ``x_m``
-the motion term: the statistic is the left side over the right, > 1 trips. The span is one
-status period, between two frames of the frozen reading that came a period apart, to a tenth of
-it (a lost or late status frame restarts it).
+A frozen reading is stuck when the compression falls short of that floor by more than the last
+three terms: the statistic is the shortfall over them, > 1 trips; <= 0, the oil showed the
+piston held. The span is one status period, between two frames of the frozen reading that came
+a period apart, to a tenth of it (a lost or late status frame restarts it).
 
 Where it does not decide
 ------------------------
@@ -44,14 +47,16 @@ The chamber is the higher one, by more than ``5*cv_band`` at both ends of the sp
 chamber is joined to the charge accumulator by its pilot-operated check valve, which takes the
 flow (at ``5*cv_band`` the higher one's share is below 1e-4). Nor above ``0.9*P_relief``: there the
 relief valve takes it, and a piston held that hard is a mechanical overload, not a lie
-(:meth:`PressureWitness.held`). Below ``2*x_m`` of pump displacement the statistic cannot
-exceed 1.
+(:meth:`PressureWitness.held`). Nor on pressures below vacuum or at the signal's range (the
+paper's plant has neither cavitation nor valves).
 
 Cost: one closed-form speed-loop step per command span between two status frames and a few
-dozen float operations, once per status frame (not per cycle).
+dozen float operations, once per status frame (not per cycle): 2.4 us a verdict, 0.15 us while
+the reading moves.
 
 Measured (1 ms status, realistic plant, ``tests/test_safety.py``, ``tools/supervisor_margin.py``):
-the stuck reading on the sine at 4 s is decided 8 ms after it froze.
+the stuck reading on the sine at 4 s is decided 8 ms after it froze (0.5 mm of true travel to
+the motor's standstill), during a step's motion in 2 ms.
 """
 
 from __future__ import annotations
@@ -187,7 +192,9 @@ class PressureWitness:
         # difference over the span (exactly, for a span of tau_w); the frames' instants known
         # to time_resolution
         speed = c.Dp * (slip + self.time_resolution * (abs(prev.wm) + abs(wm))) / area
-        stat = ((1.0 - b.tolerance) * (abs(d) - b.motion) - compression) / (quantum + speed)
+        excess = abs(d) - b.motion
+        floor = (1.0 - b.tolerance if excess >= 0.0 else 1.0 + b.tolerance) * excess
+        stat = (floor - compression) / (quantum + speed)
         verdict = self.decided = Verdict(stat, abs(d), compression, chamber)
         if stat > self.peak:
             self.peak = stat
