@@ -15,10 +15,10 @@ the safety settings (:class:`SafetyConfig`) and decides every fault the gateway 
   with the prediction's age, and a sample the linear model could not carry through the gap
   re-synchronises it rather than counting as a lie;
 - a frozen reading against the drive's chamber pressures (:mod:`eha_hil.pressure_witness`):
-  the pump's flow not compressed in the delivering chamber went into a moving piston
-  (``ENCODER_STUCK``); a reading held with a chamber at the relief valves is a piston held
-  against the pump (``OVERLOAD``); ``EHA_DRIVE_STATUS`` no longer coming at its expected period
-  (``DRIVE_STATUS_TIMEOUT``);
+  the pump's flow the higher chamber did not take went into a moving piston
+  (``ENCODER_STUCK``); a reading the model calls stuck while the oil shows the piston held too
+  is a jam, a piston held against the pump (``OVERLOAD``); ``EHA_DRIVE_STATUS`` no longer
+  coming at its expected period (``DRIVE_STATUS_TIMEOUT``);
 - estimates: the controller's lumped disturbance (or, for a controller without one, the model's
   unknown force over the mass) beyond ``g0*w_max`` (what a steady speed puts into the chain's
   ``d``) plus ``estimate_bound_factor`` design bounds, for ``estimate_bound_time_s``
@@ -435,7 +435,7 @@ class Supervisor:
         # the relief pressure for tens of milliseconds (and the paper's plant has no valves).
         # An overload shows as the piston moving against the command (the model check), or as
         # a held reading whose pressures show the piston held too (the witness).
-        if DriveState(int(values["DriveState"])) == DriveState.FAULT:
+        if int(values["DriveState"]) == DriveState.FAULT:
             self.trip(FaultCode.DRIVE_FAULT, t, f"drive reports fault {int(values['DriveFault'])}")
             return
         self._status_at = t
