@@ -39,7 +39,9 @@ Nothing is tuned; the terms are the design's numbers:
 A frozen reading is stuck when the compression falls short of that floor by more than the last
 three terms: the statistic is the shortfall over them, > 1 trips; <= 0, the oil showed the
 piston held. The span is one status period, between two frames of the frozen reading that came
-a period apart, to a tenth of it (a lost or late status frame restarts it).
+a period apart, to a tenth of it, their alive counters one apart (a lost, late or replayed status
+frame restarts it). A replay whose counter happens to pass the receiver's E2E window arrives in
+the period of a genuine frame: two frames in one period are neither evidence nor a start.
 
 Where it does not decide
 ------------------------
@@ -95,6 +97,7 @@ def witness_bound(plant: PlantConfig, *, count: float, noise: float, k_sigma: fl
 
 class Frame(NamedTuple):
     t: float
+    counter: int            # the frame's E2E alive counter
     pa: float
     pb: float
     wm: float
@@ -126,10 +129,12 @@ class PressureWitness:
         self._separation = CHECK_VALVE_BANDS * plant.cv_band
         self.peak = 0.0            # largest statistic seen (for the margin)
         self.decided: Verdict | None = None      # the last verdict on the current frozen reading
+        self._seen = -math.inf     # the instant of the last status frame, used or not
 
     def reset(self) -> None:
         self._frames.clear()
         self.decided = None
+        self._seen = -math.inf
 
     def commit(self, t: float, u: float) -> None:
         """The command sent at deadline ``t``: it acts from ``t + delay``."""
@@ -146,13 +151,22 @@ class PressureWitness:
         v = self.decided
         return v if v is not None and v.statistic <= 0.0 else None
 
-    def status(self, t: float, pa: float, pb: float, wm: float, y: float, frozen_since: float
-               ) -> Verdict | None:
-        """The status frame taken at ``t``, the reading held at ``y`` by every sample since
-        ``frozen_since`` up to one at or after ``t`` (``inf``: not frozen); a verdict on the
-        span from the previous frame if the reading was frozen over all of it."""
+    def status(self, t: float, pa: float, pb: float, wm: float, y: float, frozen_since: float,
+               counter: int = -1) -> Verdict | None:
+        """The status frame taken at ``t`` (E2E alive ``counter``), the reading held at ``y`` by
+        every sample since ``frozen_since`` up to one at or after ``t`` (``inf``: not frozen); a
+        verdict on the span from the previous frame if the reading was frozen over all of it
+        and the frame follows it: one period later, its counter one on (a frame replayed with a
+        counter that happens to pass the receiver's E2E window pairs with neither)."""
         frames = self._frames
         self._commands.forget_before(t - 2.0 * self.period - self.delay)
+        seen, self._seen = self._seen, t
+        if abs(t - seen) < 0.5 * self.period:
+            # two status frames in one period: the drive sends one, so one of them is a replay
+            # (or a duplicate); neither is evidence, nor a start for the next
+            frames.clear()
+            self.decided = None
+            return None
         if t < frozen_since or not (0.0 <= min(pa, pb) and max(pa, pb) < PRESSURE_LIMIT_PA):
             frames.clear()          # the span starts at the first frame of a frozen reading
             self.decided = None
@@ -160,8 +174,9 @@ class PressureWitness:
         c = self.plant
         prev = frames[-1] if frames else None
         if prev is not None and (abs(t - prev.t - self.period) > 0.1 * self.period
-                                 or prev.t < frozen_since):
-            frames.clear()          # a status frame lost, late or twice, or before the freeze
+                                 or prev.t < frozen_since
+                                 or (counter - prev.counter) & 0x0F != 1):
+            frames.clear()          # a frame lost, late, twice or out of turn, or before the freeze
             prev = self.decided = None
         pumped = slip = 0.0
         if prev is not None:
@@ -170,7 +185,7 @@ class PressureWitness:
             angle, w_end = self._angle(prev.t, t, prev.wm)
             pumped = prev.pumped + c.Dp * angle - leak
             slip = h * abs(w_end - wm)
-        frames.append(Frame(t, pa, pb, wm, pumped))
+        frames.append(Frame(t, counter, pa, pb, wm, pumped))
         if prev is None:
             return None
         b = self.bound

@@ -363,6 +363,7 @@ class Supervisor:
         # it trusts): the witness's frozen reading, held since the instant of its first sample.
         self._still_at, self._still_since = math.nan, math.inf
         self._status: list[tuple[float, dict]] = []   # drive status frames awaiting a sample
+        self._rejected_at = -math.inf    # the last cycle with a rejected frame
         self._tracking_over_since: float | None = None
         self._saturated_since: float | None = None
         self._estimate_over_since: float | None = None
@@ -396,6 +397,9 @@ class Supervisor:
 
     # -- frames --------------------------------------------------------------------------------
     def rejected(self, reason: Rejection, t: float, encoder: bool) -> None:
+        # A cycle with a rejected frame gives the witness nothing: a replayed status frame
+        # whose counter passed E2E has the genuine one after it rejected.
+        self._rejected_at = t
         code = REJECTION_FAULT.get(reason)
         if encoder:
             self.encoder_rejections[code or FaultCode.ENCODER_TIMEOUT] += 1
@@ -448,11 +452,16 @@ class Supervisor:
     def _witness(self, t: float, t_sample: float) -> None:
         """The status frames taken by ``t_sample`` before the pressure witness."""
         pending = self._status
+        if self._rejected_at == t:
+            pending.clear()
+            self.witness.reset()
+            return
         while pending and pending[0][0] <= t_sample + 1e-9:
             taken, values = pending.pop(0)
             v = self.witness.status(taken, float(values["PressureA"]),
                                     float(values["PressureB"]), float(values["MotorSpeed"]),
-                                    self._still_at, self._still_since)
+                                    self._still_at, self._still_since,
+                                    int(values["E2E_Counter"]))
             if v is not None and v.statistic > 1.0:
                 self.trip(FaultCode.ENCODER_STUCK, t,
                           f"reading held at {self._still_at:.6f} m while the pump displaced "

@@ -32,7 +32,7 @@ def test_dbc_loads_strictly_with_its_contract():
     cmd, enc = names["EHA_SPEED_CMD"], names["EHA_ENCODER"]
     assert cmd.senders == ["GW"] and enc.senders == ["DRIVE"]
     assert cmd.cycle_time == 1 and enc.cycle_time == 1
-    assert 10 <= names["EHA_DRIVE_STATUS"].cycle_time <= 100
+    assert names["EHA_DRIVE_STATUS"].cycle_time == 1     # the pressure witness's pressures
     assert 10 <= names["EHA_GW_STATUS"].cycle_time <= 100
     pos = enc.get_signal_by_name("Position")
     assert pos.scale <= 1e-6 and pos.minimum <= -0.5 and pos.maximum >= 0.5 and pos.unit == "m"

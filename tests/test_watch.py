@@ -141,7 +141,10 @@ def test_monitor_tui_shows_the_state_change_and_sends_a_confirmed_reset(faulted_
     async def scenario():
         async with app.run_test() as pilot:
             seen = []
-            for part in (before, after[:-4]):     # the last 4: the shutdown's frames
+            # without the shutdown's heartbeat (STOPPED), the last gateway status of the log
+            stop = max(i for i, f in enumerate(after)
+                       if f.arbitration_id == PROTO.gw_status.frame_id)
+            for part in (before, after[:stop]):
                 for f in part:
                     feeder.send(f)
                 await pilot.pause(0.2)
@@ -222,7 +225,8 @@ def test_log_on_a_virtual_bus_decodes_every_frame_with_its_verdict(faulted_run, 
 
 def test_monitor_plain_on_a_virtual_bus(faulted_run, capsys):
     d, _ = faulted_run
-    frames = [f for f in can.LogReader(str(d / "r.blf"))][:1500]     # while running
+    frames = list(can.LogReader(str(d / "r.blf")))
+    frames = [f for f in frames if f.timestamp - frames[0].timestamp < 0.75]    # while running
     channel = virtual_channel()
     feeder, thread = _replay_when_listening(channel, frames)
     try:
