@@ -53,8 +53,8 @@ def _witness(w=150.0):
 @pytest.mark.parametrize("beta_factor", [0.5, 0.75, 1.0, 1.5])
 def test_a_held_piston_is_held_in_any_oil_the_design_admits(beta_factor):
     wit = _witness()
-    verdicts = [wit.status(t, pa, pb, w, 0.0, frozen_since=-1.0)
-                for t, pa, pb, w in _frames(beta_factor, 0.0)]
+    verdicts = [wit.status(t, pa, pb, w, 0.0, -1.0, k)
+                for k, (t, pa, pb, w) in enumerate(_frames(beta_factor, 0.0))]
     assert verdicts[0] is None
     frames = _frames(beta_factor, 0.0)
     for k, v in enumerate(verdicts[1:], start=1):
@@ -77,12 +77,12 @@ def test_a_frozen_reading_on_a_moving_piston_is_stuck():
     c = NOMINAL
     d = c.Dp * 150.0 * P / c.SA
     half = _witness()
-    got = [half.status(t, pa, pb, w, 0.0, -1.0)
-           for t, pa, pb, w in _frames(1.0, 0.5 * d / P)]
+    got = [half.status(t, pa, pb, w, 0.0, -1.0, k)
+           for k, (t, pa, pb, w) in enumerate(_frames(1.0, 0.5 * d / P))]
     assert all(v.statistic <= 1.0 for v in got[1:])
     most = _witness()
-    got = [most.status(t, pa, pb, w, 0.0, -1.0)
-           for t, pa, pb, w in _frames(1.0, 0.9 * d / P)]
+    got = [most.status(t, pa, pb, w, 0.0, -1.0, k)
+           for k, (t, pa, pb, w) in enumerate(_frames(1.0, 0.9 * d / P))]
     v = got[-1]
     leak = c.Cp * (4e6 - 1e6) * P / c.SA            # (nearly: PA moves a little)
     expected = (0.5 * (d - leak - 23e-6) - v.compression) / (1.6788e-6)
@@ -93,21 +93,32 @@ def test_a_frozen_reading_on_a_moving_piston_is_stuck():
 def test_no_verdict_where_the_valves_take_the_flow_or_the_frames_do_not_fit():
     wit = _witness()
     # chambers within 5 cv_band: the check valves share the flow
-    assert [wit.status(t, pa, pa - 2e5, w, 0.0, -1.0) for t, pa, _, w in _frames(1.0, 0.0)
-            ] == [None] * 4
+    assert [wit.status(t, pa, pa - 2e5, w, 0.0, -1.0, k)
+            for k, (t, pa, _, w) in enumerate(_frames(1.0, 0.0))] == [None] * 4
     # at the relief valves
     wit.reset()
-    assert all(wit.status(t, pa + 20e6, pb, w, 0.0, -1.0) is None
-               for t, pa, pb, w in _frames(1.0, 0.0))
+    assert all(wit.status(t, pa + 20e6, pb, w, 0.0, -1.0, k) is None
+               for k, (t, pa, pb, w) in enumerate(_frames(1.0, 0.0)))
     # a reading that froze after the earlier frame; a lost frame in between
     wit.reset()
     f = _frames(1.0, 0.0)
-    assert wit.status(*f[0], 0.0, -1.0) is None
-    assert wit.status(*f[1], 0.0, f[1][0]) is None          # frozen only from this frame
-    assert wit.status(*f[3], 0.0, f[1][0]) is None          # frame 2 lost: starts anew
+    assert wit.status(*f[0], 0.0, -1.0, 0) is None
+    assert wit.status(*f[1], 0.0, f[1][0], 1) is None       # frozen only from this frame
+    assert wit.status(*f[3], 0.0, f[1][0], 3) is None       # frame 2 lost: starts anew
     # pressures the signal saturates, or below vacuum
     wit.reset()
-    assert all(wit.status(t, pa, -1e5, w, 0.0, -1.0) is None for t, pa, _, w in f)
+    assert all(wit.status(t, pa, -1e5, w, 0.0, -1.0, k) is None
+               for k, (t, pa, _, w) in enumerate(f))
+    # replays: a counter out of turn; two frames in one period (neither a start for the next)
+    wit.reset()
+    assert wit.status(*f[0], 0.0, -1.0, 5) is None
+    assert wit.status(*f[1], 0.0, -1.0, 7) is None
+    assert wit.status(*f[2], 0.0, -1.0, 8) is not None       # in turn again: a verdict
+    wit.reset()
+    assert wit.status(*f[0], 0.0, -1.0, 0) is None
+    assert wit.status(f[0][0] + 1e-6, *f[0][1:], 0.0, -1.0, 1) is None   # twice in a period
+    assert wit.status(*f[1], 0.0, -1.0, 2) is None
+    assert wit.status(*f[2], 0.0, -1.0, 3) is not None
 
 
 def _run(inject, duration, safety=None, drive=None, scenario="sine"):
