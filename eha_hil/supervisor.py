@@ -355,10 +355,13 @@ class Supervisor:
                                        k_sigma=safety.innovation_k_sigma,
                                        tolerance=safety.bulk_modulus_tolerance,
                                        time_resolution=status_time_resolution)
-        # (a drive gone silent altogether is the encoder's timeout: named first)
-        self._status_limit = max(safety.drive_status_timeout_periods * safety.drive_status_period_s,
-                                 (safety.encoder_timeout_periods + 2) * ts)
-        self._status_at: float | None = None     # instant of the last drive status (armed)
+        # Counted in cycles run, as the encoder's timeout is: a stall of the loop's host (the
+        # frames wait in the queue) has its own bound. A drive gone silent altogether is the
+        # encoder's timeout, named first.
+        self._status_limit = max(math.ceil(safety.drive_status_timeout_periods
+                                           * safety.drive_status_period_s / ts - 1e-9),
+                                 safety.encoder_timeout_periods + 2)
+        self._status_missing: int | None = None  # cycles since the last drive status (armed)
         # The reading's own repeats, every valid sample (the model check counts only the ones
         # it trusts): the witness's frozen reading, held since the instant of its first sample.
         self._still_at, self._still_since = math.nan, math.inf
@@ -385,7 +388,7 @@ class Supervisor:
 
     def arm(self, y0: float, t_sample: float) -> None:
         self._tracking_over_since = self._saturated_since = self._estimate_over_since = None
-        self._status_at = t_sample
+        self._status_missing = 0
         self._status.clear()
         self.witness.reset()
         if self.cfg.model_check:
@@ -393,7 +396,7 @@ class Supervisor:
 
     def disarm(self) -> None:
         self.model_check.stop()
-        self._status_at = None
+        self._status_missing = None
 
     # -- frames --------------------------------------------------------------------------------
     def rejected(self, reason: Rejection, t: float, encoder: bool) -> None:
@@ -442,7 +445,7 @@ class Supervisor:
         if int(values["DriveState"]) == DriveState.FAULT:
             self.trip(FaultCode.DRIVE_FAULT, t, f"drive reports fault {int(values['DriveFault'])}")
             return
-        self._status_at = t
+        self._status_missing = 0
         if self.cfg.pressure_witness and self.model_check.active:
             # decided once a sample taken at or after it says whether the reading held
             self._status.append((t if t_taken is None else t_taken, values))
@@ -472,14 +475,15 @@ class Supervisor:
 
     def status_stale(self, t: float) -> bool:
         """DRIVE_STATUS_TIMEOUT: no drive status for ``drive_status_timeout_periods`` of its
-        expected period while controlling (the witness and the drive's fault report blind)."""
-        since = self._status_at
-        if since is None or t - since <= self._status_limit:
+        expected period while controlling (the witness and the drive's fault report blind),
+        counted in cycles run."""
+        missing = self._status_missing
+        if missing is None or missing <= self._status_limit:
             return False
         self.trip(FaultCode.DRIVE_STATUS_TIMEOUT, t,
-                  f"no EHA_DRIVE_STATUS for {t - since:.3f} s (expected every "
-                  f"{self.cfg.drive_status_period_s:g} s: [safety] drive_status_period_s is the "
-                  f"drive's status period)")
+                  f"no EHA_DRIVE_STATUS for {missing} periods of {self.ts * 1e3:g} ms (expected "
+                  f"every {self.cfg.drive_status_period_s:g} s: [safety] drive_status_period_s "
+                  f"is the drive's status period)")
         return True
 
     # -- feedback ------------------------------------------------------------------------------
@@ -509,8 +513,10 @@ class Supervisor:
         if io.consecutive_receive_failures >= bound:
             self.trip(FaultCode.BUS_ERROR, t, f"{io.consecutive_receive_failures} "
                                               f"receives failed in a row: {io.last_error}")
-        if active and self._status_at is not None and t - self._status_at > self._status_limit:
-            self.status_stale(t)
+        if active and self._status_missing is not None:
+            self._status_missing += 1
+            if self._status_missing > self._status_limit:
+                self.status_stale(t)
         if sample is not None:
             y, t_sample = sample[0], t - sample[1]
             if not abs(y - self._still_at) <= self.model_check.count * 1.001:
