@@ -49,7 +49,8 @@ class DriveConfig:
     timing: str = "free"
     sample_phase_s: float = 0.0     # free timing: samples at phase + j*period on the drive clock
     watchdog_s: float = 0.05
-    status_period_s: float = 0.02
+    # EHA_DRIVE_STATUS: the pressures the gateway's witness needs (eha_hil.pressure_witness)
+    status_period_s: float = 0.001
     apply_latency_s: float = 0.0    # from a command's arrival to the motor acting on it
     max_counter_delta: int = 3
     seed: int = 0
@@ -74,25 +75,29 @@ class DriveRecord:
     xp: np.ndarray = field(init=False)
     xv: np.ndarray = field(init=False)
     command: np.ndarray = field(init=False)
+    wm: np.ndarray = field(init=False)      # the motor's true speed [rad/s]
     n: int = 0
+
+    FIELDS = ("t", "xp", "xv", "command", "wm")
 
     def __post_init__(self) -> None:
         self.t = np.zeros(self.capacity)
         self.xp = np.zeros(self.capacity)
         self.xv = np.zeros(self.capacity)
         self.command = np.zeros(self.capacity)
+        self.wm = np.zeros(self.capacity)
 
-    def add(self, t: float, xp: float, xv: float, command: float) -> None:
+    def add(self, t: float, xp: float, xv: float, command: float, wm: float = 0.0) -> None:
         i = self.n % self.capacity
-        self.t[i], self.xp[i], self.xv[i], self.command[i] = t, xp, xv, command
+        self.t[i], self.xp[i], self.xv[i], self.command[i], self.wm[i] = t, xp, xv, command, wm
         self.n += 1
 
     def arrays(self) -> dict[str, np.ndarray]:
         if self.n <= self.capacity:
             sl = slice(0, self.n)
-            return {k: getattr(self, k)[sl].copy() for k in ("t", "xp", "xv", "command")}
+            return {k: getattr(self, k)[sl].copy() for k in self.FIELDS}
         i = self.n % self.capacity
-        return {k: np.roll(getattr(self, k), -i) for k in ("t", "xp", "xv", "command")}
+        return {k: np.roll(getattr(self, k), -i) for k in self.FIELDS}
 
 
 class DriveNode:
@@ -211,8 +216,24 @@ class DriveNode:
 
     def _integrate_to(self, t: float) -> None:
         if t > self.t:
+            held = (None if self.injector is None
+                    else self.injector.blocked(self.t - self._t0, self.state.xp))
+            if held is not None:
+                self._integrate_blocked(t, held)
+                return
             self.state = self.plant.advance(self.state, self.motor_command, t - self.t, self.load)
             self.t = t
+
+    def _integrate_blocked(self, t: float, held: float) -> None:
+        """A jammed piston (injected ``block``): held still, one integration step at a time
+        (the oil is compressed by the pump as it would be against a rigid stop)."""
+        h = 1.0 / self.plant.config.step_hz
+        while self.t < t:
+            dt = min(h, t - self.t)
+            self.state = self.plant.advance(self.state._replace(xp=held, xv=0.0),
+                                            self.motor_command, dt, self.load)
+            self.t += dt
+        self.state = self.state._replace(xp=held, xv=0.0)
 
     @property
     def motor_command(self) -> float:
@@ -245,7 +266,9 @@ class DriveNode:
         if self.injector is not None:
             reading = self.injector.reading(self.t - self._t0, reading)
         position = min(POSITION_RANGE, max(-POSITION_RANGE, reading))
-        self.record.add(self.t, xp, self.state.xv, self.motor_command)
+        # the motor's true speed: the speed loop's state, or the command of an ideal source
+        self.record.add(self.t, xp, self.state.xv, self.motor_command,
+                        self.state.wm if self.plant.realistic else self.motor_command)
         values = {"EncoderStatus": 0, "Position": position,
                   "SampleTime": int(round(self.t * 1e6)) & 0xFFFF, "SampleSeq": self._seq & 0xFF}
         self._seq += 1
