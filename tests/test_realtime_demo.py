@@ -157,10 +157,20 @@ def test_the_drive_process_stopped_by_the_host_is_named_as_the_cause(tmp_path):
 
     log = tmp_path / "run.log"
     gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=3))
-    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 1.5,
-                          after_cycle=after_cycle, log_path=log)
-    state["stall"].join()
-    s = r.summary()
+    # A stall of the gateway's own loop (the host, in a loaded test run) latches first and
+    # leaves nothing to name: that case is fault_cause's other branch, tested on its own
+    # (test_a_timeout_that_a_drive_stall_covers_is_named_as_such). Try again then, at most three times.
+    for _attempt in range(3):
+        state.clear()
+        state["k"] = 0
+        r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5),
+                              1.5, after_cycle=after_cycle, log_path=log)
+        if "stall" in state:
+            state["stall"].join()
+        s = r.summary()
+        if not any(e.get("cause", "").startswith("gateway loop not scheduled")
+                   for e in s["fault_events"]):
+            break
     assert r.extra["drive_in"].startswith("process")
     sample_faults = [e for e in s["fault_events"] if e["code"] in ("ENCODER_TIMEOUT",
                                                                    "E2E_COUNTER")]
