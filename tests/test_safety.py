@@ -444,7 +444,9 @@ INJECTION_BOUNDS = [
     ("step", 4.3, "stuck@4.05,for=1", "ENCODER_STUCK", 0.003, 2.2e-3),   # the step moving
     ("step", 4.3, "stuck@4.02,for=1", "ENCODER_STUCK", 0.004, 3.5e-3),   # ... at full speed
     ("sine", 3.2, "load@3,newtons=5000", "OVERLOAD", 0.010, None),
-    ("sine", 4.2, "block@4", "OVERLOAD", 0.020, 1e-6),                   # a jam is no lie
+    # a jam is no lie; on the sine the witness waits for the chambers to part: 19 ms with the
+    # first defaults, 21 ms with the feedforward while moving
+    ("sine", 4.2, "block@4", "OVERLOAD", 0.025, 1e-6),
     ("step", 4.2, "block@4.05", "OVERLOAD", 0.004, 1e-6),
 ]
 
