@@ -36,7 +36,7 @@ import os
 import threading
 import time
 from collections.abc import Callable
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -180,6 +180,35 @@ class RealtimeDemoResult(RunResult):
         return out
 
 
+def _checked_gateway(stack: ExitStack, gw_cfg: GatewayConfig, schema, gw_bus, n: int,
+                     reference: Reference | None, record: RecordSink | None,
+                     on_start: Callable[[Gateway], None] | None):
+    """The demo's gateway on ``gw_bus``, its stability checked and its record open."""
+    from eha_hil.busio import BusIO
+
+    gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
+                      reference=reference)
+    stability = gateway.check_stability()
+    _open_record(stack, record, gateway, stability, "realtime")
+    if on_start is not None:
+        on_start(gateway)
+    return gateway, stability
+
+
+@contextmanager
+def _gateway_thread(real_time: bool, record: RecordSink | None):
+    """The calling thread as the demo's gateway: no collections, SCHED_FIFO on the shared
+    core where granted; yields the grant's description. The record's writer starts here,
+    after the thread's set-up (it is not real time)."""
+    with realtime_gc(), realtime.realtime_thread(
+            "auto" if real_time else "off", RT_PRIORITY,
+            _shared_core() if real_time else None, False,
+            who="the demo's gateway") as grant:
+        if record is not None:
+            record.start_writer()
+        yield describe_grant(grant)
+
+
 def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
                       duration: float, log_path: str | Path | None = None,
                       dbc: str | Path | None = None, stop: threading.Event | None = None,
@@ -197,8 +226,6 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
     ``after_cycle(gateway)`` after each gateway cycle (the event log); ``reference`` replaces
     the configured scenario; ``on_start(gateway)`` once the stability check has passed;
     ``record`` streams the cycles to disk from a writer thread."""
-    from eha_hil.busio import BusIO
-
     require_choice("drive_in", drive_in, DRIVE_IN)
     if drive_in == "process":
         return _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, dbc,
@@ -215,25 +242,15 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         log = _start_log(stack, lambda: can.Bus(interface="virtual", channel=channel), log_path)
         gw_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
         drive_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
-        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
-                          reference=reference)
-        stability = gateway.check_stability()
-        _open_record(stack, record, gateway, stability, "realtime")
-        if on_start is not None:
-            on_start(gateway)
+        gateway, stability = _checked_gateway(stack, gw_cfg, schema, gw_bus, n, reference,
+                                              record, on_start)
         drive_clock, gw_clock = MonotonicClock(spin_s), MonotonicClock(spin_s)
         # The drive's clock starts when it is made, and its first tick catches up from there:
         # it is made last, after every slow set-up (the first plant, numba's 0.2 s; the
         # collection realtime_gc makes, 0.1 s in a big process), or it would begin that far
         # behind, with a burst of stale samples (an E2E_COUNTER fault).
         load_kernel(plant_cfg)
-        with realtime_gc(), realtime.realtime_thread(
-                "auto" if real_time else "off", RT_PRIORITY,
-                _shared_core() if real_time else None, False,
-                who="the demo's gateway") as grant:
-            gateway_priority = describe_grant(grant)
-            if record is not None:
-                record.start_writer()
+        with _gateway_thread(real_time, record) as gateway_priority:
             drive_thread = _DriveThread(
                 lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,
                                      start_time=t0, injector=_injector(faults, drive_cfg)),
@@ -271,7 +288,6 @@ def _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, db
                             spin_s, faults, real_time, after_cycle, reference, on_start,
                             record) -> RealtimeDemoResult:
     """:func:`run_realtime_demo` with the drive in a process of its own (module docstring)."""
-    from eha_hil.busio import BusIO
     from eha_hil.localbus import SocketPairBus, socket_pair
     from sim_target.process import DriveJob, DriveProcess, DriveView
 
@@ -298,21 +314,11 @@ def _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, db
                                       pure_python_plant=True),
                              drive_end)
         stack.callback(drive.kill)
-        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
-                          reference=reference)
-        stability = gateway.check_stability()
-        _open_record(stack, record, gateway, stability, "realtime")
-        if on_start is not None:
-            on_start(gateway)
+        gateway, stability = _checked_gateway(stack, gw_cfg, schema, gw_bus, n, reference,
+                                              record, on_start)
         gw_clock = MonotonicClock(spin_s)
         drive.prepared()
-        with realtime_gc(), realtime.realtime_thread(
-                "auto" if real_time else "off", RT_PRIORITY,
-                _shared_core() if real_time else None, False,
-                who="the demo's gateway") as grant:
-            gateway_priority = describe_grant(grant)
-            if record is not None:
-                record.start_writer()
+        with _gateway_thread(real_time, record) as gateway_priority:
             # The drive's clock starts when it is made (made last, as in the thread mode); the
             # gateway's deadlines half a drive period after the drive's.
             t_drive, drive_priority = drive.start()

@@ -78,14 +78,11 @@ def _stalled_once(at_s: float, for_s: float):
     return advance_to
 
 
-def test_a_stalled_drive_is_reported_as_the_cause_of_its_timeout(monkeypatch):
-    monkeypatch.setattr(DriveNode, "advance_to", _stalled_once(1.0, 0.012))
-    gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=3))
-    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 1.5,
-                          drive_in="thread")
-    s = r.summary()
-    # the 12 ms it slept, or a stall the host made before it (a busy machine): a sample fault
-    # (timeout, or the sample sequence after it) that names the drive stall, beyond the timeout
+def _assert_the_drive_stall_is_named(s: dict) -> None:
+    """A drive stopped for 12 ms, with a 3-period encoder timeout: the first sample fault
+    (timeout, or the sample sequence after it) names the drive's stall, beyond the timeout (the
+    12 ms, or a stall the host made before it on a busy machine); the drive's own figures saw
+    it; the motor was commanded to stop from the cycle the fault was detected."""
     sample_faults = [e for e in s["fault_events"] if e["code"] in ("ENCODER_TIMEOUT",
                                                                    "E2E_COUNTER")]
     assert sample_faults, s["fault_events"]
@@ -93,8 +90,16 @@ def test_a_stalled_drive_is_reported_as_the_cause_of_its_timeout(monkeypatch):
     assert float(sample_faults[0]["cause"].split()[-2]) >= 3.0
     own = s["drive"]["own_timing"]
     assert own["stalls"] >= 1 and own["longest_stall_s"] >= 0.011
-    # the motor was commanded to stop from the cycle the fault was detected
     assert s["max_abs_command_after_fault_rad_s"] == 0.0
+
+
+def test_a_stalled_drive_is_reported_as_the_cause_of_its_timeout(monkeypatch):
+    monkeypatch.setattr(DriveNode, "advance_to", _stalled_once(1.0, 0.012))
+    gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=3))
+    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 1.5,
+                          drive_in="thread")
+    s = r.summary()
+    _assert_the_drive_stall_is_named(s)
 
 
 def test_a_plant_slow_to_make_once_does_not_put_the_drive_behind(monkeypatch):
@@ -172,14 +177,7 @@ def test_the_drive_process_stopped_by_the_host_is_named_as_the_cause(tmp_path):
                    for e in s["fault_events"]):
             break
     assert r.extra["drive_in"].startswith("process")
-    sample_faults = [e for e in s["fault_events"] if e["code"] in ("ENCODER_TIMEOUT",
-                                                                   "E2E_COUNTER")]
-    assert sample_faults, s["fault_events"]
-    assert sample_faults[0]["cause"].startswith("simulated drive not scheduled for ")
-    assert float(sample_faults[0]["cause"].split()[-2]) >= 3.0
-    own = s["drive"]["own_timing"]
-    assert own["stalls"] >= 1 and own["longest_stall_s"] >= 0.011
-    assert s["max_abs_command_after_fault_rad_s"] == 0.0
+    _assert_the_drive_stall_is_named(s)
     assert s["drive"]["samples_sent"] > 1000 and s["drive"]["rx"]["accepted"]["EHA_SPEED_CMD"] > 900
     lines = log.read_text().splitlines()
     # EHA_SPEED_CMD (0x100) sent here, EHA_ENCODER (0x120) from the other process

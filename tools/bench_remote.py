@@ -94,9 +94,7 @@ def measure(frames: int, nodelay: bool) -> dict:
         proc.wait(5.0)
     got = latency[np.isfinite(latency)] * 1e6
     return {"nodelay": nodelay, "frames": frames, "received": int(got.size),
-            "one_way_us": {"p50": float(np.percentile(got, 50)),
-                           "p99": float(np.percentile(got, 99)),
-                           "p99.9": float(np.percentile(got, 99.9)), "max": float(got.max())},
+            "one_way_us": _latency_us(got),
             "over_1ms": int((got > 1000).sum()), "load_average": list(os.getloadavg())}
 
 
@@ -169,11 +167,14 @@ def round_trip(frames: int, transport: str, nodelay: bool = False) -> dict:
             server.wait(5.0)
     got = rtt[np.isfinite(rtt)] * 1e6
     return {"transport": transport, "frames": frames, "received": int(got.size),
-            "round_trip_us": {"p50": float(np.percentile(got, 50)),
-                              "p99": float(np.percentile(got, 99)),
-                              "p99.9": float(np.percentile(got, 99.9)),
-                              "max": float(got.max())},
+            "round_trip_us": _latency_us(got),
             "over_1ms": int((got > 1000).sum())}
+
+
+def _latency_us(got: np.ndarray) -> dict:
+    """p50, p99, p99.9 and max of latencies in microseconds."""
+    return {"p50": float(np.percentile(got, 50)), "p99": float(np.percentile(got, 99)),
+            "p99.9": float(np.percentile(got, 99.9)), "max": float(got.max())}
 
 
 def main() -> int:
