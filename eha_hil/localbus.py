@@ -81,15 +81,16 @@ class SocketPairBus(can.BusABC):
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         timestamp = time.time()
+        raw = pack(msg, timestamp)
         try:
-            self._sock.send(pack(msg, timestamp))
+            self._sock.send(raw)
         except BlockingIOError as err:
             raise can.CanOperationError("socket-pair bus: the peer's receive buffer is full "
                                         "(it does not read)") from err
         except OSError as err:
             raise can.CanOperationError(f"socket-pair bus: {err}") from err
         if self._mirror is not None:
-            self._mirror.send(unpack(pack(msg, timestamp), self._channel))
+            self._mirror.send(unpack(raw, self._channel))
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         try:
@@ -121,6 +122,8 @@ class SocketPairBus(can.BusABC):
             while len(out) < limit:
                 raw = recv(64)
                 if not raw:
+                    if out:   # what the peer sent before it closed: the next call raises
+                        break
                     raise can.CanOperationError("socket-pair bus: the peer closed its end")
                 out.append(unpack(raw, channel))
         except BlockingIOError:

@@ -278,7 +278,8 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
                                 missed_cycles=gateway.overruns,
                                 wall_time_s=time.perf_counter() - wall0,
                                 drive=drive_thread.drive, log=log,
-                                extra={"drive_timing": drive_cfg.timing},
+                                extra={"drive_timing": drive_cfg.timing,
+                                       "drive_in": "thread (virtual bus)"},
                                 drive_lateness=lateness, drive_priority=drive_thread.priority,
                                 gateway_priority=gateway_priority)
     return _finished(result, record)

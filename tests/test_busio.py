@@ -8,7 +8,6 @@ import pytest
 
 from eha_hil.busio import BusIO
 from eha_hil.protocol import Protocol, load_schema
-from eha_hil.protocol.codec import Frame
 
 FIELDS = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc",
           "data", "is_fd", "is_rx", "bitrate_switch", "error_state_indicator", "channel")
@@ -49,7 +48,6 @@ def test_the_direct_send_delivers_what_python_can_delivers(preserve, kind):
         got[how] = {f: getattr(rx, f) for f in FIELDS if f != "channel"}
     assert got["direct"] == got["python-can"]
     assert got["direct"]["is_rx"] is True
-    assert isinstance(msg, Frame) == (kind == "frame")
 
 
 def test_a_reader_waiting_in_recv_is_woken_by_the_direct_send():

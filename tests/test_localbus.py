@@ -69,6 +69,19 @@ def test_a_full_buffer_and_a_closed_peer_are_counted_not_raised(pair):
     assert rx.receive_failures == 1 and "closed" in rx.last_error
 
 
+def test_frames_sent_before_the_peer_closed_are_drained_first(pair):
+    """The demo drains the drive's last frames after its process ended: they arrive, the
+    close is reported by the next drain."""
+    a, b = pair
+    for i in range(3):
+        b.send(can.Message(arbitration_id=0x120, data=bytes([i]) * 8, is_extended_id=False))
+    b.shutdown()
+    io = BusIO(a)
+    got = io.drain()
+    assert [m.data[0] for m in got] == [0, 1, 2] and io.receive_failures == 0
+    assert io.drain() == [] and io.receive_failures == 1 and "closed" in io.last_error
+
+
 def test_the_mirror_sees_both_directions():
     mirror_channel = "localbus-mirror"
     with can.Bus(interface="virtual", channel=mirror_channel, preserve_timestamps=True) as m, \

@@ -20,6 +20,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from eha_hil.realtime_demo import DRIVE_IN
+
 
 def demo(*extra: str) -> dict:
     out = subprocess.run([sys.executable, "-m", "eha_hil.cli", "demo", "--json", *extra],
@@ -34,7 +36,7 @@ def main() -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--keep", type=Path, default=None, metavar="DIR",
                     help="write each run's demo --json summary into DIR")
-    ap.add_argument("--drive-in", choices=("process", "thread", "both"), default="process",
+    ap.add_argument("--drive-in", choices=(*DRIVE_IN, "both"), default="process",
                     help="where the simulated drive runs (both: alternating, run by run)")
     args = ap.parse_args()
     if args.keep is not None:
@@ -42,7 +44,7 @@ def main() -> int:
     load = list(os.getloadavg())
     lockstep = demo("--lockstep")["rms_error_m"]
     runs = []
-    modes = ["process", "thread"] if args.drive_in == "both" else [args.drive_in]
+    modes = list(DRIVE_IN) if args.drive_in == "both" else [args.drive_in]
     for i, mode in ((i, m) for i in range(args.runs) for m in modes):
         s = demo("--drive-in", mode)
         if args.keep is not None:

@@ -171,8 +171,10 @@ def round_trip(frames: int, transport: str, nodelay: bool = False) -> dict:
             "over_1ms": int((got > 1000).sum())}
 
 
-def _latency_us(got: np.ndarray) -> dict:
-    """p50, p99, p99.9 and max of latencies in microseconds."""
+def _latency_us(got: np.ndarray) -> dict | None:
+    """p50, p99, p99.9 and max of latencies in microseconds (None: nothing came)."""
+    if got.size == 0:
+        return None
     return {"p50": float(np.percentile(got, 50)), "p99": float(np.percentile(got, 99)),
             "p99.9": float(np.percentile(got, 99.9)), "max": float(got.max())}
 
@@ -193,19 +195,22 @@ def main() -> int:
     if args.json:
         print(json.dumps(r, indent=2))
         return 0
-    q = r["remote_one_way"]["one_way_us"]
     print(f"python-can-remote, TCP_NODELAY {'on' if args.nodelay else 'off'}, one way "
-          f"(load average {load[0]:.2f}): p50 {q['p50']:.0f} us, p99 {q['p99']:.0f} us, "
-          f"p99.9 {q['p99.9']:.0f} us, max {q['max']:.0f} us; "
+          f"(load average {load[0]:.2f}): {_described(r['remote_one_way']['one_way_us'])}; "
           f"{r['remote_one_way']['over_1ms']} of {args.frames} over 1 ms")
     for key, name in (("remote_round_trip", "python-can-remote"),
                       ("socketpair_round_trip", "socket pair (eha_hil.localbus)")):
         x = r[key]
-        q = x["round_trip_us"]
-        print(f"{name}, round trip: {x['received']}/{x['frames']} back, p50 {q['p50']:.0f} us, "
-              f"p99 {q['p99']:.0f} us, p99.9 {q['p99.9']:.0f} us, max {q['max']:.0f} us; "
-              f"{x['over_1ms']} over 1 ms")
+        print(f"{name}, round trip: {x['received']}/{x['frames']} back, "
+              f"{_described(x['round_trip_us'])}; {x['over_1ms']} over 1 ms")
     return 0
+
+
+def _described(q: dict | None) -> str:
+    if q is None:
+        return "nothing came back"
+    return (f"p50 {q['p50']:.0f} us, p99 {q['p99']:.0f} us, p99.9 {q['p99.9']:.0f} us, "
+            f"max {q['max']:.0f} us")
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ import threading
 
 from eha_hil.eventlog import EventLog
 from eha_hil.gateway import GatewayConfig
+from eha_hil.realtime_demo import DRIVE_IN
 from eha_hil.runner import RunResult, run_lockstep, run_realtime_demo
 from eha_hil.settings import load_settings
 from sim_target import faults as fault_injection
@@ -67,7 +68,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="real time: keep both threads at normal priority (by default they run "
                         "SCHED_FIFO where the kernel grants it, as the drive's own processor "
                         "and a drive PC would)")
-    p.add_argument("--drive-in", choices=("process", "thread"), default="process",
+    p.add_argument("--drive-in", choices=DRIVE_IN, default="process",
                    help="real time: the simulated drive in a process of its own over a "
                         "socket-pair bus (default: it never waits for the gateway's "
                         "interpreter lock), or in a thread beside the gateway on the virtual bus")
