@@ -61,6 +61,8 @@ _START, _WAIT_FEEDBACK, _ARMING, _RUNNING, _FAULT, _STOPPED = (
     GatewayState.FAULT, GatewayState.STOPPED)
 _CONTROLLING = (_ARMING, _RUNNING)
 _NO_FAULT = FaultCode.NONE
+# DriveState by its signal value: a lookup per status frame (the decode refuses any other value)
+_DRIVE_STATES = {s.value: s for s in DriveState}
 
 
 @dataclass(frozen=True)
@@ -441,7 +443,7 @@ class Gateway:
 
     def _on_drive_status(self, t: float, got: Received, bus_now: float) -> None:
         values = got.values
-        self.drive_state = DriveState(int(values["DriveState"]))
+        self.drive_state = _DRIVE_STATES[int(values["DriveState"])]
         # taken when its bus timestamp says, on the gateway's clock (the witness's time_resolution)
         self.supervisor.drive_status(t, values, self._controlling, t - (bus_now - got.timestamp))
 

@@ -53,8 +53,9 @@ relief valve takes it, and a piston held that hard is a mechanical overload, not
 paper's plant has neither cavitation nor valves).
 
 Cost: one closed-form speed-loop step per command span between two status frames and a few
-dozen float operations, once per status frame (not per cycle): 2.4 us a verdict, 0.15 us while
-the reading moves.
+dozen float operations, once per status frame, and only while the reading is frozen (a frame
+taken while it moves only marks its instant, :meth:`PressureWitness.moving`). What the status
+frame and the witness cost the cycle: ``python tools/status_cost.py``.
 
 Measured (1 ms status, realistic plant, ``tests/test_safety.py``, ``tools/supervisor_margin.py``):
 the stuck reading on the sine at 4 s is decided 8 ms after it froze (0.5 mm of true travel to
@@ -135,6 +136,13 @@ class PressureWitness:
         self._frames.clear()
         self.decided = None
         self._seen = -math.inf
+
+    def moving(self, t: float) -> None:
+        """A status frame taken at ``t`` while the reading moves: no span, no verdict (what
+        :meth:`status` does then, without its work)."""
+        self._seen = t
+        self._frames.clear()
+        self.decided = None
 
     def commit(self, t: float, u: float) -> None:
         """The command sent at deadline ``t``: it acts from ``t + delay``."""

@@ -370,7 +370,8 @@ class Supervisor:
         # The reading's own repeats, every valid sample (the model check counts only the ones
         # it trusts): the witness's frozen reading, held since the instant of its first sample.
         self._still_at, self._still_since = math.nan, math.inf
-        self._status: list[tuple[float, dict]] = []   # drive status frames awaiting a sample
+        # drive status frames awaiting a sample; without samples for a while the newest matter
+        self._status: deque[tuple[float, dict]] = deque(maxlen=8)
         self._rejected_at = -math.inf    # the last cycle with a rejected frame
         self._tracking_over_since: float | None = None
         self._saturated_since: float | None = None
@@ -454,8 +455,6 @@ class Supervisor:
         if self.cfg.pressure_witness and self.model_check.active:
             # decided once a sample taken at or after it says whether the reading held
             self._status.append((t if t_taken is None else t_taken, values))
-            if len(self._status) > 8:          # no samples for a while: the newest matter
-                del self._status[0]
 
     def _witness(self, t: float, t_sample: float) -> None:
         """The status frames taken by ``t_sample`` before the pressure witness."""
@@ -465,7 +464,10 @@ class Supervisor:
             self.witness.reset()
             return
         while pending and pending[0][0] <= t_sample + 1e-9:
-            taken, values = pending.pop(0)
+            taken, values = pending.popleft()
+            if taken < self._still_since:
+                self.witness.moving(taken)
+                continue
             v = self.witness.status(taken, float(values["PressureA"]),
                                     float(values["PressureB"]), float(values["MotorSpeed"]),
                                     self._still_at, self._still_since,
@@ -549,16 +551,16 @@ class Supervisor:
         held = self.witness.held() if code == FaultCode.ENCODER_STUCK else None
         if held is not None:
             # The reading is held and so is the piston: the oil shows it pushed against.
-            how = (f"chamber {held.chamber} at the relief valves" if math.isnan(held.statistic)
-                   else f"chamber {held.chamber} compressed {held.compression * 1e3:.3f} of the "
-                        f"{held.displacement * 1e3:.3f} mm the pump displaced")
+            how = (f"chamber {held.chamber} compressed {held.compression * 1e3:.3f} of the "
+                   f"{held.displacement * 1e3:.3f} mm the pump displaced")
             code, detail = FaultCode.OVERLOAD, f"piston held against the pump ({how}): {detail}"
         self.trip(code, t, detail)
 
     def commit(self, t: float, command: float) -> None:
         """The command sent at deadline ``t`` (zero when disabled), for the models."""
         self.model_check.commit(t, command)
-        self.witness.commit(t, command)
+        if self.cfg.pressure_witness:
+            self.witness.commit(t, command)
 
     # -- control -------------------------------------------------------------------------------
     def estimates(self, t: float, est: tuple | None) -> bool:
