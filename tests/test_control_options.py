@@ -12,7 +12,8 @@ from eha_hil.control.backstepping import ESOBacksteppingController
 from eha_hil.control.discretise import zoh_delayed
 from eha_hil.control.eso import DiscreteESO
 from eha_hil.control.friction import FrictionFeedforward
-from eha_hil.control.gains import MOVING_DEADBAND_SLOPE, PRESETS, GainPreset, design_for_rate
+from eha_hil.control.gains import (MOVING_DEADBAND_SLOPE, PLUS_FLOW_FEEDFORWARD, PRESETS,
+                                   GainPreset, design_for_rate)
 from eha_hil.control.limits import UNLIMITED
 from eha_hil.control.references import RefSample, Sine
 from eha_hil.metrics import command_hf_rms, position_peak_to_peak
@@ -293,9 +294,9 @@ def test_flow_feedforward_takes_the_piston_speed_out_of_the_disturbance():
     third = dict(k_moving=None, kd2_moving=None, friction=None)
     runs = [_with_preset(_variant(name, **third, flow_feedforward=ff), scenario="sine",
                          duration=3.5)[0]
-            for name, ff in (("no-flow", 0.0), ("flow", 7.94226e-5 / 8.43521e-8))]
+            for name, ff in (("no-flow", 0.0), ("flow", PLUS_FLOW_FEEDFORWARD))]
     (rms_b, _), (rms_f, _) = runs[0].tracking(), runs[1].tracking()
-    assert rms_f < 0.55 * rms_b                      # 11.4 -> 4.9 um over 10 s
+    assert rms_f < 0.55 * rms_b     # (10 s, docs/control-quality.md: 11.4 -> 4.9 um)
     late = runs[0].t >= 1.0
     d_b, d_f = (np.sqrt(np.mean(r.xhat[late, 3] ** 2)) for r in runs)
     assert d_f < 0.5 * d_b        # the ESO no longer carries the flow as its disturbance
