@@ -278,6 +278,7 @@ class Gateway:
         self.overruns = 0
         self._sequence = SampleSequence(self.ts, cfg.arming.feedback_samples)
         self._encoder_id = protocol.encoder.frame_id
+        self._status_id = protocol.drive_status.frame_id
         self._max_sample_age = (cfg.safety.encoder_timeout_periods + 1) * self.ts
         self._t_arm: float | None = None
         self._reference = None
@@ -390,7 +391,9 @@ class Gateway:
         for msg in self.io.drain():
             got = self.receiver.classify(msg)
             if isinstance(got, Rejection):
-                self.supervisor.rejected(got, t, msg.arbitration_id == self._encoder_id)
+                frame_id = msg.arbitration_id
+                self.supervisor.rejected(got, t, frame_id == self._encoder_id,
+                                         status=frame_id == self._status_id)
             elif got is None:
                 continue
             elif got.name == "EHA_ENCODER":

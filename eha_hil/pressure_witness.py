@@ -41,7 +41,10 @@ three terms: the statistic is the shortfall over them, > 1 trips; <= 0, the oil 
 piston held. The span is one status period, between two frames of the frozen reading that came
 a period apart, to a tenth of it, their alive counters one apart (a lost, late or replayed status
 frame restarts it). A replay whose counter happens to pass the receiver's E2E window arrives in
-the period of a genuine frame: two frames in one period are neither evidence nor a start.
+the period of a genuine frame: two frames in one period are neither evidence nor a start, and
+the genuine frame after it is rejected as a repeat, which takes every frame not yet decided
+with it (:meth:`eha_hil.supervisor.Supervisor.rejected`; a rejected frame of another message
+leaves the witness alone).
 
 Where it does not decide
 ------------------------

@@ -372,7 +372,6 @@ class Supervisor:
         self._still_at, self._still_since = math.nan, math.inf
         # drive status frames awaiting a sample; without samples for a while the newest matter
         self._status: deque[tuple[float, dict]] = deque(maxlen=8)
-        self._rejected_at = -math.inf    # the last cycle with a rejected frame
         self._tracking_over_since: float | None = None
         self._saturated_since: float | None = None
         self._estimate_over_since: float | None = None
@@ -405,10 +404,13 @@ class Supervisor:
         self._status_missing = None
 
     # -- frames --------------------------------------------------------------------------------
-    def rejected(self, reason: Rejection, t: float, encoder: bool) -> None:
-        # A cycle with a rejected frame gives the witness nothing: a replayed status frame
-        # whose counter passed E2E has the genuine one after it rejected.
-        self._rejected_at = t
+    def rejected(self, reason: Rejection, t: float, encoder: bool, status: bool = False) -> None:
+        if status:
+            # A rejected status frame takes the witness's pending frames with it: a replayed
+            # status whose counter passed E2E has the genuine one after it rejected, and which
+            # of the two came first is not known.
+            self._status.clear()
+            self.witness.reset()
         code = REJECTION_FAULT.get(reason)
         if encoder:
             self.encoder_rejections[code or FaultCode.ENCODER_TIMEOUT] += 1
@@ -459,10 +461,6 @@ class Supervisor:
     def _witness(self, t: float, t_sample: float) -> None:
         """The status frames taken by ``t_sample`` before the pressure witness."""
         pending = self._status
-        if self._rejected_at == t:
-            pending.clear()
-            self.witness.reset()
-            return
         while pending and pending[0][0] <= t_sample + 1e-9:
             taken, values = pending.popleft()
             if taken < self._still_since:

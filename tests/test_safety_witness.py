@@ -1,12 +1,14 @@
 """The pressure witness (eha_hil.pressure_witness): its bound against numbers, its verdicts on
 frames whose physics is known, and the gateway's use of it (lock-step)."""
 
+import can
 import pytest
 
 from eha_hil.config import ConfigError
 from eha_hil.gateway import GatewayConfig, SafetyConfig
 from eha_hil.model import PlantConfig
 from eha_hil.pressure_witness import PressureWitness, witness_bound
+from eha_hil.protocol import Rejection
 from eha_hil.runner import run_lockstep
 from eha_hil.states import FaultCode
 from sim_target.faults import parse_fault
@@ -179,3 +181,75 @@ def test_witness_settings_are_refused_out_of_range(bad):
     with pytest.raises(ConfigError) as err:
         SafetyConfig(**bad)
     assert err.value.field.startswith("safety.")
+
+
+def _drain_hook(edit):
+    """An ``on_cycle`` hook that passes every cycle's drained frames through ``edit(k, frames,
+    gateway)`` (k: the drain's count, from 1) before the gateway classifies them."""
+    def hook(k, gateway, drive):
+        if k != 0:
+            return
+        drain, calls = gateway.io.drain, [0]
+
+        def edited():
+            calls[0] += 1
+            return edit(calls[0], drain(), gateway)
+        gateway.io.drain = edited
+    return hook
+
+
+@pytest.mark.parametrize("scenario, cycle", [("sine", 1005), ("step", 1120)])
+def test_a_replayed_status_in_a_cycle_without_a_sample_is_not_evidence(scenario, cycle):
+    """A status frame 16 periods old, replayed just before the genuine one: its 4-bit alive
+    counter is the next one, so it passes E2E and the genuine frame is rejected as a repeat.
+    The cycle's encoder frame is lost. The reading is legitimately frozen there (the sine's
+    turning point, the step's settling), so the replay's old pressures, paired with the last
+    frame, would show a compression the piston never made: a false ENCODER_STUCK (it was,
+    when the witness forgot only the frames of a cycle with a sample)."""
+    sent = []
+
+    def replay(k, frames, gateway):
+        sid, eid = gateway.protocol.drive_status.frame_id, gateway.protocol.encoder.frame_id
+        out = []
+        for f in frames:
+            if f.arbitration_id == sid:
+                if k == cycle:
+                    old = sent[-16]
+                    old.timestamp = f.timestamp
+                    out.append(old)
+                sent.append(f)
+            if k == cycle and f.arbitration_id == eid:
+                continue
+            out.append(f)
+        return out
+
+    r = run_lockstep(GatewayConfig(scenario=scenario), PlantConfig.preset("realistic"),
+                     DriveConfig(), cycle / 1000 + 0.1, on_cycle=_drain_hook(replay))
+    rejected = r.gateway.receiver.rejected
+    assert dict(rejected) == {("EHA_DRIVE_STATUS", Rejection.E2E_REPEAT): 1}
+    assert r.gateway.fault_events == []
+
+
+def test_bad_frames_of_another_message_do_not_blind_the_witness():
+    """A malformed EHA_RESET_REQ in every cycle (the bad-frame limit raised, so that they do not
+    trip by themselves): the stuck reading on the sine is still the witness's to name, as fast
+    as on a clean bus. When any rejected frame reset it, the model check named it after 21 ms
+    and 2.0 mm of true travel."""
+    def foreign(k, frames, gateway):
+        rid = gateway.protocol.codecs["EHA_RESET_REQ"].frame_id
+        if frames:
+            frames.insert(0, can.Message(arbitration_id=rid, is_extended_id=False, data=b"\x01",
+                                         timestamp=frames[0].timestamp))
+        return frames
+
+    gw = GatewayConfig(safety=SafetyConfig(bad_frame_limit=10**9))
+    r = run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), 4.1,
+                     faults=[parse_fault("stuck@4")], on_cycle=_drain_hook(foreign))
+    assert r.gateway.receiver.rejected[("EHA_RESET_REQ", Rejection.WRONG_DLC)] == 4100
+    summary = r.summary()
+    (rep,) = summary["injections"]
+    first = summary["fault_events"][0]
+    assert first["code"] == "ENCODER_STUCK" and "pressure witness" in first["detail"]
+    assert rep["detected_after_s"] <= 0.003 + 1e-9
+    assert rep["true_travel_m"] <= 0.3e-3
+    assert summary["max_abs_command_after_fault_rad_s"] == 0.0
