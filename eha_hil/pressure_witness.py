@@ -28,7 +28,9 @@ Nothing is tuned; the terms are the design's numbers:
   x0.5 to x1.5): a piston held to ``x_m`` in oil of ``s*beta`` shows ``C = s*(D - x)``, so in the
   direction of ``D``: ``C >= (1 - tol)*(|D| - x_m)`` (``(1 + tol)*(|D| - x_m)`` below ``x_m``);
 - the pressure signal's resolution ``q_p`` (20 kPa on ``EHA_DRIVE_STATUS``): two readings, each
-  within half a step, make ``dP`` known to ``q_p``: ``V*q_p/(beta*A)`` in C (1.7 um in chamber A);
+  within half a step, make ``dP`` known to ``q_p``: ``V*q_p/(beta*A)`` in C, with the chamber's
+  volume at the frozen reading (1.7 um in chamber A at mid-stroke, 0.6 to 2.8 um over the
+  stroke);
 - the drive's speed loop against the nominal one: where the model's speed at the second frame
   differs from the speed the drive reports by ``dw``, the angle is off by at most ``dw*h`` over
   the span ``h`` (exactly that for a lag of ``tau_w`` behind a speed source, over ``tau_w``);
@@ -85,18 +87,27 @@ class WitnessBound(NamedTuple):
 
     tolerance: float        # bulk modulus known to +-tolerance
     motion: float           # x_m: what the piston may move while the reading stays frozen
-    quantum_a: float        # pressure resolution in C, chamber A delivering
+    quantum_a: float        # pressure resolution in C, chamber A delivering (at the bound's y)
     quantum_b: float        # ... chamber B delivering
+
+
+def pressure_quantum(plant: PlantConfig, volume: float, area: float,
+                     pressure_resolution: float = PRESSURE_RESOLUTION_PA) -> float:
+    """The status frame's pressure step as piston travel in a chamber of ``volume`` behind
+    ``area``: ``V*q_p/(beta*A)``."""
+    return volume * pressure_resolution / (plant.beta * area)
 
 
 def witness_bound(plant: PlantConfig, *, count: float, noise: float, k_sigma: float,
                   tolerance: float, pressure_resolution: float = PRESSURE_RESOLUTION_PA,
                   y: float = 0.0) -> WitnessBound:
-    """The bound's terms at position ``y`` (the chamber volumes)."""
-    va, vb = plant.VA0 + plant.SA * y, plant.VB0 - plant.SB * y
+    """The bound's terms at position ``y`` (the chamber volumes); the witness itself takes the
+    pressure quantum at the frozen reading's position."""
     return WitnessBound(tolerance, 3.0 * count + 2.0 * k_sigma * noise,
-                        va * pressure_resolution / (plant.beta * plant.SA),
-                        vb * pressure_resolution / (plant.beta * plant.SB))
+                        pressure_quantum(plant, plant.VA0 + plant.SA * y, plant.SA,
+                                         pressure_resolution),
+                        pressure_quantum(plant, plant.VB0 - plant.SB * y, plant.SB,
+                                         pressure_resolution))
 
 
 class Frame(NamedTuple):
@@ -203,12 +214,12 @@ class PressureWitness:
         if pa - pb > self._separation and prev.pa - prev.pb > self._separation:
             if pa >= self._relief or prev.pa >= self._relief:
                 return None
-            chamber, area, volume, quantum = "A", c.SA, c.VA0 + c.SA * y, b.quantum_a
+            chamber, area, volume = "A", c.SA, c.VA0 + c.SA * y
             d, dp = (pumped - prev.pumped) / area, pa - prev.pa
         elif pb - pa > self._separation and prev.pb - prev.pa > self._separation:
             if pb >= self._relief or prev.pb >= self._relief:
                 return None
-            chamber, area, volume, quantum = "B", c.SB, c.VB0 - c.SB * y, b.quantum_b
+            chamber, area, volume = "B", c.SB, c.VB0 - c.SB * y
             d, dp = -(pumped - prev.pumped) / area, pb - prev.pb
         else:
             return None         # the chambers too close: the check valves share the flow
@@ -220,7 +231,7 @@ class PressureWitness:
         speed = c.Dp * (slip + self.time_resolution * (abs(prev.wm) + abs(wm))) / area
         excess = abs(d) - b.motion
         floor = (1.0 - b.tolerance if excess >= 0.0 else 1.0 + b.tolerance) * excess
-        stat = (floor - compression) / (quantum + speed)
+        stat = (floor - compression) / (pressure_quantum(c, volume, area) + speed)
         verdict = self.decided = Verdict(stat, abs(d), compression, chamber)
         if stat > self.peak:
             self.peak = stat

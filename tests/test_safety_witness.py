@@ -92,6 +92,25 @@ def test_a_frozen_reading_on_a_moving_piston_is_stuck():
     assert v.statistic > 25.0 and most.held() is None
 
 
+@pytest.mark.parametrize("y", [-0.09, 0.09])
+def test_the_pressure_quantum_is_the_chamber_s_at_the_frozen_reading(y):
+    """The same shortfall of compression, with the reading frozen near an end of the stroke:
+    the 20 kPa step is piston travel in chamber A's volume there (0.40x / 1.60x mid-stroke's),
+    so the statistic is the mid-stroke one scaled by the inverse."""
+    c = NOMINAL
+    frames = _frames(1.0, 0.9 * c.Dp * 150.0 / c.SA)
+    mid, end = _witness(), _witness()
+    at_mid = [mid.status(t, pa, pb, w, 0.0, -1.0, k) for k, (t, pa, pb, w) in enumerate(frames)]
+    at_end = [end.status(t, pa, pb, w, y, -1.0, k) for k, (t, pa, pb, w) in enumerate(frames)]
+    scale = (c.VA0 + c.SA * y) / c.VA0
+    assert at_end[-1].displacement == at_mid[-1].displacement
+    assert at_end[-1].compression == pytest.approx(scale * at_mid[-1].compression, rel=1e-12)
+    quantum = (c.VA0 + c.SA * y) * 2e4 / (c.beta * c.SA)
+    floor = 0.5 * (at_end[-1].displacement - 23e-6)
+    assert at_end[-1].statistic == pytest.approx((floor - at_end[-1].compression) / quantum,
+                                                 rel=1e-9)
+
+
 def test_no_verdict_where_the_valves_take_the_flow_or_the_frames_do_not_fit():
     wit = _witness()
     # chambers within 5 cv_band: the check valves share the flow
