@@ -15,23 +15,28 @@ side by side in the same run, and the machine's load at the start is part of the
   (:func:`~eha_hil.scheduler.run_fixed_rate` with the clock settings ``run`` uses: 1 ns timer
   slack, 0.1 ms time slice), ``ours_rt`` (the same under SCHED_FIFO, pinned to the last core,
   spinning the last ``RT_SPIN_S``; null where the kernel refuses SCHED_FIFO), taking turns in
-  slices of ``SLICE_S`` so that all three see the same load (:func:`lateness`).
+  slices of ``SLICE_S`` so that all three see the same load (:func:`lateness`). ``ours`` and
+  ``ours_rt`` hold the CPU latency request ``run`` holds (:mod:`eha_hil.cpu_latency`) in their
+  slices, the others run with it released; ``host`` and ``host_held`` probe the host's own
+  stalls without and with it.
 - ``lockstep_x_realtime``, ``simulate_x_realtime``: simulated seconds per wall second.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import statistics
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import numpy as np
 
 from eha_hil import realtime
 from eha_hil.clock import MonotonicClock
+from eha_hil.cpu_latency import MAX_US, NO_REQUEST, held, in_force_us
 from eha_hil.gateway import GatewayConfig
 from eha_hil.scheduler import run_fixed_rate, short_slice, time_slice_ns, timer_slack_ns
 
@@ -42,6 +47,9 @@ SLICE_S = 0.25           # the lateness loops take turns in slices this long (a 
 #                          probe spinning this long stays clear of the kernel's RT throttling)
 PROBE_GAP_S = 20e-6      # the host probe's resolution: gaps shorter than this are not stalls
 PERCENTILES = (50, 90, 95, 99)
+# the loops that hold the CPU latency request in their slices, as run does; the others (naive:
+# what most people write) run with it released
+HOLD_CPU_LATENCY = ("ours", "ours_rt", "host_held")
 
 
 def machine() -> dict:
@@ -53,9 +61,15 @@ def machine() -> dict:
         load = list(os.getloadavg())
     except OSError:
         load = None
+    try:
+        with open("/sys/devices/system/cpu/cpuidle/current_driver") as fh:
+            cpuidle = fh.read().strip()
+    except OSError:
+        cpuidle = None
     return {"cores": os.cpu_count(), "cores_usable": usable, "load_average_at_start": load,
             "python": platform.python_version(), "implementation": platform.python_implementation(),
-            "platform": platform.platform(), "timer_slack_ns_default": timer_slack_ns()}
+            "platform": platform.platform(), "timer_slack_ns_default": timer_slack_ns(),
+            "cpuidle_driver": cpuidle, "cpu_latency_in_force_us_at_start": in_force_us()}
 
 
 def _us(x: np.ndarray, percentiles=(50, 99)) -> dict:
@@ -298,27 +312,34 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
 
     cpu = {"ours_spin": 0.0}
     got: dict[str, list[np.ndarray]] = {"naive": [], "ours": [], "ours_rt": [],
-                                        "ours_spin": [], "host": []}
+                                        "ours_spin": [], "host": [], "host_held": []}
+    requests = {name: _RequestLog(name in HOLD_CPU_LATENCY, gw_cfg.timing.cpu_latency_us)
+                for name in got}
     how, order = "", list(got)
     for i, k in enumerate(sizes):
         for name in order[i % len(order):] + order[:i % len(order)]:
-            if name == "naive":
-                got[name].append(_in_thread(lambda: naive(k)))
-            elif name == "ours":
-                got[name].append(_in_thread(lambda: ours(k)))
-            elif name == "ours_spin":
-                got[name].append(_in_thread(lambda: ours_spin(k)))
-            elif name == "host":
-                got[name].append((_in_thread(lambda: host(k)), k * period))
-            elif i == 0 or got["ours_rt"]:           # once refused, not asked again
-                late, how = _in_thread(lambda: ours_rt(k))
-                if late is not None:
-                    got[name].append(late)
-    host_slices = got.pop("host")
+            if name == "ours_rt" and i > 0 and not got["ours_rt"]:
+                continue                             # once refused, not asked again
+            with requests[name].slice():
+                if name == "naive":
+                    got[name].append(_in_thread(lambda: naive(k)))
+                elif name == "ours":
+                    got[name].append(_in_thread(lambda: ours(k)))
+                elif name == "ours_spin":
+                    got[name].append(_in_thread(lambda: ours_spin(k)))
+                elif name in ("host", "host_held"):
+                    got[name].append((_in_thread(lambda: host(k)), k * period))
+                else:
+                    late, how = _in_thread(lambda: ours_rt(k))
+                    if late is not None:
+                        got[name].append(late)
+    host_slices = {name: got.pop(name) for name in ("host", "host_held")}
     out = {name: _late_figures(np.concatenate(v), period) if v else None
            for name, v in got.items()}
     out["ours_spin"]["cpu_share_pct"] = 100.0 * cpu["ours_spin"] / (n * period)
-    out["host"] = host_figures(host_slices, period, _probe_core())
+    for name, slices_of in host_slices.items():
+        out[name] = host_figures(slices_of, period, _probe_core())
+    out["cpu_latency"] = {name: log.figures() for name, log in requests.items()}
     out["settings"] = {"rate_hz": gw_cfg.timing.rate_hz, "seconds_each": seconds,
                        "slices_each": slices, "slice_s": seconds / slices,
                        "ours_spin_s": spin, "ours_timer_slack_ns": 1,
@@ -326,6 +347,35 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
                        "ours_spin": f"ours at normal priority, spinning the last "
                                     f"{SPIN_PROBE_S * 1e6:.0f} us before each deadline"}
     return out
+
+
+class _RequestLog:
+    """The CPU latency request of one loop's slices: held (``eha_hil.cpu_latency.held``, as
+    ``run`` holds it) or released, and the value in force (system-wide: another process's
+    request shows too) read at the start and the end of each slice."""
+
+    def __init__(self, hold: bool, us: int):
+        self.us = us if hold else NO_REQUEST
+        self.slices = self.granted = 0
+        self.in_force: set[int | None] = set()
+        self.refused = ""
+
+    @contextlib.contextmanager
+    def slice(self) -> Iterator[None]:
+        with held(self.us) as grant:
+            self.slices += 1
+            self.granted += grant.granted
+            self.refused = self.refused or grant.refused
+            self.in_force.add(grant.in_force_us)
+            yield
+            self.in_force.add(in_force_us())
+
+    def figures(self) -> dict:
+        return {"held": self.us != NO_REQUEST,
+                "requested_us": None if self.us == NO_REQUEST else self.us,
+                "granted_slices": self.granted, "slices": self.slices,
+                "in_force_us": sorted(self.in_force, key=lambda v: (v is None, v)),
+                "refused": self.refused or None}
 
 
 def host_figures(slices: list[tuple[np.ndarray, float]], period: float, how: str) -> dict:
@@ -427,7 +477,13 @@ ABOUT = {
                    "deadline ours skipped counts as late as the wake-up; "
                    "the loops take turns in slices (settings.slices_each), so that each sees "
                    "the same load; beyond_period_pct: deadlines more than a period late; "
-                   "host: the stalls of a thread that never sleeps (normal priority, the "
+                   "cpu_latency: per loop, whether its slices held the PM QoS CPU latency "
+                   "request run holds ([timing] cpu_latency_us on /dev/cpu_dma_latency: ours, "
+                   "ours_rt and host_held do, naive, ours_spin and host run with it "
+                   "released), in how many slices the kernel granted it, and the values in "
+                   "force at the start and end of its slices (system-wide, any process's: "
+                   "2000000000 = no request in force); "
+                   "host, host_held: the stalls of a thread that never sleeps (normal priority, the "
                    "core of ours_rt), in the same turns: gaps per second, those the virtual "
                    "CPU was away (charged to the thread: the hypervisor's, not the guest's "
                    "scheduler's) and their share of gap time, and floor_us, the lateness the "
@@ -467,6 +523,22 @@ def run_bench(gw_cfg: GatewayConfig, quick: bool, progress: Callable[[str], None
     out["ratios"] = ratios(out)
     out["about"] = ABOUT
     return out
+
+
+def _request_line(requests: dict) -> str:
+    """Who held the CPU latency request and what was in force in each loop's slices."""
+    def value(v):
+        return "?" if v is None else "none" if v >= MAX_US else f"{v}"
+
+    held_by = [k for k, v in requests.items() if v["held"]]
+    first = requests[held_by[0]] if held_by else None
+    head = ("held by none" if first is None else
+            f"{first['requested_us']} us held by {', '.join(held_by)}, granted in "
+            f"{sum(requests[k]['granted_slices'] for k in held_by)} of "
+            f"{sum(requests[k]['slices'] for k in held_by)} slices"
+            + (f": {first['refused']}" if first["refused"] else ""))
+    return head + "; in force (us): " + ", ".join(
+        f"{k} {'/'.join(map(value, v['in_force_us']))}" for k, v in requests.items())
 
 
 def ratios(r: dict) -> dict:
@@ -513,19 +585,26 @@ def report(r: dict) -> str:
         lines.append(f"    {k:9s}" + ("null: " + lat["settings"]["ours_rt"] if v is None else
                                        " ".join(f"{v[f'p{p}']:8.1f}" for p in PERCENTILES)
                                        + f" {v['max']:8.1f} {v['beyond_period_pct']:6.2f} %"))
-    h = lat["host"]
-    f = h["floor_us"]
+    for name in ("host", "host_held"):
+        f = lat[name]["floor_us"]
+        lines.append(f"    {name:9s}" + " ".join(f"{f[f'p{p}']:8.1f}" for p in PERCENTILES)
+                     + f" {f['max']:8.1f} {f['beyond_period_pct']:6.2f} %   (the floor its "
+                       f"stalls leave)")
     lines += [
-        f"    {'host':9s}" + " ".join(f"{f[f'p{p}']:8.1f}" for p in PERCENTILES)
-        + f" {f['max']:8.1f} {f['beyond_period_pct']:6.2f} %   (the floor its stalls leave)",
         f"  ours_rt: {lat['settings']['ours_rt']}; ours_spin: "
         f"{lat['ours_spin']['cpu_share_pct']:.0f} % of a core",
-        f"  host ({h['policy']}): {h['gaps_over_100us_per_s']:.1f} gaps > 100 us and "
-        f"{h['gaps_over_period_per_s']:.1f} > a period per second, longest "
-        f"{h['longest_gap_us']:.0f} us; the virtual CPU away in "
-        f"{h['host_share_of_gap_time_pct']:.0f} % of the gap time "
-        f"({h['host_gaps_over_period_per_s']:.1f} gaps > a period per second, longest "
-        f"{h['longest_host_gap_us']:.0f} us)",
+        "  CPU latency request (" + _request_line(lat["cpu_latency"]) + ")",
+    ]
+    for name in ("host", "host_held"):
+        h = lat[name]
+        lines.append(
+            f"  {name} ({h['policy']}): {h['gaps_over_100us_per_s']:.1f} gaps > 100 us and "
+            f"{h['gaps_over_period_per_s']:.1f} > a period per second, longest "
+            f"{h['longest_gap_us']:.0f} us; the virtual CPU away in "
+            f"{h['host_share_of_gap_time_pct']:.0f} % of the gap time "
+            f"({h['host_gaps_over_period_per_s']:.1f} gaps > a period per second, longest "
+            f"{h['longest_host_gap_us']:.0f} us)")
+    lines += [
         "  ours/naive at p90 / p95 / p99 = " + " / ".join(
             f"{q[f'lateness_p{p}_ours_over_naive']:.2f}" for p in PERCENTILES[1:])
         + ("" if q["lateness_p99_ours_rt_over_naive"] is None else

@@ -42,6 +42,7 @@ from eha_hil.control.references import (SCENARIOS, Blended, JerkLimits, RefSampl
 from eha_hil.control.stability import StabilityReport, hydraulic_plant
 from eha_hil.protocol import FrameReceiver, Protocol, Received, Rejection
 from eha_hil.model import PlantConfig, linearise
+from eha_hil.cpu_latency import check_cpu_latency_us
 from eha_hil.realtime import REALTIME_MODES
 from eha_hil.recorder import CycleRecorder
 from eha_hil.states import CONTROLLER_IDS, DriveState, FaultCode, GatewayState
@@ -89,9 +90,14 @@ class TimingConfig:
     priority: int = 50
     cpu: int | None = None
     lock_memory: bool = True
+    # PM QoS CPU-latency request held while the loop runs (eha_hil.cpu_latency): 0 keeps idle
+    # cores polling, so a sleeping loop wakes without an idle state's exit latency; the cost is
+    # every idle core busy (power, heat; host CPU on a VM). -1: no request.
+    cpu_latency_us: int = 0
 
     def __post_init__(self) -> None:
         require_positive("timing.rate_hz", self.rate_hz)
+        check_cpu_latency_us("timing.cpu_latency_us", self.cpu_latency_us)
         require_non_negative("timing.spin_s", self.spin_s)
         require_choice("timing.drive_timing", self.drive_timing, ("free", "sync"))
         if self.rate_hz > 10_000:

@@ -3,7 +3,8 @@
 Used by ``eha-hil check-config`` (and so by the unit's ``ExecStartPre=``): the keys and values of
 the file (each with its dotted key), the DBC and its value tables, the gateway's own checks
 against the schema, the stability check for the configured rate and timing, and, for
-``realtime = "required"``, whether this process is granted it (asked for and given back).
+``realtime = "required"``, whether this process is granted it and the CPU latency request
+(asked for and given back).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import can
 from eha_hil.busio import BusIO
 from eha_hil.config import ConfigError, load_toml
 from eha_hil.control.factory import UnstableLoopError
+from eha_hil.cpu_latency import cpu_latency_request
 from eha_hil.gateway import Gateway
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.realtime import realtime_thread
@@ -61,6 +63,11 @@ def check_file(path: str | Path) -> list[Problem]:
     if tm.realtime == "required":
         try:
             with realtime_thread(tm.realtime, tm.priority, tm.cpu, tm.lock_memory):
+                pass
+        except ConfigError as err:
+            problems.append(Problem(err.field, err.reason))
+        try:
+            with cpu_latency_request(tm.cpu_latency_us, tm.realtime):
                 pass
         except ConfigError as err:
             problems.append(Problem(err.field, err.reason))

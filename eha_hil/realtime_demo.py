@@ -46,6 +46,7 @@ import numpy as np
 from eha_hil import realtime
 from eha_hil.clock import MonotonicClock
 from eha_hil.config import require_choice
+from eha_hil.cpu_latency import cpu_latency_request
 from eha_hil.control.references import Reference
 from eha_hil.drive_timing import (STALL_PERIODS, DriveLateness, Stall,  # noqa: F401
                                   describe_grant)
@@ -195,6 +196,13 @@ def _checked_gateway(stack: ExitStack, gw_cfg: GatewayConfig, schema, gw_bus, n:
     return gateway, stability
 
 
+def _cpu_latency(gw_cfg: GatewayConfig):
+    """The CPU latency request of ``run`` (``[timing] cpu_latency_us``), held by the gateway's
+    process for the demo: it is system-wide, so the drive's process has it too. Never
+    required: the demo runs without it and says so."""
+    return cpu_latency_request(gw_cfg.timing.cpu_latency_us, "auto", who="the demo")
+
+
 @contextmanager
 def _gateway_thread(real_time: bool, record: RecordSink | None):
     """The calling thread as the demo's gateway: no collections, SCHED_FIFO on the shared
@@ -250,6 +258,7 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         # collection realtime_gc makes, 0.1 s in a big process), or it would begin that far
         # behind, with a burst of stale samples (an E2E_COUNTER fault).
         load_kernel(plant_cfg)
+        cpu_latency = stack.enter_context(_cpu_latency(gw_cfg))
         with _gateway_thread(real_time, record) as gateway_priority:
             drive_thread = _DriveThread(
                 lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,
@@ -279,7 +288,8 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
                                 wall_time_s=time.perf_counter() - wall0,
                                 drive=drive_thread.drive, log=log,
                                 extra={"drive_timing": drive_cfg.timing,
-                                       "drive_in": "thread (virtual bus)"},
+                                       "drive_in": "thread (virtual bus)",
+                                       "cpu_latency": cpu_latency.as_dict()},
                                 drive_lateness=lateness, drive_priority=drive_thread.priority,
                                 gateway_priority=gateway_priority)
     return _finished(result, record)
@@ -319,6 +329,7 @@ def _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, db
                                               record, on_start)
         gw_clock = MonotonicClock(spin_s)
         drive.prepared()
+        cpu_latency = stack.enter_context(_cpu_latency(gw_cfg))
         with _gateway_thread(real_time, record) as gateway_priority:
             # The drive's clock starts when it is made (made last, as in the thread mode); the
             # gateway's deadlines half a drive period after the drive's.
@@ -342,7 +353,8 @@ def _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, db
                                 wall_time_s=time.perf_counter() - wall0,
                                 drive=DriveView(outcome), log=log,
                                 extra={"drive_timing": drive_cfg.timing,
-                                       "drive_in": "process (socket-pair bus)"},
+                                       "drive_in": "process (socket-pair bus)",
+                                       "cpu_latency": cpu_latency.as_dict()},
                                 drive_lateness=outcome.lateness, drive_priority=drive_priority,
                                 gateway_priority=gateway_priority)
     return _finished(result, record)

@@ -33,6 +33,7 @@ from eha_hil.clock import MonotonicClock, SimClock
 from eha_hil.config import ConfigError
 from eha_hil.control.references import Reference
 from eha_hil.control.stability import StabilityReport
+from eha_hil.cpu_latency import cpu_latency_request
 from eha_hil.gateway import Gateway, GatewayConfig
 from eha_hil.metrics import rms, step_metrics, tracking_window
 from eha_hil.protocol import Protocol, load_schema
@@ -322,8 +323,9 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
                 record: RecordSink | None = None) -> RunResult:
     """The gateway against whatever drive is on the configured bus, until ``stop``.
 
-    The loop's thread gets the real time ``gw_cfg.timing`` asks for (:mod:`eha_hil.realtime`;
-    a ``required`` request refused raises ConfigError before the first cycle).
+    The loop's thread gets the real time ``gw_cfg.timing`` asks for (:mod:`eha_hil.realtime`,
+    and the CPU latency request of :mod:`eha_hil.cpu_latency` for the run; a ``required``
+    request refused raises ConfigError before the first cycle).
     ``after_cycle(gateway)`` runs after each cycle in the loop's thread (watchdog, status,
     event log: eha_hil.service), ``before_shutdown(gateway)`` before the shutdown frames.
     ``reference`` replaces the configured scenario; ``record`` streams the cycles to disk.
@@ -350,6 +352,7 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
         tm = gw_cfg.timing
         rt = stack.enter_context(realtime_thread(tm.realtime, tm.priority, tm.cpu,
                                                  tm.lock_memory))
+        cpu_latency = stack.enter_context(cpu_latency_request(tm.cpu_latency_us, tm.realtime))
         if record is not None:
             record.start_writer()
         try:
@@ -367,7 +370,8 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
     return _finished(RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
                                missed_cycles=gateway.overruns,
                                wall_time_s=time.perf_counter() - wall0, log=log,
-                               extra={"flushed_at_start": flushed, "realtime": rt.as_dict()}),
+                               extra={"flushed_at_start": flushed, "realtime": rt.as_dict(),
+                                      "cpu_latency": cpu_latency.as_dict()}),
                      record)
 
 

@@ -2,10 +2,12 @@
 
 Its speed figures are the benchmark's business, not the tests': nothing here is timed."""
 
+import contextlib
 import json
 
 from eha_hil.bench import report, run_bench
 from eha_hil.cli import main
+from eha_hil.cpu_latency import MAX_US, NO_REQUEST, CpuLatencyGrant
 from eha_hil.gateway import GatewayConfig
 
 
@@ -29,10 +31,16 @@ def test_every_figure_is_measured_and_reported():
     assert lat["ours_rt"] is None or lat["ours_rt"]["n"] == 150
     assert lat["settings"]["ours_rt"]                # what was granted, or why not
     assert lat["ours_spin"]["n"] == 150 and 0 < lat["ours_spin"]["cpu_share_pct"] < 100
-    host = lat["host"]
-    assert host["policy"] and 0.1 < host["seconds"] < 1.0
-    assert host["floor_us"]["n"] == round(host["seconds"] * 1000)
-    assert 0 <= host["host_share_of_gap_time_pct"] <= 100
+    for name in ("host", "host_held"):
+        host = lat[name]
+        assert host["policy"] and 0.1 < host["seconds"] < 1.0
+        assert host["floor_us"]["n"] == round(host["seconds"] * 1000)
+        assert 0 <= host["host_share_of_gap_time_pct"] <= 100
+    for name, req in lat["cpu_latency"].items():    # what was held, granted, in force
+        assert req["held"] == (name in ("ours", "ours_rt", "host_held")) and req["slices"] == 1
+        assert req["granted_slices"] == (1 if req["held"] and req["refused"] is None else 0)
+        assert req["in_force_us"] and (req["granted_slices"] == 0 or req["in_force_us"] == [0])
+    assert "cpu_latency_in_force_us_at_start" in r["machine"]
     q = r["ratios"]
     for p in (90, 95, 99):
         for kind in ("ours", "ours_spin"):
@@ -43,7 +51,8 @@ def test_every_figure_is_measured_and_reported():
     json.dumps(r)                                     # --json prints it as it is
     assert set(r["about"]) <= set(r)                  # every key it explains is there
     text = report(r)
-    for words in ("gateway cycle", "naive", "ours_rt", "lock-step", "simulate", "load average"):
+    for words in ("gateway cycle", "naive", "ours_rt", "lock-step", "simulate", "load average",
+                  "CPU latency request", "host_held"):
         assert words in text
 
 
@@ -62,10 +71,25 @@ def test_lateness_loops_take_turns_and_cover_every_deadline(monkeypatch):
     from eha_hil import bench
 
     calls = []
+    holding = []                  # the CPU latency request's value while a slice holds it
+
+    @contextlib.contextmanager
+    def held(us):
+        assert not holding        # one slice at a time, released before the next
+        if us != NO_REQUEST:
+            holding.append(us)
+        try:
+            yield CpuLatencyGrant(None if us == NO_REQUEST else us, us != NO_REQUEST,
+                                  us if us != NO_REQUEST else MAX_US)
+        finally:
+            holding.clear()
+
+    monkeypatch.setattr(bench, "held", held)
+    monkeypatch.setattr(bench, "in_force_us", lambda: holding[0] if holding else MAX_US)
 
     def fake(kind):
         def loop(period, n, t0, *spin):
-            calls.append((kind, n))
+            calls.append((kind, n, tuple(holding)))
             return np.full(n, 2e-3 if kind == "ours" else 1e-4)
         return loop
 
@@ -73,13 +97,13 @@ def test_lateness_loops_take_turns_and_cover_every_deadline(monkeypatch):
     monkeypatch.setattr(bench, "_ours_loop", fake("ours"))
 
     def realtime(fn):
-        calls.append(("rt", 0))
+        calls.append(("rt", 0, ()))
         return fn(), "granted"
 
     monkeypatch.setattr(bench, "_realtime", realtime)
 
     def probe(seconds):
-        calls.append(("host", round(seconds * 1000)))
+        calls.append(("host", round(seconds * 1000), tuple(holding)))
         # one 2.5 ms gap the thread was charged for (the host's), one of 0.5 ms it was not
         return np.array([[0.0, 2.5e-3, 2.5e-3], [0.1, 0.1005, 0.0]])
 
@@ -87,15 +111,28 @@ def test_lateness_loops_take_turns_and_cover_every_deadline(monkeypatch):
     monkeypatch.setattr(bench, "_pinned_probe", probe)
     lat = bench.lateness(GatewayConfig(), 1.0)
     assert lat["settings"]["slices_each"] == 4
-    turns = " ".join(k for k, _ in calls).replace("rt ours", "ours_rt").split()
-    # ours_spin is _ours_loop too, spinning
-    assert turns == ["naive", "ours", "ours_rt", "ours", "host",
-                     "ours", "ours_rt", "ours", "host", "naive",
-                     "ours_rt", "ours", "host", "naive", "ours",
-                     "ours", "host", "naive", "ours", "ours_rt"]
-    assert [n for k, n in calls if k != "rt"] == [250] * 20
+    turns = " ".join(k for k, *_ in calls).replace("rt ours", "ours_rt").split()
+    # ours_spin is _ours_loop too, spinning; host_held is the host probe too
+    assert turns == ["naive", "ours", "ours_rt", "ours", "host", "host",
+                     "ours", "ours_rt", "ours", "host", "host", "naive",
+                     "ours_rt", "ours", "host", "host", "naive", "ours",
+                     "ours", "host", "host", "naive", "ours", "ours_rt"]
+    assert [n for k, n, _ in calls if k != "rt"] == [250] * 24
+    # the request of run (0 us) held in the slices of ours, ours_rt and host_held only
+    names = ["naive", "ours", "ours_rt", "ours_spin", "host", "host_held"]
+    slices = [names[(i + j) % 6] for i in range(4) for j in range(6)]
+    loops = [c for c in calls if c[0] != "rt"]
+    assert [h for _, _, h in loops] == [(0,) if name in ("ours", "ours_rt", "host_held") else ()
+                                        for name in slices]
+    for name in names:
+        req = lat["cpu_latency"][name]
+        holds = name in ("ours", "ours_rt", "host_held")
+        assert req == {"held": holds, "requested_us": 0 if holds else None,
+                       "granted_slices": 4 if holds else 0, "slices": 4,
+                       "in_force_us": [0 if holds else MAX_US], "refused": None}
     for name in ("naive", "ours", "ours_rt", "ours_spin"):
         assert lat[name]["n"] == 1000
+    assert lat["host_held"] == lat["host"]        # the same probe data, told apart by name
     host = lat["host"]
     assert host["policy"].startswith("normal priority")
     assert host["gaps_over_period_per_s"] == 4 / host["seconds"]

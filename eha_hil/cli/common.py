@@ -28,6 +28,7 @@ from eha_hil.control.factory import CONTROLLERS
 from eha_hil.control.gains import PRESETS
 from eha_hil.control.limits import CommandLimits
 from eha_hil.control.references import SCENARIOS
+from eha_hil.cpu_latency import CpuLatencyGrant
 from eha_hil.eventlog import LOG_LEVELS
 from sim_target.plant import FIDELITIES, PlantConfig
 
@@ -332,6 +333,8 @@ def print_run_summary(s: dict) -> None:
         out.write(f"  real time ({rt['mode']}): policy {rt['policy']} priority {rt['priority']}, "
                   f"CPU {','.join(map(str, rt['cpu']))}, memory "
                   f"{'locked' if rt['memory_locked'] else 'not locked'}\n")
+    if "cpu_latency" in s:
+        out.write(f"  CPU latency request: {CpuLatencyGrant.from_dict(s['cpu_latency']).describe()}\n")
     if "log" in s:
         out.write(f"  log: {s['log']['frames']} frames in {s['log']['path']}\n")
     if "record" in s:
