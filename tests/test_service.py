@@ -98,6 +98,24 @@ def test_service_is_supervised_and_checked_before_it_runs():
     assert svc["ExecStartPre"].split()[1:] == ["check-config", config]
 
 
+def test_the_service_may_hold_the_cpu_latency_request_in_its_private_dev():
+    """PrivateDevices= stays; the one device is bound into the service's /dev, allowed to it,
+    and a udev rule gives the unit's group write access (the device is root's 0600)."""
+    svc = _unit()["Service"]
+    assert svc["PrivateDevices"] == "yes" and "DevicePolicy" not in svc   # closed, implied
+    assert svc["BindPaths"] == "-/dev/cpu_dma_latency"
+    assert svc["DeviceAllow"] == "/dev/cpu_dma_latency rw"
+    rules = [line for line in (TOOLS / "systemd" / "60-eha-hil-cpu-latency.rules").read_text()
+             .splitlines() if line and not line.startswith("#")]
+    assert rules == [f'SUBSYSTEM=="misc", KERNEL=="cpu_dma_latency", GROUP="{svc["Group"]}", '
+                     f'MODE="0660"']
+    assert "60-eha-hil-cpu-latency.rules" in (TOOLS / "install-service.sh").read_text()
+
+
+def test_install_script_is_valid_bash():
+    subprocess.run(["bash", "-n", str(TOOLS / "install-service.sh")], check=True)
+
+
 def test_example_configuration_is_the_defaults():
     """tools/gateway.toml documents every key with its default: it must stay true."""
     s = load_settings(TOOLS / "gateway.toml")
@@ -433,7 +451,8 @@ def test_a_refused_run_says_why_in_the_service_status(notify_socket, tmp_path, m
 def test_install_script_is_idempotent(tmp_path):
     """Two runs into a scratch prefix (a venv and the package from PyPI: slow, needs network)."""
     env = {**os.environ, "PREFIX": str(tmp_path / "opt"), "CONFIG_DIR": str(tmp_path / "etc"),
-           "UNIT_DIR": str(tmp_path / "units"), "SERVICE_USER": "nobody",
+           "UNIT_DIR": str(tmp_path / "units"), "UDEV_DIR": str(tmp_path / "udev"),
+           "SERVICE_USER": "nobody",
            "PYTHON": sys.executable}
     script = str(TOOLS / "install-service.sh")
     first = subprocess.run(["bash", script], env=env, capture_output=True, text=True, timeout=900)
@@ -449,6 +468,8 @@ def test_install_script_is_idempotent(tmp_path):
     unit = (tmp_path / "units" / "eha-hil.service").read_text()
     assert f"ExecStartPre={tmp_path}/opt/bin/eha-hil check-config {config}" in unit
     assert "User=nobody" in unit
+    rule = (tmp_path / "udev" / "60-eha-hil-cpu-latency.rules").read_text()
+    assert 'KERNEL=="cpu_dma_latency", GROUP="nobody", MODE="0660"' in rule
 
 
 def test_a_held_back_overrun_burst_is_logged_when_the_interval_has_passed(caplog):

@@ -8,17 +8,21 @@
 #   sudo systemctl enable --now eha-hil     # starting the gateway arms the axis: your decision
 #
 # Overrides (environment): PREFIX (/opt/eha-hil), CONFIG_DIR (/etc/eha-hil),
-# UNIT_DIR (/etc/systemd/system), SERVICE_USER (eha-hil), PYTHON (python3).
+# UNIT_DIR (/etc/systemd/system), UDEV_DIR (/etc/udev/rules.d), SERVICE_USER (eha-hil),
+# PYTHON (python3).
 set -euo pipefail
 
 SRC=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 PREFIX=${PREFIX:-/opt/eha-hil}
 CONFIG_DIR=${CONFIG_DIR:-/etc/eha-hil}
 UNIT_DIR=${UNIT_DIR:-/etc/systemd/system}
+UDEV_DIR=${UDEV_DIR:-/etc/udev/rules.d}
 SERVICE_USER=${SERVICE_USER:-eha-hil}
 PYTHON=${PYTHON:-python3}
 CONFIG=$CONFIG_DIR/gateway.toml
 UNIT=$UNIT_DIR/eha-hil.service
+RULE=$UDEV_DIR/60-eha-hil-cpu-latency.rules
+LATENCY_DEVICE=/dev/cpu_dma_latency
 
 say() { printf 'install-service: %s\n' "$*"; }
 
@@ -39,7 +43,27 @@ fi
 "$PREFIX/bin/pip" install --quiet --disable-pip-version-check "$SRC"
 say "installed $("$PREFIX/bin/pip" show eha-hil 2>/dev/null | sed -n 's/^Version: /eha-hil /p') into $PREFIX"
 
-# 3. The configuration: the documented defaults with real time required, never overwritten.
+# 3. The service's group may hold a CPU latency request ([timing] cpu_latency_us): a udev rule
+#    for the device, applied now as well where this is the system's udev.
+install -d -m 0755 "$UDEV_DIR"
+tmp=$(mktemp)
+sed "s#GROUP=\"eha-hil\"#GROUP=\"$SERVICE_USER\"#" "$SRC/tools/systemd/60-eha-hil-cpu-latency.rules" >"$tmp"
+install -m 0644 "$tmp" "$RULE"
+rm -f "$tmp"
+say "installed $RULE"
+if [ "$UDEV_DIR" = /etc/udev/rules.d ] && [ -c "$LATENCY_DEVICE" ]; then
+    if command -v udevadm >/dev/null && [ -d /run/udev ]; then
+        udevadm control --reload
+        udevadm trigger --settle --subsystem-match=misc --sysname-match=cpu_dma_latency
+    fi
+    if [ "$(stat -c %G "$LATENCY_DEVICE")" != "$SERVICE_USER" ]; then
+        # no udev running (a container): until the next boot, by hand
+        chgrp "$SERVICE_USER" "$LATENCY_DEVICE" && chmod 0660 "$LATENCY_DEVICE"
+    fi
+    say "$LATENCY_DEVICE: $(stat -c '%U:%G %a' "$LATENCY_DEVICE")"
+fi
+
+# 4. The configuration: the documented defaults with real time required, never overwritten.
 if [ -e "$CONFIG" ]; then
     say "kept $CONFIG"
 else
@@ -53,7 +77,7 @@ fi
 "$PREFIX/bin/eha-hil" check-config "$CONFIG" ||
     say "WARNING: $CONFIG has problems (above); the service refuses to start until fixed"
 
-# 4. The unit, pointing at this prefix and configuration.
+# 5. The unit, pointing at this prefix and configuration.
 install -d -m 0755 "$UNIT_DIR"
 tmp=$(mktemp)
 sed -e "s#/opt/eha-hil/bin/eha-hil#$PREFIX/bin/eha-hil#g" -e "s#/etc/eha-hil/gateway.toml#$CONFIG#g" \
