@@ -312,7 +312,8 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
 
     cpu = {"ours_spin": 0.0}
     got: dict[str, list[np.ndarray]] = {"naive": [], "ours": [], "ours_rt": [],
-                                        "ours_spin": [], "host": [], "host_held": []}
+                                        "ours_spin": [], "ours_released": [], "host": [],
+                                        "host_held": []}
     requests = {name: _RequestLog(name in HOLD_CPU_LATENCY, gw_cfg.timing.cpu_latency_us)
                 for name in got}
     how, order = "", list(got)
@@ -323,7 +324,7 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
             with requests[name].slice():
                 if name == "naive":
                     got[name].append(_in_thread(lambda: naive(k)))
-                elif name == "ours":
+                elif name in ("ours", "ours_released"):
                     got[name].append(_in_thread(lambda: ours(k)))
                 elif name == "ours_spin":
                     got[name].append(_in_thread(lambda: ours_spin(k)))
@@ -344,6 +345,8 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
                        "slices_each": slices, "slice_s": seconds / slices,
                        "ours_spin_s": spin, "ours_timer_slack_ns": 1,
                        "ours_time_slice_ns": _granted_slice(), "ours_rt": how,
+                       "ours_released": "ours with the CPU latency request released: "
+                                        "what the request buys, side by side",
                        "ours_spin": f"ours at normal priority, spinning the last "
                                     f"{SPIN_PROBE_S * 1e6:.0f} us before each deadline"}
     return out
@@ -470,25 +473,26 @@ ABOUT = {
                       "control_step_*: the observer and control law alone",
     "lateness_us": "1 kHz loop doing nothing, wake-up minus deadline per deadline: naive = "
                    "time.sleep to absolute deadlines; ours = eha_hil.scheduler with the "
-                   "settings run uses (settings: timer slack, time slice); ours_rt = the same "
-                   "with SCHED_FIFO, one core and spin "
+                   "settings run uses (settings: timer slack, time slice; the CPU latency "
+                   "request held); ours_rt = the same with SCHED_FIFO, one core and spin "
                    "(null where refused); ours_spin = ours spinning the last 100 us before "
-                   "each deadline at normal priority (cpu_share_pct: what that costs); a "
-                   "deadline ours skipped counts as late as the wake-up; "
-                   "the loops take turns in slices (settings.slices_each), so that each sees "
-                   "the same load; beyond_period_pct: deadlines more than a period late; "
-                   "cpu_latency: per loop, whether its slices held the PM QoS CPU latency "
-                   "request run holds ([timing] cpu_latency_us on /dev/cpu_dma_latency: ours, "
-                   "ours_rt and host_held do, naive, ours_spin and host run with it "
-                   "released), in how many slices the kernel granted it, and the values in "
+                   "each deadline at normal priority, the request released (cpu_share_pct: "
+                   "what the spin costs); ours_released = ours with the request released, "
+                   "what it buys side by side; a deadline ours skipped counts as late as the "
+                   "wake-up; the loops take turns in slices (settings.slices_each), so that "
+                   "each sees the same load; beyond_period_pct: deadlines more than a period "
+                   "late; cpu_latency: per loop, whether its slices held the PM QoS CPU "
+                   "latency request run holds ([timing] cpu_latency_us on "
+                   "/dev/cpu_dma_latency: ours, ours_rt and host_held do, the others run with "
+                   "it released), in how many slices the kernel granted it, and the values in "
                    "force at the start and end of its slices (system-wide, any process's: "
-                   "2000000000 = no request in force); "
-                   "host, host_held: the stalls of a thread that never sleeps (normal priority, the "
-                   "core of ours_rt), in the same turns: gaps per second, those the virtual "
-                   "CPU was away (charged to the thread: the hypervisor's, not the guest's "
-                   "scheduler's) and their share of gap time, and floor_us, the lateness the "
-                   "host's gaps alone give a loop that is never late on its own: a loop's "
-                   "percentile at or below the floor's lies in the host's stalls",
+                   "2000000000 = no request in force); host, host_held: the stalls of a "
+                   "thread that never sleeps (normal priority, the core of ours_rt), in the "
+                   "same turns, without and with the request: gaps per second, those the "
+                   "virtual CPU was away (charged to the thread: the hypervisor's, not the "
+                   "guest's scheduler's) and their share of gap time, and floor_us, the "
+                   "lateness the host's gaps alone give a loop that is never late on its own: "
+                   "a loop's percentile at or below the floor's lies in the host's stalls",
     "lockstep_x_realtime": "simulated seconds per wall second of a lock-step run, start-up "
                            "(schema, stability check) included",
     "simulate_x_realtime": "simulated seconds per wall second of eha-hil simulate (see "
@@ -511,7 +515,8 @@ def run_bench(gw_cfg: GatewayConfig, quick: bool, progress: Callable[[str], None
     out.update(lockstep(gw_cfg, (5.0 if quick else 10.0) * scale))
     progress("pieces of the cycle alone")
     out["cycle_parts_us"] = cycle_parts(gw_cfg, max(20, int((5000 if quick else 20000) * scale)))
-    progress("1 kHz loop lateness: naive, ours, ours_rt, ours_spin; the host's own stalls")
+    progress("1 kHz loop lateness: naive, ours, ours_rt, ours_spin, ours_released; the host's "
+             "own stalls")
     out["lateness_us"] = lateness(gw_cfg, (3.0 if quick else 10.0) * scale)
     progress("offline simulation")
     out.update(simulate_speed((5.0 if quick else 10.0) * scale))
@@ -553,6 +558,9 @@ def ratios(r: dict) -> dict:
         **{f"lateness_p{q}_{name}_over_naive": (None if lat[name] is None else
                                                lat[name][f"p{q}"] / lat["naive"][f"p{q}"])
            for q in PERCENTILES[1:] for name in ("ours", "ours_rt", "ours_spin")},
+        **{f"lateness_p{q}_ours_over_ours_released": (lat["ours"][f"p{q}"]
+                                                      / lat["ours_released"][f"p{q}"])
+           for q in PERCENTILES},
     }
 
 
@@ -579,15 +587,15 @@ def report(r: dict) -> str:
         f"1 kHz loop lateness, {lat['settings']['seconds_each']:g} s each in "
         f"{lat['settings']['slices_each']} turns (us; % of deadlines beyond a period):",
     ]
-    lines.append("             p50      p90      p95      p99      max  beyond")
-    for k in ("naive", "ours", "ours_rt", "ours_spin"):
+    lines.append("                 p50      p90      p95      p99      max  beyond")
+    for k in ("naive", "ours", "ours_rt", "ours_spin", "ours_released"):
         v = lat[k]
-        lines.append(f"    {k:9s}" + ("null: " + lat["settings"]["ours_rt"] if v is None else
+        lines.append(f"    {k:13s}" + ("null: " + lat["settings"]["ours_rt"] if v is None else
                                        " ".join(f"{v[f'p{p}']:8.1f}" for p in PERCENTILES)
                                        + f" {v['max']:8.1f} {v['beyond_period_pct']:6.2f} %"))
     for name in ("host", "host_held"):
         f = lat[name]["floor_us"]
-        lines.append(f"    {name:9s}" + " ".join(f"{f[f'p{p}']:8.1f}" for p in PERCENTILES)
+        lines.append(f"    {name:13s}" + " ".join(f"{f[f'p{p}']:8.1f}" for p in PERCENTILES)
                      + f" {f['max']:8.1f} {f['beyond_period_pct']:6.2f} %   (the floor its "
                        f"stalls leave)")
     lines += [
@@ -612,6 +620,8 @@ def report(r: dict) -> str:
                f"{q[f'lateness_p{p}_ours_rt_over_naive']:.2f}" for p in PERCENTILES[1:]))
         + "; ours_spin/naive = " + " / ".join(
             f"{q[f'lateness_p{p}_ours_spin_over_naive']:.2f}" for p in PERCENTILES[1:]),
+        "  ours/ours_released at p50 / p90 / p95 / p99 (what the CPU latency request buys) = "
+        + " / ".join(f"{q[f'lateness_p{p}_ours_over_ours_released']:.2f}" for p in PERCENTILES),
         "",
         f"lock-step x{r['lockstep_x_realtime']:.1f} real time; simulate "
         f"x{r['simulate_x_realtime']:.1f} real time ({r['simulate_case']})",

@@ -8,6 +8,9 @@
 - ``required``: refuse to start (:class:`~eha_hil.config.ConfigError`, exit 2) unless all of it
   is granted, naming what was refused and the limit to raise.
 
+The CPU latency request (``[timing] cpu_latency_us``, :mod:`eha_hil.cpu_latency`) is held
+beside it for the run; with ``required`` it is required too.
+
 Scheduling policy and affinity are per thread on Linux: they are asked for in the thread that
 runs the loop, after the helper threads (log writer, frame log) exist, which keep the default
 policy. The report is read back from the kernel, not taken from the request.

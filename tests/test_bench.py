@@ -46,6 +46,10 @@ def test_every_figure_is_measured_and_reported():
         for kind in ("ours", "ours_spin"):
             assert (q[f"lateness_p{p}_{kind}_over_naive"]
                     == lat[kind][f"p{p}"] / lat["naive"][f"p{p}"])
+    for p in (50, 90, 95, 99):        # what the CPU latency request buys, side by side
+        assert (q[f"lateness_p{p}_ours_over_ours_released"]
+                == lat["ours"][f"p{p}"] / lat["ours_released"][f"p{p}"])
+    assert lat["ours_released"]["n"] == 150
     m = r["machine"]
     assert m["cores"] >= 1 and m["python"].startswith("3.")
     json.dumps(r)                                     # --json prints it as it is
@@ -113,14 +117,14 @@ def test_lateness_loops_take_turns_and_cover_every_deadline(monkeypatch):
     assert lat["settings"]["slices_each"] == 4
     turns = " ".join(k for k, *_ in calls).replace("rt ours", "ours_rt").split()
     # ours_spin is _ours_loop too, spinning; host_held is the host probe too
-    assert turns == ["naive", "ours", "ours_rt", "ours", "host", "host",
-                     "ours", "ours_rt", "ours", "host", "host", "naive",
-                     "ours_rt", "ours", "host", "host", "naive", "ours",
-                     "ours", "host", "host", "naive", "ours", "ours_rt"]
-    assert [n for k, n, _ in calls if k != "rt"] == [250] * 24
+    assert turns == ["naive", "ours", "ours_rt", "ours", "ours", "host", "host",
+                     "ours", "ours_rt", "ours", "ours", "host", "host", "naive",
+                     "ours_rt", "ours", "ours", "host", "host", "naive", "ours",
+                     "ours", "ours", "host", "host", "naive", "ours", "ours_rt"]
+    assert [n for k, n, _ in calls if k != "rt"] == [250] * 28
     # the request of run (0 us) held in the slices of ours, ours_rt and host_held only
-    names = ["naive", "ours", "ours_rt", "ours_spin", "host", "host_held"]
-    slices = [names[(i + j) % 6] for i in range(4) for j in range(6)]
+    names = ["naive", "ours", "ours_rt", "ours_spin", "ours_released", "host", "host_held"]
+    slices = [names[(i + j) % 7] for i in range(4) for j in range(7)]
     loops = [c for c in calls if c[0] != "rt"]
     assert [h for _, _, h in loops] == [(0,) if name in ("ours", "ours_rt", "host_held") else ()
                                         for name in slices]
@@ -130,7 +134,7 @@ def test_lateness_loops_take_turns_and_cover_every_deadline(monkeypatch):
         assert req == {"held": holds, "requested_us": 0 if holds else None,
                        "granted_slices": 4 if holds else 0, "slices": 4,
                        "in_force_us": [0 if holds else MAX_US], "refused": None}
-    for name in ("naive", "ours", "ours_rt", "ours_spin"):
+    for name in ("naive", "ours", "ours_rt", "ours_spin", "ours_released"):
         assert lat[name]["n"] == 1000
     assert lat["host_held"] == lat["host"]        # the same probe data, told apart by name
     host = lat["host"]
