@@ -24,6 +24,9 @@ the demo
   stall of its own loop (overruns; beyond ``max_stall_periods`` a fault that says so) instead
   of taking it for lost feedback (with the drive on the other core, 3 of 3 runs faulted on a
   drive stall of 4-10 ms; on one core none of 3);
+- holds the CPU latency request ``run`` holds (``[timing] cpu_latency_us``,
+  :mod:`eha_hil.cpu_latency`) in the gateway's process: it is system-wide, so the drive's
+  process has it too, and neither wakes from a deep idle state;
 - and, granted or not, lets the drive measure its own lateness: every tick knows how long after
   its deadline it ran. A gateway fault that a drive stall explains gets a ``cause`` in the
   summary and the JSON: ``"simulated drive not scheduled for 4.6 ms"``. On hardware such a
