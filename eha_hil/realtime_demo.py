@@ -49,8 +49,8 @@ import numpy as np
 from eha_hil import realtime
 from eha_hil.clock import MonotonicClock
 from eha_hil.config import require_choice
-from eha_hil.cpu_latency import cpu_latency_request
 from eha_hil.control.references import Reference
+from eha_hil.cpu_latency import cpu_latency_request
 from eha_hil.drive_timing import (STALL_PERIODS, DriveLateness, Stall,  # noqa: F401
                                   describe_grant)
 from eha_hil.gateway import FaultEvent, Gateway, GatewayConfig

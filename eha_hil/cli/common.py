@@ -334,7 +334,8 @@ def print_run_summary(s: dict) -> None:
                   f"CPU {','.join(map(str, rt['cpu']))}, memory "
                   f"{'locked' if rt['memory_locked'] else 'not locked'}\n")
     if "cpu_latency" in s:
-        out.write(f"  CPU latency request: {CpuLatencyGrant.from_dict(s['cpu_latency']).describe()}\n")
+        grant = CpuLatencyGrant.from_dict(s["cpu_latency"])
+        out.write(f"  CPU latency request: {grant.describe()}\n")
     if "log" in s:
         out.write(f"  log: {s['log']['frames']} frames in {s['log']['path']}\n")
     if "record" in s:
