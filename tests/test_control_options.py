@@ -342,7 +342,7 @@ def test_plus_preset_at_rest_is_its_rate_preset_and_drops_the_deadband_while_mov
 def test_default_preset_sine_meets_the_issue_bars_on_the_realistic_plant():
     # fourth round: flow and friction feedforward with the moving gains (a reversal at 3 s)
     third = _variant("third-round", k_moving=None, kd2_moving=None, friction=None,
-                     flow_feedforward=0.0, deadband_slope_moving=0.0)
+                     flow_feedforward=0.0, deadband_slope_moving=0.0, cruise=None)
     before, _ = _with_preset(third, scenario="sine", duration=3.5)
     now = simulate(SimulationConfig(scenario="sine", duration=3.5, gains="1khz"))
     (rms_b, max_b), (rms, max_e) = before.tracking(), now.tracking()
@@ -371,8 +371,9 @@ def test_moving_gains_apply_only_while_the_reference_moves():
 def test_fifth_round_quiets_the_sine_command_at_equal_tracking():
     # the fourth round's default: plant-spec's friction band at twice its force, a hard band
     fourth = _variant("fourth-round", friction=FrictionFeedforward(a0=60.0, a1=40.0),
-                      deadband_slope_moving=0.0)
+                      deadband_slope_moving=0.0, cruise=None)
     _, before = _with_preset(fourth, scenario="sine", duration=3.5)
-    now = simulate(SimulationConfig(scenario="sine", duration=3.5, gains="1khz")).summary()
+    # the fifth round's default (the sixth's cruise bandwidth: tests/test_control_cruise.py)
+    _, now = _with_preset(_variant("fifth-round", cruise=None), scenario="sine", duration=3.5)
     assert now["command_hf_rms_rad_s"] < 0.9 * before["command_hf_rms_rad_s"]
     assert now["max_error_m"] < 25e-6 and now["rms_error_m"] < 1.1 * before["rms_error_m"]

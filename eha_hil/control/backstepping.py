@@ -120,6 +120,44 @@ class InPositionGains:
 
 
 @dataclass(frozen=True)
+class CruiseBandwidth:
+    """A lower observer bandwidth while the reference moves fast (see the module doc)."""
+
+    wo: float                   # [rad/s] observer bandwidth at and above ``speed_cruise``
+    speed_full: float = 2e-3    # [m/s] |reference speed| at and below which the full wo
+    speed_cruise: float = 6e-3  # [m/s] ... at and above which ``wo``; smooth between
+    error_cruise: float = 5e-6  # [m] |estimated tracking error| at and below which ``wo`` ...
+    error_full: float = 10e-6   # [m] ... and at and above which the full wo; smooth between
+    dwell: float = 5e-3         # [s] the shortest time the gain takes from one end to the other
+
+    def __post_init__(self) -> None:
+        for name in ("wo", "speed_cruise", "error_full", "dwell"):
+            require_positive(f"cruise.{name}", getattr(self, name))
+        for name in ("speed_full", "error_cruise"):
+            require_non_negative(f"cruise.{name}", getattr(self, name))
+        if not self.speed_full < self.speed_cruise:
+            raise ConfigError("cruise.speed_full", f"must be below speed_cruise "
+                              f"({self.speed_cruise!r}), got {self.speed_full!r}")
+        if not self.error_cruise < self.error_full:
+            raise ConfigError("cruise.error_cruise", f"must be below error_full "
+                              f"({self.error_full!r}), got {self.error_cruise!r}")
+
+    def share(self, speed: float, error: float) -> float:
+        """Share of the cruise gain at this |reference speed| and |estimated error|, 0 to 1."""
+        return (_smoothstep((abs(speed) - self.speed_full) / (self.speed_cruise - self.speed_full))
+                * _smoothstep((self.error_full - abs(error)) / (self.error_full - self.error_cruise)))
+
+
+def _smoothstep(s: float) -> float:
+    """0 below 0, 1 above 1, 3s^2 - 2s^3 between (no kink at either end)."""
+    if s <= 0.0:
+        return 0.0
+    if s >= 1.0:
+        return 1.0
+    return s * s * (3.0 - 2.0 * s)
+
+
+@dataclass(frozen=True)
 class ESOGains:
     """Observer bandwidth and backstepping gains; Table 1 are the defaults of the ``paper`` preset."""
 
@@ -148,6 +186,7 @@ class ESOGains:
     k_moving: float | None = None   # k1 = k2 = k3 while the reference moves (None: k1, k2, k3)
     deadband_slope_moving: float = 0.0  # share of an innovation inside the deadband that
                                         # corrects while the reference moves (0: a hard band)
+    cruise: CruiseBandwidth | None = None  # lower observer bandwidth at speed (None: off)
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
@@ -175,6 +214,8 @@ class ESOGains:
                               f"must be within [0, 1], got {self.deadband_slope_moving!r}")
         if self.deadband_slope_moving and self.observer != "discrete":
             raise ConfigError("deadband_slope_moving", "is an option of the discrete observer")
+        if self.cruise is not None and (self.observer != "discrete" or self.disturbance_rate):
+            raise ConfigError("cruise", "is an option of the four-state discrete observer")
 
     def damping_gain(self, e1: float, d: float, moving: bool = False) -> float:
         """The nonlinear damping gain kd(e1, d), capped at ``kd_max``."""
@@ -229,6 +270,11 @@ class ESOBacksteppingController(PositionController):
         # within the window k3 + kd stays within what the rule allowed the moving gains
         self._kd_max_in_position = (max(0.0, gains.k3 + gains.kd_max - ip.k3)
                                     if ip is not None else gains.kd_max)
+        self._blend = 0.0   # share of the cruise bandwidth in the observer's gain
+        self._forced_blend: float | None = None
+        if gains.cruise is not None:
+            self.observer.set_cruise_bandwidth(gains.cruise.wo)
+            self._blend_step = ts / gains.cruise.dwell
 
     def reset(self, y0: float, u0: float = 0.0) -> None:
         self.observer.reset(y0, u0)
@@ -237,6 +283,9 @@ class ESOBacksteppingController(PositionController):
         self.unlimited_command = u0
         self._limited = False
         self.in_position = False
+        self._blend = 0.0
+        if self.gains.cruise is not None:
+            self.observer.use_blend(0.0)
 
     def law(self, xhat, ref: RefSample, known_jerk: float = 0.0) -> tuple[float, float]:
         """Eq. 28: the unlimited command and the damping gain used.
@@ -285,7 +334,17 @@ class ESOBacksteppingController(PositionController):
                                       else self.gains.innovation_deadband)
         if self.gains.deadband_slope_moving:
             self.observer.deadband_slope = self.gains.deadband_slope_moving if moving else 0.0
+        cruise = self.gains.cruise
+        if cruise is not None and self._forced_blend is not None:
+            self.observer.use_blend(self._forced_blend)
         xhat = self.observer.update(y, age)
+        if cruise is not None and self._forced_blend is None:
+            # the gain of the next update: towards the share this reference speed and this
+            # estimated error ask for, at most at the dwell's rate
+            change = cruise.share(ref.dx, xhat[0] - ref.x) - self._blend
+            step = self._blend_step
+            self._blend += step if change > step else (-step if change < -step else change)
+            self.observer.use_blend(self._blend)
         known = self.gains.friction.jerk(ref) if self.gains.friction is not None else 0.0
         w, self.kd = self.law(xhat, ref, known)
         flow = self.gains.flow_feedforward * ref.dx   # kept out of the observer's input
@@ -335,15 +394,18 @@ class ESOBacksteppingController(PositionController):
                              count: int = 6) -> list[tuple[str, contextlib.AbstractContextManager]]:
         g = self.gains
         if not (g.disturbance_rate or g.kd2_moving is not None or g.command_filter_hz
-                or g.k_moving is not None):
+                or g.k_moving is not None or g.cruise is not None):
             points = [(f"kd={kd:.4g}", self._frozen(kd))
                       for kd in _kd_values(*self.kd_range(e1_bound, d_bound), count)]
         else:
             # Each mode over its own range: moving (rate state, kd2_moving, command filter,
-            # k_moving), at rest.
-            points = [(f"kd={kd:.4g}, {'moving' if moving else 'at rest'}",
-                       self._frozen(kd, moving))
+            # k_moving; the cruise bandwidth's blend at both ends and half way), at rest.
+            blends = (0.0, 0.5, 1.0) if g.cruise is not None else (None,)
+            points = [(f"kd={kd:.4g}, {'moving' if moving else 'at rest'}"
+                       + (f", cruise share {blend:g}" if moving and blend is not None else ""),
+                       self._frozen(kd, moving, blend=blend if moving else None))
                       for moving in (True, False)
+                      for blend in (blends if moving else (None,))
                       for kd in _kd_values(*self.kd_range(e1_bound, d_bound, moving), count)]
         return points
 
@@ -359,17 +421,20 @@ class ESOBacksteppingController(PositionController):
         return points
 
     @contextlib.contextmanager
-    def _frozen(self, kd: float, moving: bool | None = None, in_position: bool = False):
-        """The linear part: kd frozen, the observer mode and the gain set (in position or
-        not) fixed, and the innovation deadband open, as it is for innovations beyond it."""
+    def _frozen(self, kd: float, moving: bool | None = None, in_position: bool = False,
+                blend: float | None = None):
+        """The linear part: kd frozen, the observer mode, the gain set (in position or
+        not) and the cruise share (None: 0, at rest) fixed, and the innovation deadband open,
+        as it is for innovations beyond it."""
         saved = (self._frozen_kd, self._forced_moving, self.observer.deadband,
-                 self._forced_in_position)
+                 self._forced_in_position, self._forced_blend)
         self._frozen_kd = float(kd)
         self._forced_moving = moving
         self._forced_in_position = in_position
+        self._forced_blend = 0.0 if blend is None else float(blend)
         self.observer.deadband = 0.0
         try:
             yield
         finally:
             (self._frozen_kd, self._forced_moving, self.observer.deadband,
-             self._forced_in_position) = saved
+             self._forced_in_position, self._forced_blend) = saved

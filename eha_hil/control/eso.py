@@ -165,7 +165,26 @@ class DiscreteESO:
             self._l_rest = tuple(float(v) for v in current_observer_gain(
                 phi4, math.exp(-wo * ts))) + (0.0,)
         self.rate_active = disturbance_rate
+        self._l_cruise: tuple[float, ...] | None = None
+        self.blend = 0.0
         self.reset(0.0)
+
+    def set_cruise_bandwidth(self, wo_cruise: float) -> None:
+        """The gain with every pole at ``exp(-wo_cruise*Ts)``, for :meth:`use_blend`."""
+        if self.n != 4:
+            raise ValueError("a cruise bandwidth is an option of the four-state observer")
+        _check_bandwidth(wo_cruise)
+        self._l_full = self._l
+        self._l_cruise = tuple(float(v) for v in current_observer_gain(
+            self.phi, math.exp(-wo_cruise * self.ts)))
+
+    def use_blend(self, share: float) -> None:
+        """Correct with ``(1 - share)`` of the full bandwidth's gain and ``share`` of the
+        cruise one's. Only the gain changes: the estimate carries on as it is (no bump)."""
+        if share == self.blend or self._l_cruise is None:
+            return
+        self.blend = share
+        self._l = tuple(f + share * (c - f) for f, c in zip(self._l_full, self._l_cruise))
 
     def use_rate(self, active: bool) -> None:
         """Estimate the disturbance rate (True) or hold it at zero (False); see the module doc."""

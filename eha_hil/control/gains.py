@@ -11,7 +11,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from .backstepping import ESOGains, InPositionGains
+from .backstepping import CruiseBandwidth, ESOGains, InPositionGains
 from .friction import FrictionFeedforward
 from .pid import PIDGains
 
@@ -135,6 +135,16 @@ MOVING_D_AT_CAP = {1000.0: 66.7, 2000.0: 111.0}   # m/s^3, kd at its cap while m
 MOVING_FRICTION = FrictionFeedforward(a0=2.5 * 30.0, a1=2.5 * 20.0, v_sign=3e-4)
 MOVING_DEADBAND_SLOPE = 0.05
 MOVING_FLOW_FEEDFORWARD = PLUS_FLOW_FEEDFORWARD   # SA/Dp (chamber B on the charge circuit)
+# Sixth round (docs/control-quality.md): the observer's bandwidth scheduled on the reference.
+# The lumped disturbance changes fast only where the friction flips (a reversal) and where the
+# loop has lost the reference (the unloaded plant's stick-slip, a step's start); elsewhere it is
+# slow, and the full 450 rad/s only passes the 1 um quantum to the command. So 300 rad/s while
+# |reference speed| >= 6 mm/s and the estimated error <= 5 um, the full wo below 2 mm/s or beyond
+# 10 um, blended smoothly and at most over 10 ms (no switching faster than the loop's modes).
+# Keyed on the speed alone, "load 0 N" went 30 -> 52 um: the error is what says the loop is in
+# its stick-slip there. Sine HF 1.14 -> 0.52 rad/s at 1 kHz, 0.67 -> 0.43 at 2 kHz.
+MOVING_CRUISE = CruiseBandwidth(wo=300.0, speed_full=2e-3, speed_cruise=6e-3,
+                                error_cruise=5e-6, error_full=10e-6, dwell=10e-3)
 
 
 VARIANTS = ("", "basic", "plus")
@@ -170,7 +180,8 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
                                       kd2_moving=kd_max / MOVING_D_AT_CAP[rate_hz],
                                       flow_feedforward=MOVING_FLOW_FEEDFORWARD,
                                       friction=MOVING_FRICTION,
-                                      deadband_slope_moving=MOVING_DEADBAND_SLOPE)
+                                      deadband_slope_moving=MOVING_DEADBAND_SLOPE,
+                                      cruise=MOVING_CRUISE)
         return GainPreset(name, eso, PAPER.pid, rate_hz,
                           f"designed for {rate_hz:g} Hz by the rate design rule")
     if variant == "basic":
