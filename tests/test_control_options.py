@@ -13,7 +13,7 @@ from eha_hil.control.discretise import zoh_delayed
 from eha_hil.control.eso import DiscreteESO
 from eha_hil.control.friction import FrictionFeedforward
 from eha_hil.control.gains import (MOVING_DEADBAND_SLOPE, PLUS_FLOW_FEEDFORWARD, PRESETS,
-                                   GainPreset, design_for_rate)
+                                   REST_DEADBAND_SLOPE, GainPreset, design_for_rate)
 from eha_hil.control.limits import UNLIMITED
 from eha_hil.control.references import RefSample, Sine
 from eha_hil.metrics import command_hf_rms, position_peak_to_peak
@@ -181,7 +181,7 @@ def test_soft_deadband_corrects_a_share_inside_the_band_and_is_continuous_at_its
     assert np.allclose(run(0.4e-6, 1.0), exact(0.4e-6), **close)        # slope 1: no band
 
 
-def test_soft_deadband_only_while_the_reference_moves_and_named_when_invalid():
+def test_soft_deadband_moving_and_at_rest_and_named_when_invalid():
     g = PRESETS["1khz"].eso
     assert g.deadband_slope_moving == MOVING_DEADBAND_SLOPE > 0.0
     assert PRESETS["paper"].eso.deadband_slope_moving == 0.0
@@ -191,12 +191,14 @@ def test_soft_deadband_only_while_the_reference_moves_and_named_when_invalid():
     ctl.step(0.0, RefSample(0.0, 1e-3, 0.0, 0.0))
     assert ctl.observer.deadband_slope == MOVING_DEADBAND_SLOPE
     ctl.step(0.0, RefSample(0.0, 0.0, 0.0, 0.0))
-    assert ctl.observer.deadband_slope == 0.0      # at rest the band stays hard
-    for bad in (-0.1, 1.5):
-        with pytest.raises(ConfigError, match="deadband_slope_moving"):
-            dataclasses.replace(g, deadband_slope_moving=bad)
-    with pytest.raises(ConfigError, match="discrete observer"):
-        dataclasses.replace(PRESETS["paper"].eso, deadband_slope_moving=0.1)
+    assert ctl.observer.deadband_slope == REST_DEADBAND_SLOPE < MOVING_DEADBAND_SLOPE  # sixth round
+    assert PRESETS["1khz-basic"].eso.deadband_slope_rest == 0.0 == PRESETS["paper"].eso.deadband_slope_rest
+    for name in ("deadband_slope_moving", "deadband_slope_rest"):
+        for bad in (-0.1, 1.5):
+            with pytest.raises(ConfigError, match=name):
+                dataclasses.replace(g, **{name: bad})
+        with pytest.raises(ConfigError, match="discrete observer"):
+            dataclasses.replace(PRESETS["paper"].eso, **{name: 0.1})
 
 
 def _with_preset(preset: GainPreset, **cfg) -> tuple[SimulationResult, dict]:
@@ -276,7 +278,7 @@ def test_in_position_window_stops_the_hunting_at_rest():
     runs = {g: simulate(SimulationConfig(scenario="hold", duration=4.0, gains=g))
             for g in ("1khz-basic", "1khz")}
     pp = {g: position_peak_to_peak(r.t, r.xp) for g, r in runs.items()}
-    assert pp["1khz"] < 3e-6 < 2.0 * pp["1khz"] < pp["1khz-basic"]
+    assert pp["1khz"] < 3e-6 and 2.0 * pp["1khz"] < pp["1khz-basic"]
 
 
 def test_stability_check_probes_the_in_position_gains():

@@ -50,9 +50,28 @@ Soft deadband while moving (option ``deadband_slope_moving``; on in ``1khz``, ``
     deadband corrects the estimate (see :mod:`eha_hil.control.eso`); at rest the band stays
     hard. Why: the hard band makes the estimate a relay between the edges of the count, whose
     jumps the damping gain at its cap passes to the command; alone it takes the sine HF 1.41
-    -> 1.24 rad/s at 1 kHz, 1.03 -> 0.87 at 2 kHz, tracking unchanged. At rest the hard band
-    is what holds still (hold, steps: unchanged). The check takes the band open (gain 1), and
-    a slope within [0, 1] keeps the update between "no correction" and that.
+    -> 1.24 rad/s at 1 kHz, 1.03 -> 0.87 at 2 kHz, tracking unchanged. At rest the share is
+    ``deadband_slope_rest`` (0.03 since the sixth round, a hard band before): after the
+    realistic plant's start the piston then stays where the window's loop brought it back
+    instead of swinging through the target again (hold 2.19 -> 0.33 um at 1 kHz; see
+    :mod:`eha_hil.control.gains`). The check takes the band open (gain 1), and a slope within
+    [0, 1] keeps the update between "no correction" and that.
+
+Observer bandwidth scheduled on the reference (option ``cruise``, :class:`CruiseBandwidth`;
+on in ``1khz``, ``2khz``)
+    The observer corrects with the gain of a lower bandwidth (300 rad/s) while the reference
+    moves fast and the estimated error is small, with the full ``wo`` near a reversal, at rest
+    and whenever the error grows. Why: the lumped disturbance changes fast only where the
+    friction flips (a reversal, where the reference is slow) and where the loop has lost the
+    reference (the unloaded plant's stick-slip, a step's start); elsewhere the full bandwidth
+    only passes the 1 um quantum to the command (sine HF 1.14 -> 0.52 rad/s at 1 kHz, the
+    reversal's max unchanged). The share of the cruise gain is a smoothstep of the reference
+    speed (2 -> 6 mm/s) times one of the estimated error (10 -> 5 um), and moves by at most
+    ``Ts/dwell`` a period (10 ms from one end to the other, slower than the loop's modes: a
+    slow change between stable loops keeps the loop stable, a fast one need not). Only the
+    gain changes; the estimate carries on (no bump). Without the error part "load 0 N" of
+    tools/robustness.py went 30 -> 52 um. The check probes the moving mode at the shares 0,
+    1/2 and 1 (the gain is affine in the share, so the error dynamics' polynomial is too).
 
 Damping while limited (option ``limited_damping_rest``, on in the rate presets)
     While the last command was cut by the limits (speed or slew rate), the damping gain is
@@ -187,6 +206,7 @@ class ESOGains:
     deadband_slope_moving: float = 0.0  # share of an innovation inside the deadband that
                                         # corrects while the reference moves (0: a hard band)
     cruise: CruiseBandwidth | None = None  # lower observer bandwidth at speed (None: off)
+    deadband_slope_rest: float = 0.0  # as deadband_slope_moving, while the reference stands still
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
@@ -209,11 +229,12 @@ class ESOGains:
             require_positive("k_moving", self.k_moving)
         if self.innovation_deadband_moving is not None and self.observer != "discrete":
             raise ConfigError("innovation_deadband_moving", "is an option of the discrete observer")
-        if not 0.0 <= self.deadband_slope_moving <= 1.0:
-            raise ConfigError("deadband_slope_moving",
-                              f"must be within [0, 1], got {self.deadband_slope_moving!r}")
-        if self.deadband_slope_moving and self.observer != "discrete":
-            raise ConfigError("deadband_slope_moving", "is an option of the discrete observer")
+        for name in ("deadband_slope_moving", "deadband_slope_rest"):
+            share = getattr(self, name)
+            if not 0.0 <= share <= 1.0:
+                raise ConfigError(name, f"must be within [0, 1], got {share!r}")
+            if share and self.observer != "discrete":
+                raise ConfigError(name, "is an option of the discrete observer")
         if self.cruise is not None and (self.observer != "discrete" or self.disturbance_rate):
             raise ConfigError("cruise", "is an option of the four-state discrete observer")
 
@@ -332,8 +353,9 @@ class ESOBacksteppingController(PositionController):
         if self._deadband_moving is not None and self._frozen_kd is None:
             self.observer.deadband = (self._deadband_moving if moving
                                       else self.gains.innovation_deadband)
-        if self.gains.deadband_slope_moving:
-            self.observer.deadband_slope = self.gains.deadband_slope_moving if moving else 0.0
+        if self.gains.deadband_slope_moving or self.gains.deadband_slope_rest:
+            self.observer.deadband_slope = (self.gains.deadband_slope_moving if moving
+                                            else self.gains.deadband_slope_rest)
         cruise = self.gains.cruise
         if cruise is not None and self._forced_blend is not None:
             self.observer.use_blend(self._forced_blend)

@@ -41,6 +41,15 @@ Innovation deadband (option of the discrete form, ``deadband``)
     reversals). A small share of the innovation inside the band pulls the estimate to the
     sample's middle slowly instead (docs/control-quality.md, fifth round).
 
+Two bandwidths (option of the four-state discrete form, :meth:`DiscreteESO.set_cruise_bandwidth`)
+    A second gain, every pole at ``exp(-wo_cruise*Ts)``, and :meth:`DiscreteESO.use_blend` to
+    correct with ``(1 - share)`` of the full gain and ``share`` of that one. The estimate is
+    left as it is when the share changes: the gain changes, not the state, so there is no bump.
+    The characteristic polynomial of the error dynamics is affine in the gain, so a blend's is
+    the same blend of the two polynomials (not in general with every root where either has
+    its: the check probes the half-way share besides both ends). The controller sets the share
+    from the reference (docs/control-quality.md, sixth round).
+
 Disturbance rate (option of the discrete form, ``disturbance_rate=True``)
     One state more, ``x = [x1, x2, x3, d, r]`` with ``dd = r, dr = 0``: the "generalized ESO" of
     Miklosovic & Gao (ACC 2006, the paper above, section 4) and the high-order ESO of Godbole,

@@ -143,6 +143,18 @@ MOVING_FLOW_FEEDFORWARD = PLUS_FLOW_FEEDFORWARD   # SA/Dp (chamber B on the char
 # 10 um, blended smoothly and at most over 10 ms (no switching faster than the loop's modes).
 # Keyed on the speed alone, "load 0 N" went 30 -> 52 um: the error is what says the loop is in
 # its stick-slip there. Sine HF 1.14 -> 0.52 rad/s at 1 kHz, 0.67 -> 0.43 at 2 kHz.
+# And at rest a share of 0.03 of an innovation inside the deadband corrects (a hard band
+# before). The hold's figure is the realistic plant's start: chamber B starts at plant-spec's
+# 2 MPa and its check valve takes it to the 1 MPa charge pressure within 10 ms, a 54 N force
+# step and a new leakage flow that x1 and g0 do not show (with chamber B starting at the charge
+# pressure the hold is 0.01 um). The piston slips to -6.3 um by 0.37 s either way, and the
+# window's slow loop brings it back past the target; with the hard band it then swings back
+# through it (+1.67 -> -0.52 um over 1.1-1.7 s), with the soft band it stays where the first
+# swing ends (+1.5 um, within two counts). Hold 2.19 -> 0.33 um at 1 kHz, 1.01 -> 0.25 at
+# 2 kHz, step steady-state error 1.51 -> 0.62 um; the command at rest dithers more at 1 kHz
+# (its HF over the hold 2.0 -> 2.8 rad/s; 0.4 -> 0 at 2 kHz). A 2.5 MPa start still gives
+# 2.95 um. 0.05 made the 2 kHz 20 mm step take its bistable branch (8.3 % overshoot).
+REST_DEADBAND_SLOPE = 0.03
 MOVING_CRUISE = CruiseBandwidth(wo=300.0, speed_full=2e-3, speed_cruise=6e-3,
                                 error_cruise=5e-6, error_full=10e-6, dwell=10e-3)
 
@@ -181,7 +193,8 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
                                       flow_feedforward=MOVING_FLOW_FEEDFORWARD,
                                       friction=MOVING_FRICTION,
                                       deadband_slope_moving=MOVING_DEADBAND_SLOPE,
-                                      cruise=MOVING_CRUISE)
+                                      cruise=MOVING_CRUISE,
+                                      deadband_slope_rest=REST_DEADBAND_SLOPE)
         return GainPreset(name, eso, PAPER.pid, rate_hz,
                           f"designed for {rate_hz:g} Hz by the rate design rule")
     if variant == "basic":
