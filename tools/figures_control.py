@@ -2,10 +2,13 @@
 """Before/after figure of issue 12: the sine on the realistic plant at 1 kHz, ``1khz-basic``
 (the paper's structure, the rule before issue 12) against ``1khz`` (the quantisation-aware
 update; since the fourth round the flow and friction feedforward with the moving gains, since
-the fifth the wider friction band and the soft deadband while moving) and
+the fifth the wider friction band and the soft deadband while moving, since the sixth the
+observer bandwidth scheduled on the reference and the soft deadband at rest), the fifth
+round's default (``1khz`` without the sixth round's two options) and
 ``1khz-plus`` (friction feedforward, disturbance-rate state, command filter): the
 tracking error around the velocity reversal at 3 s, and the spectrum of the command; the
-``hold`` scenario (6 s), ``-basic`` against the default with its in-position window; and the
+``hold`` scenario (6 s), ``-basic`` and the fifth round against the default with its
+in-position window; and the
 step on the paper plant with the bulk modulus x1.5 and half a period of delay, where the
 first rounds' damping (``-basic`` keeps it) limit-cycles between the command limits.
 
@@ -16,11 +19,13 @@ first rounds' damping (``-basic`` keeps it) limit-cycles between the command lim
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 
 import numpy as np
 from scipy.signal import welch
 
+from eha_hil.control.gains import PRESETS
 from eha_hil.simulation import SimulationConfig, simulate
 from sim_target.plant import PlantConfig
 
@@ -37,8 +42,12 @@ def main() -> int:
     import matplotlib.pyplot as plt
 
     khz = f"{args.rate / 1000:g}khz"
+    fifth = f"{khz}-fifth-round"
+    default = PRESETS[khz]
+    PRESETS[fifth] = dataclasses.replace(default, name=fifth, eso=dataclasses.replace(
+        default.eso, cruise=None, deadband_slope_rest=0.0))
     fig, (ax_e, ax_s, ax_h, ax_l) = plt.subplots(1, 4, figsize=(19, 3.6))
-    for gains in (f"{khz}-basic", khz, f"{khz}-plus"):
+    for gains in (f"{khz}-basic", fifth, khz, f"{khz}-plus"):
         r = simulate(SimulationConfig(scenario="sine", rate_hz=args.rate, gains=gains,
                                       duration=10.0, plant=PlantConfig.preset("realistic")))
         s = r.summary()
@@ -54,7 +63,7 @@ def main() -> int:
     ax_s.set(xlabel="f [Hz]", ylabel="command [rad/s/sqrt(Hz)]",
              title="command spectrum after 1 s (dashed: 20 Hz)")
     ax_s.legend(fontsize=7)
-    for gains in (f"{khz}-basic", khz):
+    for gains in (f"{khz}-basic", fifth, khz):
         r = simulate(SimulationConfig(scenario="hold", rate_hz=args.rate, gains=gains,
                                       duration=6.0, plant=PlantConfig.preset("realistic")))
         pp = r.summary()["position_pp_m"]
