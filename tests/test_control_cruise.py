@@ -77,25 +77,36 @@ def test_cruise_share_needs_speed_and_a_small_error():
     assert PRESETS["paper"].eso.cruise is None and PRESETS["1khz-basic"].eso.cruise is None
 
 
-def test_controller_blends_no_faster_than_the_dwell_and_back_on_a_large_error():
+def test_controller_blends_no_faster_than_the_dwell_and_back_at_once():
     gains = PRESETS["1khz"].eso
     ctl = ESOBacksteppingController(gains, G0, TS, UNLIMITED)
     ctl.reset(0.0)
-    fast = RefSample(0.0, 0.02, 0.0, 0.0)
+    gate = ctl.observer.innovation_full
+    assert gate == gains.cruise.innovation_full
+    # a reference at speed, the piston on it (the observer's prediction does not know the
+    # plant: the gate off for this part)
+    ctl.observer.innovation_full = math.inf
+    k = 0
+
+    def on_the_reference(speed):
+        nonlocal k
+        k += 1
+        x = 0.02 * k * TS
+        ctl.step(x, RefSample(x, speed, 0.0, 0.0))
+        return ctl.observer.blend
+
     periods = round(gains.cruise.dwell / TS)
-    blends = []
-    for _ in range(periods + 3):
-        ctl.step(0.0, fast)
-        blends.append(ctl.observer.blend)
+    blends = [on_the_reference(0.02) for _ in range(periods + 3)]
     np.testing.assert_allclose(blends[:periods], np.arange(1, periods + 1) / periods)
     assert blends[-1] == 1.0
-    ctl.step(0.0, RefSample(0.0, 0.0, 0.0, 0.0))          # the reference stops
-    assert ctl.observer.blend == pytest.approx(1.0 - 1.0 / periods)
-    for _ in range(periods):
-        ctl.step(0.0, fast)
-    assert ctl.observer.blend == 1.0
-    ctl.step(50e-6, fast)    # the estimate 50 um off: back towards the full bandwidth
-    assert ctl.observer.blend == pytest.approx(1.0 - 1.0 / periods)
+    assert on_the_reference(0.0) == 0.0             # the reference stops: the full gain at once
+    assert [on_the_reference(0.02) for _ in range(periods)][-1] == pytest.approx(1.0)
+    ctl.observer.innovation_full = gate
+    # a sample 50 um off (a frozen reading on the move, a blocked piston): the full gain for
+    # that very update, and the share starts again from 0
+    estimate = np.array(ctl.observer.xhat)
+    ctl.observer.update(float(estimate[0]) + 50e-6)
+    assert ctl.observer.blend == 0.0
     ctl.reset(0.0)
     assert ctl.observer.blend == 0.0
 
@@ -106,9 +117,9 @@ def test_check_probes_the_loop_at_the_cruise_bandwidth_and_half_way():
 
     def moving_radii(preset, share):
         ctl = make_controller("eso", preset, 1000.0, cfg.g0, cfg.limits)
+        label = ", moving" if share in (None, 0) else f", moving, cruise share {share:g}"
         return [spectral_radius(closed_loop_matrix(plant, m, TS, 0.0))
-                for m in ctl.linear_models()
-                if "moving" in m.label and (share is None or f"share {share}," in m.label + ",")]
+                for m in ctl.linear_models() if m.label.endswith(label)]
 
     default = PRESETS["1khz"]
     no_cruise = _variant("no-cruise", cruise=None)
@@ -130,7 +141,8 @@ def test_cruise_quiets_the_sine_command_and_keeps_the_reversal():
 def test_the_estimated_error_keeps_the_full_bandwidth_in_the_unloaded_stick_slip():
     # keyed on the speed alone the unloaded plant's stick-slip after each reversal doubles
     unloaded = dict(scenario="sine", duration=3.5, plant=PlantConfig.preset("realistic", FL=0.0))
-    speed_only = dataclasses.replace(MOVING_CRUISE, error_cruise=1.0, error_full=2.0)
+    speed_only = dataclasses.replace(MOVING_CRUISE, error_cruise=1.0, error_full=2.0,
+                                     innovation_full=1.0)
     blind = _summary(_variant("speed-only", cruise=speed_only), **unloaded)
     now = simulate(SimulationConfig(gains="1khz", **unloaded)).summary()
     assert now["rms_error_m"] < 30e-6 and blind["rms_error_m"] > 1.5 * now["rms_error_m"]

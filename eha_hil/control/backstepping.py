@@ -147,10 +147,11 @@ class CruiseBandwidth:
     speed_cruise: float = 6e-3  # [m/s] ... at and above which ``wo``; smooth between
     error_cruise: float = 5e-6  # [m] |estimated tracking error| at and below which ``wo`` ...
     error_full: float = 10e-6   # [m] ... and at and above which the full wo; smooth between
+    innovation_full: float = 2e-6  # [m] a sample this far off is corrected with the full gain
     dwell: float = 5e-3         # [s] the shortest time the gain takes from one end to the other
 
     def __post_init__(self) -> None:
-        for name in ("wo", "speed_cruise", "error_full", "dwell"):
+        for name in ("wo", "speed_cruise", "error_full", "innovation_full", "dwell"):
             require_positive(f"cruise.{name}", getattr(self, name))
         for name in ("speed_full", "error_cruise"):
             require_non_negative(f"cruise.{name}", getattr(self, name))
@@ -294,7 +295,7 @@ class ESOBacksteppingController(PositionController):
         self._blend = 0.0   # share of the cruise bandwidth in the observer's gain
         self._forced_blend: float | None = None
         if gains.cruise is not None:
-            self.observer.set_cruise_bandwidth(gains.cruise.wo)
+            self.observer.set_cruise_bandwidth(gains.cruise.wo, gains.cruise.innovation_full)
             self._blend_step = ts / gains.cruise.dwell
 
     def reset(self, y0: float, u0: float = 0.0) -> None:
@@ -361,11 +362,12 @@ class ESOBacksteppingController(PositionController):
             self.observer.use_blend(self._forced_blend)
         xhat = self.observer.update(y, age)
         if cruise is not None and self._forced_blend is None:
-            # the gain of the next update: towards the share this reference speed and this
-            # estimated error ask for, at most at the dwell's rate
-            change = cruise.share(ref.dx, xhat[0] - ref.x) - self._blend
-            step = self._blend_step
-            self._blend += step if change > step else (-step if change < -step else change)
+            # the gain of the next update: towards the cruise share this reference speed and
+            # this estimated error ask for at most at the dwell's rate, back to the full gain
+            # at once (and the observer itself on a sample far off, DiscreteESO.update)
+            target = cruise.share(ref.dx, xhat[0] - ref.x)
+            blend = min(self._blend, self.observer.blend)
+            self._blend = target if target < blend else min(target, blend + self._blend_step)
             self.observer.use_blend(self._blend)
         known = self.gains.friction.jerk(ref) if self.gains.friction is not None else 0.0
         w, self.kd = self.law(xhat, ref, known)
@@ -421,10 +423,12 @@ class ESOBacksteppingController(PositionController):
                       for kd in _kd_values(*self.kd_range(e1_bound, d_bound), count)]
         else:
             # Each mode over its own range: moving (rate state, kd2_moving, command filter,
-            # k_moving; the cruise bandwidth's blend at both ends and half way), at rest.
+            # k_moving; the cruise bandwidth's blend at both ends and half way), at rest. The
+            # full bandwidth's points keep the plain label (the moving mode of the
+            # commissioning's reference model, eha_hil.commissioning.frequency).
             blends = (0.0, 0.5, 1.0) if g.cruise is not None else (None,)
             points = [(f"kd={kd:.4g}, {'moving' if moving else 'at rest'}"
-                       + (f", cruise share {blend:g}" if moving and blend is not None else ""),
+                       + (f", cruise share {blend:g}" if moving and blend else ""),
                        self._frozen(kd, moving, blend=blend if moving else None))
                       for moving in (True, False)
                       for blend in (blends if moving else (None,))
@@ -447,16 +451,18 @@ class ESOBacksteppingController(PositionController):
                 blend: float | None = None):
         """The linear part: kd frozen, the observer mode, the gain set (in position or
         not) and the cruise share (None: 0, at rest) fixed, and the innovation deadband open,
-        as it is for innovations beyond it."""
-        saved = (self._frozen_kd, self._forced_moving, self.observer.deadband,
-                 self._forced_in_position, self._forced_blend)
+        as it is for innovations beyond it (the cruise's gate on large ones off)."""
+        obs = self.observer
+        saved = (self._frozen_kd, self._forced_moving, obs.deadband,
+                 self._forced_in_position, self._forced_blend, obs.innovation_full)
         self._frozen_kd = float(kd)
         self._forced_moving = moving
         self._forced_in_position = in_position
         self._forced_blend = 0.0 if blend is None else float(blend)
-        self.observer.deadband = 0.0
+        obs.deadband = 0.0
+        obs.innovation_full = math.inf   # the probes' unit samples: no gate, the share as set
         try:
             yield
         finally:
-            (self._frozen_kd, self._forced_moving, self.observer.deadband,
-             self._forced_in_position, self._forced_blend) = saved
+            (self._frozen_kd, self._forced_moving, obs.deadband,
+             self._forced_in_position, self._forced_blend, obs.innovation_full) = saved

@@ -176,13 +176,17 @@ class DiscreteESO:
         self.rate_active = disturbance_rate
         self._l_cruise: tuple[float, ...] | None = None
         self.blend = 0.0
+        self.innovation_full = math.inf
         self.reset(0.0)
 
-    def set_cruise_bandwidth(self, wo_cruise: float) -> None:
-        """The gain with every pole at ``exp(-wo_cruise*Ts)``, for :meth:`use_blend`."""
+    def set_cruise_bandwidth(self, wo_cruise: float, innovation_full: float = math.inf) -> None:
+        """The gain with every pole at ``exp(-wo_cruise*Ts)``, for :meth:`use_blend`; a sample
+        ``innovation_full`` or more off the prediction is corrected with the full gain (and the
+        blend is back at 0: a frozen or jumping reading, a blocked piston)."""
         if self.n != 4:
             raise ValueError("a cruise bandwidth is an option of the four-state observer")
         _check_bandwidth(wo_cruise)
+        self.innovation_full = innovation_full
         self._l_full = self._l
         self._l_cruise = tuple(float(v) for v in current_observer_gain(
             self.phi, math.exp(-wo_cruise * self.ts)))
@@ -223,6 +227,8 @@ class DiscreteESO:
         if y is not None and t_sample >= self._t_sample - 1e-12:
             x = self._propagate(self._xs, self._t_sample, t_sample)
             innovation = y - x[0]
+            if self.blend and abs(innovation) >= self.innovation_full:
+                self.use_blend(0.0)
             if self.deadband:
                 db = self.deadband
                 edge = db * (1.0 - self.deadband_slope)
@@ -297,6 +303,7 @@ class ContinuousESO:
     form = "continuous"
     deadband = 0.0      # no innovation deadband (an option of the discrete form)
     deadband_slope = 0.0
+    innovation_full = math.inf   # nor a cruise bandwidth
 
     def __init__(self, g0: float, wo: float, ts: float, delay: float = 0.0):
         _check_bandwidth(wo)
