@@ -64,13 +64,16 @@ on in ``1khz``, ``2khz``)
     and whenever the error grows. Why: the lumped disturbance changes fast only where the
     friction flips (a reversal, where the reference is slow) and where the loop has lost the
     reference (the unloaded plant's stick-slip, a step's start); elsewhere the full bandwidth
-    only passes the 1 um quantum to the command (sine HF 1.14 -> 0.52 rad/s at 1 kHz, the
+    only passes the 1 um quantum to the command (sine HF 1.14 -> 0.55 rad/s at 1 kHz, the
     reversal's max unchanged). The share of the cruise gain is a smoothstep of the reference
-    speed (2 -> 6 mm/s) times one of the estimated error (10 -> 5 um), and moves by at most
-    ``Ts/dwell`` a period (10 ms from one end to the other, slower than the loop's modes: a
-    slow change between stable loops keeps the loop stable, a fast one need not). Only the
-    gain changes; the estimate carries on (no bump). Without the error part "load 0 N" of
-    tools/robustness.py went 30 -> 52 um. The check probes the moving mode at the shares 0,
+    speed (2 -> 6 mm/s) times one of the estimated error (10 -> 5 um); towards the cruise
+    gain it moves by at most ``Ts/dwell`` a period (10 ms from one end to the other, slower
+    than the loop's modes: a slow change between stable loops keeps the loop stable, a fast
+    one need not), back to the full gain at once, and the observer takes the full gain for a
+    sample ``innovation_full`` (2 um) or more off its prediction (a frozen reading on the move,
+    a blocked piston: with the slow way back only, the fault matrix detected 1-5 ms later).
+    Only the gain changes; the estimate carries on (no bump). Without the error part "load
+    0 N" of tools/robustness.py went 30 -> 52 um. The check probes the moving mode at the shares 0,
     1/2 and 1 (the gain is affine in the share, so the error dynamics' polynomial is too).
 
 Damping while limited (option ``limited_damping_rest``, on in the rate presets)

@@ -140,9 +140,11 @@ MOVING_FLOW_FEEDFORWARD = PLUS_FLOW_FEEDFORWARD   # SA/Dp (chamber B on the char
 # loop has lost the reference (the unloaded plant's stick-slip, a step's start); elsewhere it is
 # slow, and the full 450 rad/s only passes the 1 um quantum to the command. So 300 rad/s while
 # |reference speed| >= 6 mm/s and the estimated error <= 5 um, the full wo below 2 mm/s or beyond
-# 10 um, blended smoothly and at most over 10 ms (no switching faster than the loop's modes).
+# 10 um, blended smoothly; over 10 ms towards 300 rad/s (no switching faster than the loop's
+# modes), back at once, and for any sample 2 um off the prediction (a frozen reading on the
+# move, a blocked piston: with only the slow way back the fault matrix detected 1-5 ms later).
 # Keyed on the speed alone, "load 0 N" went 30 -> 52 um: the error is what says the loop is in
-# its stick-slip there. Sine HF 1.14 -> 0.52 rad/s at 1 kHz, 0.67 -> 0.43 at 2 kHz.
+# its stick-slip there. Sine HF 1.14 -> 0.55 rad/s at 1 kHz, 0.67 -> 0.43 at 2 kHz.
 # And at rest a share of 0.03 of an innovation inside the deadband corrects (a hard band
 # before). The hold's figure is the realistic plant's start: chamber B starts at plant-spec's
 # 2 MPa and its check valve takes it to the 1 MPa charge pressure within 10 ms, a 54 N force
@@ -156,7 +158,8 @@ MOVING_FLOW_FEEDFORWARD = PLUS_FLOW_FEEDFORWARD   # SA/Dp (chamber B on the char
 # 2.95 um. 0.05 made the 2 kHz 20 mm step take its bistable branch (8.3 % overshoot).
 REST_DEADBAND_SLOPE = 0.03
 MOVING_CRUISE = CruiseBandwidth(wo=300.0, speed_full=2e-3, speed_cruise=6e-3,
-                                error_cruise=5e-6, error_full=10e-6, dwell=10e-3)
+                                error_cruise=5e-6, error_full=10e-6, innovation_full=2e-6,
+                                dwell=10e-3)
 
 
 VARIANTS = ("", "basic", "plus")
