@@ -166,9 +166,15 @@ class CruiseBandwidth:
                               f"({self.error_full!r}), got {self.error_cruise!r}")
 
     def share(self, speed: float, error: float) -> float:
-        """Share of the cruise gain at this |reference speed| and |estimated error|, 0 to 1."""
-        return (_smoothstep((abs(speed) - self.speed_full) / (self.speed_cruise - self.speed_full))
-                * _smoothstep((self.error_full - abs(error)) / (self.error_full - self.error_cruise)))
+        """Share of the cruise gain at this |reference speed| and |estimated error|, 0 to 1:
+        the product of a smoothstep of each (the ends written out: they are most cycles)."""
+        speed, error = abs(speed), abs(error)
+        if speed <= self.speed_full or error >= self.error_full:
+            return 0.0
+        s = 1.0 if speed >= self.speed_cruise else _smoothstep(
+            (speed - self.speed_full) / (self.speed_cruise - self.speed_full))
+        return s if error <= self.error_cruise else s * _smoothstep(
+            (self.error_full - error) / (self.error_full - self.error_cruise))
 
 
 def _smoothstep(s: float) -> float:
@@ -295,7 +301,7 @@ class ESOBacksteppingController(PositionController):
         # within the window k3 + kd stays within what the rule allowed the moving gains
         self._kd_max_in_position = (max(0.0, gains.k3 + gains.kd_max - ip.k3)
                                     if ip is not None else gains.kd_max)
-        self._blend = 0.0   # share of the cruise bandwidth in the observer's gain
+        self._cruise = gains.cruise   # its share in the observer's gain: observer.blend
         self._forced_blend: float | None = None
         if gains.cruise is not None:
             self.observer.set_cruise_bandwidth(gains.cruise.wo, gains.cruise.innovation_full)
@@ -308,7 +314,6 @@ class ESOBacksteppingController(PositionController):
         self.unlimited_command = u0
         self._limited = False
         self.in_position = False
-        self._blend = 0.0
         if self.gains.cruise is not None:
             self.observer.use_blend(0.0)
 
@@ -360,18 +365,24 @@ class ESOBacksteppingController(PositionController):
         if self.gains.deadband_slope_moving or self.gains.deadband_slope_rest:
             self.observer.deadband_slope = (self.gains.deadband_slope_moving if moving
                                             else self.gains.deadband_slope_rest)
-        cruise = self.gains.cruise
+        cruise, obs = self._cruise, self.observer
         if cruise is not None and self._forced_blend is not None:
-            self.observer.use_blend(self._forced_blend)
-        xhat = self.observer.update(y, age)
+            obs.use_blend(self._forced_blend)
+        xhat = obs.update(y, age)
         if cruise is not None and self._forced_blend is None:
             # the gain of the next update: towards the cruise share this reference speed and
             # this estimated error ask for at most at the dwell's rate, back to the full gain
             # at once (and the observer itself on a sample far off, DiscreteESO.update)
             target = cruise.share(ref.dx, xhat[0] - ref.x)
-            blend = min(self._blend, self.observer.blend)
-            self._blend = target if target < blend else min(target, blend + self._blend_step)
-            self.observer.use_blend(self._blend)
+            blend = obs.blend   # 0 when the observer's gate took the full gain this update
+            if target < blend:
+                blend = target
+            elif target > blend:
+                blend = blend + self._blend_step
+                if blend > target:
+                    blend = target
+            if blend != obs.blend:
+                obs.use_blend(blend)
         known = self.gains.friction.jerk(ref) if self.gains.friction is not None else 0.0
         w, self.kd = self.law(xhat, ref, known)
         flow = self.gains.flow_feedforward * ref.dx   # kept out of the observer's input
