@@ -191,8 +191,10 @@ def test_soft_deadband_moving_and_at_rest_and_named_when_invalid():
     ctl.step(0.0, RefSample(0.0, 1e-3, 0.0, 0.0))
     assert ctl.observer.deadband_slope == MOVING_DEADBAND_SLOPE
     ctl.step(0.0, RefSample(0.0, 0.0, 0.0, 0.0))
-    assert ctl.observer.deadband_slope == REST_DEADBAND_SLOPE < MOVING_DEADBAND_SLOPE  # sixth round
-    assert PRESETS["1khz-basic"].eso.deadband_slope_rest == 0.0 == PRESETS["paper"].eso.deadband_slope_rest
+    # at rest the sixth round's smaller share (a hard band before)
+    assert ctl.observer.deadband_slope == REST_DEADBAND_SLOPE < MOVING_DEADBAND_SLOPE
+    assert PRESETS["1khz-basic"].eso.deadband_slope_rest == 0.0
+    assert PRESETS["paper"].eso.deadband_slope_rest == 0.0
     for name in ("deadband_slope_moving", "deadband_slope_rest"):
         for bad in (-0.1, 1.5):
             with pytest.raises(ConfigError, match=name):

@@ -73,8 +73,9 @@ on in ``1khz``, ``2khz``)
     sample ``innovation_full`` (2 um) or more off its prediction (a frozen reading on the move,
     a blocked piston: with the slow way back only, the fault matrix detected 1-5 ms later).
     Only the gain changes; the estimate carries on (no bump). Without the error part "load
-    0 N" of tools/robustness.py went 30 -> 52 um. The check probes the moving mode at the shares 0,
-    1/2 and 1 (the gain is affine in the share, so the error dynamics' polynomial is too).
+    0 N" of tools/robustness.py went 30 -> 52 um. The check probes the moving mode at the
+    shares 0, 1/2 and 1 (the gain is affine in the share, so the error dynamics' polynomial
+    is too).
 
 Damping while limited (option ``limited_damping_rest``, on in the rate presets)
     While the last command was cut by the limits (speed or slew rate), the damping gain is
@@ -151,7 +152,8 @@ class CruiseBandwidth:
     error_cruise: float = 5e-6  # [m] |estimated tracking error| at and below which ``wo`` ...
     error_full: float = 10e-6   # [m] ... and at and above which the full wo; smooth between
     innovation_full: float = 2e-6  # [m] a sample this far off is corrected with the full gain
-    dwell: float = 5e-3         # [s] the shortest time the gain takes from one end to the other
+    dwell: float = 5e-3         # [s] the shortest time from the full gain to the cruise one
+                                # (back: at once)
 
     def __post_init__(self) -> None:
         for name in ("wo", "speed_cruise", "error_full", "innovation_full", "dwell"):
