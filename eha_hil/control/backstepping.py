@@ -50,9 +50,32 @@ Soft deadband while moving (option ``deadband_slope_moving``; on in ``1khz``, ``
     deadband corrects the estimate (see :mod:`eha_hil.control.eso`); at rest the band stays
     hard. Why: the hard band makes the estimate a relay between the edges of the count, whose
     jumps the damping gain at its cap passes to the command; alone it takes the sine HF 1.41
-    -> 1.24 rad/s at 1 kHz, 1.03 -> 0.87 at 2 kHz, tracking unchanged. At rest the hard band
-    is what holds still (hold, steps: unchanged). The check takes the band open (gain 1), and
-    a slope within [0, 1] keeps the update between "no correction" and that.
+    -> 1.24 rad/s at 1 kHz, 1.03 -> 0.87 at 2 kHz, tracking unchanged. At rest the share is
+    ``deadband_slope_rest`` (0.03 since the sixth round, a hard band before): after the
+    realistic plant's start the piston then stays where the window's loop brought it back
+    instead of swinging through the target again (hold 2.19 -> 0.33 um at 1 kHz; see
+    :mod:`eha_hil.control.gains`). The check takes the band open (gain 1), and a slope within
+    [0, 1] keeps the update between "no correction" and that.
+
+Observer bandwidth scheduled on the reference (option ``cruise``, :class:`CruiseBandwidth`;
+on in ``1khz``, ``2khz``)
+    The observer corrects with the gain of a lower bandwidth (300 rad/s) while the reference
+    moves fast and the estimated error is small, with the full ``wo`` near a reversal, at rest
+    and whenever the error grows. Why: the lumped disturbance changes fast only where the
+    friction flips (a reversal, where the reference is slow) and where the loop has lost the
+    reference (the unloaded plant's stick-slip, a step's start); elsewhere the full bandwidth
+    only passes the 1 um quantum to the command (sine HF 1.14 -> 0.55 rad/s at 1 kHz, the
+    reversal's max unchanged). The share of the cruise gain is a smoothstep of the reference
+    speed (2 -> 6 mm/s) times one of the estimated error (10 -> 5 um); towards the cruise
+    gain it moves by at most ``Ts/dwell`` a period (10 ms from one end to the other, slower
+    than the loop's modes: a slow change between stable loops keeps the loop stable, a fast
+    one need not), back to the full gain at once, and the observer takes the full gain for a
+    sample ``innovation_full`` (2 um) or more off its prediction (a frozen reading on the move,
+    a blocked piston: with the slow way back only, the fault matrix detected 1-5 ms later).
+    Only the gain changes; the estimate carries on (no bump). Without the error part "load
+    0 N" of tools/robustness.py went 30 -> 52 um. The check probes the moving mode at the
+    shares 0, 1/2 and 1 (the gain is affine in the share, so the error dynamics' polynomial
+    is too).
 
 Damping while limited (option ``limited_damping_rest``, on in the rate presets)
     While the last command was cut by the limits (speed or slew rate), the damping gain is
@@ -120,6 +143,52 @@ class InPositionGains:
 
 
 @dataclass(frozen=True)
+class CruiseBandwidth:
+    """A lower observer bandwidth while the reference moves fast (see the module doc)."""
+
+    wo: float                   # [rad/s] observer bandwidth at and above ``speed_cruise``
+    speed_full: float = 2e-3    # [m/s] |reference speed| at and below which the full wo
+    speed_cruise: float = 6e-3  # [m/s] ... at and above which ``wo``; smooth between
+    error_cruise: float = 5e-6  # [m] |estimated tracking error| at and below which ``wo`` ...
+    error_full: float = 10e-6   # [m] ... and at and above which the full wo; smooth between
+    innovation_full: float = 2e-6  # [m] a sample this far off is corrected with the full gain
+    dwell: float = 5e-3         # [s] the shortest time from the full gain to the cruise one
+                                # (back: at once)
+
+    def __post_init__(self) -> None:
+        for name in ("wo", "speed_cruise", "error_full", "innovation_full", "dwell"):
+            require_positive(f"cruise.{name}", getattr(self, name))
+        for name in ("speed_full", "error_cruise"):
+            require_non_negative(f"cruise.{name}", getattr(self, name))
+        if not self.speed_full < self.speed_cruise:
+            raise ConfigError("cruise.speed_full", f"must be below speed_cruise "
+                              f"({self.speed_cruise!r}), got {self.speed_full!r}")
+        if not self.error_cruise < self.error_full:
+            raise ConfigError("cruise.error_cruise", f"must be below error_full "
+                              f"({self.error_full!r}), got {self.error_cruise!r}")
+
+    def share(self, speed: float, error: float) -> float:
+        """Share of the cruise gain at this |reference speed| and |estimated error|, 0 to 1:
+        the product of a smoothstep of each (the ends written out: they are most cycles)."""
+        speed, error = abs(speed), abs(error)
+        if speed <= self.speed_full or error >= self.error_full:
+            return 0.0
+        s = 1.0 if speed >= self.speed_cruise else _smoothstep(
+            (speed - self.speed_full) / (self.speed_cruise - self.speed_full))
+        return s if error <= self.error_cruise else s * _smoothstep(
+            (self.error_full - error) / (self.error_full - self.error_cruise))
+
+
+def _smoothstep(s: float) -> float:
+    """0 below 0, 1 above 1, 3s^2 - 2s^3 between (no kink at either end)."""
+    if s <= 0.0:
+        return 0.0
+    if s >= 1.0:
+        return 1.0
+    return s * s * (3.0 - 2.0 * s)
+
+
+@dataclass(frozen=True)
 class ESOGains:
     """Observer bandwidth and backstepping gains; Table 1 are the defaults of the ``paper`` preset."""
 
@@ -148,6 +217,8 @@ class ESOGains:
     k_moving: float | None = None   # k1 = k2 = k3 while the reference moves (None: k1, k2, k3)
     deadband_slope_moving: float = 0.0  # share of an innovation inside the deadband that
                                         # corrects while the reference moves (0: a hard band)
+    cruise: CruiseBandwidth | None = None  # lower observer bandwidth at speed (None: off)
+    deadband_slope_rest: float = 0.0  # as deadband_slope_moving, while the reference stands still
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
@@ -170,11 +241,14 @@ class ESOGains:
             require_positive("k_moving", self.k_moving)
         if self.innovation_deadband_moving is not None and self.observer != "discrete":
             raise ConfigError("innovation_deadband_moving", "is an option of the discrete observer")
-        if not 0.0 <= self.deadband_slope_moving <= 1.0:
-            raise ConfigError("deadband_slope_moving",
-                              f"must be within [0, 1], got {self.deadband_slope_moving!r}")
-        if self.deadband_slope_moving and self.observer != "discrete":
-            raise ConfigError("deadband_slope_moving", "is an option of the discrete observer")
+        for name in ("deadband_slope_moving", "deadband_slope_rest"):
+            share = getattr(self, name)
+            if not 0.0 <= share <= 1.0:
+                raise ConfigError(name, f"must be within [0, 1], got {share!r}")
+            if share and self.observer != "discrete":
+                raise ConfigError(name, "is an option of the discrete observer")
+        if self.cruise is not None and (self.observer != "discrete" or self.disturbance_rate):
+            raise ConfigError("cruise", "is an option of the four-state discrete observer")
 
     def damping_gain(self, e1: float, d: float, moving: bool = False) -> float:
         """The nonlinear damping gain kd(e1, d), capped at ``kd_max``."""
@@ -229,6 +303,11 @@ class ESOBacksteppingController(PositionController):
         # within the window k3 + kd stays within what the rule allowed the moving gains
         self._kd_max_in_position = (max(0.0, gains.k3 + gains.kd_max - ip.k3)
                                     if ip is not None else gains.kd_max)
+        self._cruise = gains.cruise   # its share in the observer's gain: observer.blend
+        self._forced_blend: float | None = None
+        if gains.cruise is not None:
+            self.observer.set_cruise_bandwidth(gains.cruise.wo, gains.cruise.innovation_full)
+            self._blend_step = ts / gains.cruise.dwell
 
     def reset(self, y0: float, u0: float = 0.0) -> None:
         self.observer.reset(y0, u0)
@@ -237,6 +316,8 @@ class ESOBacksteppingController(PositionController):
         self.unlimited_command = u0
         self._limited = False
         self.in_position = False
+        if self.gains.cruise is not None:
+            self.observer.use_blend(0.0)
 
     def law(self, xhat, ref: RefSample, known_jerk: float = 0.0) -> tuple[float, float]:
         """Eq. 28: the unlimited command and the damping gain used.
@@ -283,9 +364,27 @@ class ESOBacksteppingController(PositionController):
         if self._deadband_moving is not None and self._frozen_kd is None:
             self.observer.deadband = (self._deadband_moving if moving
                                       else self.gains.innovation_deadband)
-        if self.gains.deadband_slope_moving:
-            self.observer.deadband_slope = self.gains.deadband_slope_moving if moving else 0.0
-        xhat = self.observer.update(y, age)
+        if self.gains.deadband_slope_moving or self.gains.deadband_slope_rest:
+            self.observer.deadband_slope = (self.gains.deadband_slope_moving if moving
+                                            else self.gains.deadband_slope_rest)
+        cruise, obs = self._cruise, self.observer
+        if cruise is not None and self._forced_blend is not None:
+            obs.use_blend(self._forced_blend)
+        xhat = obs.update(y, age)
+        if cruise is not None and self._forced_blend is None:
+            # the gain of the next update: towards the cruise share this reference speed and
+            # this estimated error ask for at most at the dwell's rate, back to the full gain
+            # at once (and the observer itself on a sample far off, DiscreteESO.update)
+            target = cruise.share(ref.dx, xhat[0] - ref.x)
+            blend = obs.blend   # 0 when the observer's gate took the full gain this update
+            if target < blend:
+                blend = target
+            elif target > blend:
+                blend = blend + self._blend_step
+                if blend > target:
+                    blend = target
+            if blend != obs.blend:
+                obs.use_blend(blend)
         known = self.gains.friction.jerk(ref) if self.gains.friction is not None else 0.0
         w, self.kd = self.law(xhat, ref, known)
         flow = self.gains.flow_feedforward * ref.dx   # kept out of the observer's input
@@ -335,15 +434,20 @@ class ESOBacksteppingController(PositionController):
                              count: int = 6) -> list[tuple[str, contextlib.AbstractContextManager]]:
         g = self.gains
         if not (g.disturbance_rate or g.kd2_moving is not None or g.command_filter_hz
-                or g.k_moving is not None):
+                or g.k_moving is not None or g.cruise is not None):
             points = [(f"kd={kd:.4g}", self._frozen(kd))
                       for kd in _kd_values(*self.kd_range(e1_bound, d_bound), count)]
         else:
             # Each mode over its own range: moving (rate state, kd2_moving, command filter,
-            # k_moving), at rest.
-            points = [(f"kd={kd:.4g}, {'moving' if moving else 'at rest'}",
-                       self._frozen(kd, moving))
+            # k_moving; the cruise bandwidth's blend at both ends and half way), at rest. The
+            # full bandwidth's points keep the plain label (the moving mode of the
+            # commissioning's reference model, eha_hil.commissioning.frequency).
+            blends = (0.0, 0.5, 1.0) if g.cruise is not None else (None,)
+            points = [(f"kd={kd:.4g}, {'moving' if moving else 'at rest'}"
+                       + (f", cruise share {blend:g}" if moving and blend else ""),
+                       self._frozen(kd, moving, blend=blend if moving else None))
                       for moving in (True, False)
+                      for blend in (blends if moving else (None,))
                       for kd in _kd_values(*self.kd_range(e1_bound, d_bound, moving), count)]
         return points
 
@@ -359,17 +463,22 @@ class ESOBacksteppingController(PositionController):
         return points
 
     @contextlib.contextmanager
-    def _frozen(self, kd: float, moving: bool | None = None, in_position: bool = False):
-        """The linear part: kd frozen, the observer mode and the gain set (in position or
-        not) fixed, and the innovation deadband open, as it is for innovations beyond it."""
-        saved = (self._frozen_kd, self._forced_moving, self.observer.deadband,
-                 self._forced_in_position)
+    def _frozen(self, kd: float, moving: bool | None = None, in_position: bool = False,
+                blend: float | None = None):
+        """The linear part: kd frozen, the observer mode, the gain set (in position or
+        not) and the cruise share (None: 0, at rest) fixed, and the innovation deadband open,
+        as it is for innovations beyond it (the cruise's gate on large ones off)."""
+        obs = self.observer
+        saved = (self._frozen_kd, self._forced_moving, obs.deadband,
+                 self._forced_in_position, self._forced_blend, obs.innovation_full)
         self._frozen_kd = float(kd)
         self._forced_moving = moving
         self._forced_in_position = in_position
-        self.observer.deadband = 0.0
+        self._forced_blend = 0.0 if blend is None else float(blend)
+        obs.deadband = 0.0
+        obs.innovation_full = math.inf   # the probes' unit samples: no gate, the share as set
         try:
             yield
         finally:
-            (self._frozen_kd, self._forced_moving, self.observer.deadband,
-             self._forced_in_position) = saved
+            (self._frozen_kd, self._forced_moving, obs.deadband,
+             self._forced_in_position, self._forced_blend, obs.innovation_full) = saved

@@ -41,6 +41,15 @@ Innovation deadband (option of the discrete form, ``deadband``)
     reversals). A small share of the innovation inside the band pulls the estimate to the
     sample's middle slowly instead (docs/control-quality.md, fifth round).
 
+Two bandwidths (option of the four-state discrete form, :meth:`DiscreteESO.set_cruise_bandwidth`)
+    A second gain, every pole at ``exp(-wo_cruise*Ts)``, and :meth:`DiscreteESO.use_blend` to
+    correct with ``(1 - share)`` of the full gain and ``share`` of that one. The estimate is
+    left as it is when the share changes: the gain changes, not the state, so there is no bump.
+    The characteristic polynomial of the error dynamics is affine in the gain, so a blend's is
+    the same blend of the two polynomials (not in general with every root where either has
+    its: the check probes the half-way share besides both ends). The controller sets the share
+    from the reference (docs/control-quality.md, sixth round).
+
 Disturbance rate (option of the discrete form, ``disturbance_rate=True``)
     One state more, ``x = [x1, x2, x3, d, r]`` with ``dd = r, dr = 0``: the "generalized ESO" of
     Miklosovic & Gao (ACC 2006, the paper above, section 4) and the high-order ESO of Godbole,
@@ -165,7 +174,30 @@ class DiscreteESO:
             self._l_rest = tuple(float(v) for v in current_observer_gain(
                 phi4, math.exp(-wo * ts))) + (0.0,)
         self.rate_active = disturbance_rate
+        self._l_cruise: tuple[float, ...] | None = None
+        self.blend = 0.0
+        self.innovation_full = math.inf
         self.reset(0.0)
+
+    def set_cruise_bandwidth(self, wo_cruise: float, innovation_full: float = math.inf) -> None:
+        """The gain with every pole at ``exp(-wo_cruise*Ts)``, for :meth:`use_blend`; a sample
+        ``innovation_full`` or more off the prediction is corrected with the full gain (and the
+        blend is back at 0: a frozen or jumping reading, a blocked piston)."""
+        if self.n != 4:
+            raise ValueError("a cruise bandwidth is an option of the four-state observer")
+        _check_bandwidth(wo_cruise)
+        self.innovation_full = innovation_full
+        self._l_full = self._l
+        self._l_cruise = tuple(float(v) for v in current_observer_gain(
+            self.phi, math.exp(-wo_cruise * self.ts)))
+
+    def use_blend(self, share: float) -> None:
+        """Correct with ``(1 - share)`` of the full bandwidth's gain and ``share`` of the
+        cruise one's. Only the gain changes: the estimate carries on as it is (no bump)."""
+        if share == self.blend or self._l_cruise is None:
+            return
+        self.blend = share
+        self._l = tuple(f + share * (c - f) for f, c in zip(self._l_full, self._l_cruise))
 
     def use_rate(self, active: bool) -> None:
         """Estimate the disturbance rate (True) or hold it at zero (False); see the module doc."""
@@ -195,6 +227,8 @@ class DiscreteESO:
         if y is not None and t_sample >= self._t_sample - 1e-12:
             x = self._propagate(self._xs, self._t_sample, t_sample)
             innovation = y - x[0]
+            if self.blend and abs(innovation) >= self.innovation_full:
+                self.use_blend(0.0)
             if self.deadband:
                 db = self.deadband
                 edge = db * (1.0 - self.deadband_slope)
@@ -269,6 +303,7 @@ class ContinuousESO:
     form = "continuous"
     deadband = 0.0      # no innovation deadband (an option of the discrete form)
     deadband_slope = 0.0
+    innovation_full = math.inf   # nor a cruise bandwidth
 
     def __init__(self, g0: float, wo: float, ts: float, delay: float = 0.0):
         _check_bandwidth(wo)
