@@ -54,6 +54,7 @@ __all__ = ["AGE_SOURCES", "ArmingConfig", "FaultEvent", "Gateway", "GatewayConfi
            "TimingConfig"]
 
 AGE_SOURCES = ("stamp", "receive")
+STAMP_WRAP_S = 65536e-6      # EHA_ENCODER SampleTime: microseconds in 16 bits
 
 # The states and the fault the cycle tests every period, looked up once (an enum member
 # looked up through its class costs 0.1-0.2 us, a dozen times a cycle).
@@ -439,6 +440,16 @@ class Gateway:
         if self._age_from_stamp:
             now_us = round(t * 1e6)
             age = (((now_us - int(v["SampleTime"])) + 32768) % 65536 - 32768) / 1e6
+            # The stamp gives the age modulo its wrap; the frame's receive time bounds it from
+            # below (taken before received). A frame that waited in a queue or a transport for
+            # more than half a wrap is older than its stamp says by whole wraps: stale, not
+            # fresh (before, one that had waited 66 ms passed as 0.5 ms old and put the sample
+            # sequence 65.5 ms ahead: the genuine samples after it failed as replays). Receive
+            # times not on the bus clock (an age from them beyond a second) are not used.
+            received_age = bus_now - got.timestamp
+            if age < received_age - 0.5 * STAMP_WRAP_S and received_age < 1.0:
+                age += STAMP_WRAP_S * math.ceil((received_age - 0.5 * STAMP_WRAP_S - age)
+                                                / STAMP_WRAP_S)
         else:
             age = (bus_now - got.timestamp) + self._encoder_wire_s + self.cfg.timing.drive_latency_s
         if not -self.ts <= age <= self._max_sample_age:

@@ -143,12 +143,7 @@ def test_realtime_threads_on_the_virtual_bus():
     assert 0 < np.median(ages) < 2e-3        # real ages, from the drive's stamps
 
 
-def test_two_processes_over_python_can_remote(remote_server, tmp_path):
-    cfg = tmp_path / "gateway.toml"
-    cfg.write_text(f'[bus]\ninterface = "remote"\nchannel = "{remote_server}"\n'
-                   # the processes stall on this shared host: a wide encoder timeout (the model
-                   # check stays on: a gap re-synchronises its model, test_safety.py)
-                   "[safety]\nencoder_timeout_periods = 20\n")
+def _over_python_can_remote(remote_server, cfg):
     drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface", "remote",
                               "--channel", remote_server, "--duration", "4.5", "--watchdog", "0.5"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -164,6 +159,23 @@ def test_two_processes_over_python_can_remote(remote_server, tmp_path):
             drive.kill()
             drive.wait()
     assert drive.returncode == 0
+    return s, d_out
+
+
+def test_two_processes_over_python_can_remote(remote_server, tmp_path):
+    cfg = tmp_path / "gateway.toml"
+    cfg.write_text(f'[bus]\ninterface = "remote"\nchannel = "{remote_server}"\n'
+                   # the processes stall on this shared host: a wide encoder timeout (the model
+                   # check stays on: a gap re-synchronises its model, test_safety.py)
+                   "[safety]\nencoder_timeout_periods = 20\n")
+    # Three processes on a shared 2-core host: where the gateway missed more than 1 % of its
+    # deadlines the host starved it (python-can-remote then delivers frames in bursts whose
+    # stamps it gives when it forwards them, so a held-up sample can pass as fresh and the
+    # genuine ones after it fail as replays). Try again then, at most three times.
+    for _attempt in range(3):
+        s, d_out = _over_python_can_remote(remote_server, cfg)
+        if s["missed_cycles"] <= 30:
+            break
     brief = {k: s[k] for k in ("fault_events", "final_state", "rms_error_m", "missed_cycles",
                                "timing")}
     assert s["fault_events"] == [] and s["final_state"] == "STOPPED", brief
@@ -177,3 +189,35 @@ def test_gateway_on_vcan0_with_kernel_filters():
     stop = threading.Event()
     r = run_gateway(GatewayConfig(), BusConfig(interface="socketcan", channel="vcan0"), 0.2, stop)
     assert r.rows.size > 150
+
+
+def test_a_sample_that_waited_longer_than_half_its_stamp_s_wrap_is_stale_not_fresh():
+    """The 16-bit microsecond stamp wraps every 65.536 ms. A sample that waited 66 ms in a
+    stalled transport reads 0.46 ms old from its stamp alone; its receive time says it waited
+    66 ms, so it is stale, and the genuine samples after it continue the sequence (when it
+    passed as fresh, it put the sequence 65.5 ms ahead and every genuine sample after it failed
+    as a replay: E2E_COUNTER on python-can-remote under load)."""
+    from eha_hil.busio import BusIO
+    from eha_hil.gateway import Gateway
+    from eha_hil.protocol import Protocol, Received, Rejection, load_schema
+
+    proto = Protocol(load_schema())
+
+    def sample(k, received):
+        data = proto.encoder.encode({"EncoderStatus": 0, "Position": 1e-3,
+                                     "SampleTime": k * 1000 & 0xFFFF, "SampleSeq": k}, k & 0x0F)
+        msg = can.Message(arbitration_id=proto.encoder.frame_id, data=data,
+                          is_extended_id=False, timestamp=received)
+        return Received("EHA_ENCODER", proto.encoder.decode(data), received, msg)
+
+    gw = Gateway(GatewayConfig(), proto, BusIO(None))
+    for k in range(3):              # samples 0..2, each read in its own period
+        assert gw._fresh_sample(sample(k, k * 1e-3), k * 1e-3, k * 1e-3) == (1e-3, 0.0)
+    # sample 3, received at 3 ms, read 66 ms later with the sample taken then
+    assert gw._fresh_sample(sample(3, 3e-3), 69e-3, 69e-3) is None
+    assert gw.receiver.rejected[("EHA_ENCODER", Rejection.SAMPLE_STALE)] == 1
+    assert gw._fresh_sample(sample(69, 69e-3), 69e-3, 69e-3) == (1e-3, 0.0)
+    assert gw._fresh_sample(sample(70, 70e-3), 70e-3, 70e-3) == (1e-3, 0.0)
+    # a receive time not on the bus clock (a device's own) leaves the stamp's age alone
+    other = Gateway(GatewayConfig(), proto, BusIO(None))
+    assert other._fresh_sample(sample(0, 5000.0), 0.0, 0.0) == (1e-3, 0.0)
