@@ -387,22 +387,31 @@ class Gateway:
         also be plausible against the last one used.
         """
         candidate: tuple[float, float] | None = None
+        classify = self.receiver.classify
         for msg in self.io.drain():
-            got = self.receiver.classify(msg)
+            got = classify(msg)
+            if got is None:
+                continue
             if isinstance(got, Rejection):
                 self.supervisor.rejected(got, t, msg.arbitration_id == self._encoder_id)
-            elif got is None:
                 continue
-            elif got.name == "EHA_ENCODER":
+            name = got.name
+            if name == "EHA_ENCODER":
                 fresh = self._fresh_sample(got, t, bus_now)
                 if isinstance(fresh, Rejection):
-                    self.receiver.count(got.name, fresh)
+                    self.receiver.count(name, fresh)
                     self.supervisor.rejected(fresh, t, True)
                 elif fresh is not None:
                     candidate = fresh
-            elif got.name == "EHA_DRIVE_STATUS":
-                self._on_drive_status(t, got, bus_now)
-            elif got.name == "EHA_RESET_REQ" and int(got.values["Request"]) == 1:
+            elif name == "EHA_DRIVE_STATUS":
+                values = got.values
+                self.drive_state = _DRIVE_STATES[int(values["DriveState"])]
+                if self.state in _CONTROLLING:    # (the supervisor takes it only then)
+                    # taken when its bus timestamp says, on the gateway's clock (the
+                    # witness's time_resolution)
+                    self.supervisor.drive_status(t, values, True,
+                                                 t - (bus_now - got.timestamp))
+            elif name == "EHA_RESET_REQ" and int(got.values["Request"]) == 1:
                 # Only a fault that was already latched when this cycle began is reset: a
                 # request can never clear a fault detected in the same cycle.
                 self._reset_requested = self._faulted_at_entry
@@ -441,12 +450,6 @@ class Gateway:
             return verdict
         return float(v["Position"]), age
 
-    def _on_drive_status(self, t: float, got: Received, bus_now: float) -> None:
-        values = got.values
-        self.drive_state = _DRIVE_STATES[int(values["DriveState"])]
-        # taken when its bus timestamp says, on the gateway's clock (the witness's time_resolution)
-        self.supervisor.drive_status(t, values, self._controlling, t - (bus_now - got.timestamp))
-
     # -- states ------------------------------------------------------------------------------
     def _trip(self, code: FaultCode, t: float, detail: str) -> None:
         if self.state in (GatewayState.FAULT, GatewayState.STOPPED):
@@ -460,7 +463,7 @@ class Gateway:
 
     def _advance_state(self, t: float, sample: tuple[float, float] | None) -> None:
         s = self.state
-        if s == GatewayState.FAULT:
+        if s == _FAULT:
             rearm = (self.cfg.safety.auto_rearm and self._fault_since is not None
                      and t - self._fault_since >= self.cfg.safety.rearm_delay_s)
             if self._reset_requested or rearm:
@@ -469,16 +472,16 @@ class Gateway:
                 self.supervisor.reset()
                 self.receiver.resync()
                 self._sequence.reset()
-                self.state = GatewayState.WAIT_FEEDBACK
+                self.state = _WAIT_FEEDBACK
             return
         self._reset_requested = False
-        if s == GatewayState.WAIT_FEEDBACK and self.supervisor.valid_streak >= self.cfg.arming.feedback_samples:
+        if s == _WAIT_FEEDBACK and self.supervisor.valid_streak >= self.cfg.arming.feedback_samples:
             lo, hi = self.cfg.safety.soft_limits_m
             # Never arm into a known fault: a drive that reports one, or a piston off limits.
             if self.drive_state != DriveState.FAULT and lo <= sample[0] <= hi:
                 self._arm(t, sample)
-        elif s == GatewayState.ARMING and t - self._t_arm >= self.cfg.arming.blend_s:
-            self.state = GatewayState.RUNNING
+        elif s == _ARMING and t - self._t_arm >= self.cfg.arming.blend_s:
+            self.state = _RUNNING
 
     def _arm(self, t: float, sample: tuple[float, float]) -> None:
         y0, age = sample

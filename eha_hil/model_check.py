@@ -353,7 +353,7 @@ class FeedbackModel:
 
     def commit(self, t: float, u: float) -> None:
         """The command sent at deadline ``t`` (zero when disabled): it acts from t + delay."""
-        self._commands.add(t + self.delay, u)
+        self._commands.pending.append((t + self.delay, u))      # CommandSchedule.add
 
     def command_at(self, t: float) -> float:
         return self._commands.at(t)
@@ -416,6 +416,23 @@ class WindowTest:
         """:meth:`add` for a sample within its bound (``ratio`` <= 1): it counts in the
         statistic but is no evidence to keep (the cycle's common case, made without one)."""
         return self._add(ratio, None)
+
+    def within(self, ratio: float) -> bool:
+        """:meth:`add_within`, True if the statistic after it exceeds 1 (then
+        :meth:`statistic` gives it). The cycle's common case without the sort: a ratio no
+        larger than the :attr:`peak` leaves the statistic at most the peak (one sample in, one
+        out: the ``hits``-th largest rises only to the new one), so neither the peak nor, at a
+        peak <= 1, the decision can change."""
+        if ratio <= self.peak <= 1.0:
+            self._window.append(None)
+            self._ratios.append(ratio)
+            return False
+        return self._add(ratio, None) > 1.0
+
+    def statistic(self) -> float:
+        """The ``hits``-th largest ratio of the window (0 while it holds fewer)."""
+        ratios = self._ratios
+        return sorted(ratios)[-self.hits] if len(ratios) >= self.hits else 0.0
 
     def _add(self, ratio: float, ev: Evidence | None) -> float:
         self._window.append(ev)

@@ -64,6 +64,7 @@ the motor's standstill), during a step's motion in 2 ms.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
 from typing import NamedTuple
@@ -105,6 +106,10 @@ class Frame(NamedTuple):
     pumped: float           # pump volume into A less the leakage A to B, since the span began
 
 
+# Frame(...) through its generated __new__ is a Python call per status frame; this is tuple's
+_frame = functools.partial(tuple.__new__, Frame)
+
+
 class Verdict(NamedTuple):
     statistic: float        # > 1: stuck
     displacement: float     # |D| [m]
@@ -128,6 +133,11 @@ class PressureWitness:
         self._frames: deque[Frame] = deque(maxlen=2)     # the span: two frames a period apart
         self._relief = RELIEF_FRACTION * plant.P_relief
         self._separation = CHECK_VALVE_BANDS * plant.cv_band
+        # per status frame, once: the commands kept, the replay window, the pairing tolerance
+        self._keep = 2.0 * status_period + transport_delay
+        self._half_period = 0.5 * status_period
+        self._pairing = 0.1 * status_period
+        self._pending = self._commands.pending
         self.peak = 0.0            # largest statistic seen (for the margin)
         self.decided: Verdict | None = None      # the last verdict on the current frozen reading
         self._seen = -math.inf     # the instant of the last status frame, used or not
@@ -146,10 +156,10 @@ class PressureWitness:
 
     def commit(self, t: float, u: float) -> None:
         """The command sent at deadline ``t``: it acts from ``t + delay``."""
-        commands = self._commands
-        commands.add(t + self.delay, u)
-        if len(commands.pending) > 64:      # no status for a while: keep the recent ones
-            commands.forget_before(t - 4.0 * self.period)
+        pending = self._pending
+        pending.append((t + self.delay, u))
+        if len(pending) > 64:      # no status for a while: keep the recent ones
+            self._commands.forget_before(t - 4.0 * self.period)
 
     def held(self) -> Verdict | None:
         """The last verdict of the current frozen reading if the oil showed the piston held:
@@ -167,35 +177,37 @@ class PressureWitness:
         and the frame follows it: one period later, its counter one on (a frame replayed with a
         counter that happens to pass the receiver's E2E window pairs with neither)."""
         frames = self._frames
-        self._commands.forget_before(t - 2.0 * self.period - self.delay)
+        pending, cut = self._pending, t - self._keep
+        if pending and pending[0][0] <= cut:
+            self._commands.forget_before(cut)
         seen, self._seen = self._seen, t
-        if abs(t - seen) < 0.5 * self.period:
+        if abs(t - seen) < self._half_period:
             # two status frames in one period: the drive sends one, so one of them is a replay
             # (or a duplicate); neither is evidence, nor a start for the next
             frames.clear()
             self.decided = None
             return None
-        if t < frozen_since or not (0.0 <= min(pa, pb) and max(pa, pb) < PRESSURE_LIMIT_PA):
+        if t < frozen_since or not (0.0 <= pa < PRESSURE_LIMIT_PA
+                                    and 0.0 <= pb < PRESSURE_LIMIT_PA):
             frames.clear()          # the span starts at the first frame of a frozen reading
             self.decided = None
             return None
-        c = self.plant
         prev = frames[-1] if frames else None
-        if prev is not None and (abs(t - prev.t - self.period) > 0.1 * self.period
+        if prev is not None and (abs(t - prev.t - self.period) > self._pairing
                                  or prev.t < frozen_since
                                  or (counter - prev.counter) & 0x0F != 1):
             frames.clear()          # a frame lost, late, twice or out of turn, or before the freeze
             prev = self.decided = None
-        pumped = slip = 0.0
-        if prev is not None:
-            h = t - prev.t
-            leak = 0.5 * c.Cp * ((prev.pa - prev.pb) + (pa - pb)) * h
-            angle, w_end = self._angle(prev.t, t, prev.wm)
-            pumped = prev.pumped + c.Dp * angle - leak
-            slip = h * abs(w_end - wm)
-        frames.append(Frame(t, counter, pa, pb, wm, pumped))
-        if prev is None:
+        if prev is None:            # the first frame of a span
+            frames.append(_frame((t, counter, pa, pb, wm, 0.0)))
             return None
+        c = self.plant
+        h = t - prev.t
+        leak = 0.5 * c.Cp * ((prev.pa - prev.pb) + (pa - pb)) * h
+        angle, w_end = self._angle(prev.t, t, prev.wm)
+        pumped = prev.pumped + c.Dp * angle - leak
+        slip = h * abs(w_end - wm)
+        frames.append(_frame((t, counter, pa, pb, wm, pumped)))
         b = self.bound
         if pa - pb > self._separation and prev.pa - prev.pb > self._separation:
             if pa >= self._relief or prev.pa >= self._relief:

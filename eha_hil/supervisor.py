@@ -61,6 +61,7 @@ REJECTION_FAULT = {
     Rejection.SAMPLE_SEQ: FaultCode.E2E_COUNTER,
     Rejection.ERROR_FRAME: FaultCode.BUS_ERROR,
 }
+_DRIVE_FAULT = DriveState.FAULT
 # Position margin of the plausibility check beyond max_speed*dt: quantisation and noise.
 PLAUSIBLE_MARGIN_M = 50e-6
 
@@ -244,10 +245,12 @@ class ModelCheck:
             return None
         x = model.predict(t_sample)
         innovation = y - x[0]
-        n = max(1, round((t_sample - t_model) / self.ts))
+        n = round((t_sample - t_model) / self.ts)
         # the steady state, nearly every sample: horizon(1) without the call
-        bound, gain, cov = ((self._steady_bound, None, None) if n == 1 and self._cov is None
-                            else self.horizon(n))
+        if n <= 1 and self._cov is None:
+            bound, gain, cov = self._steady_bound, None, None
+        else:
+            bound, gain, cov = self.horizon(max(1, n))
         ratio = abs(innovation) / bound
         # Samples that never arrived (a host stall, drops) leave a prediction the linear model
         # cannot carry through a fast step (its valves and cavitation are beyond the derived
@@ -266,8 +269,8 @@ class ModelCheck:
         elif ratio > 1.0:
             stat = self.test.add(Evidence(t_sample, y, innovation, ratio,
                                           self.model.command_at(t_sample)))
-        else:
-            stat = self.test.add_within(ratio)
+        elif self.test.within(ratio):
+            stat = self.test.statistic()
         if trusted and (ratio <= 1.0 or resync):
             model.correct(y, t_sample, x, gain)
             if gain is not None:
@@ -380,6 +383,12 @@ class Supervisor:
         self._reach_from = 0.0    # the time the reach of the next sample counts from
         self._last_arrival: float | None = None
         self.peak_estimate = 0.0   # largest |d_hat| seen (for the margin)
+        # the settings every cycle reads, once
+        self._witness_on = safety.pressure_witness
+        self._encoder_timeout = safety.encoder_timeout_periods
+        self._bus_error_cycles = safety.bus_error_cycles
+        self._soft_limits = safety.soft_limits_m
+        self._still_band = self.model_check.count * 1.001
 
     # -- life cycle ----------------------------------------------------------------------------
     def reset(self) -> None:
@@ -448,30 +457,30 @@ class Supervisor:
         # the relief pressure for tens of milliseconds (and the paper's plant has no valves).
         # An overload shows as the piston moving against the command (the model check), or as
         # a held reading whose pressures show the piston held too (the witness).
-        if int(values["DriveState"]) == DriveState.FAULT:
+        if int(values["DriveState"]) == _DRIVE_FAULT:
             self.trip(FaultCode.DRIVE_FAULT, t, f"drive reports fault {int(values['DriveFault'])}")
             return
         self._status_missing = 0
-        if self.cfg.pressure_witness and self.model_check.active:
+        if self._witness_on and self.model_check.active:
             # decided once a sample taken at or after it says whether the reading held
             self._status.append((t if t_taken is None else t_taken, values))
 
     def _witness(self, t: float, t_sample: float) -> None:
         """The status frames taken by ``t_sample`` before the pressure witness."""
-        pending = self._status
+        pending, witness = self._status, self.witness
         if self._rejected_at == t:
             pending.clear()
-            self.witness.reset()
+            witness.reset()
             return
-        while pending and pending[0][0] <= t_sample + 1e-9:
+        until, still_since = t_sample + 1e-9, self._still_since
+        while pending and pending[0][0] <= until:
             taken, values = pending.popleft()
-            if taken < self._still_since:
-                self.witness.moving(taken)
+            if taken < still_since:
+                witness.moving(taken)
                 continue
-            v = self.witness.status(taken, float(values["PressureA"]),
-                                    float(values["PressureB"]), float(values["MotorSpeed"]),
-                                    self._still_at, self._still_since,
-                                    int(values["E2E_Counter"]))
+            v = witness.status(taken, float(values["PressureA"]), float(values["PressureB"]),
+                               float(values["MotorSpeed"]), self._still_at, still_since,
+                               int(values["E2E_Counter"]))
             if v is not None and v.statistic > 1.0:
                 self.trip(FaultCode.ENCODER_STUCK, t,
                           f"reading held at {self._still_at:.6f} m while the pump displaced "
@@ -505,15 +514,16 @@ class Supervisor:
         else:
             self.missing = 0
             self.valid_streak += 1
-            self.encoder_rejections.clear()
-        if active and self.missing > self.cfg.encoder_timeout_periods:
+            if self.encoder_rejections:
+                self.encoder_rejections.clear()
+        if active and self.missing > self._encoder_timeout:
             # Frames that came but were rejected name the cause better than the timeout.
             cause = (self.encoder_rejections.most_common(1)[0][0] if self.encoder_rejections
                      else FaultCode.ENCODER_TIMEOUT)
             self.trip(cause, t, f"no valid encoder sample for {self.missing} periods"
                       + (f" ({sum(self.encoder_rejections.values())} encoder frames rejected)"
                          if self.encoder_rejections else ""))
-        bound = self.cfg.bus_error_cycles
+        bound = self._bus_error_cycles
         if io.consecutive_failures >= bound:
             self.trip(FaultCode.BUS_ERROR, t, f"{io.consecutive_failures} sends failed "
                                               f"in a row: {io.last_error}")
@@ -526,16 +536,15 @@ class Supervisor:
                 self.status_stale(t)
         if sample is not None:
             y, t_sample = sample[0], t - sample[1]
-            if not abs(y - self._still_at) <= self.model_check.count * 1.001:
+            if not abs(y - self._still_at) <= self._still_band:
                 self._still_at, self._still_since = y, t_sample
             if self._status:
                 self._witness(t, t_sample)
-        if sample is not None and active:
-            y, age = sample
-            lo, hi = self.cfg.soft_limits_m
-            if not lo <= y <= hi:
-                self.trip(FaultCode.SOFT_LIMIT, t, f"position {y:.6f} m outside [{lo}, {hi}]")
-            self._model_sample(y, t - age, t, trusted=True)
+            if active:
+                lo, hi = self._soft_limits
+                if not lo <= y <= hi:
+                    self.trip(FaultCode.SOFT_LIMIT, t, f"position {y:.6f} m outside [{lo}, {hi}]")
+                self._model_sample(y, t_sample, t, trusted=True)
 
     def loop_stalled(self, t: float, skipped: int) -> None:
         """The loop itself stood still for ``skipped`` deadlines while controlling."""
@@ -558,8 +567,10 @@ class Supervisor:
 
     def commit(self, t: float, command: float) -> None:
         """The command sent at deadline ``t`` (zero when disabled), for the models."""
-        self.model_check.commit(t, command)
-        if self.cfg.pressure_witness:
+        mc = self.model_check
+        if mc.active:
+            mc.model.commit(t, command)
+        if self._witness_on:
             self.witness.commit(t, command)
 
     # -- control -------------------------------------------------------------------------------
@@ -598,8 +609,11 @@ class Supervisor:
             self._saturated_since = None
         elif self._saturated_since is None:
             self._saturated_since = t
-        for since, what in ((self._tracking_over_since, "position outside the tracking band"),
-                            (self._saturated_since, "command held at its limits")):
+        over, held = self._tracking_over_since, self._saturated_since
+        if over is None and held is None:       # (nearly every cycle: no tuples built)
+            return False
+        for since, what in ((over, "position outside the tracking band"),
+                            (held, "command held at its limits")):
             if since is not None and t - since >= limit_t:
                 self.trip(FaultCode.TRACKING_ERROR, t, f"{what} for {t - since:.3f} s")
                 return True

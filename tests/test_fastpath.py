@@ -153,11 +153,13 @@ def test_codec_verdicts_equal_the_cantools_reference(proto, name):
     for p in _random_payloads(3000):
         p = bytearray(p)
         p[0] = compute_profile2_crc(p, codec.spec.data_ids[p[1] & 0x0F])   # most pass the CRC
-        for data in (bytes(p), bytes(p[:7])):
+        # (the per-cycle messages decode in one generated function: DLC, CRC, values)
+        for data in (bytes(p), bytes(p[:7]), bytearray(p), bytes(p) + b"\x00",
+                     bytes([p[0] ^ 0x10]) + bytes(p[1:])):
             got, ref = codec.decode(data), _reference_decode(codec, data)
             assert got == ref
             verdicts.add(got if isinstance(got, Rejection) else "accepted")
-    assert {"accepted", Rejection.WRONG_DLC} <= verdicts
+    assert {"accepted", Rejection.WRONG_DLC, Rejection.E2E_CRC} <= verdicts
     if codec._ranges or codec._choices:
         assert Rejection.OUT_OF_RANGE in verdicts
 

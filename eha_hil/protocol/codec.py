@@ -127,6 +127,11 @@ class MessageCodec:
                                      e2e_profile2=True)
                         if self.length == 8 and PackedLayout.eligible(spec.message) else None)
         self._tx_counter = 0
+        if self._layout is not None:
+            # decode() as one generated function (every check below, in the same order): an
+            # instance attribute in place of the method, a Python call less per frame
+            self.decode = self._layout.protected_decoder(
+                self._data_ids, Rejection.WRONG_DLC, Rejection.E2E_CRC, Rejection.OUT_OF_RANGE)
 
     def crc(self, payload: bytes | bytearray, counter: int) -> int:
         """``cantools.autosar.compute_profile2_crc`` with the data ID of ``counter``."""

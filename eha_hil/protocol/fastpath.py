@@ -172,9 +172,34 @@ class PackedLayout:
         self.source = encode_src + "\n\n" + decode_src
         self._encode, self.decode, self.decode_checked = (ns["encode"], ns["decode"],
                                                           ns["decode_checked"])
+        self._ns, self._decode_parts = ns, (body, decode_checks, result)
         # encode_protected(values, counter, data_id) -> the E2E-protected payload (bytes), or
         # None: ``values`` names every signal but E2E_CRC and E2E_Counter exactly
         self.encode_protected = ns.get("encode_protected")
+
+    def protected_decoder(self, data_ids, wrong_dlc, bad_crc, out_of_range):
+        """``decode(data)`` of an E2E profile 2 frame in one generated function: ``wrong_dlc``
+        unless 8 bytes, ``bad_crc`` unless byte 0 is the CRC of bytes 1..7 and the data ID
+        its counter selects from ``data_ids``, ``out_of_range`` where :meth:`decode_checked`
+        gives None, else its values (the DLC check, :func:`profile2_crc8` and
+        :meth:`decode_checked` of the codec, without two calls per frame)."""
+        if self.length != 8:
+            raise ValueError(f"{self.message.name}: the protected decoder takes 8-byte frames")
+        body, checks, result = self._decode_parts
+        ns = {**self._ns, "IDS": tuple(data_ids), "WRONG_DLC": wrong_dlc, "BAD_CRC": bad_crc,
+              "OUT_OF_RANGE": out_of_range}
+        crc = "0xFF"
+        for k in range(1, 8):
+            crc = f"T[{crc} ^ data[{k}]]"
+        src = "\n".join(["def decode_protected(data):", "    if len(data) != 8:",
+                         "        return WRONG_DLC",
+                         f"    if (T[{crc} ^ IDS[data[1] & 0x0F]] ^ 0xFF) != data[0]:",
+                         "        return BAD_CRC", *body,
+                         *(c.replace("return None", "return OUT_OF_RANGE") for c in checks),
+                         result])
+        exec(compile(src + "\n", f"<{self.message.name} protected decoder>",  # noqa: S102
+                     "exec"), ns)
+        return ns["decode_protected"]
 
     def _protected_source(self, encode_source, in_byte) -> str | None:
         """``encode_protected``: the application's signals checked as :meth:`encode` checks

@@ -49,12 +49,13 @@ class FrameReceiver:
     ignored: int = 0
 
     def __post_init__(self) -> None:
-        self._consumed = {self.protocol.codecs[n].frame_id: self.protocol.codecs[n]
+        codecs = self.protocol.codecs
+        # by identifier: (name, the codec's decode, whether the alive counter is checked here)
+        self._consumed = {codecs[n].frame_id: (n, codecs[n].decode, n not in self.node_sequenced)
                           for n in self.consumes}
         self._last_counter: dict[str, int | None] = {n: None for n in self.consumes}
         self._jump_counter: dict[str, int | None] = {n: None for n in self.consumes}
         self._last_time: dict[str, float] = {}
-        self._counter_checked = {n: n not in self.node_sequenced for n in self.consumes}
         self._rejected_total = sum(self.rejected.values())
         self._counter_steps = frozenset(range(1, self.max_counter_delta + 1))
 
@@ -74,28 +75,37 @@ class FrameReceiver:
         """Accepted frame, the rejection (counted), or None for an ignored schema frame."""
         if msg.is_error_frame:
             return self._reject("-", Rejection.ERROR_FRAME)
-        codec = self._consumed.get(msg.arbitration_id) if not msg.is_extended_id else None
-        if codec is None:
+        consumed = self._consumed.get(msg.arbitration_id) if not msg.is_extended_id else None
+        if consumed is None:
             if not msg.is_extended_id and msg.arbitration_id in self.protocol.by_id:
                 self.ignored += 1
                 return None
             return self._reject("-", Rejection.UNKNOWN_ID)
+        name, decode, counter_checked = consumed
         if msg.is_remote_frame:
-            return self._reject(codec.name, Rejection.REMOTE_FRAME)
-        decoded = codec.decode(msg.data)
-        name = codec.name
+            return self._reject(name, Rejection.REMOTE_FRAME)
+        decoded = decode(msg.data)
         if isinstance(decoded, Rejection):
             return self._reject(name, decoded)
-        if self._counter_checked[name]:
+        timestamp = msg.timestamp
+        if counter_checked:
             last_time = self._last_time.get(name)
-            if last_time is not None and msg.timestamp - last_time > self.resync_gap_s:
+            if last_time is not None and timestamp - last_time > self.resync_gap_s:
                 self.resync(name)
-            self._last_time[name] = msg.timestamp
-            verdict = self._check_counter(name, int(decoded["E2E_Counter"]))
-            if verdict is not None:
-                return self._reject(name, verdict)
+            self._last_time[name] = timestamp
+            counter = int(decoded["E2E_Counter"])
+            last = self._last_counter[name]
+            # the next counter of the sequence, which nearly every frame is: _check_counter's
+            # first case without the call
+            if (last is not None and (counter - last) & 0x0F in self._counter_steps
+                    and self._jump_counter[name] is None):
+                self._last_counter[name] = counter
+            else:
+                verdict = self._check_counter(name, counter)
+                if verdict is not None:
+                    return self._reject(name, verdict)
         self.accepted[name] += 1
-        return _received((name, decoded, msg.timestamp, msg))
+        return _received((name, decoded, timestamp, msg))
 
     def _check_counter(self, name: str, counter: int) -> Rejection | None:
         last, jump = self._last_counter[name], self._jump_counter[name]
