@@ -89,7 +89,8 @@ def _virtual_queue(bus: can.BusABC) -> queue.Queue | None:
 def _hand_over(q: queue.Queue, msg: can.Message) -> None:
     """``q.put(msg)`` for an unbounded queue, without the parts that cannot apply: no wait
     for room, and the condition notified only when a reader waits on it (a thread in
-    ``recv(timeout)``). 0.3 against 1.2 us for put and get_nowait together."""
+    ``recv(timeout)``). 0.3 against 1.2 us for put and get_nowait together. (Written out in
+    :meth:`BusIO._send_virtual`.)"""
     with q.mutex:
         q.queue.append(msg)
         q.unfinished_tasks += 1
@@ -186,11 +187,16 @@ class BusIO:
         bus._check_if_open()
         timestamp = msg.timestamp if bus.preserve_timestamps else time.time()
         own = self._virtual_queue
+        channel_id = bus.channel_id
         for q in bus.channel:
             if q is own and not bus.receive_own_messages:
                 continue
             dup = msg.__deepcopy__(None)     # what deepcopy calls, without its dispatch
             dup.timestamp = timestamp
-            dup.channel = bus.channel_id
+            dup.channel = channel_id
             dup.is_rx = q is not own
-            _hand_over(q, dup)
+            with q.mutex:                    # _hand_over(q, dup), written out
+                q.queue.append(dup)
+                q.unfinished_tasks += 1
+                if q.not_empty._waiters:
+                    q.not_empty.notify()

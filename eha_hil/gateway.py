@@ -61,6 +61,7 @@ _START, _WAIT_FEEDBACK, _ARMING, _RUNNING, _FAULT, _STOPPED = (
     GatewayState.FAULT, GatewayState.STOPPED)
 _CONTROLLING = (_ARMING, _RUNNING)
 _NO_FAULT = FaultCode.NONE
+_COMMAND_FIELDS = ("Enable", "MotorSpeedCmd", "GwCycle")
 # DriveState by its signal value: a lookup per status frame (the decode refuses any other value)
 _DRIVE_STATES = {s.value: s for s in DriveState}
 
@@ -270,6 +271,7 @@ class Gateway:
             duration=math.inf)
         self._encoder_wire_s = wire_time_s(8, bitrate)
         self._status_every = max(1, round(cfg.status_period_s * cfg.timing.rate_hz))
+        self._status_phase = self._status_every // 2
         self.state = GatewayState.START
         self.fault = FaultCode.NONE
         self.fault_events: list[FaultEvent] = []
@@ -297,6 +299,11 @@ class Gateway:
         self.drive_state: DriveState | None = None
         self._age_from_stamp = cfg.timing.age_source == "stamp"
         self._estimates: tuple | None = None     # the controller's, as _control read them
+        cmd = protocol.speed_cmd
+        # _command_frame(t, Enable, MotorSpeedCmd, GwCycle): positional where the DBC orders
+        # the signals so, by name otherwise
+        self._command_frame = (cmd.frame_fields if cmd.fields == _COMMAND_FIELDS else (
+            lambda t, *v: cmd.frame(dict(zip(_COMMAND_FIELDS, v)), timestamp=t)))
 
     # -- start-up ----------------------------------------------------------------------------
     def check_stability(self) -> StabilityReport:
@@ -348,7 +355,7 @@ class Gateway:
             self.first_safe_command_t = t
         # Half a heartbeat out of phase with the drive's status (both start at t = 0): the two
         # extra frames never land in one cycle.
-        if self.cycle_index % self._status_every == self._status_every // 2:
+        if self.cycle_index % self._status_every == self._status_phase:
             self._send_status(t)
         compute = time.perf_counter() - t_start
         self._record(t, lateness, compute, age, y, ref, ref_sample, command, enable)
@@ -504,8 +511,11 @@ class Gateway:
         u = self.controller.step(y, ref, age)
         est = self._estimates = self.controller.estimates()
         isfinite = math.isfinite
-        if not isfinite(u) or (est is not None and not (
-                isfinite(est[0]) and isfinite(est[1]) and isfinite(est[2]) and isfinite(est[3]))):
+        # one test where all are finite (a sum of finite floats is finite unless it overflows,
+        # and inf or nan in any term makes it inf or nan); term by term only if the sum is not
+        total = u if est is None else u + est[0] + est[1] + est[2] + est[3]
+        if not isfinite(total) and (not isfinite(u) or (est is not None and not (
+                isfinite(est[0]) and isfinite(est[1]) and isfinite(est[2]) and isfinite(est[3])))):
             self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"controller output {u!r}")
             return 0.0, False, ref.x, r_then
         if self.supervisor.estimates(t, est):
@@ -528,15 +538,14 @@ class Gateway:
     # -- send and record ---------------------------------------------------------------------
     def _send_command(self, t: float, speed: float, enable: bool) -> bool:
         """Send this cycle's command; True if the bus took it."""
-        values = {"Enable": int(enable), "MotorSpeedCmd": speed if enable else 0.0,
-                  "GwCycle": self.cycle_index & 0xFFFF}
+        cycle = self.cycle_index & 0xFFFF
         try:
-            frame = self.protocol.speed_cmd.frame(values, timestamp=t)
+            # (Enable, MotorSpeedCmd, GwCycle): the order of the codec's fields
+            frame = self._command_frame(t, int(enable), speed if enable else 0.0, cycle)
         except (EncodeError, OverflowError, ValueError) as err:
             # The limits keep commands inside the schema; should one still not encode, stop.
             self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"command does not encode: {err}")
-            values.update(Enable=0, MotorSpeedCmd=0.0)
-            frame = self.protocol.speed_cmd.frame(values, timestamp=t)
+            frame = self._command_frame(t, 0, 0.0, cycle)
         return self.io.send(frame)
 
     def _send_status(self, t: float, essential: bool = False) -> None:

@@ -360,7 +360,15 @@ class FeedbackModel:
 
     def predict(self, t: float) -> tuple[float, ...]:
         """The model from the last trusted sample to ``t`` under the commands on the way."""
-        spans = self._commands.spans(self._t, t)
+        commands, t0 = self._commands, self._t
+        pending = commands.pending
+        if len(pending) == 1 and t0 < pending[0][0] < t:
+            # the cycle's case: the last command acts between the last sample and this one,
+            # the spans (before, t_act - t0), (u, t - t_act) without building them
+            t_act, u1 = pending[0]
+            return self._zoh2(self._xs, commands.before, u1, self._fl,
+                              self._phi.pair(t_act - t0, t - t_act))
+        spans = commands.spans(t0, t)
         if len(spans) == 2:     # a sample period that crosses one command change: one map
             (u0, h0), (u1, h1) = spans
             return self._zoh2(self._xs, u0, u1, self._fl, self._phi.pair(h0, h1))

@@ -212,3 +212,29 @@ def test_frames_are_messages_with_can_defaults_and_copies_share_the_payload(prot
     assert {s: getattr(dup, s) for s in fields} == {s: getattr(frame, s) for s in fields}
     dup.timestamp, dup.is_rx = 9.0, False              # what the virtual bus sets on its copy
     assert frame.timestamp == 1.25 and frame.is_rx
+
+
+@pytest.mark.parametrize("name", MESSAGES)
+def test_frame_of_fields_equals_the_frame_of_the_dict(proto, name):
+    """The positional encoder (the per-cycle command's) gives the bytes of the dict one, or
+    the same error, over the signal ranges, the counter advancing alike."""
+    by_fields, by_dict = (MessageCodec(proto.schema[name]) for _ in range(2))
+    msg = by_dict.message
+    app = [msg.get_signal_by_name(n) for n in by_dict.fields]
+    base = {s.name: (s.minimum if s.minimum > 0 else 0) for s in app}
+    compared = errors = 0
+    for s in app:
+        named = next(iter(s.choices.values())) if s.choices else "no such choice"
+        for v in _sweep(s) + [math.nan, named]:
+            values = {**base, s.name: v}
+            try:
+                ref = by_dict.frame(values, 2.5)
+            except (EncodeError, OverflowError, ValueError, TypeError, KeyError) as err:
+                with pytest.raises(type(err)):
+                    by_fields.frame_fields(2.5, *values.values())
+                errors += 1
+                continue
+            got = by_fields.frame_fields(2.5, *values.values())
+            assert (got.data, got.timestamp, got.arbitration_id) == (ref.data, 2.5, ref.arbitration_id)
+            compared += 1
+    assert compared > 10 * len(app) and errors >= len(app)

@@ -127,6 +127,9 @@ class MessageCodec:
                                      e2e_profile2=True)
                         if self.length == 8 and PackedLayout.eligible(spec.message) else None)
         self._tx_counter = 0
+        # the application's signals (all but the E2E ones), in DBC order: frame_fields' order
+        self.fields = tuple(s.name for s in spec.message.signals
+                            if s.name not in ("E2E_CRC", "E2E_Counter"))
         if self._layout is not None:
             # decode() as one generated function (every check below, in the same order): an
             # instance attribute in place of the method, a Python call less per frame
@@ -156,6 +159,18 @@ class MessageCodec:
         self._tx_counter = (self._tx_counter + 1) & 0x0F
         # Immutable data: a sent frame cannot change afterwards, and the copy that python-can's
         # virtual bus makes for every receiver shares it (Frame).
+        return Frame.standard(self.frame_id, data, timestamp)
+
+    def frame_fields(self, timestamp: float, *values) -> can.Message:
+        """:meth:`frame` of the values of :attr:`fields` in that order, without a dict (the
+        per-cycle command); the same errors."""
+        layout = self._layout
+        counter = self._tx_counter
+        data = (layout.encode_fields(*values, counter, self._data_ids[counter])
+                if layout is not None and layout.encode_fields is not None else None)
+        if data is None:    # cantools, and its errors
+            data = self.encode(dict(zip(self.fields, values)), counter)
+        self._tx_counter = (counter + 1) & 0x0F
         return Frame.standard(self.frame_id, data, timestamp)
 
     def decode(self, data: bytes | bytearray) -> dict[str, float] | Rejection:

@@ -85,6 +85,7 @@ class PackedLayout:
         self.message = message
         self.length = message.length
         self.names = frozenset(s.name for s in message.signals)
+        self.fields: tuple[str, ...] = ()    # encode_fields' arguments (E2E messages)
         ns: dict[str, Any] = {"NUMBER": (int, float), "T": CRC8_TABLE}
         gets, numeric, to_raw, checks, packs = {}, {}, {}, {}, {}
         unpack, fields = [], []
@@ -174,8 +175,11 @@ class PackedLayout:
                                                           ns["decode_checked"])
         self._ns, self._decode_parts = ns, (body, decode_checks, result)
         # encode_protected(values, counter, data_id) -> the E2E-protected payload (bytes), or
-        # None: ``values`` names every signal but E2E_CRC and E2E_Counter exactly
+        # None: ``values`` names every signal but E2E_CRC and E2E_Counter exactly;
+        # encode_fields(*values, counter, data_id) the same, the values in the order of
+        # ``fields`` (no dict made per frame)
         self.encode_protected = ns.get("encode_protected")
+        self.encode_fields = ns.get("encode_fields")
 
     def protected_decoder(self, data_ids, wrong_dlc, bad_crc, out_of_range):
         """``decode(data)`` of an E2E profile 2 frame in one generated function: ``wrong_dlc``
@@ -230,7 +234,12 @@ class PackedLayout:
             c = f"T[{c} ^ b{k}]"
         lines.append(f"    return bytes((T[{c} ^ data_id] ^ 0xFF, "
                      + ", ".join(f"b{k}" for k in range(1, self.length)) + "))")
-        return "\n".join(lines)
+        # encode_fields: the same with the values as arguments in signal order (the lines
+        # that take them out of the dict left out: def, len check, try, gets, except, return)
+        self.fields = tuple(sig[i].name for i in app)
+        fields = [f"def encode_fields({', '.join(f'v{i}' for i in app)}, counter, data_id):",
+                  *lines[4 + len(app) + 2:]]
+        return "\n".join(lines) + "\n\n" + "\n".join(fields)
 
     @staticmethod
     def eligible(message: Message) -> bool:
