@@ -501,7 +501,10 @@ class Gateway:
     def _control(self, t: float, sample: tuple[float, float] | None
                  ) -> tuple[float, bool, float, float]:
         """(command, enable, reference now, reference when the sample was taken)."""
-        ref: RefSample = self._reference.sample(t - self._t_arm)
+        # running, the blend is over: its reference is the scenario's (Blended.sample's own
+        # first case, without the call)
+        ref: RefSample = (self.scenario if self.state == _RUNNING
+                          else self._reference).sample(t - self._t_arm)
         y, age = (None, 0.0) if sample is None else sample
         r_then = math.nan if sample is None else (
             ref.x if age == 0.0 else self._reference.position(t - self._t_arm - age))

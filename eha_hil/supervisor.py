@@ -240,7 +240,7 @@ class ModelCheck:
         """One sample taken at ``t_sample`` (``trusted``: passed the frame checks); a fault if
         the window test trips."""
         model = self.model
-        t_model = model.t
+        t_model = model._t          # (model.t and model.estimate without the property calls)
         if not self.active or t_sample < t_model:
             return None
         x = model.predict(t_sample)
@@ -280,7 +280,7 @@ class ModelCheck:
                 self._frozen, self._frozen_at = 0, y
         if stat > 1.0:
             return self._classify()
-        force = abs(model.estimate[5])
+        force = abs(model._xs[5])
         # Frozen for a whole window: a healthy piston turning round sits within a count for a
         # few samples, with the model's force high where the plant is off the nominal one.
         frozen = self._frozen >= self.safety.innovation_window

@@ -20,6 +20,7 @@ The tests cross-check both against cantools bit for bit over the signal ranges.
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 from cantools.database.can import Message
@@ -128,7 +129,9 @@ class PackedLayout:
             # identity conversion leaves the integer as it is
             parts = [_shifted(f"data[{k}]", -(8 * k - s.start))
                      for k in range(s.start // 8, (s.start + s.length - 1) // 8 + 1)]
-            unpack.append(f"    x{i} = ({' | '.join(parts)}) & {mask:#x}")
+            # (no mask where the signal ends at a byte's end: its top byte has nothing above)
+            unpack.append(f"    x{i} = {' | '.join(parts)}" if (s.start + s.length) % 8 == 0
+                          else f"    x{i} = ({' | '.join(parts)}) & {mask:#x}")
             if s.is_signed:
                 unpack.append(f"    if x{i} & {1 << (s.length - 1):#x}:\n"
                               f"        x{i} -= {1 << s.length:#x}")
@@ -194,10 +197,12 @@ class PackedLayout:
               "OUT_OF_RANGE": out_of_range}
         crc = "0xFF"
         for k in range(1, 8):
-            crc = f"T[{crc} ^ data[{k}]]"
+            crc = f"T[{crc} ^ d{k}]"
+        # the bytes taken out once (unpacking them is cheaper than indexing each time)
+        body = [re.sub(r"data\[(\d)\]", r"d\1", line) for line in body]
         src = "\n".join(["def decode_protected(data):", "    if len(data) != 8:",
-                         "        return WRONG_DLC",
-                         f"    if (T[{crc} ^ IDS[data[1] & 0x0F]] ^ 0xFF) != data[0]:",
+                         "        return WRONG_DLC", "    d0, d1, d2, d3, d4, d5, d6, d7 = data",
+                         f"    if (T[{crc} ^ IDS[d1 & 0x0F]] ^ 0xFF) != d0:",
                          "        return BAD_CRC", *body,
                          *(c.replace("return None", "return OUT_OF_RANGE") for c in checks),
                          result])

@@ -29,6 +29,18 @@ class Received(NamedTuple):
     msg: can.Message
 
 
+class _AliveCounter:
+    """One message's E2E alive-counter state: the last accepted counter, a jump's counter
+    (the next frame may continue it), the last frame's timestamp (for the resync gap)."""
+
+    __slots__ = ("last", "jump", "last_time")
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+        self.jump: int | None = None
+        self.last_time: float | None = None
+
+
 # Received(...) through its generated __new__ is a Python call per frame; _make's tuple.__new__
 _received = functools.partial(tuple.__new__, Received)
 
@@ -50,12 +62,12 @@ class FrameReceiver:
 
     def __post_init__(self) -> None:
         codecs = self.protocol.codecs
-        # by identifier: (name, the codec's decode, whether the alive counter is checked here)
-        self._consumed = {codecs[n].frame_id: (n, codecs[n].decode, n not in self.node_sequenced)
+        # the alive counters checked here (not those the node checks itself)
+        self._counters = {n: _AliveCounter() for n in self.consumes
+                          if n not in self.node_sequenced}
+        # by identifier: (name, the codec's decode, its alive counter or None), one lookup
+        self._consumed = {codecs[n].frame_id: (n, codecs[n].decode, self._counters.get(n))
                           for n in self.consumes}
-        self._last_counter: dict[str, int | None] = {n: None for n in self.consumes}
-        self._jump_counter: dict[str, int | None] = {n: None for n in self.consumes}
-        self._last_time: dict[str, float] = {}
         self._rejected_total = sum(self.rejected.values())
         self._counter_steps = frozenset(range(1, self.max_counter_delta + 1))
 
@@ -67,9 +79,10 @@ class FrameReceiver:
 
     def resync(self, name: str | None = None) -> None:
         """Forget the alive counters (after a timeout, the next frame starts a new sequence)."""
-        for n in ([name] if name else self._last_counter):
-            self._last_counter[n] = None
-            self._jump_counter[n] = None
+        for n in ([name] if name else self._counters):
+            alive = self._counters.get(n)
+            if alive is not None:
+                alive.last = alive.jump = None
 
     def classify(self, msg: can.Message) -> Received | Rejection | None:
         """Accepted frame, the rejection (counted), or None for an ignored schema frame."""
@@ -81,43 +94,43 @@ class FrameReceiver:
                 self.ignored += 1
                 return None
             return self._reject("-", Rejection.UNKNOWN_ID)
-        name, decode, counter_checked = consumed
+        name, decode, alive = consumed
         if msg.is_remote_frame:
             return self._reject(name, Rejection.REMOTE_FRAME)
         decoded = decode(msg.data)
         if isinstance(decoded, Rejection):
             return self._reject(name, decoded)
         timestamp = msg.timestamp
-        if counter_checked:
-            last_time = self._last_time.get(name)
+        if alive is not None:
+            last_time = alive.last_time
             if last_time is not None and timestamp - last_time > self.resync_gap_s:
-                self.resync(name)
-            self._last_time[name] = timestamp
+                alive.last = alive.jump = None        # resync(name)
+            alive.last_time = timestamp
             counter = int(decoded["E2E_Counter"])
-            last = self._last_counter[name]
+            last = alive.last
             # the next counter of the sequence, which nearly every frame is: _check_counter's
             # first case without the call
             if (last is not None and (counter - last) & 0x0F in self._counter_steps
-                    and self._jump_counter[name] is None):
-                self._last_counter[name] = counter
+                    and alive.jump is None):
+                alive.last = counter
             else:
-                verdict = self._check_counter(name, counter)
+                verdict = self._check_counter(alive, counter)
                 if verdict is not None:
                     return self._reject(name, verdict)
         self.accepted[name] += 1
         return _received((name, decoded, timestamp, msg))
 
-    def _check_counter(self, name: str, counter: int) -> Rejection | None:
-        last, jump = self._last_counter[name], self._jump_counter[name]
+    def _check_counter(self, alive: _AliveCounter, counter: int) -> Rejection | None:
+        last, jump = alive.last, alive.jump
         ok = self._counter_steps
         if last is None or (counter - last) & 0x0F in ok or \
                 (jump is not None and (counter - jump) & 0x0F in ok):
-            self._last_counter[name] = counter
-            self._jump_counter[name] = None
+            alive.last = counter
+            alive.jump = None
             return None
         if counter == last:
             return Rejection.E2E_REPEAT
-        self._jump_counter[name] = counter
+        alive.jump = counter
         return Rejection.E2E_JUMP
 
     def count(self, name: str, reason: Rejection) -> Rejection:
