@@ -154,15 +154,17 @@ class BusIO:
             self.consecutive_receive_failures = 0
         return out
 
-    def send(self, msg: can.Message, essential: bool = True) -> bool:
-        """Try once, never block; a non-essential frame is not tried while sends fail."""
+    def send(self, msg: can.Message, essential: bool = True, owned: bool = False) -> bool:
+        """Try once, never block; a non-essential frame is not tried while sends fail.
+        ``owned``: the caller hands the frame over and keeps no use of it (a frame made for
+        this send), so on the virtual bus one receiver gets it itself, not a copy."""
         if not essential and self.consecutive_failures:
             self.backed_off += 1
             return False
         try:
             # (a send put on the bus object itself, a wrapper or a fault injected, is called)
             if self._virtual_queue is not None and "send" not in self.bus.__dict__:
-                self._send_virtual(msg)
+                self._send_virtual(msg, owned)
             else:
                 self.bus.send(msg, timeout=0.0)
         except SEND_ERRORS as err:
@@ -178,7 +180,7 @@ class BusIO:
             self.consecutive_failures = 0
         return True
 
-    def _send_virtual(self, msg: can.Message) -> None:
+    def _send_virtual(self, msg: can.Message, owned: bool = False) -> None:
         """``VirtualBus.send`` (python-can 4): a copy stamped with the send time (or the
         frame's own, ``preserve_timestamps``), the channel and is_rx, to every other queue of
         the channel (its own too with ``receive_own_messages``). The queues are unbounded: a
@@ -188,10 +190,18 @@ class BusIO:
         timestamp = msg.timestamp if bus.preserve_timestamps else time.time()
         own = self._virtual_queue
         channel_id = bus.channel_id
-        for q in bus.channel:
-            if q is own and not bus.receive_own_messages:
+        queues, to_self = bus.channel, bus.receive_own_messages
+        # an owned frame goes itself to the last receiver, after every copy is made of it
+        last = None
+        if owned and queues:
+            last = queues[-1]
+            if last is own and not to_self:
+                last = queues[-2] if len(queues) > 1 else None
+        for q in queues:
+            if q is own and not to_self:
                 continue
-            dup = msg.__deepcopy__(None)     # what deepcopy calls, without its dispatch
+            # what deepcopy calls, without its dispatch
+            dup = msg if q is last else msg.__deepcopy__(None)
             dup.timestamp = timestamp
             dup.channel = channel_id
             dup.is_rx = q is not own

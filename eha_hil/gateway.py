@@ -549,7 +549,7 @@ class Gateway:
             # The limits keep commands inside the schema; should one still not encode, stop.
             self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"command does not encode: {err}")
             frame = self._command_frame(t, 0, 0.0, cycle)
-        return self.io.send(frame)
+        return self.io.send(frame, owned=True)
 
     def _send_status(self, t: float, essential: bool = False) -> None:
         values = {"GwState": int(self.state), "ActiveFault": int(self.fault),

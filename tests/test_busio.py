@@ -1,5 +1,6 @@
 """BusIO's direct path on python-can's virtual bus gives what VirtualBus.send and recv give."""
 
+import copy
 import threading
 import time
 
@@ -19,12 +20,12 @@ def _pair(channel, **kw):
 
 
 @pytest.mark.parametrize("preserve", [False, True])
-@pytest.mark.parametrize("kind", ["frame", "message"])
+@pytest.mark.parametrize("kind", ["frame", "message", "owned"])
 def test_the_direct_send_delivers_what_python_can_delivers(preserve, kind):
     proto = Protocol(load_schema())
     frame = proto.speed_cmd.frame({"Enable": 1, "MotorSpeedCmd": 3.5, "GwCycle": 9},
                                   timestamp=12.5)
-    msg = frame if kind == "frame" else can.Message(arbitration_id=0x123, data=[1, 2, 3],
+    msg = frame if kind != "message" else can.Message(arbitration_id=0x123, data=[1, 2, 3],
                                                      is_extended_id=False, timestamp=12.5)
     got = {}
     for how in ("python-can", "direct"):
@@ -35,14 +36,16 @@ def test_the_direct_send_delivers_what_python_can_delivers(preserve, kind):
             if how == "python-can":
                 a.send(msg)
             else:
-                assert BusIO(a).send(msg)
+                sent = copy.deepcopy(msg)     # (owned: the frame itself is handed over)
+                assert BusIO(a).send(sent, owned=kind == "owned")
             out = BusIO(b).drain()
             assert a.recv(0.0) is None            # not to itself
         finally:
             a.shutdown(), b.shutdown()
         assert len(out) == 1
         rx = out[0]
-        assert rx is not msg and type(rx) is type(msg)
+        assert (rx is sent) if how == "direct" and kind == "owned" else (rx is not msg)
+        assert type(rx) is type(msg)
         assert (rx.timestamp == 12.5) if preserve else (t0 <= rx.timestamp <= time.time())
         assert rx.channel == a.channel_id
         got[how] = {f: getattr(rx, f) for f in FIELDS if f != "channel"}
@@ -101,3 +104,27 @@ def test_a_bounded_queue_goes_through_python_can():
         assert BusIO(a)._virtual_queue is None
     finally:
         a.shutdown()
+
+
+def test_an_owned_frame_goes_itself_to_one_receiver_and_copies_to_the_others():
+    """Three buses on a channel: the sender's owned frame reaches each other one once, itself
+    at one of them, equal everywhere; to itself only with receive_own_messages."""
+    proto = Protocol(load_schema())
+    for own in (False, True):
+        buses = [can.Bus(interface="virtual", channel=f"busio-owned-{own}",
+                         preserve_timestamps=True, receive_own_messages=own and k == 0)
+                 for k in range(3)]
+        try:
+            frame = proto.speed_cmd.frame({"Enable": 1, "MotorSpeedCmd": 1.5, "GwCycle": 2}, 3.0)
+            assert BusIO(buses[0]).send(frame, owned=True)
+            got = [BusIO(b).drain() for b in buses]
+        finally:
+            for b in buses:
+                b.shutdown()
+        assert [len(g) for g in got] == [1 if own else 0, 1, 1]
+        rx = [m for g in got for m in g]
+        assert sum(m is frame for m in rx) == 1
+        assert len({id(m) for m in rx}) == len(rx)
+        assert all({f: getattr(m, f) for f in FIELDS if f != "is_rx"}
+                   == {f: getattr(rx[-1], f) for f in FIELDS if f != "is_rx"} for m in rx)
+        assert [m.is_rx for m in rx] == ([False] if own else []) + [True, True]
