@@ -338,7 +338,8 @@ class Gateway:
             y, age = sample
         # supervise
         self.supervisor.feedback(t, sample, self.state in _CONTROLLING, self.io)
-        self._advance_state(t, sample)
+        if self.state != _RUNNING or self._reset_requested:   # (running, it has nothing to do)
+            self._advance_state(t, sample)
         # control
         command, enable, ref, ref_sample = 0.0, False, math.nan, math.nan
         if self.state in _CONTROLLING:
@@ -411,13 +412,12 @@ class Gateway:
                 elif fresh is not None:
                     candidate = fresh
             elif name == "EHA_DRIVE_STATUS":
-                values = got.values
+                _, values, stamp, _ = got
                 self.drive_state = _DRIVE_STATES[int(values["DriveState"])]
                 if self.state in _CONTROLLING:    # (the supervisor takes it only then)
                     # taken when its bus timestamp says, on the gateway's clock (the
                     # witness's time_resolution)
-                    self.supervisor.drive_status(t, values, True,
-                                                 t - (bus_now - got.timestamp))
+                    self.supervisor.drive_status(t, values, True, t - (bus_now - stamp))
             elif name == "EHA_RESET_REQ" and int(got.values["Request"]) == 1:
                 # Only a fault that was already latched when this cycle began is reset: a
                 # request can never clear a fault detected in the same cycle.

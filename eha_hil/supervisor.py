@@ -257,8 +257,10 @@ class ModelCheck:
         # bound): for as many periods after a gap as the gap lasted, a sample off even its
         # n-period bound re-synchronises the model (counted): it is evidence of the gap, not
         # of a lie. (A rejected sample is no gap: it arrived.)
-        if self._last_arrival is not None:
-            missed = round((t_sample - self._last_arrival) / self.ts)
+        last_arrival = self._last_arrival
+        # (round(x) >= 2 exactly where x >= 1.5: the rounding only where it counts)
+        if last_arrival is not None and (t_sample - last_arrival) / self.ts >= 1.5:
+            missed = round((t_sample - last_arrival) / self.ts)
             if missed >= 2:
                 self._blind_until = t_sample + missed * self.ts
         self._last_arrival = t_sample
@@ -388,6 +390,7 @@ class Supervisor:
         self._encoder_timeout = safety.encoder_timeout_periods
         self._bus_error_cycles = safety.bus_error_cycles
         self._soft_limits = safety.soft_limits_m
+        self._max_speed = safety.max_speed_m_s
         self._still_band = self.model_check.count * 1.001
 
     # -- life cycle ----------------------------------------------------------------------------
@@ -438,8 +441,9 @@ class Supervisor:
         last, previous = self._last_used, self._last_arrival
         self._last_arrival = t_sample
         if last is not None and previous is not None:
-            reach = self.cfg.max_speed_m_s * max(t_sample - self._reach_from, self.ts)
-            if abs(y - last[0]) > reach + PLAUSIBLE_MARGIN_M:
+            span = t_sample - self._reach_from      # (at least one period)
+            if abs(y - last[0]) > self._max_speed * (span if span > self.ts else self.ts) \
+                    + PLAUSIBLE_MARGIN_M:
                 self._reach_from += t_sample - previous     # covered by a sample, not a gap
                 self.encoder_rejections[FaultCode.ENCODER_IMPLAUSIBLE] += 1
                 self._model_sample(y, t_sample, t, trusted=False)
@@ -544,7 +548,9 @@ class Supervisor:
                 lo, hi = self._soft_limits
                 if not lo <= y <= hi:
                     self.trip(FaultCode.SOFT_LIMIT, t, f"position {y:.6f} m outside [{lo}, {hi}]")
-                self._model_sample(y, t_sample, t, trusted=True)
+                got = self.model_check.sample(y, t_sample, True)   # _model_sample, inline
+                if got is not None:
+                    self._model_fault(got, t)
 
     def loop_stalled(self, t: float, skipped: int) -> None:
         """The loop itself stood still for ``skipped`` deadlines while controlling."""
@@ -554,8 +560,11 @@ class Supervisor:
 
     def _model_sample(self, y: float, t_sample: float, t: float, trusted: bool) -> None:
         got = self.model_check.sample(y, t_sample, trusted)
-        if got is None:
-            return
+        if got is not None:
+            self._model_fault(got, t)
+
+    def _model_fault(self, got: tuple[FaultCode, str], t: float) -> None:
+        """The model check's fault, named OVERLOAD where the oil shows the piston held."""
         code, detail = got
         held = self.witness.held() if code == FaultCode.ENCODER_STUCK else None
         if held is not None:
