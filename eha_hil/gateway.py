@@ -452,9 +452,17 @@ class Gateway:
             self.receiver.count(got.name, Rejection.SAMPLE_STALE)
             return None
         seq, counter = int(v["SampleSeq"]), int(v["E2E_Counter"])
-        verdict = self._sequence.accept(seq, counter, t - age, self.state not in _CONTROLLING)
-        if verdict is not None:
-            return verdict
+        sequence, taken = self._sequence, t - age
+        last = sequence.last
+        # the next sample of the stream, nearly every frame: SampleSequence.accept's first
+        # case (its test and its update) without the call
+        if (last is not None and (seq - last[0]) & 0xFF == 1 and taken > last[2]
+                and (counter - last[1]) & 0x0F == 1):
+            sequence.last, sequence._candidate = (seq, counter, taken), None
+        else:
+            verdict = sequence.accept(seq, counter, taken, self.state not in _CONTROLLING)
+            if verdict is not None:
+                return verdict
         return float(v["Position"]), age
 
     # -- states ------------------------------------------------------------------------------
