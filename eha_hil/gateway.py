@@ -400,13 +400,13 @@ class Gateway:
             got = classify(msg)
             if got is None:
                 continue
-            if isinstance(got, Rejection):
+            if type(got) is Rejection:       # (an Enum member's type is its class)
                 self.supervisor.rejected(got, t, msg.arbitration_id == self._encoder_id)
                 continue
             name = got.name
             if name == "EHA_ENCODER":
                 fresh = self._fresh_sample(got, t, bus_now)
-                if isinstance(fresh, Rejection):
+                if type(fresh) is Rejection:
                     self.receiver.count(name, fresh)
                     self.supervisor.rejected(fresh, t, True)
                 elif fresh is not None:

@@ -64,7 +64,6 @@ the motor's standstill), during a step's motion in 2 ms.
 
 from __future__ import annotations
 
-import functools
 import math
 from collections import deque
 from typing import NamedTuple
@@ -106,8 +105,9 @@ class Frame(NamedTuple):
     pumped: float           # pump volume into A less the leakage A to B, since the span began
 
 
-# Frame(...) through its generated __new__ is a Python call per status frame; this is tuple's
-_frame = functools.partial(tuple.__new__, Frame)
+# Frame(...) through its generated __new__ is a Python call per status frame;
+# tuple.__new__(Frame, values) makes the same without it
+_new_tuple = tuple.__new__
 
 
 class Verdict(NamedTuple):
@@ -134,7 +134,7 @@ class PressureWitness:
         self._relief = RELIEF_FRACTION * plant.P_relief
         self._separation = CHECK_VALVE_BANDS * plant.cv_band
         # per status frame, once: the commands kept, the replay window, the pairing tolerance
-        self._keep = 2.0 * status_period + transport_delay
+        self._two_periods = 2.0 * status_period
         self._half_period = 0.5 * status_period
         self._pairing = 0.1 * status_period
         self._pending = self._commands.pending
@@ -177,7 +177,7 @@ class PressureWitness:
         and the frame follows it: one period later, its counter one on (a frame replayed with a
         counter that happens to pass the receiver's E2E window pairs with neither)."""
         frames = self._frames
-        pending, cut = self._pending, t - self._keep
+        pending, cut = self._pending, t - self._two_periods - self.delay
         if pending and pending[0][0] <= cut:
             self._commands.forget_before(cut)
         seen, self._seen = self._seen, t
@@ -199,7 +199,7 @@ class PressureWitness:
             frames.clear()          # a frame lost, late, twice or out of turn, or before the freeze
             prev = self.decided = None
         if prev is None:            # the first frame of a span
-            frames.append(_frame((t, counter, pa, pb, wm, 0.0)))
+            frames.append(_new_tuple(Frame, (t, counter, pa, pb, wm, 0.0)))
             return None
         c = self.plant
         h = t - prev.t
@@ -207,7 +207,7 @@ class PressureWitness:
         angle, w_end = self._angle(prev.t, t, prev.wm)
         pumped = prev.pumped + c.Dp * angle - leak
         slip = h * abs(w_end - wm)
-        frames.append(_frame((t, counter, pa, pb, wm, pumped)))
+        frames.append(_new_tuple(Frame, (t, counter, pa, pb, wm, pumped)))
         b = self.bound
         if pa - pb > self._separation and prev.pa - prev.pb > self._separation:
             if pa >= self._relief or prev.pa >= self._relief:

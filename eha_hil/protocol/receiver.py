@@ -12,7 +12,6 @@ the good frame after it.
 
 from __future__ import annotations
 
-import functools
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -41,8 +40,18 @@ class _AliveCounter:
         self.last_time: float | None = None
 
 
+class _Accepted:
+    """How many frames of one message were accepted (a slot: a Counter's item update costs
+    four times as much, per frame)."""
+
+    __slots__ = ("n",)
+
+    def __init__(self) -> None:
+        self.n = 0
+
+
 # Received(...) through its generated __new__ is a Python call per frame; _make's tuple.__new__
-_received = functools.partial(tuple.__new__, Received)
+_new_tuple = tuple.__new__
 
 
 @dataclass
@@ -57,7 +66,6 @@ class FrameReceiver:
     # sporadic messages such as a reset request, or a sender that was restarted.
     resync_gap_s: float = 0.5
     rejected: Counter = field(default_factory=Counter)   # (message or "-", Rejection) -> n
-    accepted: Counter = field(default_factory=Counter)
     ignored: int = 0
 
     def __post_init__(self) -> None:
@@ -65,11 +73,21 @@ class FrameReceiver:
         # the alive counters checked here (not those the node checks itself)
         self._counters = {n: _AliveCounter() for n in self.consumes
                           if n not in self.node_sequenced}
-        # by identifier: (name, the codec's decode, its alive counter or None), one lookup
-        self._consumed = {codecs[n].frame_id: (n, codecs[n].decode, self._counters.get(n))
-                          for n in self.consumes}
+        self._accepted = {n: _Accepted() for n in self.consumes}
+        # the messages with accepted frames, in the order the first of each came (as a
+        # Counter's keys are)
+        self._accepted_order: dict[str, None] = {}
+        # by identifier: (name, the codec's decode, its alive counter or None, its accepted
+        # count), one lookup
+        self._consumed = {codecs[n].frame_id: (n, codecs[n].decode, self._counters.get(n),
+                                               self._accepted[n]) for n in self.consumes}
         self._rejected_total = sum(self.rejected.values())
         self._counter_steps = frozenset(range(1, self.max_counter_delta + 1))
+
+    @property
+    def accepted(self) -> Counter:
+        """Frames accepted per message (those with any), a Counter made on each read."""
+        return Counter({n: self._accepted[n].n for n in self._accepted_order})
 
     @property
     def rejected_total(self) -> int:
@@ -94,11 +112,11 @@ class FrameReceiver:
                 self.ignored += 1
                 return None
             return self._reject("-", Rejection.UNKNOWN_ID)
-        name, decode, alive = consumed
+        name, decode, alive, accepted = consumed
         if msg.is_remote_frame:
             return self._reject(name, Rejection.REMOTE_FRAME)
         decoded = decode(msg.data)
-        if isinstance(decoded, Rejection):
+        if type(decoded) is Rejection:      # (an Enum member's type is its class)
             return self._reject(name, decoded)
         timestamp = msg.timestamp
         if alive is not None:
@@ -117,8 +135,10 @@ class FrameReceiver:
                 verdict = self._check_counter(alive, counter)
                 if verdict is not None:
                     return self._reject(name, verdict)
-        self.accepted[name] += 1
-        return _received((name, decoded, timestamp, msg))
+        accepted.n += 1
+        if accepted.n == 1:
+            self._accepted_order[name] = None
+        return _new_tuple(Received, (name, decoded, timestamp, msg))
 
     def _check_counter(self, alive: _AliveCounter, counter: int) -> Rejection | None:
         last, jump = alive.last, alive.jump
@@ -135,9 +155,11 @@ class FrameReceiver:
 
     def count(self, name: str, reason: Rejection) -> Rejection:
         """A frame accepted here, rejected after all by the consuming node's own checks."""
-        self.accepted[name] -= 1
-        if self.accepted[name] <= 0:
-            del self.accepted[name]
+        accepted = self._accepted[name]
+        accepted.n -= 1
+        if accepted.n <= 0:
+            accepted.n = 0
+            self._accepted_order.pop(name, None)
         return self._reject(name, reason)
 
     def _reject(self, name: str, reason: Rejection) -> Rejection:
