@@ -350,7 +350,8 @@ class Gateway:
         # last one, as the drive does; one that left late acts late)
         sent = self._send_command(t, command, enable)
         if sent:
-            self.supervisor.commit(t + max(lateness, 0.0), command)
+            # (max(lateness, 0.0) without the builtin's call: 0.1 us)
+            self.supervisor.commit(t + (0.0 if 0.0 > lateness else lateness), command)
         if (sent and not enable and self.fault != _NO_FAULT
                 and self.first_safe_command_t is None):
             self.first_safe_command_t = t
