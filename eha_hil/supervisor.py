@@ -215,6 +215,7 @@ class ModelCheck:
         self._blind_until = -math.inf
         self.resyncs = 0           # samples after a gap taken as the new start (not evidence)
         self.test = WindowTest(safety.innovation_window, safety.innovation_hits)
+        self._window = safety.innovation_window
         self.active = False
         # The largest force the hydraulics can oppose: relief pressure on the piston.
         self.force_limit = plant.P_relief * plant.SA
@@ -285,7 +286,7 @@ class ModelCheck:
         force = abs(model._xs[5])
         # Frozen for a whole window: a healthy piston turning round sits within a count for a
         # few samples, with the model's force high where the plant is off the nominal one.
-        frozen = self._frozen >= self.safety.innovation_window
+        frozen = self._frozen >= self._window
         if frozen and force > self.peak_force:
             self.peak_force = force
         if frozen and force > self.force_limit:
@@ -391,6 +392,8 @@ class Supervisor:
         self._bus_error_cycles = safety.bus_error_cycles
         self._soft_limits = safety.soft_limits_m
         self._max_speed = safety.max_speed_m_s
+        self._tracking_band, self._tracking_time = (safety.tracking_error_m,
+                                                    safety.tracking_error_time_s)
         self._still_band = self.model_check.count * 1.001
 
     # -- life cycle ----------------------------------------------------------------------------
@@ -592,10 +595,10 @@ class Supervisor:
             d, what = self.model_check.model.estimate[5] / self.plant.m, "model's unknown force/m"
         else:
             return False
-        limit = self.estimate_limit
-        if abs(d) > self.peak_estimate:
-            self.peak_estimate = abs(d)
-        if abs(d) <= limit:
+        limit, size = self.estimate_limit, abs(d)
+        if size > self.peak_estimate:
+            self.peak_estimate = size
+        if size <= limit:
             self._estimate_over_since = None
             return False
         if self._estimate_over_since is None:
@@ -608,9 +611,9 @@ class Supervisor:
 
     def tracking_lost(self, t: float, sample, r_then: float, saturated: bool) -> bool:
         """TRACKING_ERROR: out of the band, or cut by the limits, for too long (SafetyConfig)."""
-        limit_t = self.cfg.tracking_error_time_s
+        limit_t = self._tracking_time
         if sample is not None:
-            if abs(sample[0] - r_then) <= self.cfg.tracking_error_m:
+            if abs(sample[0] - r_then) <= self._tracking_band:
                 self._tracking_over_since = None
             elif self._tracking_over_since is None:
                 self._tracking_over_since = t

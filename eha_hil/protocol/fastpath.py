@@ -21,6 +21,7 @@ The tests cross-check both against cantools bit for bit over the signal ranges.
 from __future__ import annotations
 
 import re
+import struct
 from typing import Any
 
 from cantools.database.can import Message
@@ -62,7 +63,7 @@ def _scaled_to_raw(conv, i: int) -> str:
     the call of the method itself."""
     inner = getattr(conv, "_conversion", conv)     # a conversion with choices wraps one
     if type(inner) is IdentityConversion and not inner.is_float:
-        return f"round(v{i})"
+        return f"v{i} if type(v{i}) is int else round(v{i})"    # (round of an int: itself)
     if type(inner) is LinearConversion and not inner.is_float:
         return f"round((v{i} - offset{i}) / scale{i})"
     return f"to_raw{i}(v{i})"
@@ -87,7 +88,8 @@ class PackedLayout:
         self.length = message.length
         self.names = frozenset(s.name for s in message.signals)
         self.fields: tuple[str, ...] = ()    # encode_fields' arguments (E2E messages)
-        ns: dict[str, Any] = {"NUMBER": (int, float), "T": CRC8_TABLE}
+        ns: dict[str, Any] = {"NUMBER": (int, float), "T": CRC8_TABLE,
+                              f"PACK{message.length}": struct.Struct(f"{message.length}B").pack}
         gets, numeric, to_raw, checks, packs = {}, {}, {}, {}, {}
         unpack, fields = [], []
         # byte k of the payload: (signal index, shift of its raw value) of each signal in it
@@ -237,8 +239,9 @@ class PackedLayout:
         c = "0xFF"
         for k in range(1, self.length):
             c = f"T[{c} ^ b{k}]"
-        lines.append(f"    return bytes((T[{c} ^ data_id] ^ 0xFF, "
-                     + ", ".join(f"b{k}" for k in range(1, self.length)) + "))")
+        # (struct's pack of the bytes: a third less than bytes() of a tuple)
+        lines.append(f"    return PACK{self.length}(T[{c} ^ data_id] ^ 0xFF, "
+                     + ", ".join(f"b{k}" for k in range(1, self.length)) + ")")
         # encode_fields: the same with the values as arguments in signal order (the lines
         # that take them out of the dict left out: def, len check, try, gets, except, return)
         self.fields = tuple(sig[i].name for i in app)
