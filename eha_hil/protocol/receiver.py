@@ -50,7 +50,8 @@ class _Accepted:
         self.n = 0
 
 
-# Received(...) through its generated __new__ is a Python call per frame; _make's tuple.__new__
+# Received(...) through its generated __new__ is a Python call per frame (a partial of
+# tuple.__new__ one more): tuple.__new__(Received, values), as _make makes it, called directly
 _new_tuple = tuple.__new__
 
 
