@@ -63,6 +63,7 @@ _START, _WAIT_FEEDBACK, _ARMING, _RUNNING, _FAULT, _STOPPED = (
     GatewayState.FAULT, GatewayState.STOPPED)
 _CONTROLLING = (_ARMING, _RUNNING)
 _NO_FAULT = FaultCode.NONE
+_COMMAND_FIELDS = ("Enable", "MotorSpeedCmd", "GwCycle")
 # DriveState by its signal value: a lookup per status frame (the decode refuses any other value)
 _DRIVE_STATES = {s.value: s for s in DriveState}
 
@@ -277,6 +278,7 @@ class Gateway:
             duration=math.inf)
         self._encoder_wire_s = wire_time_s(8, bitrate)
         self._status_every = max(1, round(cfg.status_period_s * cfg.timing.rate_hz))
+        self._status_phase = self._status_every // 2
         self.state = GatewayState.START
         self.fault = FaultCode.NONE
         self.fault_events: list[FaultEvent] = []
@@ -305,6 +307,11 @@ class Gateway:
         self.drive_state: DriveState | None = None
         self._age_from_stamp = cfg.timing.age_source == "stamp"
         self._estimates: tuple | None = None     # the controller's, as _control read them
+        cmd = protocol.speed_cmd
+        # _command_frame(t, Enable, MotorSpeedCmd, GwCycle): positional where the DBC orders
+        # the signals so, by name otherwise
+        self._command_frame = (cmd.frame_fields if cmd.fields == _COMMAND_FIELDS else (
+            lambda t, *v: cmd.frame(dict(zip(_COMMAND_FIELDS, v)), timestamp=t)))
 
     # -- start-up ----------------------------------------------------------------------------
     def check_stability(self) -> StabilityReport:
@@ -339,7 +346,8 @@ class Gateway:
             y, age = sample
         # supervise
         self.supervisor.feedback(t, sample, self.state in _CONTROLLING, self.io)
-        self._advance_state(t, sample)
+        if self.state != _RUNNING or self._reset_requested:   # (running, it has nothing to do)
+            self._advance_state(t, sample)
         # control
         command, enable, ref, ref_sample = 0.0, False, math.nan, math.nan
         if self.state in _CONTROLLING:
@@ -350,13 +358,14 @@ class Gateway:
         # last one, as the drive does; one that left late acts late)
         sent = self._send_command(t, command, enable)
         if sent:
-            self.supervisor.commit(t + max(lateness, 0.0), command)
+            # (max(lateness, 0.0) without the builtin's call: 0.1 us)
+            self.supervisor.commit(t + (0.0 if 0.0 > lateness else lateness), command)
         if (sent and not enable and self.fault != _NO_FAULT
                 and self.first_safe_command_t is None):
             self.first_safe_command_t = t
         # Half a heartbeat out of phase with the drive's status (both start at t = 0): the two
         # extra frames never land in one cycle.
-        if self.cycle_index % self._status_every == self._status_every // 2:
+        if self.cycle_index % self._status_every == self._status_phase:
             self._send_status(t)
         compute = time.perf_counter() - t_start
         self._record(t, lateness, compute, age, y, ref, ref_sample, command, enable)
@@ -395,24 +404,32 @@ class Gateway:
         also be plausible against the last one used.
         """
         candidate: tuple[float, float] | None = None
+        classify = self.receiver.classify
         for msg in self.io.drain():
-            got = self.receiver.classify(msg)
-            if isinstance(got, Rejection):
+            got = classify(msg)
+            if got is None:
+                continue
+            if type(got) is Rejection:       # (an Enum member's type is its class)
                 frame_id = msg.arbitration_id
                 self.supervisor.rejected(got, t, frame_id == self._encoder_id,
                                          status=frame_id == self._status_id)
-            elif got is None:
                 continue
-            elif got.name == "EHA_ENCODER":
+            name = got.name
+            if name == "EHA_ENCODER":
                 fresh = self._fresh_sample(got, t, bus_now)
-                if isinstance(fresh, Rejection):
-                    self.receiver.count(got.name, fresh)
+                if type(fresh) is Rejection:
+                    self.receiver.count(name, fresh)
                     self.supervisor.rejected(fresh, t, True)
                 elif fresh is not None:
                     candidate = fresh
-            elif got.name == "EHA_DRIVE_STATUS":
-                self._on_drive_status(t, got, bus_now)
-            elif got.name == "EHA_RESET_REQ" and int(got.values["Request"]) == 1:
+            elif name == "EHA_DRIVE_STATUS":
+                _, values, stamp, _ = got
+                self.drive_state = _DRIVE_STATES[int(values["DriveState"])]
+                if self.state in _CONTROLLING:    # (the supervisor takes it only then)
+                    # taken when its bus timestamp says, on the gateway's clock (the
+                    # witness's time_resolution)
+                    self.supervisor.drive_status(t, values, True, t - (bus_now - stamp))
+            elif name == "EHA_RESET_REQ" and int(got.values["Request"]) == 1:
                 # Only a fault that was already latched when this cycle began is reset: a
                 # request can never clear a fault detected in the same cycle.
                 self._reset_requested = self._faulted_at_entry
@@ -456,16 +473,18 @@ class Gateway:
             self.receiver.count(got.name, Rejection.SAMPLE_STALE)
             return None
         seq, counter = int(v["SampleSeq"]), int(v["E2E_Counter"])
-        verdict = self._sequence.accept(seq, counter, t - age, self.state not in _CONTROLLING)
-        if verdict is not None:
-            return verdict
+        sequence, taken = self._sequence, t - age
+        last = sequence.last
+        # the next sample of the stream, nearly every frame: SampleSequence.accept's first
+        # case (its test and its update) without the call
+        if (last is not None and (seq - last[0]) & 0xFF == 1 and taken > last[2]
+                and (counter - last[1]) & 0x0F == 1):
+            sequence.last, sequence._candidate = (seq, counter, taken), None
+        else:
+            verdict = sequence.accept(seq, counter, taken, self.state not in _CONTROLLING)
+            if verdict is not None:
+                return verdict
         return float(v["Position"]), age
-
-    def _on_drive_status(self, t: float, got: Received, bus_now: float) -> None:
-        values = got.values
-        self.drive_state = _DRIVE_STATES[int(values["DriveState"])]
-        # taken when its bus timestamp says, on the gateway's clock (the witness's time_resolution)
-        self.supervisor.drive_status(t, values, self._controlling, t - (bus_now - got.timestamp))
 
     # -- states ------------------------------------------------------------------------------
     def _trip(self, code: FaultCode, t: float, detail: str) -> None:
@@ -480,7 +499,7 @@ class Gateway:
 
     def _advance_state(self, t: float, sample: tuple[float, float] | None) -> None:
         s = self.state
-        if s == GatewayState.FAULT:
+        if s == _FAULT:
             rearm = (self.cfg.safety.auto_rearm and self._fault_since is not None
                      and t - self._fault_since >= self.cfg.safety.rearm_delay_s)
             if self._reset_requested or rearm:
@@ -489,16 +508,16 @@ class Gateway:
                 self.supervisor.reset()
                 self.receiver.resync()
                 self._sequence.reset()
-                self.state = GatewayState.WAIT_FEEDBACK
+                self.state = _WAIT_FEEDBACK
             return
         self._reset_requested = False
-        if s == GatewayState.WAIT_FEEDBACK and self.supervisor.valid_streak >= self.cfg.arming.feedback_samples:
+        if s == _WAIT_FEEDBACK and self.supervisor.valid_streak >= self.cfg.arming.feedback_samples:
             lo, hi = self.cfg.safety.soft_limits_m
             # Never arm into a known fault: a drive that reports one, or a piston off limits.
             if self.drive_state != DriveState.FAULT and lo <= sample[0] <= hi:
                 self._arm(t, sample)
-        elif s == GatewayState.ARMING and t - self._t_arm >= self.cfg.arming.blend_s:
-            self.state = GatewayState.RUNNING
+        elif s == _ARMING and t - self._t_arm >= self.cfg.arming.blend_s:
+            self.state = _RUNNING
 
     def _arm(self, t: float, sample: tuple[float, float]) -> None:
         y0, age = sample
@@ -511,7 +530,10 @@ class Gateway:
     def _control(self, t: float, sample: tuple[float, float] | None
                  ) -> tuple[float, bool, float, float]:
         """(command, enable, reference now, reference when the sample was taken)."""
-        ref: RefSample = self._reference.sample(t - self._t_arm)
+        # running, the blend is over: its reference is the scenario's (Blended.sample's own
+        # first case, without the call)
+        ref: RefSample = (self.scenario if self.state == _RUNNING
+                          else self._reference).sample(t - self._t_arm)
         y, age = (None, 0.0) if sample is None else sample
         r_then = math.nan if sample is None else (
             ref.x if age == 0.0 else self._reference.position(t - self._t_arm - age))
@@ -521,8 +543,11 @@ class Gateway:
         u = self.controller.step(y, ref, age)
         est = self._estimates = self.controller.estimates()
         isfinite = math.isfinite
-        if not isfinite(u) or (est is not None and not (
-                isfinite(est[0]) and isfinite(est[1]) and isfinite(est[2]) and isfinite(est[3]))):
+        # one test where all are finite (a sum of finite floats is finite unless it overflows,
+        # and inf or nan in any term makes it inf or nan); term by term only if the sum is not
+        total = u if est is None else u + est[0] + est[1] + est[2] + est[3]
+        if not isfinite(total) and (not isfinite(u) or (est is not None and not (
+                isfinite(est[0]) and isfinite(est[1]) and isfinite(est[2]) and isfinite(est[3])))):
             self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"controller output {u!r}")
             return 0.0, False, ref.x, r_then
         if self.supervisor.estimates(t, est):
@@ -545,16 +570,15 @@ class Gateway:
     # -- send and record ---------------------------------------------------------------------
     def _send_command(self, t: float, speed: float, enable: bool) -> bool:
         """Send this cycle's command; True if the bus took it."""
-        values = {"Enable": int(enable), "MotorSpeedCmd": speed if enable else 0.0,
-                  "GwCycle": self.cycle_index & 0xFFFF}
+        cycle = self.cycle_index & 0xFFFF
         try:
-            frame = self.protocol.speed_cmd.frame(values, timestamp=t)
+            # (Enable, MotorSpeedCmd, GwCycle): the order of the codec's fields
+            frame = self._command_frame(t, int(enable), speed if enable else 0.0, cycle)
         except (EncodeError, OverflowError, ValueError) as err:
             # The limits keep commands inside the schema; should one still not encode, stop.
             self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"command does not encode: {err}")
-            values.update(Enable=0, MotorSpeedCmd=0.0)
-            frame = self.protocol.speed_cmd.frame(values, timestamp=t)
-        return self.io.send(frame)
+            frame = self._command_frame(t, 0, 0.0, cycle)
+        return self.io.send(frame, owned=True)
 
     def _send_status(self, t: float, essential: bool = False) -> None:
         values = {"GwState": int(self.state), "ActiveFault": int(self.fault),

@@ -353,14 +353,22 @@ class FeedbackModel:
 
     def commit(self, t: float, u: float) -> None:
         """The command sent at deadline ``t`` (zero when disabled): it acts from t + delay."""
-        self._commands.add(t + self.delay, u)
+        self._commands.pending.append((t + self.delay, u))      # CommandSchedule.add
 
     def command_at(self, t: float) -> float:
         return self._commands.at(t)
 
     def predict(self, t: float) -> tuple[float, ...]:
         """The model from the last trusted sample to ``t`` under the commands on the way."""
-        spans = self._commands.spans(self._t, t)
+        commands, t0 = self._commands, self._t
+        pending = commands.pending
+        if len(pending) == 1 and t0 < pending[0][0] < t:
+            # the cycle's case: the last command acts between the last sample and this one,
+            # the spans (before, t_act - t0), (u, t - t_act) without building them
+            t_act, u1 = pending[0]
+            return self._zoh2(self._xs, commands.before, u1, self._fl,
+                              self._phi.pair(t_act - t0, t - t_act))
+        spans = commands.spans(t0, t)
         if len(spans) == 2:     # a sample period that crosses one command change: one map
             (u0, h0), (u1, h1) = spans
             return self._zoh2(self._xs, u0, u1, self._fl, self._phi.pair(h0, h1))
@@ -416,6 +424,23 @@ class WindowTest:
         """:meth:`add` for a sample within its bound (``ratio`` <= 1): it counts in the
         statistic but is no evidence to keep (the cycle's common case, made without one)."""
         return self._add(ratio, None)
+
+    def within(self, ratio: float) -> bool:
+        """:meth:`add_within`, True if the statistic after it exceeds 1 (then
+        :meth:`statistic` gives it). The cycle's common case without the sort: a ratio no
+        larger than the :attr:`peak` leaves the statistic at most the peak (one sample in, one
+        out: the ``hits``-th largest rises only to the new one), so neither the peak nor, at a
+        peak <= 1, the decision can change."""
+        if ratio <= self.peak <= 1.0:
+            self._window.append(None)
+            self._ratios.append(ratio)
+            return False
+        return self._add(ratio, None) > 1.0
+
+    def statistic(self) -> float:
+        """The ``hits``-th largest ratio of the window (0 while it holds fewer)."""
+        ratios = self._ratios
+        return sorted(ratios)[-self.hits] if len(ratios) >= self.hits else 0.0
 
     def _add(self, ratio: float, ev: Evidence | None) -> float:
         self._window.append(ev)

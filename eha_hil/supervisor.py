@@ -61,6 +61,7 @@ REJECTION_FAULT = {
     Rejection.SAMPLE_SEQ: FaultCode.E2E_COUNTER,
     Rejection.ERROR_FRAME: FaultCode.BUS_ERROR,
 }
+_DRIVE_FAULT = DriveState.FAULT
 # Position margin of the plausibility check beyond max_speed*dt: quantisation and noise.
 PLAUSIBLE_MARGIN_M = 50e-6
 
@@ -214,6 +215,7 @@ class ModelCheck:
         self._blind_until = -math.inf
         self.resyncs = 0           # samples after a gap taken as the new start (not evidence)
         self.test = WindowTest(safety.innovation_window, safety.innovation_hits)
+        self._window = safety.innovation_window
         self.active = False
         # The largest force the hydraulics can oppose: relief pressure on the piston.
         self.force_limit = plant.P_relief * plant.SA
@@ -239,23 +241,27 @@ class ModelCheck:
         """One sample taken at ``t_sample`` (``trusted``: passed the frame checks); a fault if
         the window test trips."""
         model = self.model
-        t_model = model.t
+        t_model = model._t          # (model.t and model.estimate without the property calls)
         if not self.active or t_sample < t_model:
             return None
         x = model.predict(t_sample)
         innovation = y - x[0]
-        n = max(1, round((t_sample - t_model) / self.ts))
+        n = round((t_sample - t_model) / self.ts)
         # the steady state, nearly every sample: horizon(1) without the call
-        bound, gain, cov = ((self._steady_bound, None, None) if n == 1 and self._cov is None
-                            else self.horizon(n))
+        if n <= 1 and self._cov is None:
+            bound, gain, cov = self._steady_bound, None, None
+        else:
+            bound, gain, cov = self.horizon(max(1, n))
         ratio = abs(innovation) / bound
         # Samples that never arrived (a host stall, drops) leave a prediction the linear model
         # cannot carry through a fast step (its valves and cavitation are beyond the derived
         # bound): for as many periods after a gap as the gap lasted, a sample off even its
         # n-period bound re-synchronises the model (counted): it is evidence of the gap, not
         # of a lie. (A rejected sample is no gap: it arrived.)
-        if self._last_arrival is not None:
-            missed = round((t_sample - self._last_arrival) / self.ts)
+        last_arrival = self._last_arrival
+        # (round(x) >= 2 exactly where x >= 1.5: the rounding only where it counts)
+        if last_arrival is not None and (t_sample - last_arrival) / self.ts >= 1.5:
+            missed = round((t_sample - last_arrival) / self.ts)
             if missed >= 2:
                 self._blind_until = t_sample + missed * self.ts
         self._last_arrival = t_sample
@@ -266,8 +272,8 @@ class ModelCheck:
         elif ratio > 1.0:
             stat = self.test.add(Evidence(t_sample, y, innovation, ratio,
                                           self.model.command_at(t_sample)))
-        else:
-            stat = self.test.add_within(ratio)
+        elif self.test.within(ratio):
+            stat = self.test.statistic()
         if trusted and (ratio <= 1.0 or resync):
             model.correct(y, t_sample, x, gain)
             if gain is not None:
@@ -277,10 +283,10 @@ class ModelCheck:
                 self._frozen, self._frozen_at = 0, y
         if stat > 1.0:
             return self._classify()
-        force = abs(model.estimate[5])
+        force = abs(model._xs[5])
         # Frozen for a whole window: a healthy piston turning round sits within a count for a
         # few samples, with the model's force high where the plant is off the nominal one.
-        frozen = self._frozen >= self.safety.innovation_window
+        frozen = self._frozen >= self._window
         if frozen and force > self.peak_force:
             self.peak_force = force
         if frozen and force > self.force_limit:
@@ -379,6 +385,15 @@ class Supervisor:
         self._reach_from = 0.0    # the time the reach of the next sample counts from
         self._last_arrival: float | None = None
         self.peak_estimate = 0.0   # largest |d_hat| seen (for the margin)
+        # the settings every cycle reads, once
+        self._witness_on = safety.pressure_witness
+        self._encoder_timeout = safety.encoder_timeout_periods
+        self._bus_error_cycles = safety.bus_error_cycles
+        self._soft_limits = safety.soft_limits_m
+        self._max_speed = safety.max_speed_m_s
+        self._tracking_band, self._tracking_time = (safety.tracking_error_m,
+                                                    safety.tracking_error_time_s)
+        self._still_band = self.model_check.count * 1.001
 
     # -- life cycle ----------------------------------------------------------------------------
     def reset(self) -> None:
@@ -431,8 +446,9 @@ class Supervisor:
         last, previous = self._last_used, self._last_arrival
         self._last_arrival = t_sample
         if last is not None and previous is not None:
-            reach = self.cfg.max_speed_m_s * max(t_sample - self._reach_from, self.ts)
-            if abs(y - last[0]) > reach + PLAUSIBLE_MARGIN_M:
+            span = t_sample - self._reach_from      # (at least one period)
+            if abs(y - last[0]) > self._max_speed * (span if span > self.ts else self.ts) \
+                    + PLAUSIBLE_MARGIN_M:
                 self._reach_from += t_sample - previous     # covered by a sample, not a gap
                 self.encoder_rejections[FaultCode.ENCODER_IMPLAUSIBLE] += 1
                 self._model_sample(y, t_sample, t, trusted=False)
@@ -450,26 +466,26 @@ class Supervisor:
         # the relief pressure for tens of milliseconds (and the paper's plant has no valves).
         # An overload shows as the piston moving against the command (the model check), or as
         # a held reading whose pressures show the piston held too (the witness).
-        if int(values["DriveState"]) == DriveState.FAULT:
+        if int(values["DriveState"]) == _DRIVE_FAULT:
             self.trip(FaultCode.DRIVE_FAULT, t, f"drive reports fault {int(values['DriveFault'])}")
             return
         self._status_missing = 0
-        if self.cfg.pressure_witness and self.model_check.active:
+        if self._witness_on and self.model_check.active:
             # decided once a sample taken at or after it says whether the reading held
             self._status.append((t if t_taken is None else t_taken, values))
 
     def _witness(self, t: float, t_sample: float) -> None:
         """The status frames taken by ``t_sample`` before the pressure witness."""
-        pending = self._status
-        while pending and pending[0][0] <= t_sample + 1e-9:
+        pending, witness = self._status, self.witness
+        until, still_since = t_sample + 1e-9, self._still_since
+        while pending and pending[0][0] <= until:
             taken, values = pending.popleft()
-            if taken < self._still_since:
-                self.witness.moving(taken)
+            if taken < still_since:
+                witness.moving(taken)
                 continue
-            v = self.witness.status(taken, float(values["PressureA"]),
-                                    float(values["PressureB"]), float(values["MotorSpeed"]),
-                                    self._still_at, self._still_since,
-                                    int(values["E2E_Counter"]))
+            v = witness.status(taken, float(values["PressureA"]), float(values["PressureB"]),
+                               float(values["MotorSpeed"]), self._still_at, still_since,
+                               int(values["E2E_Counter"]))
             if v is not None and v.statistic > 1.0:
                 self.trip(FaultCode.ENCODER_STUCK, t,
                           f"reading held at {self._still_at:.6f} m while the pump displaced "
@@ -503,15 +519,16 @@ class Supervisor:
         else:
             self.missing = 0
             self.valid_streak += 1
-            self.encoder_rejections.clear()
-        if active and self.missing > self.cfg.encoder_timeout_periods:
+            if self.encoder_rejections:
+                self.encoder_rejections.clear()
+        if active and self.missing > self._encoder_timeout:
             # Frames that came but were rejected name the cause better than the timeout.
             cause = (self.encoder_rejections.most_common(1)[0][0] if self.encoder_rejections
                      else FaultCode.ENCODER_TIMEOUT)
             self.trip(cause, t, f"no valid encoder sample for {self.missing} periods"
                       + (f" ({sum(self.encoder_rejections.values())} encoder frames rejected)"
                          if self.encoder_rejections else ""))
-        bound = self.cfg.bus_error_cycles
+        bound = self._bus_error_cycles
         if io.consecutive_failures >= bound:
             self.trip(FaultCode.BUS_ERROR, t, f"{io.consecutive_failures} sends failed "
                                               f"in a row: {io.last_error}")
@@ -524,16 +541,17 @@ class Supervisor:
                 self.status_stale(t)
         if sample is not None:
             y, t_sample = sample[0], t - sample[1]
-            if not abs(y - self._still_at) <= self.model_check.count * 1.001:
+            if not abs(y - self._still_at) <= self._still_band:
                 self._still_at, self._still_since = y, t_sample
             if self._status:
                 self._witness(t, t_sample)
-        if sample is not None and active:
-            y, age = sample
-            lo, hi = self.cfg.soft_limits_m
-            if not lo <= y <= hi:
-                self.trip(FaultCode.SOFT_LIMIT, t, f"position {y:.6f} m outside [{lo}, {hi}]")
-            self._model_sample(y, t - age, t, trusted=True)
+            if active:
+                lo, hi = self._soft_limits
+                if not lo <= y <= hi:
+                    self.trip(FaultCode.SOFT_LIMIT, t, f"position {y:.6f} m outside [{lo}, {hi}]")
+                got = self.model_check.sample(y, t_sample, True)   # _model_sample, inline
+                if got is not None:
+                    self._model_fault(got, t)
 
     def loop_stalled(self, t: float, skipped: int) -> None:
         """The loop itself stood still for ``skipped`` deadlines while controlling."""
@@ -543,8 +561,11 @@ class Supervisor:
 
     def _model_sample(self, y: float, t_sample: float, t: float, trusted: bool) -> None:
         got = self.model_check.sample(y, t_sample, trusted)
-        if got is None:
-            return
+        if got is not None:
+            self._model_fault(got, t)
+
+    def _model_fault(self, got: tuple[FaultCode, str], t: float) -> None:
+        """The model check's fault, named OVERLOAD where the oil shows the piston held."""
         code, detail = got
         held = self.witness.held() if code == FaultCode.ENCODER_STUCK else None
         if held is not None:
@@ -556,8 +577,10 @@ class Supervisor:
 
     def commit(self, t: float, command: float) -> None:
         """The command sent at deadline ``t`` (zero when disabled), for the models."""
-        self.model_check.commit(t, command)
-        if self.cfg.pressure_witness:
+        mc = self.model_check
+        if mc.active:
+            mc.model.commit(t, command)
+        if self._witness_on:
             self.witness.commit(t, command)
 
     # -- control -------------------------------------------------------------------------------
@@ -570,10 +593,10 @@ class Supervisor:
             d, what = self.model_check.model.estimate[5] / self.plant.m, "model's unknown force/m"
         else:
             return False
-        limit = self.estimate_limit
-        if abs(d) > self.peak_estimate:
-            self.peak_estimate = abs(d)
-        if abs(d) <= limit:
+        limit, size = self.estimate_limit, abs(d)
+        if size > self.peak_estimate:
+            self.peak_estimate = size
+        if size <= limit:
             self._estimate_over_since = None
             return False
         if self._estimate_over_since is None:
@@ -586,9 +609,9 @@ class Supervisor:
 
     def tracking_lost(self, t: float, sample, r_then: float, saturated: bool) -> bool:
         """TRACKING_ERROR: out of the band, or cut by the limits, for too long (SafetyConfig)."""
-        limit_t = self.cfg.tracking_error_time_s
+        limit_t = self._tracking_time
         if sample is not None:
-            if abs(sample[0] - r_then) <= self.cfg.tracking_error_m:
+            if abs(sample[0] - r_then) <= self._tracking_band:
                 self._tracking_over_since = None
             elif self._tracking_over_since is None:
                 self._tracking_over_since = t
@@ -596,8 +619,11 @@ class Supervisor:
             self._saturated_since = None
         elif self._saturated_since is None:
             self._saturated_since = t
-        for since, what in ((self._tracking_over_since, "position outside the tracking band"),
-                            (self._saturated_since, "command held at its limits")):
+        over, held = self._tracking_over_since, self._saturated_since
+        if over is None and held is None:       # (nearly every cycle: no tuples built)
+            return False
+        for since, what in ((over, "position outside the tracking band"),
+                            (held, "command held at its limits")):
             if since is not None and t - since >= limit_t:
                 self.trip(FaultCode.TRACKING_ERROR, t, f"{what} for {t - since:.3f} s")
                 return True

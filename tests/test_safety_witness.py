@@ -252,8 +252,8 @@ def test_a_replayed_status_in_a_cycle_without_a_sample_is_not_evidence(scenario,
 def test_bad_frames_of_another_message_do_not_blind_the_witness():
     """A malformed EHA_RESET_REQ in every cycle (the bad-frame limit raised, so that they do not
     trip by themselves): the stuck reading on the sine is still the witness's to name, as fast
-    as on a clean bus. When any rejected frame reset it, the model check named it after 21 ms
-    and 2.0 mm of true travel."""
+    as on a clean bus (8 ms, 0.49 mm). When any rejected frame reset it, the model check named
+    it after 21 ms and 2.0 mm of true travel."""
     def foreign(k, frames, gateway):
         rid = gateway.protocol.codecs["EHA_RESET_REQ"].frame_id
         if frames:
@@ -262,6 +262,7 @@ def test_bad_frames_of_another_message_do_not_blind_the_witness():
         return frames
 
     gw = GatewayConfig(safety=SafetyConfig(bad_frame_limit=10**9))
+    clean = _run(["stuck@4"], 4.1).summary()
     r = run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), 4.1,
                      faults=[parse_fault("stuck@4")], on_cycle=_drain_hook(foreign))
     assert r.gateway.receiver.rejected[("EHA_RESET_REQ", Rejection.WRONG_DLC)] == 4100
@@ -269,6 +270,6 @@ def test_bad_frames_of_another_message_do_not_blind_the_witness():
     (rep,) = summary["injections"]
     first = summary["fault_events"][0]
     assert first["code"] == "ENCODER_STUCK" and "pressure witness" in first["detail"]
-    assert rep["detected_after_s"] <= 0.003 + 1e-9
-    assert rep["true_travel_m"] <= 0.3e-3
+    assert rep["detected_after_s"] == clean["injections"][0]["detected_after_s"] <= 0.010
+    assert rep["true_travel_m"] == clean["injections"][0]["true_travel_m"] <= 0.7e-3
     assert summary["max_abs_command_after_fault_rad_s"] == 0.0

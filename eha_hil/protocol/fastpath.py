@@ -20,6 +20,8 @@ The tests cross-check both against cantools bit for bit over the signal ranges.
 
 from __future__ import annotations
 
+import re
+import struct
 from typing import Any
 
 from cantools.database.can import Message
@@ -61,7 +63,7 @@ def _scaled_to_raw(conv, i: int) -> str:
     the call of the method itself."""
     inner = getattr(conv, "_conversion", conv)     # a conversion with choices wraps one
     if type(inner) is IdentityConversion and not inner.is_float:
-        return f"round(v{i})"
+        return f"v{i} if type(v{i}) is int else round(v{i})"    # (round of an int: itself)
     if type(inner) is LinearConversion and not inner.is_float:
         return f"round((v{i} - offset{i}) / scale{i})"
     return f"to_raw{i}(v{i})"
@@ -85,7 +87,9 @@ class PackedLayout:
         self.message = message
         self.length = message.length
         self.names = frozenset(s.name for s in message.signals)
-        ns: dict[str, Any] = {"NUMBER": (int, float), "T": CRC8_TABLE}
+        self.fields: tuple[str, ...] = ()    # encode_fields' arguments (E2E messages)
+        ns: dict[str, Any] = {"NUMBER": (int, float), "T": CRC8_TABLE,
+                              f"PACK{message.length}": struct.Struct(f"{message.length}B").pack}
         gets, numeric, to_raw, checks, packs = {}, {}, {}, {}, {}
         unpack, fields = [], []
         # byte k of the payload: (signal index, shift of its raw value) of each signal in it
@@ -127,7 +131,9 @@ class PackedLayout:
             # identity conversion leaves the integer as it is
             parts = [_shifted(f"data[{k}]", -(8 * k - s.start))
                      for k in range(s.start // 8, (s.start + s.length - 1) // 8 + 1)]
-            unpack.append(f"    x{i} = ({' | '.join(parts)}) & {mask:#x}")
+            # (no mask where the signal ends at a byte's end: its top byte has nothing above)
+            unpack.append(f"    x{i} = {' | '.join(parts)}" if (s.start + s.length) % 8 == 0
+                          else f"    x{i} = ({' | '.join(parts)}) & {mask:#x}")
             if s.is_signed:
                 unpack.append(f"    if x{i} & {1 << (s.length - 1):#x}:\n"
                               f"        x{i} -= {1 << s.length:#x}")
@@ -172,9 +178,39 @@ class PackedLayout:
         self.source = encode_src + "\n\n" + decode_src
         self._encode, self.decode, self.decode_checked = (ns["encode"], ns["decode"],
                                                           ns["decode_checked"])
+        self._ns, self._decode_parts = ns, (body, decode_checks, result)
         # encode_protected(values, counter, data_id) -> the E2E-protected payload (bytes), or
-        # None: ``values`` names every signal but E2E_CRC and E2E_Counter exactly
+        # None: ``values`` names every signal but E2E_CRC and E2E_Counter exactly;
+        # encode_fields(*values, counter, data_id) the same, the values in the order of
+        # ``fields`` (no dict made per frame)
         self.encode_protected = ns.get("encode_protected")
+        self.encode_fields = ns.get("encode_fields")
+
+    def protected_decoder(self, data_ids, wrong_dlc, bad_crc, out_of_range):
+        """``decode(data)`` of an E2E profile 2 frame in one generated function: ``wrong_dlc``
+        unless 8 bytes, ``bad_crc`` unless byte 0 is the CRC of bytes 1..7 and the data ID
+        its counter selects from ``data_ids``, ``out_of_range`` where :meth:`decode_checked`
+        gives None, else its values (the DLC check, :func:`profile2_crc8` and
+        :meth:`decode_checked` of the codec, without two calls per frame)."""
+        if self.length != 8:
+            raise ValueError(f"{self.message.name}: the protected decoder takes 8-byte frames")
+        body, checks, result = self._decode_parts
+        ns = {**self._ns, "IDS": tuple(data_ids), "WRONG_DLC": wrong_dlc, "BAD_CRC": bad_crc,
+              "OUT_OF_RANGE": out_of_range}
+        crc = "0xFF"
+        for k in range(1, 8):
+            crc = f"T[{crc} ^ d{k}]"
+        # the bytes taken out once (unpacking them is cheaper than indexing each time)
+        body = [re.sub(r"data\[(\d)\]", r"d\1", line) for line in body]
+        src = "\n".join(["def decode_protected(data):", "    if len(data) != 8:",
+                         "        return WRONG_DLC", "    d0, d1, d2, d3, d4, d5, d6, d7 = data",
+                         f"    if (T[{crc} ^ IDS[d1 & 0x0F]] ^ 0xFF) != d0:",
+                         "        return BAD_CRC", *body,
+                         *(c.replace("return None", "return OUT_OF_RANGE") for c in checks),
+                         result])
+        exec(compile(src + "\n", f"<{self.message.name} protected decoder>",  # noqa: S102
+                     "exec"), ns)
+        return ns["decode_protected"]
 
     def _protected_source(self, encode_source, in_byte) -> str | None:
         """``encode_protected``: the application's signals checked as :meth:`encode` checks
@@ -203,9 +239,15 @@ class PackedLayout:
         c = "0xFF"
         for k in range(1, self.length):
             c = f"T[{c} ^ b{k}]"
-        lines.append(f"    return bytes((T[{c} ^ data_id] ^ 0xFF, "
-                     + ", ".join(f"b{k}" for k in range(1, self.length)) + "))")
-        return "\n".join(lines)
+        # (struct's pack of the bytes: a third less than bytes() of a tuple)
+        lines.append(f"    return PACK{self.length}(T[{c} ^ data_id] ^ 0xFF, "
+                     + ", ".join(f"b{k}" for k in range(1, self.length)) + ")")
+        # encode_fields: the same with the values as arguments in signal order (the lines
+        # that take them out of the dict left out: def, len check, try, gets, except, return)
+        self.fields = tuple(sig[i].name for i in app)
+        fields = [f"def encode_fields({', '.join(f'v{i}' for i in app)}, counter, data_id):",
+                  *lines[4 + len(app) + 2:]]
+        return "\n".join(lines) + "\n\n" + "\n".join(fields)
 
     @staticmethod
     def eligible(message: Message) -> bool:

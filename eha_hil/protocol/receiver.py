@@ -12,7 +12,6 @@ the good frame after it.
 
 from __future__ import annotations
 
-import functools
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -29,8 +28,31 @@ class Received(NamedTuple):
     msg: can.Message
 
 
-# Received(...) through its generated __new__ is a Python call per frame; _make's tuple.__new__
-_received = functools.partial(tuple.__new__, Received)
+class _AliveCounter:
+    """One message's E2E alive-counter state: the last accepted counter, a jump's counter
+    (the next frame may continue it), the last frame's timestamp (for the resync gap)."""
+
+    __slots__ = ("last", "jump", "last_time")
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+        self.jump: int | None = None
+        self.last_time: float | None = None
+
+
+class _Accepted:
+    """How many frames of one message were accepted (a slot: a Counter's item update costs
+    four times as much, per frame)."""
+
+    __slots__ = ("n",)
+
+    def __init__(self) -> None:
+        self.n = 0
+
+
+# Received(...) through its generated __new__ is a Python call per frame (a partial of
+# tuple.__new__ one more): tuple.__new__(Received, values), as _make makes it, called directly
+_new_tuple = tuple.__new__
 
 
 @dataclass
@@ -45,18 +67,28 @@ class FrameReceiver:
     # sporadic messages such as a reset request, or a sender that was restarted.
     resync_gap_s: float = 0.5
     rejected: Counter = field(default_factory=Counter)   # (message or "-", Rejection) -> n
-    accepted: Counter = field(default_factory=Counter)
     ignored: int = 0
 
     def __post_init__(self) -> None:
-        self._consumed = {self.protocol.codecs[n].frame_id: self.protocol.codecs[n]
-                          for n in self.consumes}
-        self._last_counter: dict[str, int | None] = {n: None for n in self.consumes}
-        self._jump_counter: dict[str, int | None] = {n: None for n in self.consumes}
-        self._last_time: dict[str, float] = {}
-        self._counter_checked = {n: n not in self.node_sequenced for n in self.consumes}
+        codecs = self.protocol.codecs
+        # the alive counters checked here (not those the node checks itself)
+        self._counters = {n: _AliveCounter() for n in self.consumes
+                          if n not in self.node_sequenced}
+        self._accepted = {n: _Accepted() for n in self.consumes}
+        # the messages with accepted frames, in the order the first of each came (as a
+        # Counter's keys are)
+        self._accepted_order: dict[str, None] = {}
+        # by identifier: (name, the codec's decode, its alive counter or None, its accepted
+        # count), one lookup
+        self._consumed = {codecs[n].frame_id: (n, codecs[n].decode, self._counters.get(n),
+                                               self._accepted[n]) for n in self.consumes}
         self._rejected_total = sum(self.rejected.values())
         self._counter_steps = frozenset(range(1, self.max_counter_delta + 1))
+
+    @property
+    def accepted(self) -> Counter:
+        """Frames accepted per message (those with any), a Counter made on each read."""
+        return Counter({n: self._accepted[n].n for n in self._accepted_order})
 
     @property
     def rejected_total(self) -> int:
@@ -66,55 +98,69 @@ class FrameReceiver:
 
     def resync(self, name: str | None = None) -> None:
         """Forget the alive counters (after a timeout, the next frame starts a new sequence)."""
-        for n in ([name] if name else self._last_counter):
-            self._last_counter[n] = None
-            self._jump_counter[n] = None
+        for n in ([name] if name else self._counters):
+            alive = self._counters.get(n)
+            if alive is not None:
+                alive.last = alive.jump = None
 
     def classify(self, msg: can.Message) -> Received | Rejection | None:
         """Accepted frame, the rejection (counted), or None for an ignored schema frame."""
         if msg.is_error_frame:
             return self._reject("-", Rejection.ERROR_FRAME)
-        codec = self._consumed.get(msg.arbitration_id) if not msg.is_extended_id else None
-        if codec is None:
+        consumed = self._consumed.get(msg.arbitration_id) if not msg.is_extended_id else None
+        if consumed is None:
             if not msg.is_extended_id and msg.arbitration_id in self.protocol.by_id:
                 self.ignored += 1
                 return None
             return self._reject("-", Rejection.UNKNOWN_ID)
+        name, decode, alive, accepted = consumed
         if msg.is_remote_frame:
-            return self._reject(codec.name, Rejection.REMOTE_FRAME)
-        decoded = codec.decode(msg.data)
-        name = codec.name
-        if isinstance(decoded, Rejection):
+            return self._reject(name, Rejection.REMOTE_FRAME)
+        decoded = decode(msg.data)
+        if type(decoded) is Rejection:      # (an Enum member's type is its class)
             return self._reject(name, decoded)
-        if self._counter_checked[name]:
-            last_time = self._last_time.get(name)
-            if last_time is not None and msg.timestamp - last_time > self.resync_gap_s:
-                self.resync(name)
-            self._last_time[name] = msg.timestamp
-            verdict = self._check_counter(name, int(decoded["E2E_Counter"]))
-            if verdict is not None:
-                return self._reject(name, verdict)
-        self.accepted[name] += 1
-        return _received((name, decoded, msg.timestamp, msg))
+        timestamp = msg.timestamp
+        if alive is not None:
+            last_time = alive.last_time
+            if last_time is not None and timestamp - last_time > self.resync_gap_s:
+                alive.last = alive.jump = None        # resync(name)
+            alive.last_time = timestamp
+            counter = int(decoded["E2E_Counter"])
+            last = alive.last
+            # the next counter of the sequence, which nearly every frame is: _check_counter's
+            # first case without the call
+            if (last is not None and (counter - last) & 0x0F in self._counter_steps
+                    and alive.jump is None):
+                alive.last = counter
+            else:
+                verdict = self._check_counter(alive, counter)
+                if verdict is not None:
+                    return self._reject(name, verdict)
+        accepted.n += 1
+        if accepted.n == 1:
+            self._accepted_order[name] = None
+        return _new_tuple(Received, (name, decoded, timestamp, msg))
 
-    def _check_counter(self, name: str, counter: int) -> Rejection | None:
-        last, jump = self._last_counter[name], self._jump_counter[name]
+    def _check_counter(self, alive: _AliveCounter, counter: int) -> Rejection | None:
+        last, jump = alive.last, alive.jump
         ok = self._counter_steps
         if last is None or (counter - last) & 0x0F in ok or \
                 (jump is not None and (counter - jump) & 0x0F in ok):
-            self._last_counter[name] = counter
-            self._jump_counter[name] = None
+            alive.last = counter
+            alive.jump = None
             return None
         if counter == last:
             return Rejection.E2E_REPEAT
-        self._jump_counter[name] = counter
+        alive.jump = counter
         return Rejection.E2E_JUMP
 
     def count(self, name: str, reason: Rejection) -> Rejection:
         """A frame accepted here, rejected after all by the consuming node's own checks."""
-        self.accepted[name] -= 1
-        if self.accepted[name] <= 0:
-            del self.accepted[name]
+        accepted = self._accepted[name]
+        accepted.n -= 1
+        if accepted.n <= 0:
+            accepted.n = 0
+            self._accepted_order.pop(name, None)
         return self._reject(name, reason)
 
     def _reject(self, name: str, reason: Rejection) -> Rejection:
