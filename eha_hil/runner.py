@@ -220,7 +220,8 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                  after_cycle: Callable[[Gateway], None] | None = None,
                  reference: Reference | None = None,
                  record: RecordSink | None = None,
-                 late_wakeup: Callable[[int], float] | None = None) -> RunResult:
+                 late_wakeup: Callable[[int], float] | None = None,
+                 host_stall: Callable[[int], bool] | None = None) -> RunResult:
     """Gateway and drive over the virtual bus in simulated time (see the module docstring).
 
     ``transport_delay`` (default: the gateway's model of it) is from a deadline to the command
@@ -229,6 +230,9 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
     (:class:`~eha_hil.gateway.Gateway`). ``late_wakeup(k)`` (< one period) makes cycle ``k``
     wake that late, as a loaded host does in real time: the drive runs on meanwhile (a sample
     it takes then is newer than the deadline) and the command leaves and acts that much later.
+    ``host_stall(k)`` True: the gateway's host is not scheduled at deadline ``k`` (the cycle
+    does not run, the drive runs on); the next cycle that runs counts the deadlines skipped,
+    as :func:`~eha_hil.scheduler.run_fixed_rate` does in real time.
     """
     ts = gw_cfg.timing.period
     delay = gw_cfg.timing.transport_delay_s if transport_delay is None else transport_delay
@@ -261,6 +265,8 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
             for k in range(n):
                 if stop is not None and stop.is_set():
                     break
+                if host_stall is not None and host_stall(k):
+                    continue
                 t = k * ts
                 for msg in drain(drive_bus):    # sent ``late`` after their stamp, the deadline
                     drive.on_frame(msg, msg.timestamp + late + delay)

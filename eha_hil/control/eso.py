@@ -68,6 +68,10 @@ from .commands import CommandSchedule
 from .discretise import integrator_chain, zoh_delayed
 
 OBSERVER_FORMS = ("discrete", "continuous")
+# A gap between samples of at least this many observer time constants (wo*h) is long: what the
+# estimate knew at the last sample has decayed to exp(-4) = 2 % in the designed error dynamics,
+# and the correction is the long gap's (DiscreteESO.gap_gain).
+LONG_GAP_WO_TS = 4.0
 C_OUT = np.array([[1.0, 0.0, 0.0, 0.0]])
 
 
@@ -165,7 +169,40 @@ class DiscreteESO:
             self._l_rest = tuple(float(v) for v in current_observer_gain(
                 phi4, math.exp(-wo * ts))) + (0.0,)
         self.rate_active = disturbance_rate
+        # Samples further apart than this are a gap (lost samples, a stall of the loop's host):
+        # corrected with the gain of their own interval (gap_gain). Not 1.5: a sample taken
+        # after a late deadline and brought back to it is followed by one 1.5 periods later.
+        self._gap_after = 1.75 * ts
+        self._gap_gains: dict[tuple[int, bool], tuple[float, ...]] = {}
         self.reset(0.0)
+
+    def gap_gain(self, periods: int) -> tuple[float, ...]:
+        """The correction gain for a sample ``periods`` periods after the last one used.
+
+        Up to ``LONG_GAP_WO_TS / (wo*Ts)`` periods (lost samples): the current-observer gain of
+        that interval, every pole of its error dynamics at ``exp(-wo*periods*Ts)``, the design
+        rule's image of ``s = -wo`` over the interval (one period: the gain itself). Beyond
+        (a stall of the loop's host): the Kalman gain of a position sample after a gap ``h``
+        whose prediction error is the drift of the lumped disturbance, ``d`` a Wiener process,
+        with the estimate's own error at the last sample negligible beside it:
+        ``[1, 7/(2h), 42/(5h^2), 21/(2h^3)]`` (the covariances of the integrated Wiener
+        process, ``h^(i+j+1)/((i+j+1) i! j!)``, over the position's). Why: over a long gap a
+        held command is not what the chain predicts (the plant's hydraulic stiffness turns it
+        into a speed, not a jerk), and the one-period gain read the whole mismatch as if it had
+        built up within one period: after 21 ms the disturbance estimate jumped by 700 m/s^3
+        and the command chattered by +-100 rad/s (docs/host-stall.md)."""
+        key = (periods, self.rate_active)
+        gain = self._gap_gains.get(key)
+        if gain is None:
+            n = self.n if self.rate_active else 4
+            h = periods * self.ts
+            if self.wo * h >= LONG_GAP_WO_TS:
+                core = (1.0, 3.5 / h, 8.4 / h**2, 10.5 / h**3) + (0.0,) * (n - 4)
+            else:
+                phi, _ = zoh_delayed(*integrator_chain(n, 2), h, 0.0)
+                core = tuple(float(v) for v in current_observer_gain(phi, math.exp(-self.wo * h)))
+            gain = self._gap_gains[key] = core + (0.0,) * (self.n - n)
+        return gain
 
     def use_rate(self, active: bool) -> None:
         """Estimate the disturbance rate (True) or hold it at zero (False); see the module doc."""
@@ -200,20 +237,23 @@ class DiscreteESO:
                 edge = db * (1.0 - self.deadband_slope)
                 innovation = innovation - edge if innovation > db else (
                     innovation + edge if innovation < -db else self.deadband_slope * innovation)
+            gain = self._l if t_sample - self._t_sample < self._gap_after else self.gap_gain(
+                round((t_sample - self._t_sample) / self.ts))
             if self.n == 4:     # written out: the generator cost as much as the arithmetic
-                l1, l2, l3, l4 = self._l
+                l1, l2, l3, l4 = gain
                 self._xs = (x[0] + l1 * innovation, x[1] + l2 * innovation,
                             x[2] + l3 * innovation, x[3] + l4 * innovation)
             else:
-                self._xs = tuple(xi + li * innovation for xi, li in zip(x, self._l))
+                self._xs = tuple(xi + li * innovation for xi, li in zip(x, gain))
             self._t_sample = t_sample
             self._commands.forget_before(t_sample)
         self.xhat = self._propagate(self._xs, self._t_sample, self._now)
         return self.xhat
 
-    def commit(self, u: float) -> None:
-        """Record the command sent this period (after the limits: no windup); next period."""
-        self._commands.add(self._now + self.delay, u)
+    def commit(self, u: float, late: float = 0.0) -> None:
+        """Record the command sent this period (after the limits: no windup), ``late`` seconds
+        after the deadline (a late wake-up: it acts that much later too); next period."""
+        self._commands.add(self._now + self.delay + late, u)
         self._now += self.ts
 
     def skip(self, periods: int) -> None:
@@ -319,7 +359,8 @@ class ContinuousESO:
         self.xhat = tuple(map(float, out))
         return out
 
-    def commit(self, u: float) -> None:
+    def commit(self, u: float, late: float = 0.0) -> None:
+        # fresh samples at a fixed rate (the paper's 100 kHz): no late wake-ups to model
         self.u_hist.pop()
         self.u_hist.insert(0, float(u))
 
