@@ -336,7 +336,7 @@ class Gateway:
         # control
         command, enable, ref, ref_sample = 0.0, False, math.nan, math.nan
         if self.state in _CONTROLLING:
-            command, enable, ref, ref_sample = self._control(t, sample)
+            command, enable, ref, ref_sample = self._control(t, sample, lateness)
         if not enable:
             command = 0.0
         # send (a command the bus did not take never reached the drive: the model holds the
@@ -491,7 +491,7 @@ class Gateway:
         self.supervisor.arm(y0, t - age)
         self.state = GatewayState.ARMING
 
-    def _control(self, t: float, sample: tuple[float, float] | None
+    def _control(self, t: float, sample: tuple[float, float] | None, lateness: float = 0.0
                  ) -> tuple[float, bool, float, float]:
         """(command, enable, reference now, reference when the sample was taken)."""
         ref: RefSample = self._reference.sample(t - self._t_arm)
@@ -501,6 +501,8 @@ class Gateway:
         if y is not None and age < 0.0:
             y = self._at_deadline(y, age)
             age = 0.0
+        if lateness > 0.0:     # the command leaves late and acts late: the observer's model
+            self.controller.sends_late(lateness)
         u = self.controller.step(y, ref, age)
         est = self._estimates = self.controller.estimates()
         isfinite = math.isfinite

@@ -223,6 +223,7 @@ class ESOBacksteppingController(PositionController):
         self._forced_moving: bool | None = None
         self._deadband_moving = gains.innovation_deadband_moving
         self._limited = False   # the last command was cut by the limits
+        self._lateness = 0.0    # this period's command leaves that late (sends_late)
         self.in_position = False
         self._forced_in_position: bool | None = None
         ip = gains.in_position
@@ -300,12 +301,16 @@ class ESOBacksteppingController(PositionController):
         self._limited = u != w
         # The observer's input is the command less the flow feedforward, plus the known jerk
         # in command units: it predicts with both, so its d estimates only what the models miss.
-        self.observer.commit(u - flow + known / self.g0)
+        self.observer.commit(u - flow + known / self.g0, self._lateness)
+        self._lateness = 0.0
         self.last_command = u
         return u
 
     def skip_periods(self, periods: int) -> None:
         self.observer.skip(periods)
+
+    def sends_late(self, lateness: float) -> None:
+        self._lateness = lateness
 
     def estimates(self) -> tuple[float, float, float, float]:
         x = self.observer.xhat

@@ -57,6 +57,10 @@ class PositionController(ABC):
     def skip_periods(self, periods: int) -> None:
         """The loop missed ``periods`` deadlines (the last command stayed in force)."""
 
+    def sends_late(self, lateness: float) -> None:
+        """This period's command leaves ``lateness`` seconds after its deadline (the loop woke
+        late), so it acts that much later: for controllers that model when commands act."""
+
     def estimates(self) -> tuple[float, float, float, float] | None:
         """Observer estimates ``(x1, x2, x3, d)``, for controllers that have them."""
         return None
