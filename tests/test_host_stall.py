@@ -96,3 +96,17 @@ def test_a_stall_of_20_deadlines_on_the_sine_is_ridden_through(late_after):
     assert np.count_nonzero(np.abs(np.diff(rows["kd"][after])) > 0.5 * (kd - kd_min)) == 0
     assert np.max(np.abs(rows["d"][after])) < 3 * np.max(np.abs(rows["d"][
         (rows["t"] > 3.0) & (rows["t"] < STALL_AT * TS)]))
+
+
+def test_a_command_sent_late_acts_late_in_the_prediction():
+    """The loop woke 0.58 ms late: its command leaves and acts that much later; the prediction
+    holds the previous command until then (the drive does)."""
+    delay, late, u0, u1 = 0.2e-3, 0.58e-3, 10.0, -30.0
+    obs = DiscreteESO(G0, WO, TS, delay)
+    obs.reset(0.0, u0)
+    obs.update(0.0)
+    obs.commit(u1, late)
+    x = np.array(obs.update(None))
+    # from rest at u0's equilibrium (jerk 0): the jerk g0*(u1 - u0) acts for Ts - delay - late
+    jerk, h = G0 * (u1 - u0), TS - delay - late
+    assert x[:3] == pytest.approx([jerk * h**3 / 6, jerk * h**2 / 2, jerk * h], rel=1e-9)

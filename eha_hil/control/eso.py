@@ -14,7 +14,8 @@ the loop's transport delay: a command committed at step k acts from ``k*Ts + del
     belongs, and the state handed to the controller is that estimate predicted to now along the
     known commands (a Smith predictor for the sample's age). Ages may vary from cycle to cycle
     (a drive on its own clock); the error dynamics are the designed ones while samples come one
-    period apart, and stay stable (with other poles) when one is lost and the next is two apart.
+    period apart, and a sample after a gap (samples lost, the loop's host stalled) is corrected
+    with the gain of its own interval (:meth:`DiscreteESO.gap_gain`).
 ``continuous`` (:class:`ContinuousESO`)
     The paper's observer, eq. 21 with ``L = [4wo, 6wo^2, 4wo^3, wo^4]``, integrated exactly over
     each period with u held (and delayed) and y interpolated linearly between its last two
