@@ -296,6 +296,12 @@ class ESOBacksteppingController(PositionController):
         self._filter_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * ts) if fc > 0 else 1.0
         self._forced_moving: bool | None = None
         self._deadband_moving = gains.innovation_deadband_moving
+        # what step reads of the (frozen) gains every period, taken once
+        self._rate_switch = gains.disturbance_rate
+        self._slopes = ((gains.deadband_slope_moving, gains.deadband_slope_rest)
+                        if gains.deadband_slope_moving or gains.deadband_slope_rest else None)
+        self._friction = gains.friction
+        self._flow_feedforward = gains.flow_feedforward
         self._limited = False   # the last command was cut by the limits
         self._lateness = 0.0    # this period's command leaves that late (sends_late)
         self.in_position = False
@@ -320,17 +326,20 @@ class ESOBacksteppingController(PositionController):
         if self.gains.cruise is not None:
             self.observer.use_blend(0.0)
 
-    def law(self, xhat, ref: RefSample, known_jerk: float = 0.0) -> tuple[float, float]:
+    def law(self, xhat, ref: RefSample, known_jerk: float = 0.0, moving: bool | None = None
+            ) -> tuple[float, float]:
         """Eq. 28: the unlimited command and the damping gain used.
 
         ``known_jerk`` is the part of the lumped disturbance a model gives (friction
         feedforward): removed beside the estimate ``d``, which is then only the remainder.
+        ``moving``: whether the reference moves, where the caller has it (step).
         """
         g = self.gains
         x1, x2, x3, d = xhat[:4]
         r, r1, r2, r3 = ref
         e1 = x1 - r
-        moving = _moving(ref) if self._forced_moving is None else self._forced_moving
+        if moving is None:
+            moving = _moving(ref) if self._forced_moving is None else self._forced_moving
         ip = g.in_position
         if ip is not None and self._forced_in_position is None:
             limit = ip.window if not self.in_position else 2.0 * ip.window
@@ -359,16 +368,17 @@ class ESOBacksteppingController(PositionController):
         return (-(k3 + kd) * e3 + x3d_dot - d - known_jerk) / self.g0, kd
 
     def step(self, y: float | None, ref: RefSample, age: float = 0.0) -> float:
-        moving = _moving(ref) if self._forced_moving is None else self._forced_moving
-        if self.gains.disturbance_rate:
-            self.observer.use_rate(moving)
-        if self._deadband_moving is not None and self._frozen_kd is None:
-            self.observer.deadband = (self._deadband_moving if moving
-                                      else self.gains.innovation_deadband)
-        if self.gains.deadband_slope_moving or self.gains.deadband_slope_rest:
-            self.observer.deadband_slope = (self.gains.deadband_slope_moving if moving
-                                            else self.gains.deadband_slope_rest)
+        moving = (ref.dx != 0.0 or ref.ddx != 0.0 or ref.dddx != 0.0   # (_moving, no call)
+                  ) if self._forced_moving is None else self._forced_moving
         cruise, obs = self._cruise, self.observer
+        if self._rate_switch:
+            obs.use_rate(moving)
+        if self._deadband_moving is not None and self._frozen_kd is None:
+            obs.deadband = (self._deadband_moving if moving
+                            else self.gains.innovation_deadband)
+        slopes = self._slopes
+        if slopes is not None:
+            obs.deadband_slope = slopes[0] if moving else slopes[1]
         if cruise is not None and self._forced_blend is not None:
             obs.use_blend(self._forced_blend)
         xhat = obs.update(y, age)
@@ -386,9 +396,9 @@ class ESOBacksteppingController(PositionController):
                     blend = target
             if blend != obs.blend:
                 obs.use_blend(blend)
-        known = self.gains.friction.jerk(ref) if self.gains.friction is not None else 0.0
-        w, self.kd = self.law(xhat, ref, known)
-        flow = self.gains.flow_feedforward * ref.dx   # kept out of the observer's input
+        known = self._friction.jerk(ref) if self._friction is not None else 0.0
+        w, self.kd = self.law(xhat, ref, known, moving)
+        flow = self._flow_feedforward * ref.dx   # kept out of the observer's input
         w += flow
         if self._filter_alpha < 1.0 and moving:
             # The filter's state is the command sent last: the observer sees what is sent,
@@ -400,7 +410,7 @@ class ESOBacksteppingController(PositionController):
         self._limited = u != w
         # The observer's input is the command less the flow feedforward, plus the known jerk
         # in command units: it predicts with both, so its d estimates only what the models miss.
-        self.observer.commit(u - flow + known / self.g0, self._lateness)
+        obs.commit(u - flow + known / self.g0, self._lateness)
         self._lateness = 0.0
         self.last_command = u
         return u

@@ -262,8 +262,12 @@ class DiscreteESO:
         if self.n == 5 and not self.rate_active:
             self._xs = (*self._xs[:4], 0.0)
         t_sample = self._now - age
+        # (_propagate and CommandSchedule.forget_before written out: three calls a period)
+        g0, step, commands = self.g0, self._step, self._commands
         if y is not None and t_sample >= self._t_sample - 1e-12:
-            x = self._propagate(self._xs, self._t_sample, t_sample)
+            x = self._xs
+            for u, h in commands.spans(self._t_sample, t_sample):
+                x = step(*x, u, g0, h)
             innovation = y - x[0]
             if self.blend and abs(innovation) >= self.innovation_full:
                 self.use_blend(0.0)
@@ -281,14 +285,19 @@ class DiscreteESO:
             else:
                 self._xs = tuple(xi + li * innovation for xi, li in zip(x, gain))
             self._t_sample = t_sample
-            self._commands.forget_before(t_sample)
-        self.xhat = self._propagate(self._xs, self._t_sample, self._now)
-        return self.xhat
+            pending = commands.pending
+            while pending and pending[0][0] <= t_sample:
+                commands.before = pending.popleft()[1]
+        x = self._xs
+        for u, h in commands.spans(self._t_sample, self._now):
+            x = step(*x, u, g0, h)
+        self.xhat = x
+        return x
 
     def commit(self, u: float, late: float = 0.0) -> None:
         """Record the command sent this period (after the limits: no windup), ``late`` seconds
         after the deadline (a late wake-up: it acts that much later too); next period."""
-        self._commands.add(self._now + self.delay + late, u)
+        self._commands.pending.append((self._now + self.delay + late, u))   # (.add, no call)
         self._now += self.ts
 
     def skip(self, periods: int) -> None:

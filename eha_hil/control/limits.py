@@ -51,10 +51,16 @@ class CommandLimits:
         lim = self.w_max
         u = lim if u > lim else -lim if u < -lim else u
         if position is not None:
+            # (only inside the brake zone or past the limit: beyond the zone _towards is inf
+            # and leaves u as it is; most periods, without the two calls)
             if u > 0.0:
-                u = min(u, self._towards(self.soft_max - position))
+                room = self.soft_max - position
+                if room < self.brake_zone or room <= 0.0:
+                    u = min(u, self._towards(room))
             elif u < 0.0:
-                u = max(u, -self._towards(position - self.soft_min))
+                room = position - self.soft_min
+                if room < self.brake_zone or room <= 0.0:
+                    u = max(u, -self._towards(room))
         return u
 
     def _towards(self, distance: float) -> float:

@@ -22,6 +22,7 @@ class RefSample(NamedTuple):
 
 
 ZERO_REF = RefSample(0.0, 0.0, 0.0, 0.0)
+_new_tuple = tuple.__new__
 
 
 class StepSegment(NamedTuple):
@@ -123,8 +124,10 @@ class Sine(Reference):
 
     def sample(self, t: float) -> RefSample:
         a, w = self.amplitude, self.omega
-        s, c = math.sin(w * t), math.cos(w * t)
-        return RefSample(a * s, a * w * c, -a * w * w * s, -a * w**3 * c)
+        wt = w * t
+        s, c = math.sin(wt), math.cos(wt)
+        # (made by tuple.__new__: the NamedTuple's own __new__ costs a Python call a cycle)
+        return _new_tuple(RefSample, (a * s, a * w * c, -a * w * w * s, -a * w**3 * c))
 
 
 @dataclass(frozen=True)
