@@ -63,6 +63,7 @@ _START, _WAIT_FEEDBACK, _ARMING, _RUNNING, _FAULT, _STOPPED = (
     GatewayState.FAULT, GatewayState.STOPPED)
 _CONTROLLING = (_ARMING, _RUNNING)
 _NO_FAULT = FaultCode.NONE
+_perf_counter = time.perf_counter   # (the module attribute read twice a cycle)
 _COMMAND_FIELDS = ("Enable", "MotorSpeedCmd", "GwCycle")
 # DriveState by its signal value: a lookup per status frame (the decode refuses any other value)
 _DRIVE_STATES = {s.value: s for s in DriveState}
@@ -327,7 +328,7 @@ class Gateway:
     def cycle(self, t: float, lateness: float = 0.0, bus_now: float | None = None) -> None:
         """One period at deadline ``t`` (gateway clock), woken ``lateness`` after it;
         ``bus_now`` is the bus clock at the wake-up (for ages from receive timestamps)."""
-        t_start = time.perf_counter()
+        t_start = _perf_counter()
         if self.t_origin is None:
             self.t_origin = t
         if self.state == _START:
@@ -367,7 +368,7 @@ class Gateway:
         # extra frames never land in one cycle.
         if self.cycle_index % self._status_every == self._status_phase:
             self._send_status(t)
-        compute = time.perf_counter() - t_start
+        compute = _perf_counter() - t_start
         self._record(t, lateness, compute, age, y, ref, ref_sample, command, enable)
         self.cycle_index += 1
 
@@ -575,7 +576,7 @@ class Gateway:
         cycle = self.cycle_index & 0xFFFF
         try:
             # (Enable, MotorSpeedCmd, GwCycle): the order of the codec's fields
-            frame = self._command_frame(t, int(enable), speed if enable else 0.0, cycle)
+            frame = self._command_frame(t, 1 if enable else 0, speed if enable else 0.0, cycle)
         except (EncodeError, OverflowError, ValueError) as err:
             # The limits keep commands inside the schema; should one still not encode, stop.
             self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"command does not encode: {err}")

@@ -406,7 +406,10 @@ class ESOBacksteppingController(PositionController):
             # reference moves: at rest (steps, hold) its lag beside a damping gain at the cap
             # leaves no margin at one period of delay.
             w = self.last_command + self._filter_alpha * (w - self.last_command)
-        u = self._limit(w, float(xhat[0]))
+        # (_limit written out: one call a period)
+        self.unlimited_command = w
+        u = (self.limits.apply(w, self.last_command, self.ts, float(xhat[0]))
+             if self._limits_on else w)
         self._limited = u != w
         # The observer's input is the command less the flow feedforward, plus the known jerk
         # in command units: it predicts with both, so its d estimates only what the models miss.
