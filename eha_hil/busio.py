@@ -123,7 +123,8 @@ class BusIO:
     def drain(self) -> list[can.Message]:
         """Everything received since the last call (at most ``max_drain`` frames)."""
         q = self._virtual_queue
-        if q is not None and not self.bus._is_shutdown and self.bus.filters is None:
+        # (BusABC.filters' own slot: the property is a Python call a cycle)
+        if q is not None and not self.bus._is_shutdown and self.bus._filters is None:
             self.consecutive_receive_failures = 0
             pending = q.queue
             if not pending:      # read without the lock: a deque's length is atomic
@@ -186,7 +187,8 @@ class BusIO:
         the channel (its own too with ``receive_own_messages``). The queues are unbounded: a
         put never fails."""
         bus = self.bus
-        bus._check_if_open()
+        if not bus._open:           # _check_if_open's test without its call; its error
+            bus._check_if_open()
         timestamp = msg.timestamp if bus.preserve_timestamps else time.time()
         own = self._virtual_queue
         channel_id = bus.channel_id

@@ -102,7 +102,8 @@ class PackedLayout:
             ns[f"to_raw{i}"] = conv.numeric_scaled_to_raw   # cantools' own rounding
             ns[f"scale{i}"], ns[f"offset{i}"] = conv.scale, conv.offset
             gets[i] = f"        v{i} = values[{s.name!r}]"
-            numeric[i] = f"isinstance(v{i}, NUMBER)"
+            # (the exact types first: a type test costs half of isinstance with a tuple)
+            numeric[i] = f"(type(v{i}) is float or type(v{i}) is int or isinstance(v{i}, NUMBER))"
             to_raw[i] = f"        r{i} = {_scaled_to_raw(conv, i)}"
             checks[i] = []
             # cantools' strict rule (Message._assert_signal_values_valid): the scaled value
