@@ -275,8 +275,17 @@ class ModelCheck:
         elif self.test.within(ratio):
             stat = self.test.statistic()
         if trusted and (ratio <= 1.0 or resync):
-            model.correct(y, t_sample, x, gain)
-            if gain is not None:
+            if gain is None:
+                # FeedbackModel.correct's steady case (t_sample is not before the model's, as
+                # tested above) and its forget_before, without the two calls
+                model._xs = model._correct(x, model._gain, y)
+                model._t = t_sample
+                commands = model._commands
+                pending = commands.pending
+                while pending and pending[0][0] <= t_sample:
+                    commands.before = pending.popleft()[1]
+            else:
+                model.correct(y, t_sample, x, gain)
                 self._corrected(gain, cov)
             self._frozen = self._frozen + 1 if abs(y - self._frozen_at) <= self.count * 1.001 else 0
             if not self._frozen or resync:

@@ -32,3 +32,17 @@ def test_the_command_in_force_and_forgetting_history():
     assert s.before == 2.0 and list(s.pending) == [(2e-3, 3.0)] and s.last == 3.0
     assert s.spans(1.5e-3, 2.5e-3) == [(2.0, pytest.approx(0.5e-3)), (3.0, pytest.approx(0.5e-3))]
     assert len(copy.pending) == 2      # a copy keeps its own history
+
+
+def test_integrate_steps_over_the_spans_with_the_same_pieces():
+    # a step that records its pieces: integrate must make exactly the calls a loop over
+    # spans makes (the observer's numbers depend on the very lengths)
+    def step(*args):
+        *x, u, g0, h = args
+        return (*x, (u, g0, h))
+
+    s = _schedule()
+    for t0, t1 in ((0.5e-3, 2.5e-3), (1e-3, 2e-3), (0.0, 1e-3), (1.5e-3, 1.5e-3),
+                   (2.5e-3, 3e-3), (0.3e-3, 0.7e-3)):
+        expected = tuple((u, 7.0, h) for u, h in s.spans(t0, t1))
+        assert s.integrate(step, (), 7.0, t0, t1) == expected

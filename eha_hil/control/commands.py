@@ -55,6 +55,23 @@ class CommandSchedule:
             out.append((u, t1 - t))
         return out
 
+    def integrate(self, step, x: tuple, g0: float, t0: float, t1: float) -> tuple:
+        """``x`` carried from ``t0`` to ``t1``: ``x = step(*x, u, g0, h)`` over each of
+        :meth:`spans` in order, the same pieces without building their list (the observer's
+        prediction, twice a period)."""
+        u, t = self.before, t0
+        for t_act, u_next in self.pending:
+            if t_act <= t:
+                u = u_next
+                continue
+            if t_act >= t1:
+                break
+            x = step(*x, u, g0, t_act - t)
+            t, u = t_act, u_next
+        if t1 > t:
+            x = step(*x, u, g0, t1 - t)
+        return x
+
     def forget_before(self, t: float) -> None:
         """Commands acting by ``t`` are history: the last of them is the one in force."""
         pending = self.pending

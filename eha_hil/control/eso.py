@@ -262,12 +262,10 @@ class DiscreteESO:
         if self.n == 5 and not self.rate_active:
             self._xs = (*self._xs[:4], 0.0)
         t_sample = self._now - age
-        # (_propagate and CommandSchedule.forget_before written out: three calls a period)
+        # (_propagate as CommandSchedule.integrate, forget_before written out: fewer calls)
         g0, step, commands = self.g0, self._step, self._commands
         if y is not None and t_sample >= self._t_sample - 1e-12:
-            x = self._xs
-            for u, h in commands.spans(self._t_sample, t_sample):
-                x = step(*x, u, g0, h)
+            x = commands.integrate(step, self._xs, g0, self._t_sample, t_sample)
             innovation = y - x[0]
             if self.blend and abs(innovation) >= self.innovation_full:
                 self.use_blend(0.0)
@@ -288,10 +286,7 @@ class DiscreteESO:
             pending = commands.pending
             while pending and pending[0][0] <= t_sample:
                 commands.before = pending.popleft()[1]
-        x = self._xs
-        for u, h in commands.spans(self._t_sample, self._now):
-            x = step(*x, u, g0, h)
-        self.xhat = x
+        x = self.xhat = commands.integrate(step, self._xs, g0, self._t_sample, self._now)
         return x
 
     def commit(self, u: float, late: float = 0.0) -> None:
@@ -310,10 +305,7 @@ class DiscreteESO:
 
     def _propagate(self, x: tuple, t0: float, t1: float) -> tuple:
         """The chain from ``t0`` to ``t1`` under the commands in force on the way."""
-        g0, step = self.g0, self._step
-        for u, h in self._commands.spans(t0, t1):
-            x = step(*x, u, g0, h)
-        return x
+        return self._commands.integrate(self._step, x, self.g0, t0, t1)
 
     def error_poles(self) -> np.ndarray:
         """Eigenvalues of the estimation-error dynamics ``(I - L C) Phi(Ts)`` (z-plane)."""

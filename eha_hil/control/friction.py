@@ -74,8 +74,13 @@ class FrictionFeedforward:
     def jerk(self, ref: RefSample) -> float:
         """The jerk [m/s^3] friction makes along ``ref``, ``lead`` seconds ahead."""
         tau = self.lead
-        v = ref.dx + tau * ref.ddx + 0.5 * tau * tau * ref.dddx
-        a = ref.ddx + tau * ref.dddx
+        if tau == 0.0:
+            # the default, without the lead's terms: x + 0*y is x for a finite y but for a
+            # zero's sign, which neither the slope at v nor the test of a sees
+            v, a = ref.dx, ref.ddx
+        else:
+            v = ref.dx + tau * ref.ddx + 0.5 * tau * tau * ref.dddx
+            a = ref.ddx + tau * ref.dddx
         if a == 0.0:
             return 0.0
         return -self.slope(v) * a / self.mass
