@@ -426,6 +426,11 @@ class ESOBacksteppingController(PositionController):
 
     def estimates(self) -> tuple[float, float, float, float]:
         x = self.observer.xhat
+        # The four-state estimate as it is where it holds floats: a numpy scalar (a sample or
+        # command given as one) in any term of the chain's step or correction makes its first
+        # element one too, and the reset state's elements are floats (DiscreteESO.reset).
+        if type(x[0]) is float and len(x) == 4:
+            return x
         return float(x[0]), float(x[1]), float(x[2]), float(x[3])
 
     # -- linearisation ------------------------------------------------------------------------

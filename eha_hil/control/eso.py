@@ -247,7 +247,7 @@ class DiscreteESO:
     def reset(self, y: float, u: float = 0.0) -> None:
         """Start at rest at the measured position, as if ``u`` had always been applied."""
         # estimate at the last sample instant
-        self._xs = (y, 0.0, 0.0, -self.g0 * u) + (0.0,) * (self.n - 4)
+        self._xs = (float(y), 0.0, 0.0, float(-self.g0 * u)) + (0.0,) * (self.n - 4)
         self._t_sample = 0.0
         self._now = 0.0
         self._commands = CommandSchedule(u)
@@ -368,7 +368,7 @@ class ContinuousESO:
         self.reset(0.0)
 
     def reset(self, y: float, u: float = 0.0) -> None:
-        self.xhat = (float(y), 0.0, 0.0, -self.g0 * u)
+        self.xhat = (float(y), 0.0, 0.0, float(-self.g0 * u))
         self.u_hist = [float(u)] * self.gamma.shape[1]
         self.y_prev = y
 
