@@ -296,12 +296,6 @@ class ESOBacksteppingController(PositionController):
         self._filter_alpha = 1.0 - math.exp(-2.0 * math.pi * fc * ts) if fc > 0 else 1.0
         self._forced_moving: bool | None = None
         self._deadband_moving = gains.innovation_deadband_moving
-        # what step reads of the (frozen) gains every period, taken once
-        self._rate_switch = gains.disturbance_rate
-        self._slopes = ((gains.deadband_slope_moving, gains.deadband_slope_rest)
-                        if gains.deadband_slope_moving or gains.deadband_slope_rest else None)
-        self._friction = gains.friction
-        self._flow_feedforward = gains.flow_feedforward
         self._limited = False   # the last command was cut by the limits
         self._lateness = 0.0    # this period's command leaves that late (sends_late)
         self.in_position = False
@@ -315,6 +309,21 @@ class ESOBacksteppingController(PositionController):
         if gains.cruise is not None:
             self.observer.set_cruise_bandwidth(gains.cruise.wo, gains.cruise.innovation_full)
             self._blend_step = ts / gains.cruise.dwell
+
+    @property
+    def gains(self) -> ESOGains:
+        return self._gains
+
+    @gains.setter
+    def gains(self, gains: ESOGains) -> None:
+        # what step reads of the (frozen) gains every period, taken once, again with every
+        # new set (the commissioning's probe replaces them)
+        self._gains = gains
+        self._rate_switch = gains.disturbance_rate
+        self._slopes = ((gains.deadband_slope_moving, gains.deadband_slope_rest)
+                        if gains.deadband_slope_moving or gains.deadband_slope_rest else None)
+        self._friction = gains.friction
+        self._flow_feedforward = gains.flow_feedforward
 
     def reset(self, y0: float, u0: float = 0.0) -> None:
         self.observer.reset(y0, u0)
@@ -334,7 +343,7 @@ class ESOBacksteppingController(PositionController):
         feedforward): removed beside the estimate ``d``, which is then only the remainder.
         ``moving``: whether the reference moves, where the caller has it (step).
         """
-        g = self.gains
+        g = self._gains
         x1, x2, x3, d = xhat[:4]
         r, r1, r2, r3 = ref
         e1 = x1 - r
@@ -375,7 +384,7 @@ class ESOBacksteppingController(PositionController):
             obs.use_rate(moving)
         if self._deadband_moving is not None and self._frozen_kd is None:
             obs.deadband = (self._deadband_moving if moving
-                            else self.gains.innovation_deadband)
+                            else self._gains.innovation_deadband)
         slopes = self._slopes
         if slopes is not None:
             obs.deadband_slope = slopes[0] if moving else slopes[1]
