@@ -77,7 +77,8 @@ def main() -> None:
     if r.summary()["fault_events"]:
         raise SystemExit("the run faulted: its cycle times are not comparable")
     for label, values in sorted(times.items(), key=lambda kv: -statistics.median(kv[1])):
-        print(f"{label:40s} {len(values):6d} calls  median {statistics.median(values) / 1e3:6.2f} us")
+        median_us = statistics.median(values) / 1e3
+        print(f"{label:40s} {len(values):6d} calls  median {median_us:6.2f} us")
 
 
 if __name__ == "__main__":
