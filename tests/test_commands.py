@@ -34,15 +34,19 @@ def test_the_command_in_force_and_forgetting_history():
     assert len(copy.pending) == 2      # a copy keeps its own history
 
 
-def test_integrate_steps_over_the_spans_with_the_same_pieces():
-    # a step that records its pieces: integrate must make exactly the calls a loop over
-    # spans makes (the observer's numbers depend on the very lengths)
+def test_integrate_carries_the_state_over_each_piece_in_order():
+    # a step that records its pieces and threads the state: the observer's numbers depend on
+    # the very lengths and on the order (spans, above, is made of the same pieces)
     def step(*args):
         *x, u, g0, h = args
-        return (*x, (u, g0, h))
+        return (*x, (u, g0, round(h * 1e6, 9)))
 
     s = _schedule()
-    for t0, t1 in ((0.5e-3, 2.5e-3), (1e-3, 2e-3), (0.0, 1e-3), (1.5e-3, 1.5e-3),
-                   (2.5e-3, 3e-3), (0.3e-3, 0.7e-3)):
-        expected = tuple((u, 7.0, h) for u, h in s.spans(t0, t1))
-        assert s.integrate(step, (), 7.0, t0, t1) == expected
+    expected = {(0.5e-3, 2.5e-3): ((1.0, 7.0, 500.0), (2.0, 7.0, 1000.0), (3.0, 7.0, 500.0)),
+                (1e-3, 2e-3): ((2.0, 7.0, 1000.0),),
+                (0.0, 1e-3): ((1.0, 7.0, 1000.0),),
+                (1.5e-3, 1.5e-3): (),
+                (2.5e-3, 3e-3): ((3.0, 7.0, 500.0),),
+                (0.3e-3, 0.7e-3): ((1.0, 7.0, 400.0),)}
+    for (t0, t1), pieces in expected.items():
+        assert s.integrate(step, ("x0",), 7.0, t0, t1) == ("x0", *pieces)

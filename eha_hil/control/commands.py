@@ -41,24 +41,18 @@ class CommandSchedule:
 
     def spans(self, t0: float, t1: float) -> list[tuple[float, float]]:
         """``(command, length)`` of each piece of ``t0 .. t1`` under one command, in order."""
-        u, t = self.before, t0
         out = []
-        for t_act, u_next in self.pending:
-            if t_act <= t:
-                u = u_next
-                continue
-            if t_act >= t1:
-                break
-            out.append((u, t_act - t))
-            t, u = t_act, u_next
-        if t1 > t:
-            out.append((u, t1 - t))
+
+        def piece(u: float, _g0: float, h: float) -> tuple:
+            out.append((u, h))
+            return ()
+        self.integrate(piece, (), 0.0, t0, t1)
         return out
 
     def integrate(self, step, x: tuple, g0: float, t0: float, t1: float) -> tuple:
-        """``x`` carried from ``t0`` to ``t1``: ``x = step(*x, u, g0, h)`` over each of
-        :meth:`spans` in order, the same pieces without building their list (the observer's
-        prediction, twice a period)."""
+        """``x`` carried from ``t0`` to ``t1``: ``x = step(*x, u, g0, h)`` over each piece of
+        ``t0 .. t1`` under one command (``u``, its length ``h``), in order; the pieces of
+        :meth:`spans` without building their list (the observer's prediction, twice a period)."""
         u, t = self.before, t0
         for t_act, u_next in self.pending:
             if t_act <= t:
