@@ -123,6 +123,8 @@ from .friction import FrictionFeedforward
 from .limits import CommandLimits
 from .references import RefSample
 
+_sqrt = math.sqrt
+
 DAMPING_READINGS = ("sqrt", "quadratic", "none")
 
 
@@ -324,6 +326,12 @@ class ESOBacksteppingController(PositionController):
                         if gains.deadband_slope_moving or gains.deadband_slope_rest else None)
         self._friction = gains.friction
         self._flow_feedforward = gains.flow_feedforward
+        # damping_gain's square-root case as law writes it out: (kd1, nu1, kd2 at rest,
+        # kd2 moving, nu2, kd_max)
+        self._sqrt_damping = ((gains.kd1, gains.nu1, gains.kd2,
+                               gains.kd2 if gains.kd2_moving is None else gains.kd2_moving,
+                               gains.nu2, gains.kd_max)
+                              if gains.damping == "sqrt" else None)
 
     def reset(self, y0: float, u0: float = 0.0) -> None:
         self.observer.reset(y0, u0)
@@ -367,8 +375,18 @@ class ESOBacksteppingController(PositionController):
         e3 = x3 - (-k2 * e2 + x2d_dot)
         x2d_ddot = -k1 * (x3 - r2) + r3
         x3d_dot = -k2 * (x3 - x2d_dot) + x2d_ddot
+        sqrt_damping = self._sqrt_damping
         if self._frozen_kd is not None:
             kd = self._frozen_kd
+        elif sqrt_damping is not None:   # g.damping_gain written out: one call a period less
+            kd1, nu1, kd2_rest, kd2_moving, nu2, kd_max = sqrt_damping
+            dd = 0.0 if self._limited and g.limited_damping_rest else d
+            kd = (kd1 * _sqrt(e1 * e1 + nu1)
+                  + (kd2_moving if moving else kd2_rest) * _sqrt(dd * dd + nu2))
+            if not kd < kd_max:
+                kd = kd_max
+            if in_position:
+                kd = min(kd, self._kd_max_in_position)
         else:
             kd = g.damping_gain(e1, 0.0 if self._limited and g.limited_damping_rest else d,
                                 moving)
