@@ -164,3 +164,18 @@ def test_continuous_observer_update_is_its_matrices_in_plain_floats(delay):
         reference.commit(u)
     assert np.all(scale > 0)
     assert np.all(worst <= 1e-12 * scale)
+
+
+def test_integrate_chain_gives_the_very_numbers_of_integrate_over_chain_step():
+    # the four-state observer's prediction written out: bit for bit what the generic walk
+    # over the schedule with chain_step gives, for every way an interval meets the commands
+    from eha_hil.control.commands import CommandSchedule
+    from eha_hil.control.eso import chain_step, integrate_chain
+
+    s = CommandSchedule(1.25, [(1e-3, -2.5), (2e-3, 3.75), (2.6e-3, 0.5)])
+    x = (0.0123, -0.031, 1.7, -40.0)
+    for t0, t1 in ((0.5e-3, 2.5e-3), (1e-3, 2e-3), (0.0, 1e-3), (1.5e-3, 1.5e-3),
+                   (2.5e-3, 3e-3), (0.3e-3, 0.7e-3), (0.0, 5e-3), (2.7e-3, 4e-3)):
+        got = integrate_chain(s, x, 850.0, t0, t1)
+        assert got == s.integrate(chain_step, x, 850.0, t0, t1)
+        assert got != x or t1 == t0

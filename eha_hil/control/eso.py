@@ -137,6 +137,36 @@ def chain_step(x1: float, x2: float, x3: float, d: float, u: float, g0: float, h
             d)
 
 
+def integrate_chain(commands, x: tuple, g0: float, t0: float, t1: float
+                    ) -> tuple[float, float, float, float]:
+    """``commands.integrate(chain_step, x, g0, t0, t1)`` with :func:`chain_step` written out
+    (the four-state observer's prediction, twice a period: a call fewer per piece); the tests
+    check it against that."""
+    x1, x2, x3, d = x
+    u, t = commands.before, t0
+    for t_act, u_next in commands.pending:
+        if t_act <= t:
+            u = u_next
+            continue
+        if t_act >= t1:
+            break
+        h = t_act - t
+        j = g0 * u + d
+        hh = h * h
+        x1, x2, x3 = (x1 + h * x2 + 0.5 * hh * x3 + hh * h / 6.0 * j,
+                      x2 + h * x3 + 0.5 * hh * j,
+                      x3 + h * j)
+        t, u = t_act, u_next
+    if t1 > t:
+        h = t1 - t
+        j = g0 * u + d
+        hh = h * h
+        x1, x2, x3 = (x1 + h * x2 + 0.5 * hh * x3 + hh * h / 6.0 * j,
+                      x2 + h * x3 + 0.5 * hh * j,
+                      x3 + h * j)
+    return x1, x2, x3, d
+
+
 def chain_step_rate(x1: float, x2: float, x3: float, d: float, r: float, u: float, g0: float,
                     h: float) -> tuple[float, float, float, float, float]:
     """As :func:`chain_step` with the disturbance ramping at ``r``: dd = r, r constant."""
@@ -265,7 +295,9 @@ class DiscreteESO:
         # (_propagate as CommandSchedule.integrate, forget_before written out: fewer calls)
         g0, step, commands = self.g0, self._step, self._commands
         if y is not None and t_sample >= self._t_sample - 1e-12:
-            x = commands.integrate(step, self._xs, g0, self._t_sample, t_sample)
+            x = (integrate_chain(commands, self._xs, g0, self._t_sample, t_sample)
+                 if step is chain_step else
+                 commands.integrate(step, self._xs, g0, self._t_sample, t_sample))
             innovation = y - x[0]
             if self.blend and abs(innovation) >= self.innovation_full:
                 self.use_blend(0.0)
@@ -286,7 +318,9 @@ class DiscreteESO:
             pending = commands.pending
             while pending and pending[0][0] <= t_sample:
                 commands.before = pending.popleft()[1]
-        x = self.xhat = commands.integrate(step, self._xs, g0, self._t_sample, self._now)
+        x = self.xhat = (integrate_chain(commands, self._xs, g0, self._t_sample, self._now)
+                         if step is chain_step else
+                         commands.integrate(step, self._xs, g0, self._t_sample, self._now))
         return x
 
     def commit(self, u: float, late: float = 0.0) -> None:
