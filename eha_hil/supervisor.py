@@ -244,7 +244,14 @@ class ModelCheck:
         t_model = model._t          # (model.t and model.estimate without the property calls)
         if not self.active or t_sample < t_model:
             return None
-        x = model.predict(t_sample)
+        pending = model._commands.pending
+        if len(pending) == 1 and t_model < pending[0][0] < t_sample:
+            # FeedbackModel.predict's first case (the cycle's) without the call
+            t_act, u1 = pending[0]
+            x = model._zoh2(model._xs, model._commands.before, u1, model._fl,
+                            model._phi.pair(t_act - t_model, t_sample - t_act))
+        else:
+            x = model.predict(t_sample)
         innovation = y - x[0]
         n = round((t_sample - t_model) / self.ts)
         # the steady state, nearly every sample: horizon(1) without the call

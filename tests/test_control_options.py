@@ -85,6 +85,14 @@ def test_friction_feedforward_is_the_jerk_of_the_plant_friction_along_the_refere
         dff = (friction(plant, ref.sample(t + h).dx) - friction(plant, ref.sample(t - h).dx)) / (2 * h)
         assert ff.jerk(ref.sample(t)) == pytest.approx(-dff / plant.m, rel=1e-4, abs=1e-6)
     assert ff.jerk(RefSample(0.01, 0.0, 0.0, 0.0)) == 0.0   # nothing at rest
+    # the jerk writes the slope out: bit for bit slope(v) * a / mass, with and without a lead
+    for lead in (0.0, 2e-3):
+        ff = FrictionFeedforward(lead=lead)
+        for t in (0.98, 0.999, 1.0005, 1.3):
+            r = ref.sample(t)
+            v = r.dx + lead * r.ddx + 0.5 * lead * lead * r.dddx if lead else r.dx
+            a = r.ddx + lead * r.dddx if lead else r.ddx
+            assert ff.jerk(r) == -ff.slope(v) * a / ff.mass != 0.0
 
 
 def test_observer_is_told_the_known_jerk_so_its_d_is_only_the_remainder():

@@ -42,6 +42,8 @@ from eha_hil.config import require_non_negative, require_positive
 
 from .references import RefSample
 
+_tanh, _exp = math.tanh, math.exp
+
 
 @dataclass(frozen=True)
 class FrictionFeedforward:
@@ -83,4 +85,11 @@ class FrictionFeedforward:
             a = ref.ddx + tau * ref.dddx
         if a == 0.0:
             return 0.0
-        return -self.slope(v) * a / self.mass
+        # (slope(v) written out: one call a period less; the same expression)
+        v_sign, v0, stribeck_excess = self.v_sign, self.v0, self.a1
+        s = _tanh(v / v_sign)
+        u = v / v0
+        stribeck = stribeck_excess * _exp(-u * u)
+        slope = ((self.a0 + stribeck) * (1.0 - s * s) / v_sign
+                 - 2.0 * u / v0 * stribeck * s + self.a2)
+        return -slope * a / self.mass
