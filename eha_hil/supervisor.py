@@ -247,9 +247,12 @@ class ModelCheck:
         pending = model._commands.pending
         if len(pending) == 1 and t_model < pending[0][0] < t_sample:
             # FeedbackModel.predict's first case (the cycle's) without the call
+            # (and the transition's cache read without _Transitions.pair's call where it holds it)
             t_act, u1 = pending[0]
+            h0, h1, phi = t_act - t_model, t_sample - t_act, model._phi
+            m = phi._pairs.get((round(h0 * 1e6), round(h1 * 1e6)))
             x = model._zoh2(model._xs, model._commands.before, u1, model._fl,
-                            model._phi.pair(t_act - t_model, t_sample - t_act))
+                            m if m is not None else phi.pair(h0, h1))
         else:
             x = model.predict(t_sample)
         innovation = y - x[0]
