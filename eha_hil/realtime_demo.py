@@ -220,6 +220,19 @@ def _gateway_thread(real_time: bool, record: RecordSink | None):
         yield describe_grant(grant)
 
 
+def _demo_result(gateway, stability, wall0: float, log, drive_cfg: DriveConfig, cpu_latency,
+                 drive, drive_in: str, lateness: DriveLateness, drive_priority: str,
+                 gateway_priority: str) -> RealtimeDemoResult:
+    """The result of a real-time demo, whichever way its drive ran (``drive_in``)."""
+    return RealtimeDemoResult(gateway, gateway.recorder.rows(), stability, "realtime",
+                              missed_cycles=gateway.overruns,
+                              wall_time_s=time.perf_counter() - wall0, drive=drive, log=log,
+                              extra={"drive_timing": drive_cfg.timing, "drive_in": drive_in,
+                                     "cpu_latency": cpu_latency.as_dict()},
+                              drive_lateness=lateness, drive_priority=drive_priority,
+                              gateway_priority=gateway_priority)
+
+
 def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
                       duration: float, log_path: str | Path | None = None,
                       dbc: str | Path | None = None, stop: threading.Event | None = None,
@@ -286,16 +299,9 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
                 time.sleep(max(LOG_SETTLE_S, 3 * drive_cfg.period_s))
         if drive_thread.error is not None:
             raise drive_thread.error
-    result = RealtimeDemoResult(gateway, gateway.recorder.rows(), stability, "realtime",
-                                missed_cycles=gateway.overruns,
-                                wall_time_s=time.perf_counter() - wall0,
-                                drive=drive_thread.drive, log=log,
-                                extra={"drive_timing": drive_cfg.timing,
-                                       "drive_in": "thread (virtual bus)",
-                                       "cpu_latency": cpu_latency.as_dict()},
-                                drive_lateness=lateness, drive_priority=drive_thread.priority,
-                                gateway_priority=gateway_priority)
-    return _finished(result, record)
+    return _finished(_demo_result(gateway, stability, wall0, log, drive_cfg, cpu_latency,
+                                  drive_thread.drive, "thread (virtual bus)", lateness,
+                                  drive_thread.priority, gateway_priority), record)
 
 
 def _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, dbc, stop,
@@ -351,13 +357,6 @@ def _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, db
                 gateway.io.drain()
         if outcome.error is not None:
             raise RuntimeError(f"the simulated drive failed: {outcome.error}")
-    result = RealtimeDemoResult(gateway, gateway.recorder.rows(), stability, "realtime",
-                                missed_cycles=gateway.overruns,
-                                wall_time_s=time.perf_counter() - wall0,
-                                drive=DriveView(outcome), log=log,
-                                extra={"drive_timing": drive_cfg.timing,
-                                       "drive_in": "process (socket-pair bus)",
-                                       "cpu_latency": cpu_latency.as_dict()},
-                                drive_lateness=outcome.lateness, drive_priority=drive_priority,
-                                gateway_priority=gateway_priority)
-    return _finished(result, record)
+    return _finished(_demo_result(gateway, stability, wall0, log, drive_cfg, cpu_latency,
+                                  DriveView(outcome), "process (socket-pair bus)",
+                                  outcome.lateness, drive_priority, gateway_priority), record)
