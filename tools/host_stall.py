@@ -10,11 +10,13 @@ error, the largest command and the largest command step, and the damping-gain fl
 its bounds, over the 0.3 s from the stall's start; faults latched.
 
     python tools/host_stall.py [--stalls 5 10 20 21] [--late 0 0.58] [--at 3.977]
+        [--one-period-gain]
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 
 import numpy as np
 
@@ -26,14 +28,22 @@ from sim_target.plant import PlantConfig
 STALL_AT_S = 3.882      # scenario time of the stall
 
 
-def measure(stalled: int, late_ms: float, at_s: float = STALL_AT_S) -> dict:
+def _one_period_gain(k, gateway, drive) -> None:
+    """The observer's correction after a gap with the one-period gain (before gap_gain)."""
+    if k == 0:
+        gateway.controller.observer._gap_after = math.inf
+
+
+def measure(stalled: int, late_ms: float, at_s: float = STALL_AT_S,
+            one_period_gain: bool = False) -> dict:
     gw = GatewayConfig()
     drive = DriveConfig(sample_phase_s=0.5e-3)
     ts = gw.timing.period
     k0 = int(round(at_s / ts)) + 3   # the gateway arms three samples in
     r = run_lockstep(gw, PlantConfig.preset("realistic"), drive, at_s + 0.4,
                      host_stall=lambda k: k0 <= k < k0 + stalled,
-                     late_wakeup=lambda k: late_ms * 1e-3 if k == k0 + stalled else 0.0)
+                     late_wakeup=lambda k: late_ms * 1e-3 if k == k0 + stalled else 0.0,
+                     on_cycle=_one_period_gain if one_period_gain else None)
     rows = r.rows
     window = (rows["t"] >= k0 * ts) & (rows["t"] < k0 * ts + 0.3)
     command, kd = rows["command"][window], rows["kd"][window]
@@ -58,12 +68,15 @@ def main() -> int:
     ap.add_argument("--at", type=float, default=STALL_AT_S, metavar="S",
                     help=f"scenario time of the stall's start (default {STALL_AT_S} s; "
                          "3.977 s: just before the sine's reversal at 4 s)")
+    ap.add_argument("--one-period-gain", action="store_true",
+                    help="correct the first sample after a gap with the one-period gain, as "
+                         "before DiscreteESO.gap_gain (the comparison of docs/host-stall.md)")
     args = ap.parse_args()
     print(f"{'stall':>5} {'late':>5} {'max |e| [um]':>12} {'|u| peak':>9} {'|du| max':>9} "
           f"{'kd flips':>8} {'|d| peak':>9}  faults")
     for stalled in args.stalls:
         for late in args.late if stalled else [0.0]:
-            m = measure(stalled, late, args.at)
+            m = measure(stalled, late, args.at, args.one_period_gain)
             print(f"{stalled:5d} {late:5.2f} {m['max_error_um']:12.1f} {m['command_peak']:9.1f} "
                   f"{m['command_step']:9.1f} {m['kd_flips']:8d} {m['d_peak']:9.0f}  "
                   f"{', '.join(m['faults']) or '-'}")
