@@ -25,6 +25,7 @@ side by side in the same run, and the machine's load at the start is part of the
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import platform
 import statistics
@@ -52,6 +53,43 @@ PERCENTILES = (50, 90, 95, 99)
 HOLD_CPU_LATENCY = ("ours", "ours_rt", "host_held")
 
 
+class _Axis:
+    __slots__ = ("x", "v")
+
+    def __init__(self) -> None:
+        self.x = self.v = 0.0
+
+    def step(self, u: float, h: float) -> float:
+        self.v += h * (u - 0.1 * self.v)
+        self.x += h * self.v
+        return self.x
+
+
+def _interpreter_workload(n: int = 500) -> float:
+    """A fixed piece of plain Python of the kind a cycle is made of (a method call, slot
+    reads and writes, float arithmetic, a tuple made and unpacked, a dict read, a libm call),
+    none of it this project's code: its time is the machine's, whatever the commit."""
+    axis, table, acc = _Axis(), {"gain": 0.5, "bias": 0.01}, 0.0
+    tanh = math.tanh
+    for k in range(n):
+        x = axis.step(table["gain"] * tanh(0.001 * k) + table["bias"], 1e-3)
+        a, b = (x * 2.0, x - acc)
+        acc += a * 1e-6 - b * 1e-9
+    return acc
+
+
+def interpreter_reference_us(repeats: int = 31) -> float:
+    """Median time of :func:`_interpreter_workload`: the interpreter's speed on this machine,
+    so that cycle times measured on two machines can be compared (``ratios``'
+    ``cycle_over_interpreter_reference``)."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        _interpreter_workload()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e6
+
+
 def machine() -> dict:
     try:
         usable = len(os.sched_getaffinity(0))
@@ -69,7 +107,8 @@ def machine() -> dict:
     return {"cores": os.cpu_count(), "cores_usable": usable, "load_average_at_start": load,
             "python": platform.python_version(), "implementation": platform.python_implementation(),
             "platform": platform.platform(), "timer_slack_ns_default": timer_slack_ns(),
-            "cpuidle_driver": cpuidle, "cpu_latency_in_force_us_at_start": in_force_us()}
+            "cpuidle_driver": cpuidle, "cpu_latency_in_force_us_at_start": in_force_us(),
+            "interpreter_reference_us": interpreter_reference_us()}
 
 
 def _us(x: np.ndarray, percentiles=(50, 99)) -> dict:
@@ -502,7 +541,10 @@ ABOUT = {
     "ratios": "the comparisons side by side, from the figures of this run; lateness at p90 "
               "and p95 beside p99: the percentiles a host's stalls (lateness_us.host) leave "
               "to the scheduler",
-    "machine": "where and under what load this ran: absolute figures move with the load",
+    "machine": "where and under what load this ran: absolute figures move with the load; "
+               "interpreter_reference_us: the median time of a fixed piece of plain Python "
+               "(none of this project's code), the machine's speed for Python: "
+               "ratios.cycle_over_interpreter_reference compares cycles across machines",
 }
 
 
@@ -555,6 +597,8 @@ def ratios(r: dict) -> dict:
         / parts["encode_command"],
         "decode_cantools_over_ours": parts["decode_encoder_cantools"] / parts["decode_encoder"],
         "control_step_share_of_cycle": step / r["cycle_us"]["p50"],
+        "cycle_over_interpreter_reference": (r["cycle_us"]["p50"]
+                                             / r["machine"]["interpreter_reference_us"]),
         **{f"lateness_p{q}_{name}_over_naive": (None if lat[name] is None else
                                                lat[name][f"p{q}"] / lat["naive"][f"p{q}"])
            for q in PERCENTILES[1:] for name in ("ours", "ours_rt", "ours_spin")},
@@ -572,6 +616,8 @@ def report(r: dict) -> str:
         f"machine: {m['cores']} cores ({m['cores_usable']} usable), load average at start "
         f"{' '.join(f'{x:.2f}' for x in load) if load else 'n/a'}, Python {m['python']}"
         + ("  [--quick]" if r["quick"] else ""),
+        f"  interpreter reference (a fixed piece of plain Python, the machine's speed): "
+        f"{m['interpreter_reference_us']:.0f} us",
         "",
         f"gateway cycle (lock-step, virtual bus): p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us "
         f"over {c['n']} cycles",
@@ -582,7 +628,8 @@ def report(r: dict) -> str:
     lines += [
         f"  cantools/ours: CRC x{q['crc_cantools_over_table']:.1f}, encode "
         f"x{q['encode_cantools_over_ours']:.1f}, decode x{q['decode_cantools_over_ours']:.1f}; "
-        f"control step = {q['control_step_share_of_cycle'] * 100:.0f} % of the cycle",
+        f"control step = {q['control_step_share_of_cycle'] * 100:.0f} % of the cycle; cycle = "
+        f"{q['cycle_over_interpreter_reference']:.3f} interpreter references",
         "",
         f"1 kHz loop lateness, {lat['settings']['seconds_each']:g} s each in "
         f"{lat['settings']['slices_each']} turns (us; % of deadlines beyond a period):",

@@ -52,11 +52,13 @@ def test_every_figure_is_measured_and_reported():
     assert lat["ours_released"]["n"] == 150
     m = r["machine"]
     assert m["cores"] >= 1 and m["python"].startswith("3.")
+    assert m["interpreter_reference_us"] > 0
+    assert q["cycle_over_interpreter_reference"] == c["p50"] / m["interpreter_reference_us"]
     json.dumps(r)                                     # --json prints it as it is
     assert set(r["about"]) <= set(r)                  # every key it explains is there
     text = report(r)
     for words in ("gateway cycle", "naive", "ours_rt", "lock-step", "simulate", "load average",
-                  "CPU latency request", "host_held"):
+                  "CPU latency request", "host_held", "interpreter reference"):
         assert words in text
 
 
