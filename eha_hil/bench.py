@@ -13,7 +13,8 @@ side by side in the same run, and the machine's load at the start is part of the
 - ``lateness_us``: 1 kHz loops doing nothing, how late each wakes: ``naive`` (``time.sleep`` to
   absolute deadlines, default timer slack and time slice), ``ours``
   (:func:`~eha_hil.scheduler.run_fixed_rate` with the clock settings ``run`` uses: 1 ns timer
-  slack, 0.1 ms time slice), ``ours_rt`` (the same under SCHED_FIFO, pinned to the last core,
+  slack, 0.1 ms time slice, the wake-up lead of ``timing.spin_s``, by default learned from its
+  own oversleeps and spun out: its CPU share beside), ``ours_rt`` (the same under SCHED_FIFO, pinned to the last core,
   spinning the last ``RT_SPIN_S``; null where the kernel refuses SCHED_FIFO), taking turns in
   slices of ``SLICE_S`` so that all three see the same load (:func:`lateness`). ``ours`` and
   ``ours_rt`` hold the CPU latency request ``run`` holds (:mod:`eha_hil.cpu_latency`) in their
@@ -197,12 +198,16 @@ def _naive_loop(period: float, n: int, t0: float) -> np.ndarray:
     return late
 
 
-def _ours_loop(period: float, n: int, t0: float, spin_s: float) -> np.ndarray:
-    """The project's scheduler. Lateness per deadline, as for the naive loop: a deadline the
+def _ours_loop(period: float, n: int, t0: float, clock: MonotonicClock,
+               leads: list[float] | None = None) -> np.ndarray:
+    """The project's scheduler on ``clock`` (its lead, learned or fixed, carried over from
+    the loop's earlier slices as a run carries it from cycle to cycle; ``leads`` gets the
+    lead each wait used). Lateness per deadline, as for the naive loop: a deadline the
     scheduler skipped (it woke more than a period late and did not burst) counts as late as
     the wake-up that superseded it."""
     late = np.empty(n)
     i = {"k": 0, "next": t0}
+    lead_s = (lambda: clock.lead_s) if leads is not None else None
 
     def cycle(deadline, lateness):
         woke = deadline + lateness
@@ -215,8 +220,9 @@ def _ours_loop(period: float, n: int, t0: float, spin_s: float) -> np.ndarray:
             late[k] = lateness
             k += 1
         i["k"], i["next"] = k, deadline + period
+        if lead_s is not None:
+            leads.append(lead_s())        # the lead of the next wait, after this one's sleep
 
-    clock = MonotonicClock(spin_s)
     run_fixed_rate(clock, period, cycle, threading.Event(), cycles=n, t0=t0)
     return late[: i["k"]]
 
@@ -288,21 +294,34 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
     slices = max(1, int(round(seconds / SLICE_S)))
     sizes = [n // slices + (i < n % slices) for i in range(slices)]
     spin = gw_cfg.timing.spin_s
+    # one clock per loop for all its slices: a learned lead carries over, as in a run
+    clocks = {"ours": MonotonicClock(spin), "ours_released": MonotonicClock(spin),
+              "ours_rt": MonotonicClock(RT_SPIN_S), "ours_spin": MonotonicClock(SPIN_PROBE_S)}
+    leads: dict[str, list[float]] = {"ours": [], "ours_released": []}
+    cpu = dict.fromkeys(("naive", "ours", "ours_rt", "ours_spin", "ours_released"), 0.0)
+
+    def charged(name, fn):
+        """``fn()`` with the CPU time of its thread (the spin, mostly) added to ``name``'s."""
+        c0 = time.thread_time()
+        try:
+            return fn()
+        finally:
+            cpu[name] += time.thread_time() - c0
 
     def naive(k):
-        return _naive_loop(period, k, time.monotonic() + 0.01)
+        return charged("naive", lambda: _naive_loop(period, k, time.monotonic() + 0.01))
 
-    def ours(k):
-        return _ours_loop(period, k, time.monotonic() + 0.01, spin)
+    def ours(name, k):
+        return charged(name, lambda: _ours_loop(period, k, time.monotonic() + 0.01,
+                                                clocks[name], leads[name]))
 
     def ours_rt(k):
-        return _realtime(lambda: _ours_loop(period, k, time.monotonic() + 0.01, RT_SPIN_S))
+        return _realtime(lambda: charged("ours_rt", lambda: _ours_loop(
+            period, k, time.monotonic() + 0.01, clocks["ours_rt"])))
 
     def ours_spin(k):
-        c0 = time.thread_time()
-        late = _ours_loop(period, k, time.monotonic() + 0.01, SPIN_PROBE_S)
-        cpu["ours_spin"] += time.thread_time() - c0
-        return late
+        return charged("ours_spin", lambda: _ours_loop(period, k, time.monotonic() + 0.01,
+                                                       clocks["ours_spin"]))
 
     def host(k):
         # Normal priority, on the core ours_rt uses: a SCHED_FIFO spinner would hold that
@@ -310,7 +329,6 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
         # slice. The guest's own preemptions show as gaps without CPU time, told apart.
         return _pinned_probe(k * period)
 
-    cpu = {"ours_spin": 0.0}
     got: dict[str, list[np.ndarray]] = {"naive": [], "ours": [], "ours_rt": [],
                                         "ours_spin": [], "ours_released": [], "host": [],
                                         "host_held": []}
@@ -325,7 +343,7 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
                 if name == "naive":
                     got[name].append(_in_thread(lambda: naive(k)))
                 elif name in ("ours", "ours_released"):
-                    got[name].append(_in_thread(lambda: ours(k)))
+                    got[name].append(_in_thread(lambda: ours(name, k)))
                 elif name == "ours_spin":
                     got[name].append(_in_thread(lambda: ours_spin(k)))
                 elif name in ("host", "host_held"):
@@ -337,13 +355,18 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
     host_slices = {name: got.pop(name) for name in ("host", "host_held")}
     out = {name: _late_figures(np.concatenate(v), period) if v else None
            for name, v in got.items()}
-    out["ours_spin"]["cpu_share_pct"] = 100.0 * cpu["ours_spin"] / (n * period)
+    for name, seconds_cpu in cpu.items():
+        if out[name] is not None:       # the loop's thread's CPU time over its wall time
+            out[name]["cpu_share_pct"] = 100.0 * seconds_cpu / (n * period)
+    for name, used in leads.items():
+        out[name]["lead_us"] = _lead_figures(used, clocks[name])
     for name, slices_of in host_slices.items():
         out[name] = host_figures(slices_of, period, _probe_core())
     out["cpu_latency"] = {name: log.figures() for name, log in requests.items()}
     out["settings"] = {"rate_hz": gw_cfg.timing.rate_hz, "seconds_each": seconds,
                        "slices_each": slices, "slice_s": seconds / slices,
                        "ours_spin_s": spin, "ours_timer_slack_ns": 1,
+                       "ours_rt_spin_s": RT_SPIN_S, "ours_spin_spin_s": SPIN_PROBE_S,
                        "ours_time_slice_ns": _granted_slice(), "ours_rt": how,
                        "ours_released": "ours with the CPU latency request released: "
                                         "what the request buys, side by side",
@@ -441,6 +464,14 @@ def _granted_slice() -> int | None:
     return _in_thread(lambda: time_slice_ns() if short_slice() else None)
 
 
+def _lead_figures(used: list[float], clock: MonotonicClock) -> dict:
+    """The lead the loop's waits used (us): learned (``spin_s = "auto"``) or fixed."""
+    x = np.asarray(used) * 1e6 if used else np.zeros(1)
+    return {"learned": clock.wake_lead is not None, "p50": float(np.median(x)),
+            "p99": float(np.percentile(x, 99)), "max": float(x.max()),
+            "settled": clock.lead_s * 1e6}
+
+
 def _late_figures(late: np.ndarray, period: float) -> dict:
     out = _us(late, PERCENTILES)
     # the deadlines a host stall put beyond a whole period: where the p99 of a shared host lies
@@ -473,12 +504,16 @@ ABOUT = {
                       "control_step_*: the observer and control law alone",
     "lateness_us": "1 kHz loop doing nothing, wake-up minus deadline per deadline: naive = "
                    "time.sleep to absolute deadlines; ours = eha_hil.scheduler with the "
-                   "settings run uses (settings: timer slack, time slice; the CPU latency "
-                   "request held); ours_rt = the same with SCHED_FIFO, one core and spin "
-                   "(null where refused); ours_spin = ours spinning the last 100 us before "
-                   "each deadline at normal priority, the request released (cpu_share_pct: "
-                   "what the spin costs); ours_released = ours with the request released, "
-                   "what it buys side by side; a deadline ours skipped counts as late as the "
+                   "settings run uses (settings: timer slack, time slice, the wake-up lead of "
+                   "timing.spin_s, by default learned from its own oversleeps: lead_us, the "
+                   "lead its waits used, and where it settled; the CPU latency request held); "
+                   "ours_rt = the same with SCHED_FIFO, one core and a fixed spin "
+                   "(null where refused); ours_spin = ours spinning a fixed 100 us before "
+                   "each deadline at normal priority, the request released; ours_released = "
+                   "ours (its lead learned as well) with the request released, what the "
+                   "request buys side by side; cpu_share_pct: CPU time of the loop's thread "
+                   "over its wall time (a spin is CPU time); a deadline ours skipped counts as "
+                   "late as the "
                    "wake-up; the loops take turns in slices (settings.slices_each), so that "
                    "each sees the same load; beyond_period_pct: deadlines more than a period "
                    "late; cpu_latency: per loop, whether its slices held the PM QoS CPU "
@@ -587,20 +622,26 @@ def report(r: dict) -> str:
         f"1 kHz loop lateness, {lat['settings']['seconds_each']:g} s each in "
         f"{lat['settings']['slices_each']} turns (us; % of deadlines beyond a period):",
     ]
-    lines.append("                 p50      p90      p95      p99      max  beyond")
+    lines.append("                 p50      p90      p95      p99      max  beyond     CPU")
     for k in ("naive", "ours", "ours_rt", "ours_spin", "ours_released"):
         v = lat[k]
         lines.append(f"    {k:13s}" + ("null: " + lat["settings"]["ours_rt"] if v is None else
                                        " ".join(f"{v[f'p{p}']:8.1f}" for p in PERCENTILES)
-                                       + f" {v['max']:8.1f} {v['beyond_period_pct']:6.2f} %"))
+                                       + f" {v['max']:8.1f} {v['beyond_period_pct']:6.2f} %"
+                                       + f" {v['cpu_share_pct']:5.1f} %"))
     for name in ("host", "host_held"):
         f = lat[name]["floor_us"]
         lines.append(f"    {name:13s}" + " ".join(f"{f[f'p{p}']:8.1f}" for p in PERCENTILES)
                      + f" {f['max']:8.1f} {f['beyond_period_pct']:6.2f} %   (the floor its "
                        f"stalls leave)")
+    lead = lat["ours"]["lead_us"]
     lines += [
-        f"  ours_rt: {lat['settings']['ours_rt']}; ours_spin: "
-        f"{lat['ours_spin']['cpu_share_pct']:.0f} % of a core",
+        f"  ours: timing.spin_s = {lat['settings']['ours_spin_s']!r}, the lead of its waits "
+        f"{'learned' if lead['learned'] else 'fixed'}: p50 {lead['p50']:.1f} us, max "
+        f"{lead['max']:.1f} us, settled at {lead['settled']:.1f} us; CPU: the loop's thread "
+        f"(its spin, mostly)",
+        f"  ours_rt: {lat['settings']['ours_rt']}; ours_spin: the last "
+        f"{lat['settings']['ours_spin_spin_s'] * 1e6:.0f} us spun, fixed",
         "  CPU latency request (" + _request_line(lat["cpu_latency"]) + ")",
     ]
     for name in ("host", "host_held"):

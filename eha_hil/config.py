@@ -50,6 +50,9 @@ def require_choice(field: str, value: str, choices: Iterable[str]) -> None:
         raise ConfigError(field, f"must be one of {', '.join(choices)}; got {value!r}")
 
 
+_KINDS = {float: "a number", int: "an integer", str: "a string", bool: "true or false"}
+
+
 def _coerce(field: str, value: Any, annotation: Any) -> Any:
     """Check a TOML value against a dataclass field annotation (float, int, str, bool, tuples)."""
     origin = typing.get_origin(annotation)
@@ -57,7 +60,17 @@ def _coerce(field: str, value: Any, annotation: Any) -> Any:
         args = [a for a in typing.get_args(annotation) if a is not type(None)]
         if value is None:
             return None
-        return _coerce(field, value, args[0])
+        # a choice of types (``float | str``: a number or a word): the first that takes it;
+        # what the value means is the dataclass's own check
+        if len(args) == 1:
+            return _coerce(field, value, args[0])
+        for arg in args:
+            try:
+                return _coerce(field, value, arg)
+            except ConfigError:
+                pass
+        kinds = " or ".join(_KINDS.get(a, getattr(a, "__name__", str(a))) for a in args)
+        raise ConfigError(field, f"must be {kinds}, got {type(value).__name__} {value!r}")
     if origin is tuple:
         if not isinstance(value, list | tuple):
             raise ConfigError(field, f"must be a list, got {type(value).__name__}")

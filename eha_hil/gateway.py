@@ -33,6 +33,7 @@ from dataclasses import dataclass, field
 from cantools.database.errors import EncodeError
 
 from eha_hil.busio import BusIO, wire_time_s
+from eha_hil.clock import AUTO, check_spin_s
 from eha_hil.config import ConfigError, require_choice, require_non_negative, require_positive
 from eha_hil.control.factory import CONTROLLERS, make_controller, require_stable
 from eha_hil.control.gains import preset_for
@@ -83,9 +84,11 @@ class TimingConfig:
     # When the drive samples (sim_target.node): "free" on its own clock, so a sample is 0 to one
     # period old; "sync" when the command arrives, so it is one period less the delay old.
     drive_timing: str = "free"
-    # Real time only: the last part of each wait is spent polling the clock instead of
-    # sleeping. Sharper deadlines on a core of its own; on a shared machine it starves others.
-    spin_s: float = 0.0
+    # Real time only: how long before each deadline the wait stops sleeping and polls the
+    # clock (eha_hil.clock). "auto": learned from how late this host's sleeps end (their p99
+    # over the last second, at most 0.3 of a period), so that the loop wakes on time and spins
+    # only the rest; a number: that many seconds, fixed; 0: sleep only.
+    spin_s: float | str = AUTO
     # Real time by request (eha_hil.realtime): "off"; "auto" asks for SCHED_FIFO at
     # ``priority``, the loop pinned to ``cpu`` (None: any) and, with ``lock_memory``, mlockall,
     # and logs what it got; "required" refuses to start unless all of it is granted.
@@ -101,7 +104,11 @@ class TimingConfig:
     def __post_init__(self) -> None:
         require_positive("timing.rate_hz", self.rate_hz)
         check_cpu_latency_us("timing.cpu_latency_us", self.cpu_latency_us)
-        require_non_negative("timing.spin_s", self.spin_s)
+        check_spin_s("timing.spin_s", self.spin_s)
+        if self.spin_s != AUTO and self.spin_s >= self.period:
+            raise ConfigError("timing.spin_s", f"{self.spin_s:g} s is a whole period "
+                                               f"({self.period:g} s) or more: the loop would "
+                                               f"never sleep")
         require_choice("timing.drive_timing", self.drive_timing, ("free", "sync"))
         if self.rate_hz > 10_000:
             raise ConfigError("timing.rate_hz", f"{self.rate_hz:g} Hz is beyond what a CAN loop "

@@ -110,11 +110,14 @@ def run_fixed_rate(clock, period: float, cycle: Callable[[float, float], None],
     Never ``sleep(period)``: each wait is towards an absolute deadline, so lateness does not
     accumulate. A cycle that wakes more than a period late skips the deadlines already passed
     rather than bursting to catch up; the skipped deadlines are counted and returned.
+    The clock is told the period (``clock.pace``): a real-time clock that learns how early to
+    wake (:class:`~eha_hil.clock.WakeLead`) keeps that lead within a share of it.
     ``timer_slack=False`` keeps the thread's default slack and slice.
     """
     if timer_slack:
         tight_timer_slack()
         short_slice()
+    clock.pace(period)
     t0 = clock.now() if t0 is None else t0
     k = 0
     missed = 0
