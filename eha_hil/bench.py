@@ -14,9 +14,10 @@ side by side in the same run, and the machine's load at the start is part of the
   absolute deadlines, default timer slack and time slice), ``ours``
   (:func:`~eha_hil.scheduler.run_fixed_rate` with the clock settings ``run`` uses: 1 ns timer
   slack, 0.1 ms time slice, the wake-up lead of ``timing.spin_s``, by default learned from its
-  own oversleeps and spun out: its CPU share beside), ``ours_rt`` (the same under SCHED_FIFO, pinned to the last core,
-  spinning the last ``RT_SPIN_S``; null where the kernel refuses SCHED_FIFO), taking turns in
-  slices of ``SLICE_S`` so that all three see the same load (:func:`lateness`). ``ours`` and
+  own oversleeps and spun out: its CPU share beside), ``ours_rt`` (the same under SCHED_FIFO,
+  pinned to the last core, spinning the last ``RT_SPIN_S``; null where the kernel refuses
+  SCHED_FIFO), taking turns in slices of ``SLICE_S`` so that all three see the same load
+  (:func:`lateness`). ``ours`` and
   ``ours_rt`` hold the CPU latency request ``run`` holds (:mod:`eha_hil.cpu_latency`) in their
   slices, the others run with it released; ``host`` and ``host_held`` probe the host's own
   stalls without and with it.
@@ -207,7 +208,6 @@ def _ours_loop(period: float, n: int, t0: float, clock: MonotonicClock,
     the wake-up that superseded it."""
     late = np.empty(n)
     i = {"k": 0, "next": t0}
-    lead_s = (lambda: clock.lead_s) if leads is not None else None
 
     def cycle(deadline, lateness):
         woke = deadline + lateness
@@ -220,8 +220,8 @@ def _ours_loop(period: float, n: int, t0: float, clock: MonotonicClock,
             late[k] = lateness
             k += 1
         i["k"], i["next"] = k, deadline + period
-        if lead_s is not None:
-            leads.append(lead_s())        # the lead of the next wait, after this one's sleep
+        if leads is not None:
+            leads.append(clock.lead_s)    # the lead of the next wait, after this one's sleep
 
     run_fixed_rate(clock, period, cycle, threading.Event(), cycles=n, t0=t0)
     return late[: i["k"]]

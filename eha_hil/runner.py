@@ -396,7 +396,8 @@ def gateway_cycle(gateway: Gateway, clock: MonotonicClock,
 
 def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig,
               duration: float | None, stop: threading.Event, dbc: str | Path | None = None,
-              axis: int = 0, spin_s: float = 0.0, faults: list[FaultSpec] | None = None
+              axis: int = 0, spin_s: float | str = 0.0,
+              faults: list[FaultSpec] | None = None
               ) -> DriveNode:
     """The simulated drive alone on a bus, standing in for the hardware."""
     schema = load_schema(dbc, axis)

@@ -3,7 +3,9 @@
     [bus]       interface, channel, bitrate, kernel_filters, [bus.options] passed to can.Bus
     [gateway]   controller, gains, scenario, jerk_limited, status_period_s, axis, dbc,
                 duration_s (0: until stopped), log
-    [timing]    rate_hz, transport_delay_s, age_source, drive_latency_s, drive_timing
+    [timing]    rate_hz, transport_delay_s, age_source, drive_latency_s, drive_timing,
+                spin_s ("auto" or seconds), realtime, priority, cpu, lock_memory,
+                cpu_latency_us
     [limits]    w_max, slew_max
     [safety]    encoder_timeout_periods, bad_frame_limit, bad_frame_window_s, soft_limits_m, ...
     [arming]    feedback_samples, blend_s

@@ -40,7 +40,7 @@ class DriveJob:
     drive: DriveConfig
     dbc: str | None
     faults: tuple[FaultSpec, ...]
-    spin_s: float
+    spin_s: float | str          # [timing] spin_s: "auto" or seconds (eha_hil.clock)
     real_time: bool
     priority: int
     core: int | None

@@ -166,3 +166,13 @@ def test_spin_s_in_the_configuration():
         assert [e.field for e in settings_errors({"timing": {"spin_s": bad}})] == ["timing.spin_s"]
     with pytest.raises(ConfigError, match="spin_s"):
         MonotonicClock("fast")
+
+
+def test_check_config_names_a_bad_spin_s(tmp_path, capsys):
+    from eha_hil.cli import main
+
+    cfg = tmp_path / "g.toml"
+    cfg.write_text('[timing]\nspin_s = "fast"\n')
+    assert main(["check-config", str(cfg)]) == 2
+    err = capsys.readouterr().err
+    assert "timing.spin_s" in err and 'must be "auto"' in err and "'fast'" in err

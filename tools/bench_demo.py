@@ -4,11 +4,13 @@ runs it: how many faulted, whether every fault carries its cause, and the RMS er
 without fault against the lock-step run (the same scenario in simulated time).
 
     python tools/bench_demo.py [--runs 20] [--json] [--keep DIR] [--drive-in both]
+                               [--config FILE]
 
 ``--keep DIR`` writes each run's whole ``demo --json`` summary there (``run-NN.json``), for a
 look at an odd run afterwards. ``--drive-in both`` alternates the drive in its own process
 (the default) and in a thread (``demo --drive-in thread``), run by run, so that both see the
-same minutes of the host: ``--runs`` of each.
+same minutes of the host: ``--runs`` of each. ``--config FILE`` is passed to every demo (the
+lock-step one too), e.g. a ``[timing] spin_s = 0`` beside the default ``"auto"``.
 """
 
 from __future__ import annotations
@@ -38,15 +40,18 @@ def main() -> int:
                     help="write each run's demo --json summary into DIR")
     ap.add_argument("--drive-in", choices=(*DRIVE_IN, "both"), default="process",
                     help="where the simulated drive runs (both: alternating, run by run)")
+    ap.add_argument("--config", type=Path, default=None, metavar="FILE",
+                    help="settings passed to every demo (demo --config)")
     args = ap.parse_args()
+    config = () if args.config is None else ("--config", str(args.config))
     if args.keep is not None:
         args.keep.mkdir(parents=True, exist_ok=True)
     load = list(os.getloadavg())
-    lockstep = demo("--lockstep")["rms_error_m"]
+    lockstep = demo("--lockstep", *config)["rms_error_m"]
     runs = []
     modes = list(DRIVE_IN) if args.drive_in == "both" else [args.drive_in]
     for i, mode in ((i, m) for i in range(args.runs) for m in modes):
-        s = demo("--drive-in", mode)
+        s = demo("--drive-in", mode, *config)
         if args.keep is not None:
             (args.keep / f"run-{i + 1:02d}-{mode}.json").write_text(json.dumps(s, indent=1)
                                                                     + "\n")
@@ -59,6 +64,8 @@ def main() -> int:
                                      if s["rms_error_m"] and not s["fault_events"] else None),
                "drive_priority": own.get("priority"),
                "drive_longest_stall_s": own.get("longest_stall_s"),
+               "drive_lateness_p50_s": own.get("lateness_p50_s"),
+               "gateway_lateness_p50_s": s["timing"].get("lateness_p50_s"),
                "gateway_lateness_p99_s": s["timing"]["lateness_p99_s"],
                "samples_after_deadline": s["timing"].get("samples_after_deadline")}
         runs.append(row)
