@@ -24,10 +24,9 @@ from eha_hil.config import ConfigError
 
 AUTO = "auto"                 # [timing] spin_s: the lead learned by WakeLead
 # The lead's quantile of the recent oversleeps: the 1 % of wake-ups beyond it come late by the
-# excess, and every one below it costs the difference in spinning. The p99 puts the loop's
-# own p99 lateness near zero (the spin's exit, under a microsecond) for a spin of p99 - p50 of
-# the oversleeps a cycle (tools/bench_wake_lead.py replays recorded oversleeps through the
-# choices: the p95 halves the spin and leaves a p99 lateness of tens of microseconds).
+# excess, and every one below it costs the difference in spinning. tools/bench_wake_lead.py
+# replays this host's recorded oversleeps through the choices: the p99 leaves a p99 lateness
+# of 1-13 us for 3-6 % of a core, the p95 22-33 us for 2 %, a fixed 100 us spin 9-10 %.
 LEAD_QUANTILE = 0.99
 LEAD_WINDOW = 1000            # oversleeps the quantile is over: the last second at 1 kHz
 LEAD_EVERY = 100              # the quantile recomputed every this many sleeps (not per cycle)
