@@ -55,10 +55,12 @@ class WakeLead:
     oversleeps (wake-up minus the time asked for) that a lead within ``[0, max_s]`` can meet,
     plus a margin, within ``[0, max_s]``.
 
-    Pure: fed oversleeps, it gives the lead. Each sleep costs an assignment into a ring of the
-    last ``window``; the quantile is recomputed over it every ``every`` sleeps (a partition of
-    ``window`` numbers, about 20 us, then nothing for ``every`` cycles). Until the first
-    estimate the lead is ``max_s``: on time from the first cycle, at the price of a spin. A
+    Pure: fed oversleeps (:meth:`observe`), it gives the lead. Each sleep costs an assignment
+    into a ring of the last ``window``; :meth:`refresh` recomputes the quantile over it once
+    ``every`` sleeps have been seen since the last time (a partition of ``window`` numbers,
+    10-30 us; the clock calls it before a sleep, where the time is the sleep's, never between
+    a wake-up and its deadline), and does nothing otherwise. Until the first estimate the lead
+    is ``max_s``: on time from the first cycle, at the price of a spin. A
     burst of longer oversleeps raises the lead for as long as it is in the window (``window``
     sleeps), then the lead falls back.
     """
@@ -76,7 +78,7 @@ class WakeLead:
         self.max_s = max_s
         self.lead_s = max_s
         self.observed = 0                # sleeps seen, in all
-        self._ring = [0.0] * window
+        self._ring = np.zeros(window)
         self._i = 0
         self._due = every
 
@@ -94,13 +96,13 @@ class WakeLead:
         self._ring[self._i] = oversleep_s if oversleep_s > 0.0 else 0.0
         self._i = self._i + 1 if self._i + 1 < self.window else 0
         self.observed += 1
-        if self.observed == self._due:
-            self._due += self.every
-            self._update()
 
-    def _update(self) -> None:
-        seen = np.array(self._ring if self.observed >= self.window
-                        else self._ring[: self.observed])
+    def refresh(self) -> None:
+        """The lead recomputed if ``every`` sleeps were seen since it last was."""
+        if self.observed < self._due:
+            return
+        self._due = self.observed + self.every
+        seen = self._ring if self.observed >= self.window else self._ring[: self.observed]
         # Oversleeps beyond the bound (a host stall of milliseconds) are late whatever lead
         # the loop takes: counted, they would set the lead to the bound, a spin of a third of
         # each period that buys nothing. The quantile is of the others, those a lead can meet.
@@ -154,7 +156,11 @@ class MonotonicClock:
 
     def sleep_until(self, deadline: float) -> float:
         now, learned = self._now, self.wake_lead
-        wake = deadline - (self._fixed_lead if learned is None else learned.lead_s)
+        if learned is None:
+            wake = deadline - self._fixed_lead
+        else:
+            learned.refresh()               # now, out of the sleep's time
+            wake = deadline - learned.lead_s
         remaining = wake - now()
         if remaining > 0.0:
             self._sleep(remaining)

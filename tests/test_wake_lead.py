@@ -15,8 +15,11 @@ from eha_hil.settings import settings_errors, settings_from_mapping
 
 
 def _fed(lead: WakeLead, oversleeps) -> WakeLead:
+    """As the clock feeds it: a refresh before each sleep, the oversleep after it."""
     for x in oversleeps:
+        lead.refresh()
         lead.observe(float(x))
+    lead.refresh()
     return lead
 
 
@@ -37,6 +40,8 @@ def test_before_its_first_estimate_the_lead_is_the_bound_then_it_falls():
     _fed(lead, [20e-6] * 99)
     assert lead.lead_s == 3e-4                  # not recomputed every sleep
     lead.observe(20e-6)
+    assert lead.lead_s == 3e-4                  # nor by the observation itself
+    lead.refresh()
     assert lead.lead_s == pytest.approx(20e-6 + LEAD_MARGIN_S)
 
 
@@ -115,6 +120,22 @@ def test_the_clock_sleeps_to_the_deadline_less_the_lead_and_spins_the_rest():
     assert asked_at + seconds == pytest.approx(t0 + 299 * period - clock.lead_s, abs=3e-6)
     # then spun: on time to the poll, never late by the oversleep; no lateness accumulates
     assert max(late) < 3e-6 and len(fake.sleeps) == 300
+
+
+def test_the_lead_is_recomputed_before_a_sleep_never_between_a_wake_up_and_its_deadline():
+    fake = FakeTime(oversleep=40e-6)
+    clock = MonotonicClock(AUTO, now=fake.now, sleep=fake.sleep)
+    refreshed_before_sleep = []
+    refresh = clock.wake_lead.refresh
+
+    def watched():
+        refreshed_before_sleep.append(len(fake.sleeps))
+        refresh()
+
+    clock.wake_lead.refresh = watched
+    run_fixed_rate(clock, 1e-3, lambda d, lateness: None, threading.Event(), cycles=250,
+                   t0=fake.t + 1e-3, timer_slack=False)
+    assert refreshed_before_sleep == list(range(250))     # wait k: before its sleep k
 
 
 def test_a_fixed_lead_and_no_lead():

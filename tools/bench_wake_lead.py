@@ -58,6 +58,7 @@ def replay(oversleeps: np.ndarray, period: float, quantile: float | None) -> dic
                     LEAD_WINDOW, LEAD_EVERY, LEAD_MARGIN_S)
     leads = np.empty(oversleeps.size)
     for i, x in enumerate(oversleeps):
+        lead.refresh()                      # as the clock does, before each sleep
         leads[i] = 0.0 if quantile is None else lead.lead_s
         lead.observe(x)
     late = np.maximum(0.0, oversleeps - leads) * 1e6
