@@ -144,6 +144,11 @@ class MonotonicClock:
         """How long before a deadline the next wait stops sleeping."""
         return self._fixed_lead if self.wake_lead is None else self.wake_lead.lead_s
 
+    def wake_lead_report(self) -> dict:
+        """What a run reports of its waits: the setting and the lead in force at the end."""
+        return {"spin_s": self.spin_s, "learned": self.wake_lead is not None,
+                "lead_us": self.lead_s * 1e6}
+
     def now(self) -> float:
         return self._now()
 

@@ -377,7 +377,8 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
                                missed_cycles=gateway.overruns,
                                wall_time_s=time.perf_counter() - wall0, log=log,
                                extra={"flushed_at_start": flushed, "realtime": rt.as_dict(),
-                                      "cpu_latency": cpu_latency.as_dict()}),
+                                      "cpu_latency": cpu_latency.as_dict(),
+                                      "wake_lead": clock.wake_lead_report()}),
                      record)
 
 

@@ -197,3 +197,26 @@ def test_check_config_names_a_bad_spin_s(tmp_path, capsys):
     assert main(["check-config", str(cfg)]) == 2
     err = capsys.readouterr().err
     assert "timing.spin_s" in err and 'must be "auto"' in err and "'fast'" in err
+
+
+@pytest.mark.parametrize("spin_s, learned", [(AUTO, True), (0.0001, False)])
+def test_run_reports_its_wake_up_lead(spin_s, learned, capsys):
+    """``run``'s summary says how its waits ended: the learned lead within its bound (it starts
+    at the bound and a short run may not leave it), or the fixed one as set."""
+    import uuid
+
+    from eha_hil.cli.common import print_run_summary
+    from eha_hil.gateway import GatewayConfig
+    from eha_hil.runner import BusConfig, run_gateway
+
+    gw = GatewayConfig(timing=TimingConfig(spin_s=spin_s, cpu_latency_us=-1))
+    bus = BusConfig(interface="virtual", channel=f"eha-{uuid.uuid4().hex}")
+    s = run_gateway(gw, bus, 0.05, threading.Event()).summary()
+    w = s["wake_lead"]
+    assert w["spin_s"] == spin_s and w["learned"] is learned
+    if learned:
+        assert 0.0 <= w["lead_us"] <= MAX_LEAD_SHARE * 1e3 * 1e3 / gw.timing.rate_hz + 1e-9
+    else:
+        assert w["lead_us"] == pytest.approx(100.0)
+    print_run_summary(s)
+    assert "wake-up lead: " + ("learned" if learned else "fixed") in capsys.readouterr().out

@@ -336,6 +336,11 @@ def print_run_summary(s: dict) -> None:
     if "cpu_latency" in s:
         grant = CpuLatencyGrant.from_dict(s["cpu_latency"])
         out.write(f"  CPU latency request: {grant.describe()}\n")
+    if "wake_lead" in s:
+        w = s["wake_lead"]
+        how = "learned" if w["learned"] else f"fixed (spin_s = {w['spin_s']})"
+        out.write(f"  wake-up lead: {how}, {w['lead_us']:.0f} us at the end (each wait sleeps "
+                  f"to its deadline less the lead and spins the rest)\n")
     if "log" in s:
         out.write(f"  log: {s['log']['frames']} frames in {s['log']['path']}\n")
     if "record" in s:
