@@ -31,18 +31,39 @@ Nothing is tuned; the terms are the design's numbers:
   within half a step, make ``dP`` known to ``q_p``: ``V*q_p/(beta*A)`` in C, with the chamber's
   volume at the frozen reading (1.7 um in chamber A at mid-stroke, 0.6 to 2.8 um over the
   stroke);
-- the drive's speed loop against the nominal one: where the model's speed at the second frame
-  differs from the speed the drive reports by ``dw``, the angle is off by at most ``dw*h`` over
-  the span ``h`` (exactly that for a lag of ``tau_w`` behind a speed source, over ``tau_w``);
+- the drive's speed loop against the nominal one: where the model's speed at a period's second
+  frame differs from the speed the drive reports by ``dw``, the angle is off by at most ``dw*h``
+  over the period ``h`` (exactly that for a lag of ``tau_w`` behind a speed source, over
+  ``tau_w``), summed over the span's periods (each integrated from the speed its first frame
+  reports);
 - the instant a status frame was taken is known to ``dt`` (its bus timestamp: exact in lock-step
   and on a shared clock; one frame's wire time from receive timestamps, ``age_source =
-  "receive"``): the span's ends shift the pump angle by ``dt*(|w_first| + |w_last|)``.
+  "receive"``): a period's ends shift the pump angle by ``dt*(|w_first| + |w_last|)``, summed
+  over the span's periods (its inner frames counted twice).
 
-A frozen reading is stuck when the compression falls short of that floor by more than the last
-three terms: the statistic is the shortfall over them, > 1 trips; <= 0, the oil showed the
-piston held. The span is one status period, between two frames of the frozen reading that came
-a period apart, to a tenth of it, their alive counters one apart (a lost, late or replayed status
-frame restarts it). A replay whose counter happens to pass the receiver's E2E window arrives in
+Over several periods, one oil. The piston's position at each frame of the frozen reading is
+``x_k = D_k - C_k/s`` (``D_k``, ``C_k`` from the span's first frame), the same ``s`` at every
+frame: the oil does not change within a few milliseconds, only which oil it is is unknown. A held
+piston keeps every ``x_k`` within the window ``x_m`` of the frozen reading (the window, not a
+per-period allowance: the reading stays within one count of where it froze), so
+``range_k(s*D_k - C_k) <= s*x_m`` for some ``s`` in ``1 -+ tol``. The statistic is the least
+shortfall over ``s`` (convex, piecewise linear in ``s``: its corners where two frames' lines
+cross) over the last three terms, the pump angle's in the stiffest oil admitted (``(1 + tol)``
+times it): > 1 trips; <= 0, the oil showed the piston held. Over one period it is the shortfall
+of ``C`` against the floor above. Each period alone cannot tell a pump sped up against the
+piston's inertia (the pressure rising while the piston follows) from a held piston in soft oil;
+the frames together can: on the sine at 4 s the first period's 23.9 um without compression put
+the piston at the window's edge, the next two compressed 94.0 of the 164.4 um the pump
+displaced, which leaves the window in every oil admitted (statistic 1.26, 3 ms after the
+freeze; each pair of the frames alone fits a held piston).
+
+The span is up to ``span`` periods (``[safety] witness_span_periods``, 4): the evidence grows
+with the span (the displacement by the pump's ``w*Dp/S`` a period, the window and the quantum
+stay), its error terms a period at a time; four periods hold the sine's 23 mm/s freeze (it needs
+three) and the slowest moves' (turning points) several times the window, while the one oil
+needs to hold for 4 ms only. Its frames came a period apart, to a tenth of it, their alive
+counters one apart (a lost, late or replayed status frame restarts it), each with the same
+chamber deciding. A replay whose counter happens to pass the receiver's E2E window arrives in
 the period of a genuine frame: two frames in one period are neither evidence nor a start, and
 the genuine frame after it is rejected as a repeat, which takes every frame not yet decided
 with it (:meth:`eha_hil.supervisor.Supervisor.rejected`; a rejected frame of another message
@@ -50,7 +71,7 @@ leaves the witness alone).
 
 Where it does not decide
 ------------------------
-The chamber is the higher one, by more than ``5*cv_band`` at both ends of the span: the lower
+The chamber is the higher one, by more than ``5*cv_band`` at every frame of the span: the lower
 chamber is joined to the charge accumulator by its pilot-operated check valve, which takes the
 flow (at ``5*cv_band`` the higher one's share is below 1e-4). Nor above ``0.9*P_relief``: there the
 relief valve takes it, and a piston held that hard is a mechanical overload, not a lie
@@ -59,12 +80,14 @@ paper's plant has neither cavitation nor valves).
 
 Cost: one closed-form speed-loop step per command span between two status frames and a few
 dozen float operations, once per status frame, and only while the reading is frozen (a frame
-taken while it moves only marks its instant, :meth:`PressureWitness.moving`). What the status
-frame and the witness cost the cycle: ``python tools/status_cost.py``.
+taken while it moves only marks its instant, :meth:`PressureWitness.moving`); the fit over the
+span's frames is two ends unless they show motion. What the status frame and the witness cost
+the cycle: ``python tools/status_cost.py``.
 
-Measured (1 ms status, realistic plant, ``tests/test_safety.py``, ``tools/supervisor_margin.py``):
-the stuck reading on the sine at 4 s is decided 8 ms after it froze (0.5 mm of true travel to
-the motor's standstill), during a step's motion in 2 ms.
+Measured (1 ms status, realistic plant, ``tests/test_safety_witness.py``,
+``tools/supervisor_margin.py``): the stuck reading on the sine at 4 s is decided 3 ms after it
+froze (0.21 mm of true travel to the motor's standstill; 8 ms and 0.49 mm over one period),
+during a step's motion in 1 ms.
 """
 
 from __future__ import annotations
@@ -117,6 +140,7 @@ class Frame(NamedTuple):
     pb: float
     wm: float
     pumped: float           # pump volume into A less the leakage A to B, since the span began
+    slack: float            # the pump angle's uncertainty (speed loop, instants), since then
 
 
 # Frame(...) through its generated __new__ is a Python call per status frame;
@@ -136,17 +160,24 @@ class PressureWitness:
 
     def __init__(self, plant: PlantConfig, status_period: float, transport_delay: float, *,
                  count: float, noise: float, k_sigma: float, tolerance: float,
-                 time_resolution: float = 0.0):
+                 time_resolution: float = 0.0, span: int = 1):
+        if not (isinstance(span, int) and span >= 1):
+            raise ValueError(f"span: a number of status periods >= 1, got {span!r}")
         self.plant = plant
+        self.span = span
         self.time_resolution = time_resolution
         self.period = status_period
         self.delay = transport_delay
         self._commands = CommandSchedule()
         self.bound = witness_bound(plant, count=count, noise=noise, k_sigma=k_sigma,
                                    tolerance=tolerance)
-        self._frames: deque[Frame] = deque(maxlen=2)     # the span: two frames a period apart
+        # the span: up to span + 1 frames a period apart, the same chamber deciding
+        self._frames: deque[Frame] = deque(maxlen=span + 1)
+        self._chamber = ""
         self._relief = RELIEF_FRACTION * plant.P_relief
         self._separation = CHECK_VALVE_BANDS * plant.cv_band
+        # the oil's stiffness over the nominal one, s, as the design admits it
+        self._lo, self._hi = 1.0 - tolerance, 1.0 + tolerance
         # per status frame, once: the commands kept, the replay window, the pairing tolerance
         self._two_periods = 2.0 * status_period
         self._half_period = 0.5 * status_period
@@ -177,9 +208,9 @@ class PressureWitness:
 
     def held(self) -> Verdict | None:
         """The last verdict of the current frozen reading if the oil showed the piston held:
-        the higher chamber took at least what a held piston in the softest oil admitted would
-        (statistic <= 0). A held piston stays held when its chamber reaches the relief valves,
-        where the witness no longer decides."""
+        the higher chamber's pressures fit a piston held within the reading's window in an oil
+        the design admits, without the error terms (statistic <= 0). A held piston stays held
+        when its chamber reaches the relief valves, where the witness no longer decides."""
         v = self.decided
         return v if v is not None and v.statistic <= 0.0 else None
 
@@ -187,9 +218,10 @@ class PressureWitness:
                counter: int = -1) -> Verdict | None:
         """The status frame taken at ``t`` (E2E alive ``counter``), the reading held at ``y`` by
         every sample since ``frozen_since`` up to one at or after ``t`` (``inf``: not frozen); a
-        verdict on the span from the previous frame if the reading was frozen over all of it
-        and the frame follows it: one period later, its counter one on (a frame replayed with a
-        counter that happens to pass the receiver's E2E window pairs with neither)."""
+        verdict on the span from the earliest of the last ``span`` frames of the frozen reading
+        if each followed the one before: one period later, its counter one on (a frame replayed
+        with a counter that happens to pass the receiver's E2E window pairs with neither), and
+        the same chamber the higher one, below the relief valves, at every frame of it."""
         frames = self._frames
         pending, cut = self._pending, t - self._two_periods - self.delay
         if pending and pending[0][0] <= cut:
@@ -212,39 +244,58 @@ class PressureWitness:
                                  or (counter - prev.counter) & 0x0F != 1):
             frames.clear()          # a frame lost, late, twice or out of turn, or before the freeze
             prev = self.decided = None
-        if prev is None:            # the first frame of a span
-            frames.append(_new_tuple(Frame, (t, counter, pa, pb, wm, 0.0)))
+        # the chamber that decides: the higher one by the check valves' band, below the relief
+        # valves (there a held piston stays held: the last verdict is kept, held())
+        if pa - pb > self._separation:
+            chamber = "A" if pa < self._relief else ""
+        elif pb - pa > self._separation:
+            chamber = "B" if pb < self._relief else ""
+        else:
+            chamber = ""
+        if not chamber:
+            frames.clear()          # the check or relief valves take the flow: no span across
+            return None
+        if prev is None or chamber != self._chamber:    # the first frame of a span
+            frames.clear()
+            self._chamber = chamber
+            frames.append(_new_tuple(Frame, (t, counter, pa, pb, wm, 0.0, 0.0)))
             return None
         c = self.plant
         h = t - prev.t
         leak = 0.5 * c.Cp * ((prev.pa - prev.pb) + (pa - pb)) * h
         angle, w_end = self._angle(prev.t, t, prev.wm)
         pumped = prev.pumped + c.Dp * angle - leak
-        slip = h * abs(w_end - wm)
-        frames.append(_new_tuple(Frame, (t, counter, pa, pb, wm, pumped)))
-        b = self.bound
-        if pa - pb > self._separation and prev.pa - prev.pb > self._separation:
-            if pa >= self._relief or prev.pa >= self._relief:
-                return None
-            chamber, area, volume = "A", c.SA, c.VA0 + c.SA * y
-            d, dp = (pumped - prev.pumped) / area, pa - prev.pa
-        elif pb - pa > self._separation and prev.pb - prev.pa > self._separation:
-            if pb >= self._relief or prev.pb >= self._relief:
-                return None
-            chamber, area, volume = "B", c.SB, c.VB0 - c.SB * y
-            d, dp = -(pumped - prev.pumped) / area, pb - prev.pb
-        else:
-            return None         # the chambers too close: the check valves share the flow
-        compression = volume * dp / (c.beta * area) * (1.0 if d >= 0.0 else -1.0)
         # a speed loop off the nominal one: the model's speed reached w_end where the drive
         # reports wm; a first-order lag against a speed source leaves the angle off by that
-        # difference over the span (exactly, for a span of tau_w); the frames' instants known
-        # to time_resolution
-        speed = c.Dp * (slip + self.time_resolution * (abs(prev.wm) + abs(wm))) / area
-        excess = abs(d) - b.motion
-        floor = (1.0 - b.tolerance if excess >= 0.0 else 1.0 + b.tolerance) * excess
-        stat = (floor - compression) / (pressure_quantum(c, volume, area) + speed)
-        verdict = self.decided = Verdict(stat, abs(d), compression, chamber)
+        # difference over the period (exactly, for a period of tau_w); the frames' instants
+        # known to time_resolution (each period's ends counted: the inner frames twice)
+        slack = prev.slack + h * abs(w_end - wm) + self.time_resolution * (abs(prev.wm)
+                                                                           + abs(wm))
+        frames.append(_new_tuple(Frame, (t, counter, pa, pb, wm, pumped, slack)))
+        first = frames[0]           # the span: up to ``span`` periods back
+        if chamber == "A":
+            area, volume = c.SA, c.VA0 + c.SA * y
+            d, dp = (pumped - first.pumped) / area, pa - first.pa
+        else:
+            area, volume = c.SB, c.VB0 - c.SB * y
+            d, dp = (first.pumped - pumped) / area, pb - first.pb
+        compression = volume * dp / (c.beta * area)
+        # the pump angle's uncertainty counts in the stiffest oil admitted
+        error = pressure_quantum(c, volume, area) + (1.0 + self.bound.tolerance) * (
+            c.Dp * (slack - first.slack) / area)
+        if len(frames) == 2:
+            stat = _held_fit2(self._lo, self._hi, self.bound.motion, d, compression) / error
+        else:
+            # each frame's pump displacement and compression, as piston travel, from any origin
+            # (the fit is the same)
+            k = volume / (c.beta * area)
+            if chamber == "A":
+                disp, comp = [f.pumped / area for f in frames], [k * f.pa for f in frames]
+            else:
+                disp, comp = [-f.pumped / area for f in frames], [k * f.pb for f in frames]
+            stat = _held_fit(self._lo, self._hi, self.bound.motion, disp, comp) / error
+        verdict = self.decided = Verdict(stat, abs(d), compression if d >= 0.0
+                                         else -compression, chamber)
         if stat > self.peak:
             self.peak = stat
         return verdict
@@ -262,3 +313,41 @@ class PressureWitness:
             else:
                 angle, w = angle + u * h, u
         return angle, w
+
+
+def _held_fit(lo: float, hi: float, motion: float, disp: list[float], comp: list[float]) -> float:
+    """How far the frames are from a held piston: the least, over the oil's stiffness ``s`` in
+    ``lo .. hi``, of ``range_k(s*disp_k - comp_k) - s*motion`` (module docstring, "Bound").
+
+    A held piston in oil ``s`` times the nominal one shows ``comp_k = s*(disp_k - x_k)`` with
+    every ``x_k`` in a window of ``motion``: the spread of ``s*disp_k - comp_k = s*x_k`` is at
+    most ``s*motion``. The function of ``s`` is convex and piecewise linear, its corners where two
+    frames' lines cross: exact where it is above 0 (a frozen reading's evidence of motion); at
+    or below 0 (the common case, a piston held) it is the lower of the two ends."""
+    z_lo = [lo * a - b for a, b in zip(disp, comp)]
+    z_hi = [hi * a - b for a, b in zip(disp, comp)]
+    least = min(max(z_lo) - min(z_lo) - lo * motion, max(z_hi) - min(z_hi) - hi * motion)
+    if least <= 0.0:
+        return least
+    n = len(disp)
+    for i in range(n - 1):
+        ai, ci = disp[i], comp[i]
+        for j in range(i + 1, n):
+            da = disp[j] - ai
+            if da != 0.0:
+                s = (comp[j] - ci) / da
+                if lo < s < hi:
+                    z = [s * a - b for a, b in zip(disp, comp)]
+                    value = max(z) - min(z) - s * motion
+                    if value < least:
+                        least = value
+    return least
+
+
+def _held_fit2(lo: float, hi: float, motion: float, d: float, compression: float) -> float:
+    """:func:`_held_fit` of two frames (``d`` and ``compression`` between them): the least of
+    ``|s*d - compression| - s*motion``, at an end or where ``s*d = compression``."""
+    least = min(abs(lo * d - compression) - lo * motion, abs(hi * d - compression) - hi * motion)
+    if least > 0.0 and d != 0.0 and lo < compression / d < hi:
+        least = min(least, -compression / d * motion)
+    return least

@@ -103,11 +103,13 @@ class SafetyConfig:
     # The pressure witness (eha_hil.pressure_witness): EHA_DRIVE_STATUS is expected every
     # drive_status_period_s (the drive's status PDO period); none for drive_status_timeout_periods
     # of them while controlling is DRIVE_STATUS_TIMEOUT. The bulk modulus is known to
-    # +-bulk_modulus_tolerance (the design's robustness range).
+    # +-bulk_modulus_tolerance (the design's robustness range). The witness decides over the
+    # last witness_span_periods status periods of a frozen reading, in one oil.
     pressure_witness: bool = True
     drive_status_period_s: float = 0.001
     drive_status_timeout_periods: int = 10
     bulk_modulus_tolerance: float = 0.5
+    witness_span_periods: int = 4
 
     def __post_init__(self) -> None:
         if self.encoder_timeout_periods < 1:
@@ -157,6 +159,10 @@ class SafetyConfig:
                               f"{self.drive_status_period_s:g} s: a drive silent for over a "
                               f"second is no longer watched")
         _require_range("safety.bulk_modulus_tolerance", self.bulk_modulus_tolerance, 0.0, 0.9)
+        if not (isinstance(self.witness_span_periods, int)
+                and 1 <= self.witness_span_periods <= 64):
+            raise ConfigError("safety.witness_span_periods",
+                              f"must be an integer in 1..64, got {self.witness_span_periods!r}")
 
 
 def _require_range(name: str, value: float, lo: float, hi: float) -> None:
@@ -384,7 +390,8 @@ class Supervisor:
                                        noise=safety.encoder_noise_m,
                                        k_sigma=safety.innovation_k_sigma,
                                        tolerance=safety.bulk_modulus_tolerance,
-                                       time_resolution=status_time_resolution)
+                                       time_resolution=status_time_resolution,
+                                       span=safety.witness_span_periods)
         # Counted in cycles run, as the encoder's timeout is: a stall of the loop's host (the
         # frames wait in the queue) has its own bound. A drive gone silent altogether is the
         # encoder's timeout, named first.

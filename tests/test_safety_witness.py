@@ -1,13 +1,15 @@
 """The pressure witness (eha_hil.pressure_witness): its bound against numbers, its verdicts on
 frames whose physics is known, and the gateway's use of it (lock-step)."""
 
+import random
+
 import can
 import pytest
 
 from eha_hil.config import ConfigError
 from eha_hil.gateway import GatewayConfig, SafetyConfig
 from eha_hil.model import PlantConfig
-from eha_hil.pressure_witness import PressureWitness, witness_bound
+from eha_hil.pressure_witness import PressureWitness, _held_fit, _held_fit2, witness_bound
 from eha_hil.protocol import Rejection
 from eha_hil.runner import run_lockstep
 from eha_hil.states import FaultCode
@@ -46,25 +48,29 @@ def _frames(beta_factor, x_rate, n=4, pa0=4e6, pb0=1e6, w=150.0):
     return out
 
 
-def _witness(w=150.0):
-    wit = PressureWitness(NOMINAL, P, 0.0, count=1e-6, noise=2e-6, k_sigma=5.0, tolerance=0.5)
+def _witness(w=150.0, span=1):
+    wit = PressureWitness(NOMINAL, P, 0.0, count=1e-6, noise=2e-6, k_sigma=5.0, tolerance=0.5,
+                          span=span)
     wit.commit(-1.0, w)         # the pump has turned at w for a second
     return wit
 
 
+@pytest.mark.parametrize("span", [1, 4])
 @pytest.mark.parametrize("beta_factor", [0.5, 0.75, 1.0, 1.5])
-def test_a_held_piston_is_held_in_any_oil_the_design_admits(beta_factor):
-    wit = _witness()
-    verdicts = [wit.status(t, pa, pb, w, 0.0, -1.0, k)
-                for k, (t, pa, pb, w) in enumerate(_frames(beta_factor, 0.0))]
+def test_a_held_piston_is_held_in_any_oil_the_design_admits(beta_factor, span):
+    wit = _witness(span=span)
+    frames = _frames(beta_factor, 0.0, n=7)
+    verdicts = [wit.status(t, pa, pb, w, 0.0, -1.0, k) for k, (t, pa, pb, w) in enumerate(frames)]
     assert verdicts[0] is None
-    frames = _frames(beta_factor, 0.0)
     for k, v in enumerate(verdicts[1:], start=1):
         assert v.statistic <= 0.0 and v.chamber == "A"
-        # the pump's displacement in one period, Dp*w*P/SA = 0.159 mm, less the leakage
-        leak = NOMINAL.Cp * 0.5 * (frames[k - 1][1] + frames[k][1] - 2e6) * P
-        assert v.displacement == pytest.approx((NOMINAL.Dp * 150.0 * P - leak) / NOMINAL.SA,
-                                               rel=1e-9)
+        # the pump's displacement in one period, Dp*w*P/SA = 0.159 mm, less the leakage, over
+        # the span's periods
+        first = max(0, k - span)
+        leak = sum(NOMINAL.Cp * 0.5 * (frames[j - 1][1] + frames[j][1] - 2e6) * P
+                   for j in range(first + 1, k + 1))
+        assert v.displacement == pytest.approx(((k - first) * NOMINAL.Dp * 150.0 * P - leak)
+                                               / NOMINAL.SA, rel=1e-9)
         # compressed in the nominal oil's terms: beta_factor times the displacement (to the
         # frames' own Euler step of the leakage)
         assert v.compression == pytest.approx(beta_factor * v.displacement, rel=0.03)
@@ -111,8 +117,90 @@ def test_the_pressure_quantum_is_the_chamber_s_at_the_frozen_reading(y):
                                                  rel=1e-9)
 
 
+def _steady(x_rate, n=6, pa=4e6, pb=1e6):
+    """Status frames of a piston moving at ``x_rate`` with the pump delivering just its flow and
+    the leakage: the pressures steady (a piston moving freely at a steady speed)."""
+    c = NOMINAL
+    w = (c.SA * x_rate + c.Cp * (pa - pb)) / c.Dp
+    return w, [(k * P, pa, pb, w) for k in range(n)]
+
+
+def test_a_frozen_reading_on_a_steadily_moving_piston_is_named_within_two_periods():
+    """24 mm/s, the sine's speed at mid-stroke: the pump displaces 24 um a period, no more than
+    a frozen reading allows (x_m, 23 um), so one period never decides; two periods' 48 um with
+    the pressures steady do: 0.5*(48 - 23) um over the 1.7 um quantum."""
+    w, frames = _steady(0.024)
+    one, four = _witness(w), _witness(w, span=4)
+    by_one = [one.status(t, pa, pb, wm, 0.0, -1.0, k) for k, (t, pa, pb, wm) in enumerate(frames)]
+    by_four = [four.status(t, pa, pb, wm, 0.0, -1.0, k)
+               for k, (t, pa, pb, wm) in enumerate(frames)]
+    assert all(v.statistic < 1.0 for v in by_one[1:])
+    assert by_four[1].statistic < 1.0
+    assert by_four[2].displacement == pytest.approx(48e-6, rel=1e-9)
+    assert by_four[2].statistic == pytest.approx(0.5 * (48e-6 - 23e-6) / 1.6788e-6, rel=1e-3)
+    # the span slides: four periods at most
+    assert by_four[5].displacement == pytest.approx(96e-6, rel=1e-9)
+    assert four.held() is None
+
+
+@pytest.mark.parametrize("x_rate", [0.0, 0.002, -0.002])
+def test_a_still_piston_and_a_slow_move_within_the_reading_s_window_are_held(x_rate):
+    """At rest (the pump replacing the leakage) and creeping at 2 mm/s either way (8 um over
+    the four periods, inside the 23 um a frozen reading allows): never stuck, held."""
+    w, frames = _steady(x_rate, n=12)
+    wit = _witness(w, span=4)
+    got = [wit.status(t, pa, pb, wm, 0.0, -1.0, k) for k, (t, pa, pb, wm) in enumerate(frames)]
+    assert all(v.statistic <= 0.0 for v in got[1:])
+    assert wit.held() is not None and wit.peak == 0.0
+
+
+def test_one_oil_over_the_span_tells_what_no_pair_of_frames_can():
+    """The stuck reading on the sine at 4 s (lock-step, realistic plant): the pump displaced 0,
+    23.9, 73.8, 164.4 um while chamber A compressed 0, 0, 26.9, 94.0 um. Each pair of frames
+    fits a held piston in some oil the design admits (the second period's alone in 0.54x the
+    nominal); the four frames in one oil do not: the first period's 23.9 um without compression
+    took all the 23 um a frozen reading allows."""
+    disp = [0.0, 23.9e-6, 73.8e-6, 164.4e-6]
+    comp = [0.0, 0.0, 26.9e-6, 94.0e-6]
+    for i in range(4):
+        for j in range(i + 1, 4):
+            pair = _held_fit(0.5, 1.5, 23e-6, [disp[i], disp[j]], [comp[i], comp[j]])
+            assert pair <= 1.7e-6
+            assert pair == pytest.approx(_held_fit2(0.5, 1.5, 23e-6, disp[j] - disp[i],
+                                                    comp[j] - comp[i]), abs=1e-18)
+    assert _held_fit(0.5, 1.5, 23e-6, disp, comp) > 1.7e-6
+    # a shift of origin is the same fit
+    assert _held_fit(0.5, 1.5, 23e-6, [d + 1e-3 for d in disp], [c - 2e-3 for c in comp]) == \
+        pytest.approx(_held_fit(0.5, 1.5, 23e-6, disp, comp), abs=1e-15)
+
+
+def test_the_fit_is_the_least_over_the_oils_admitted():
+    """Against the fit taken on a fine grid of the oil's stiffness: exact above 0 (corners at
+    the frames' crossings), at or below 0 exactly where the grid's least is."""
+    rng = random.Random(7)
+    grid = [0.5 + k / 10000 for k in range(10001)]
+    for _ in range(300):
+        n = rng.randint(2, 5)
+        disp = [rng.uniform(-200e-6, 200e-6) for _ in range(n)]
+        comp = [rng.uniform(-150e-6, 150e-6) for _ in range(n)]
+        fit = _held_fit(0.5, 1.5, 23e-6, disp, comp)
+        least = min(max(s * a - b for a, b in zip(disp, comp))
+                    - min(s * a - b for a, b in zip(disp, comp)) - s * 23e-6 for s in grid)
+        assert (fit <= 0.0) == (least <= 0.0)
+        if fit > 0.0:
+            # (the grid's step times the steepest line: 1e-4 x 0.43 mm)
+            assert least - 5e-8 <= fit <= least + 1e-12
+        if n == 2:
+            two = _held_fit2(0.5, 1.5, 23e-6, disp[1] - disp[0], comp[1] - comp[0])
+            assert (two <= 0.0) == (fit <= 0.0)
+            if fit > 0.0:
+                assert two == pytest.approx(fit, abs=1e-15)
+
+
 def test_no_verdict_where_the_valves_take_the_flow_or_the_frames_do_not_fit():
     wit = _witness()
+    with pytest.raises(ValueError, match="span"):
+        _witness(span=0)
     # chambers within 5 cv_band: the check valves share the flow
     assert [wit.status(t, pa, pa - 2e5, w, 0.0, -1.0, k)
             for k, (t, pa, _, w) in enumerate(_frames(1.0, 0.0))] == [None] * 4
@@ -149,14 +237,19 @@ def _run(inject, duration, safety=None, drive=None, scenario="sine"):
 
 
 def test_a_stuck_reading_on_the_sine_is_decided_by_the_pressures():
-    """Stuck at mid-stroke on the sine (23 mm/s, at 4 s): the witness names it within 10 ms,
-    where the model alone takes 19 ms."""
+    """Stuck at mid-stroke on the sine (23 mm/s, at 4 s): the witness names it in 3 ms, 0.21 mm
+    of true travel, over four periods in one oil; over one period it waited 8 ms (0.49 mm) for
+    the pressure to settle once the controller sped the pump up, and the model alone takes
+    19 ms. The motor is commanded to stop."""
     with_witness = _run(["stuck@4"], 4.1).summary()
     (rep,) = with_witness["injections"]
     first = with_witness["fault_events"][0]
     assert first["code"] == "ENCODER_STUCK" and "pressure witness" in first["detail"]
-    assert rep["detected_after_s"] <= 0.010 + 1e-9
-    assert rep["true_travel_m"] <= 0.7e-3
+    assert rep["detected_after_s"] <= 0.003 + 1e-9
+    assert rep["true_travel_m"] <= 0.25e-3
+    assert with_witness["max_abs_command_after_fault_rad_s"] == 0.0
+    one_period = _run(["stuck@4"], 4.1, SafetyConfig(witness_span_periods=1)).summary()
+    assert one_period["injections"][0]["detected_after_s"] > 0.005
     without = _run(["stuck@4"], 4.1, SafetyConfig(pressure_witness=False)).summary()
     assert without["fault_events"][0]["code"] == "ENCODER_STUCK"
     assert without["injections"][0]["detected_after_s"] > rep["detected_after_s"]
@@ -189,6 +282,9 @@ def test_drive_status_freshness_follows_the_configured_period():
 
 
 @pytest.mark.parametrize("bad", [{"bulk_modulus_tolerance": 0.95},
+                                 {"witness_span_periods": 0},
+                                 {"witness_span_periods": 65},
+                                 {"witness_span_periods": 2.0},
                                  {"bulk_modulus_tolerance": -0.1},
                                  {"drive_status_period_s": 0.2},
                                  {"drive_status_period_s": 1e-4},
@@ -252,7 +348,7 @@ def test_a_replayed_status_in_a_cycle_without_a_sample_is_not_evidence(scenario,
 def test_bad_frames_of_another_message_do_not_blind_the_witness():
     """A malformed EHA_RESET_REQ in every cycle (the bad-frame limit raised, so that they do not
     trip by themselves): the stuck reading on the sine is still the witness's to name, as fast
-    as on a clean bus (8 ms, 0.49 mm). When any rejected frame reset it, the model check named
+    as on a clean bus (3 ms, 0.21 mm). When any rejected frame reset it, the model check named
     it after 21 ms and 2.0 mm of true travel."""
     def foreign(k, frames, gateway):
         rid = gateway.protocol.codecs["EHA_RESET_REQ"].frame_id
@@ -270,6 +366,6 @@ def test_bad_frames_of_another_message_do_not_blind_the_witness():
     (rep,) = summary["injections"]
     first = summary["fault_events"][0]
     assert first["code"] == "ENCODER_STUCK" and "pressure witness" in first["detail"]
-    assert rep["detected_after_s"] == clean["injections"][0]["detected_after_s"] <= 0.010
-    assert rep["true_travel_m"] == clean["injections"][0]["true_travel_m"] <= 0.7e-3
+    assert rep["detected_after_s"] == clean["injections"][0]["detected_after_s"] <= 0.003 + 1e-9
+    assert rep["true_travel_m"] == clean["injections"][0]["true_travel_m"] <= 0.25e-3
     assert summary["max_abs_command_after_fault_rad_s"] == 0.0
