@@ -94,6 +94,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from collections.abc import Sequence
 from typing import NamedTuple
 
 from eha_hil.control.commands import CommandSchedule
@@ -173,7 +174,12 @@ class PressureWitness:
                                    tolerance=tolerance)
         # the span: up to span + 1 frames a period apart, the same chamber deciding
         self._frames: deque[Frame] = deque(maxlen=span + 1)
-        self._chamber = ""
+        # ... and each frame's s*D - C at the two ends of the oils admitted (the fit's lines),
+        # from the span's chamber, its area and the volume at the frozen reading
+        self._z_lo: deque[float] = deque(maxlen=span + 1)
+        self._z_hi: deque[float] = deque(maxlen=span + 1)
+        self._chamber, self._y = "", math.nan
+        self._area = self._sign = self._to_travel = self._quantum = 0.0
         self._relief = RELIEF_FRACTION * plant.P_relief
         self._separation = CHECK_VALVE_BANDS * plant.cv_band
         # the oil's stiffness over the nominal one, s, as the design admits it
@@ -255,12 +261,23 @@ class PressureWitness:
         if not chamber:
             frames.clear()          # the check or relief valves take the flow: no span across
             return None
-        if prev is None or chamber != self._chamber:    # the first frame of a span
-            frames.clear()
-            self._chamber = chamber
-            frames.append(_new_tuple(Frame, (t, counter, pa, pb, wm, 0.0, 0.0)))
-            return None
         c = self.plant
+        if prev is None or chamber != self._chamber or y != self._y:   # the first frame of a span
+            frames.clear()
+            self._chamber, self._y = chamber, y
+            if chamber == "A":
+                area, volume, self._sign = c.SA, c.VA0 + c.SA * y, 1.0
+            else:
+                area, volume, self._sign = c.SB, c.VB0 - c.SB * y, -1.0
+            self._area, self._to_travel = area, volume / (c.beta * area)
+            self._quantum = pressure_quantum(c, volume, area)
+            frames.append(_new_tuple(Frame, (t, counter, pa, pb, wm, 0.0, 0.0)))
+            z = -self._to_travel * (pa if chamber == "A" else pb)
+            self._z_lo.clear()
+            self._z_hi.clear()
+            self._z_lo.append(z)
+            self._z_hi.append(z)
+            return None
         h = t - prev.t
         leak = 0.5 * c.Cp * ((prev.pa - prev.pb) + (pa - pb)) * h
         angle, w_end = self._angle(prev.t, t, prev.wm)
@@ -273,27 +290,21 @@ class PressureWitness:
                                                                            + abs(wm))
         frames.append(_new_tuple(Frame, (t, counter, pa, pb, wm, pumped, slack)))
         first = frames[0]           # the span: up to ``span`` periods back
+        # the pump's displacement since the chain began and the chamber's pressure, as piston
+        # travel (the fit takes them from any origin)
+        to_travel, per_area = self._to_travel, self._sign / self._area
+        disp = pumped * per_area
         if chamber == "A":
-            area, volume = c.SA, c.VA0 + c.SA * y
-            d, dp = (pumped - first.pumped) / area, pa - first.pa
+            comp, comp_first = to_travel * pa, to_travel * first.pa
         else:
-            area, volume = c.SB, c.VB0 - c.SB * y
-            d, dp = (first.pumped - pumped) / area, pb - first.pb
-        compression = volume * dp / (c.beta * area)
+            comp, comp_first = to_travel * pb, to_travel * first.pb
+        d, compression = disp - first.pumped * per_area, comp - comp_first
+        z_lo, z_hi = self._z_lo, self._z_hi
+        z_lo.append(self._lo * disp - comp)
+        z_hi.append(self._hi * disp - comp)
         # the pump angle's uncertainty counts in the stiffest oil admitted
-        error = pressure_quantum(c, volume, area) + (1.0 + self.bound.tolerance) * (
-            c.Dp * (slack - first.slack) / area)
-        if len(frames) == 2:
-            stat = _held_fit2(self._lo, self._hi, self.bound.motion, d, compression) / error
-        else:
-            # each frame's pump displacement and compression, as piston travel, from any origin
-            # (the fit is the same)
-            k = volume / (c.beta * area)
-            if chamber == "A":
-                disp, comp = [f.pumped / area for f in frames], [k * f.pa for f in frames]
-            else:
-                disp, comp = [-f.pumped / area for f in frames], [k * f.pb for f in frames]
-            stat = _held_fit(self._lo, self._hi, self.bound.motion, disp, comp) / error
+        error = self._quantum + self._hi * c.Dp * (slack - first.slack) / self._area
+        stat = _held_fit(self._lo, self._hi, self.bound.motion, z_lo, z_hi) / error
         verdict = self.decided = Verdict(stat, abs(d), compression if d >= 0.0
                                          else -compression, chamber)
         if stat > self.peak:
@@ -302,10 +313,30 @@ class PressureWitness:
 
     def _angle(self, t0: float, t1: float, w0: float) -> tuple[float, float]:
         """(pump angle, speed at ``t1``) over ``t0 .. t1`` from speed ``w0`` under the commands
-        sent, through the nominal speed loop (first order, ``tau_w``; none: a speed source)."""
+        sent, through the nominal speed loop (first order, ``tau_w``; none: a speed source).
+
+        The pieces are :meth:`CommandSchedule.spans`' (its walk written out here, without the
+        list and the call per piece: once per status frame of a frozen reading)."""
         tau = self.plant.tau_w
         angle, w = 0.0, w0
-        for u, h in self._commands.spans(t0, t1):
+        commands = self._commands
+        u, t = commands.before, t0
+        for t_act, u_next in commands.pending:
+            if t_act <= t:
+                u = u_next
+                continue
+            if t_act >= t1:
+                break
+            h = t_act - t
+            if tau > 0.0:
+                e = math.exp(-h / tau)
+                angle += u * h + (w - u) * tau * (1.0 - e)
+                w = u + (w - u) * e
+            else:
+                angle, w = angle + u * h, u
+            t, u = t_act, u_next
+        if t1 > t:
+            h = t1 - t
             if tau > 0.0:
                 e = math.exp(-h / tau)
                 angle += u * h + (w - u) * tau * (1.0 - e)
@@ -315,20 +346,23 @@ class PressureWitness:
         return angle, w
 
 
-def _held_fit(lo: float, hi: float, motion: float, disp: list[float], comp: list[float]) -> float:
+def _held_fit(lo: float, hi: float, motion: float, z_lo: Sequence[float],
+              z_hi: Sequence[float]) -> float:
     """How far the frames are from a held piston: the least, over the oil's stiffness ``s`` in
-    ``lo .. hi``, of ``range_k(s*disp_k - comp_k) - s*motion`` (module docstring, "Bound").
+    ``lo .. hi``, of ``range_k(s*D_k - C_k) - s*motion`` (module docstring, "Bound"), given each
+    frame's ``s*D_k - C_k`` at ``lo`` (``z_lo``) and at ``hi`` (``z_hi``).
 
-    A held piston in oil ``s`` times the nominal one shows ``comp_k = s*(disp_k - x_k)`` with
-    every ``x_k`` in a window of ``motion``: the spread of ``s*disp_k - comp_k = s*x_k`` is at
-    most ``s*motion``. The function of ``s`` is convex and piecewise linear, its corners where two
+    A held piston in oil ``s`` times the nominal one shows ``C_k = s*(D_k - x_k)`` with every
+    ``x_k`` in a window of ``motion``: the spread of ``s*D_k - C_k = s*x_k`` is at most
+    ``s*motion``. The function of ``s`` is convex and piecewise linear, its corners where two
     frames' lines cross: exact where it is above 0 (a frozen reading's evidence of motion); at
     or below 0 (the common case, a piston held) it is the lower of the two ends."""
-    z_lo = [lo * a - b for a, b in zip(disp, comp)]
-    z_hi = [hi * a - b for a, b in zip(disp, comp)]
     least = min(max(z_lo) - min(z_lo) - lo * motion, max(z_hi) - min(z_hi) - hi * motion)
     if least <= 0.0:
         return least
+    width = hi - lo
+    disp = [(b - a) / width for a, b in zip(z_lo, z_hi)]
+    comp = [lo * d - a for d, a in zip(disp, z_lo)]
     n = len(disp)
     for i in range(n - 1):
         ai, ci = disp[i], comp[i]
@@ -341,13 +375,4 @@ def _held_fit(lo: float, hi: float, motion: float, disp: list[float], comp: list
                     value = max(z) - min(z) - s * motion
                     if value < least:
                         least = value
-    return least
-
-
-def _held_fit2(lo: float, hi: float, motion: float, d: float, compression: float) -> float:
-    """:func:`_held_fit` of two frames (``d`` and ``compression`` between them): the least of
-    ``|s*d - compression| - s*motion``, at an end or where ``s*d = compression``."""
-    least = min(abs(lo * d - compression) - lo * motion, abs(hi * d - compression) - hi * motion)
-    if least > 0.0 and d != 0.0 and lo < compression / d < hi:
-        least = min(least, -compression / d * motion)
     return least

@@ -1,6 +1,7 @@
 """The pressure witness (eha_hil.pressure_witness): its bound against numbers, its verdicts on
 frames whose physics is known, and the gateway's use of it (lock-step)."""
 
+import math
 import random
 
 import can
@@ -9,7 +10,7 @@ import pytest
 from eha_hil.config import ConfigError
 from eha_hil.gateway import GatewayConfig, SafetyConfig
 from eha_hil.model import PlantConfig
-from eha_hil.pressure_witness import PressureWitness, _held_fit, _held_fit2, witness_bound
+from eha_hil.pressure_witness import PressureWitness, _held_fit, witness_bound
 from eha_hil.protocol import Rejection
 from eha_hil.runner import run_lockstep
 from eha_hil.states import FaultCode
@@ -154,6 +155,13 @@ def test_a_still_piston_and_a_slow_move_within_the_reading_s_window_are_held(x_r
     assert wit.held() is not None and wit.peak == 0.0
 
 
+def _fit(disp, comp, motion=23e-6):
+    """The held piston's fit of frames with these displacements and compressions (piston
+    travel), over the oils x0.5 .. x1.5."""
+    return _held_fit(0.5, 1.5, motion, [0.5 * a - b for a, b in zip(disp, comp)],
+                     [1.5 * a - b for a, b in zip(disp, comp)])
+
+
 def test_one_oil_over_the_span_tells_what_no_pair_of_frames_can():
     """The stuck reading on the sine at 4 s (lock-step, realistic plant): the pump displaced 0,
     23.9, 73.8, 164.4 um while chamber A compressed 0, 0, 26.9, 94.0 um. Each pair of frames
@@ -164,14 +172,15 @@ def test_one_oil_over_the_span_tells_what_no_pair_of_frames_can():
     comp = [0.0, 0.0, 26.9e-6, 94.0e-6]
     for i in range(4):
         for j in range(i + 1, 4):
-            pair = _held_fit(0.5, 1.5, 23e-6, [disp[i], disp[j]], [comp[i], comp[j]])
-            assert pair <= 1.7e-6
-            assert pair == pytest.approx(_held_fit2(0.5, 1.5, 23e-6, disp[j] - disp[i],
-                                                    comp[j] - comp[i]), abs=1e-18)
-    assert _held_fit(0.5, 1.5, 23e-6, disp, comp) > 1.7e-6
+            assert _fit([disp[i], disp[j]], [comp[i], comp[j]]) <= 1.7e-6
+    assert _fit(disp, comp) > 1.7e-6
     # a shift of origin is the same fit
-    assert _held_fit(0.5, 1.5, 23e-6, [d + 1e-3 for d in disp], [c - 2e-3 for c in comp]) == \
-        pytest.approx(_held_fit(0.5, 1.5, 23e-6, disp, comp), abs=1e-15)
+    assert _fit([d + 1e-3 for d in disp], [c - 2e-3 for c in comp]) == \
+        pytest.approx(_fit(disp, comp), abs=1e-15)
+    # over one period, the floor of the one-period witness: 0.5*(D - x_m) - C, or
+    # 1.5*(D - x_m) - C below x_m, where it is above 0
+    assert _fit([0.0, 100e-6], [0.0, 10e-6]) == pytest.approx(0.5 * 77e-6 - 10e-6, abs=1e-15)
+    assert _fit([0.0, 20e-6], [0.0, -10e-6]) == pytest.approx(1.5 * -3e-6 + 10e-6, abs=1e-15)
 
 
 def test_the_fit_is_the_least_over_the_oils_admitted():
@@ -183,18 +192,37 @@ def test_the_fit_is_the_least_over_the_oils_admitted():
         n = rng.randint(2, 5)
         disp = [rng.uniform(-200e-6, 200e-6) for _ in range(n)]
         comp = [rng.uniform(-150e-6, 150e-6) for _ in range(n)]
-        fit = _held_fit(0.5, 1.5, 23e-6, disp, comp)
+        fit = _fit(disp, comp)
         least = min(max(s * a - b for a, b in zip(disp, comp))
                     - min(s * a - b for a, b in zip(disp, comp)) - s * 23e-6 for s in grid)
         assert (fit <= 0.0) == (least <= 0.0)
         if fit > 0.0:
             # (the grid's step times the steepest line: 1e-4 x 0.43 mm)
             assert least - 5e-8 <= fit <= least + 1e-12
-        if n == 2:
-            two = _held_fit2(0.5, 1.5, 23e-6, disp[1] - disp[0], comp[1] - comp[0])
-            assert (two <= 0.0) == (fit <= 0.0)
-            if fit > 0.0:
-                assert two == pytest.approx(fit, abs=1e-15)
+
+
+@pytest.mark.parametrize("tau_w", [1e-3, 0.0])
+def test_the_pump_angle_walks_the_command_spans(tau_w):
+    """PressureWitness._angle walks the schedule itself: bit for bit the speed loop stepped over
+    CommandSchedule.spans' pieces."""
+    rng = random.Random(3)
+    wit = PressureWitness(PlantConfig(tau_w=tau_w), P, 0.0002, count=1e-6, noise=2e-6,
+                          k_sigma=5.0, tolerance=0.5)
+    for k in range(12):
+        wit.commit(k * 0.5e-3 + rng.uniform(0.0, 0.2e-3), rng.uniform(-300.0, 300.0))
+    for _ in range(200):
+        t0 = rng.uniform(-1e-3, 6e-3)
+        t1 = t0 + rng.choice([0.0, rng.uniform(0.0, 3e-3)])
+        w0 = rng.uniform(-300.0, 300.0)
+        angle, w = 0.0, w0
+        for u, h in wit._commands.spans(t0, t1):
+            if tau_w > 0.0:
+                e = math.exp(-h / tau_w)
+                angle += u * h + (w - u) * tau_w * (1.0 - e)
+                w = u + (w - u) * e
+            else:
+                angle, w = angle + u * h, u
+        assert wit._angle(t0, t1, w0) == (angle, w)
 
 
 def test_no_verdict_where_the_valves_take_the_flow_or_the_frames_do_not_fit():
