@@ -261,23 +261,26 @@ class PressureWitness:
         if not chamber:
             frames.clear()          # the check or relief valves take the flow: no span across
             return None
-        c = self.plant
         if prev is None or chamber != self._chamber or y != self._y:   # the first frame of a span
+            # Only kept: while the reading moves, nearly every frame is a span's first and its
+            # last, so the span's constants wait for its second frame.
             frames.clear()
             self._chamber, self._y = chamber, y
+            frames.append(_new_tuple(Frame, (t, counter, pa, pb, wm, 0.0, 0.0)))
+            return None
+        c = self.plant
+        if len(frames) == 1:        # the span's second frame: its constants, its first point
             if chamber == "A":
                 area, volume, self._sign = c.SA, c.VA0 + c.SA * y, 1.0
             else:
                 area, volume, self._sign = c.SB, c.VB0 - c.SB * y, -1.0
             self._area, self._to_travel = area, volume / (c.beta * area)
             self._quantum = pressure_quantum(c, volume, area)
-            frames.append(_new_tuple(Frame, (t, counter, pa, pb, wm, 0.0, 0.0)))
-            z = -self._to_travel * (pa if chamber == "A" else pb)
+            z = -self._to_travel * (prev.pa if chamber == "A" else prev.pb)
             self._z_lo.clear()
             self._z_hi.clear()
             self._z_lo.append(z)
             self._z_hi.append(z)
-            return None
         h = t - prev.t
         leak = 0.5 * c.Cp * ((prev.pa - prev.pb) + (pa - pb)) * h
         angle, w_end = self._angle(prev.t, t, prev.wm)
