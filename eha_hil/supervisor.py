@@ -219,6 +219,14 @@ class ModelCheck:
         self.active = False
         # The largest force the hydraulics can oppose: relief pressure on the piston.
         self.force_limit = plant.P_relief * plant.SA
+        # The oil's level, both chambers' pressures together, is a mode the position cannot
+        # see: raised by dp with the unknown force lowered by (SA - SB)*dp, the model predicts
+        # the same positions (model_check, "Force bound"). The real plant's charge circuit
+        # holds its lower chamber at Pc; the model, without it, lets the level drift where the
+        # valves and the cavitation floor move the real oil, and its force with it. The force
+        # test reads the force at the charge level (held_force).
+        self._charge = plant.Pc if plant.fidelity == "realistic" else None
+        self._area_excess = plant.SA - plant.SB
         self._frozen, self._frozen_at = 0, math.nan
         self.peak_force = 0.0      # largest |unknown force| seen on a frozen reading
 
@@ -302,13 +310,14 @@ class ModelCheck:
                 self._frozen, self._frozen_at = 0, y
         if stat > 1.0:
             return self._classify()
-        force = abs(model._xs[5])
         # Frozen for a whole window: a healthy piston turning round sits within a count for a
         # few samples, with the model's force high where the plant is off the nominal one.
-        frozen = self._frozen >= self._window
-        if frozen and force > self.peak_force:
+        if self._frozen < self._window:
+            return None
+        force = self.held_force(model._xs)
+        if force > self.peak_force:
             self.peak_force = force
-        if frozen and force > self.force_limit:
+        if force > self.force_limit:
             # No load the relief valves hold pushes this hard: the reading is held while the
             # piston moves. (While the reading moves, the model's force is no test: in a fast
             # step the valves and the cavitation floor it does not know put it past the
@@ -318,6 +327,18 @@ class ModelCheck:
                                              f"{force:.0f} N on the model, beyond the "
                                              f"{self.force_limit:.0f} N of the relief valves")
         return None
+
+    def held_force(self, xs: tuple[float, ...]) -> float:
+        """|unknown force| of the estimate ``xs`` with its oil at the level the charge circuit
+        holds (the lower chamber at ``Pc``; the paper's plant has no charge circuit: as is).
+
+        Without it a held load reads as more force than it is: beta x0.5 and -1000 N (the
+        -45 rad/s that makes up chamber B's leakage at 19 MPa) left the model's chambers at
+        -27 and -8 MPa after a step, the level 28 MPa low and the force 1991 N, a false
+        OVERLOAD; at the charge level, 1260 N (the 1200 N off the nominal load, and friction)."""
+        if self._charge is None:
+            return abs(xs[5])
+        return abs(xs[5] - self._area_excess * (self._charge - min(xs[2], xs[3])))
 
     def horizon(self, n: int) -> tuple[float, np.ndarray | None, np.ndarray | None]:
         """(innovation bound, gain, predicted covariance) of a sample ``n`` periods after the

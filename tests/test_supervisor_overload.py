@@ -1,0 +1,92 @@
+"""The supervisor's force test reads the model's force at the charge level: a held load with the
+oil softened is no overload, a real overload and a jam still are."""
+
+import numpy as np
+import pytest
+
+from eha_hil.gateway import GatewayConfig, SafetyConfig
+from eha_hil.model_check import plant_matrices
+from eha_hil.runner import run_lockstep
+from eha_hil.supervisor import ModelCheck
+from sim_target.faults import parse_fault
+from sim_target.node import DriveConfig
+from sim_target.plant import PlantConfig
+
+TS = 1e-3
+SOFT_OIL = 0.9e9            # beta x0.5, the softest the design tolerates
+
+
+def _model_check(plant=None):
+    return ModelCheck(SafetyConfig(), plant or PlantConfig(), TS, 0.0002, 1e5 * TS, 1e-6)
+
+
+def _level(plant, dp):
+    """The oil's level raised by ``dp`` with the force that keeps the piston's balance."""
+    return np.array([0.0, 0.0, dp, dp, 0.0, -(plant.SA - plant.SB) * dp])
+
+
+def test_the_oil_level_is_a_mode_the_position_cannot_see():
+    """The root of the false OVERLOAD: the model's pressures can drift together, its unknown
+    force with them, without a trace in the positions it predicts."""
+    plant = PlantConfig()
+    a, _, _ = plant_matrices(plant)
+    v = _level(plant, 1e6)
+    assert np.max(np.abs(a @ v)) <= 1e-9 * np.max(np.abs(a)) * np.max(np.abs(v))
+    mc = _model_check(plant)
+    mc.start(0.01, 0.0)
+    for k in range(20):
+        mc.model.commit(k * TS, -45.0)
+    x = np.array(mc.model.estimate)
+    shifted = mc.model.copy()
+    shifted._xs = tuple(x + _level(plant, -28e6))
+    p0, p1 = mc.model.predict(0.02), shifted.predict(0.02)
+    assert p1[0] == pytest.approx(p0[0], abs=1e-12)
+    assert abs(p1[5] - p0[5]) == pytest.approx((plant.SA - plant.SB) * 28e6, rel=1e-9)
+    # ... and the force the test reads does not depend on it
+    assert mc.held_force(p1) == pytest.approx(mc.held_force(p0), rel=1e-9)
+
+
+def test_held_force_at_the_charge_level_against_numbers():
+    """The false OVERLOAD's state (beta x0.5, -1000 N, 1.30 s after the step): chambers at -26.9
+    and -7.8 MPa, force 1962 N; its lower chamber at Pc, 1261 N. The paper's plant, without a
+    charge circuit, as is."""
+    plant = PlantConfig()
+    mc = _model_check(plant)
+    xs = (0.01, 0.0, -26.92e6, -7.76e6, -45.0, 1962.0)
+    expected = 1962.0 - (plant.SA - plant.SB) * (plant.Pc + 26.92e6)
+    assert mc.held_force(xs) == pytest.approx(expected, rel=1e-12)
+    assert 1255.0 < expected < 1265.0 < mc.force_limit
+    assert _model_check(PlantConfig.preset("paper")).held_force(xs) == 1962.0
+    # the balance the realistic plant holds at rest (lower chamber at Pc) reads its own force
+    at_charge = (0.0, 0.0, plant.Pc, 19.7e6, 0.0, -850.0)
+    assert mc.held_force(at_charge) == 850.0
+
+
+def _run(load, duration, scenario="step", faults=()):
+    gw = GatewayConfig(scenario=scenario)
+    return run_lockstep(gw, PlantConfig.preset("realistic", beta=SOFT_OIL, FL=load),
+                        DriveConfig(), duration, faults=[parse_fault(f) for f in faults])
+
+
+def test_a_held_load_on_soft_oil_is_no_overload():
+    """Was OVERLOAD at 1.309 s: 1991 N of unknown force to hold the reading after the step,
+    the -45 rad/s that makes up chamber B's leakage under the load read as a force."""
+    r = _run(-1000.0, 1.4)
+    assert r.gateway.fault_events == [], r.summary()["fault_events"]
+    mc = r.gateway.supervisor.model_check
+    assert 1000.0 < mc.peak_force < mc.force_limit / 1.3
+
+
+@pytest.mark.parametrize("scenario, load, inject, within", [
+    ("sine", -1000.0, "load@3,newtons=5000", 0.010),
+    ("step", -1000.0, "block@4.05", 0.010),
+    ("step", 1000.0, "block@4.05", 0.010)],
+    ids=["overload", "jam-pulled", "jam-pushed"])
+def test_an_overload_and_a_jam_on_soft_loaded_oil_are_still_named(scenario, load, inject,
+                                                                  within):
+    s = _run(load, float(inject.split("@")[1].split(",")[0]) + 0.2, scenario, [inject]).summary()
+    (rep,) = s["injections"]
+    assert rep["detected_code"] == "OVERLOAD", s["fault_events"]
+    assert 0.0 <= rep["detected_after_s"] <= within
+    assert s["max_abs_command_after_fault_rad_s"] == 0.0
+
