@@ -84,7 +84,10 @@ class SafetyConfig:
     # rides the speed limit for about 40 ms; a stuck encoder does both for good.
     tracking_error_m: float = 0.005
     tracking_error_time_s: float = 0.2
-    max_speed_m_s: float = 0.5           # a sample implying a faster piston is implausible
+    # The piston's speed under the pump alone (Dp*w_max/SB = 0.466 m/s at 300 rad/s); the
+    # plausibility reach adds what the oil can release on top of it (oil_release_speed): a
+    # sample implying a faster piston is implausible.
+    max_speed_m_s: float = 0.5
     bus_error_cycles: int = 10           # consecutive failed sends (or receives) before BUS_ERROR
     auto_rearm: bool = False
     rearm_delay_s: float = 1.0
@@ -157,6 +160,19 @@ class SafetyConfig:
                               f"{self.drive_status_period_s:g} s: a drive silent for over a "
                               f"second is no longer watched")
         _require_range("safety.bulk_modulus_tolerance", self.bulk_modulus_tolerance, 0.0, 0.9)
+
+
+def oil_release_speed(safety: SafetyConfig, plant: PlantConfig) -> float:
+    """The speed [m/s] the oil can add to the pump's: the rod-side chamber, at its largest
+    within the soft limits and in the softest oil the design tolerates, an undamped spring on
+    the piston, letting go of its whole range, from the relief pressure to none. (Beta
+    x0.5 and +1000 N drove the piston at 0.52 m/s after the 20 mm step, chamber B letting go
+    of 17 MPa as the pump slowed: 0.52 mm in one period against the 0.55 mm of the pump's
+    0.5 m/s alone.)"""
+    stroke = max(abs(x) for x in safety.soft_limits_m)
+    volume = plant.VB0 + plant.SB * stroke
+    beta = (1.0 - safety.bulk_modulus_tolerance) * plant.beta
+    return plant.P_relief * math.sqrt(volume / (beta * plant.m))
 
 
 def _require_range(name: str, value: float, lo: float, hi: float) -> None:
@@ -430,7 +446,9 @@ class Supervisor:
         self._encoder_timeout = safety.encoder_timeout_periods
         self._bus_error_cycles = safety.bus_error_cycles
         self._soft_limits = safety.soft_limits_m
-        self._max_speed = safety.max_speed_m_s
+        # the fastest piston the plausibility check admits: the pump's speed and the oil's
+        self.reach_speed = self._max_speed = (safety.max_speed_m_s
+                                              + oil_release_speed(safety, plant))
         self._tracking_band, self._tracking_time = (safety.tracking_error_m,
                                                     safety.tracking_error_time_s)
         self._still_band = self.model_check.count * 1.001
@@ -477,7 +495,7 @@ class Supervisor:
                                f"{self.cfg.bad_frame_window_s:g} s")
 
     def plausible(self, y: float, t_sample: float, t: float) -> bool:
-        """A sample moved no faster than ``max_speed_m_s`` from the last one used.
+        """A sample moved no faster than :attr:`reach_speed` from the last one used.
 
         The reach grows with the time since the last used sample only over samples that never
         arrived: a sample that came and was rejected as implausible is evidence (it goes to the

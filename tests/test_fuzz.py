@@ -107,14 +107,14 @@ def test_corrupted_live_samples_that_pass_the_crc_move_the_position_by_a_bounded
         fresh = gw._fresh_sample(got, 3e-3, 0.0)
         if fresh is None or isinstance(fresh, Rejection):
             continue
-        reach = gw.cfg.safety.max_speed_m_s * 1e-3 + PLAUSIBLE_MARGIN_M
+        reach = gw.supervisor.reach_speed * 1e-3 + PLAUSIBLE_MARGIN_M
         if abs(fresh[0] - y0) > reach:
             continue                # the plausibility check of _receive rejects it
         used += 1
         worst = max(worst, abs(fresh[0] - (y0 + 1e-5)))
     assert 20 < passed_crc < 250          # about 1/256 of 20 000
     assert used <= passed_crc
-    assert worst <= 0.5 * 1e-3 + PLAUSIBLE_MARGIN_M + 1e-5
+    assert worst <= 0.85 * 1e-3 + PLAUSIBLE_MARGIN_M + 1e-5
 
 
 def _received(proto, k, y):

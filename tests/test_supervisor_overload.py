@@ -90,3 +90,36 @@ def test_an_overload_and_a_jam_on_soft_loaded_oil_are_still_named(scenario, load
     assert 0.0 <= rep["detected_after_s"] <= within
     assert s["max_abs_command_after_fault_rad_s"] == 0.0
 
+
+
+def test_the_plausibility_reach_against_numbers():
+    """The pump's 0.5 m/s and the oil's release: chamber B at its largest within the soft
+    limits (1.37e-5 m^3) in oil of 0.9 GPa letting go of 25 MPa on the 80 kg, 0.344 m/s."""
+    from eha_hil.supervisor import Supervisor, oil_release_speed
+    plant, safety = PlantConfig(), SafetyConfig()
+    release = oil_release_speed(safety, plant)
+    volume = plant.VB0 + plant.SB * 0.095
+    assert release == pytest.approx(25e6 * np.sqrt(volume / (0.9e9 * 80.0)), rel=1e-12)
+    assert 0.343 < release < 0.345
+    trips = []
+    sup = Supervisor(safety, plant, TS, 0.0002, 1e5 * TS, 300.0, 1e-6,
+                     lambda *a: trips.append(a))
+    assert sup.reach_speed == pytest.approx(0.5 + release, rel=1e-12)
+    # one period: 0.844 mm and the 50 um of noise and quantum admitted, beyond that rejected
+    assert sup.plausible(0.0, 0.000, 0.000) and sup.plausible(0.0, 0.001, 0.001)
+    assert sup.plausible(0.00089, 0.002, 0.002)
+    assert not sup.plausible(0.00089 + 0.00090, 0.003, 0.003)
+    assert trips == []
+
+
+def test_a_piston_driven_by_load_and_soft_oil_is_plausible():
+    """Beta x0.5 and +1000 N: the 20 mm step at 4 s drives the piston at 0.52 m/s, 0.52 mm in
+    a period where the pump's 0.5 m/s alone admitted 0.55 mm (margin 1.06)."""
+    r = _run(1000.0, 4.2)
+    assert r.gateway.fault_events == [], r.summary()["fault_events"]
+    rows = r.rows
+    taken = np.isfinite(rows["age"])
+    step = np.max(np.abs(np.diff(rows["y"][taken])))
+    assert 0.5e-3 < step                       # the fast case it is meant to be
+    assert (r.gateway.supervisor.reach_speed * TS + 50e-6) / step > 1.5
+    assert r.drive.record.arrays()["xv"].min() < -0.51
