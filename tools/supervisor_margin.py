@@ -4,11 +4,13 @@
 Lock-step runs of ``--duration`` seconds (60 by default) over both plant fidelities, sine and
 step, 1 kHz and 2 kHz, each under the variations of ``tools/robustness.py`` (bulk modulus
 x0.5..x1.5, load 0..1000 N, encoder noise, transport delay off the model), plus 1 % random
-encoder drops and the PID controller. Every run must end without a fault; the margin of each
-model-based check is its threshold over the largest healthy statistic of the run (innovation
-window test, the model's unknown force on a frozen reading, the pressure witness on a frozen
-reading, the controller's disturbance estimate). The table
-prints the smallest margin of each check per row.
+encoder drops and the PID controller, and the corners where two of them combine (bulk modulus
+x0.5 and x1.5 with a load of -1000 N and +1000 N: the oil softest or stiffest under the largest
+load either way). Every run must end without a fault; the margin of each model-based check is
+its threshold over the largest healthy statistic of the run (innovation window test, the
+model's unknown force on a frozen reading, the pressure witness on a frozen reading, the
+controller's disturbance estimate), and the plausibility reach's its reach over the largest
+step between two samples used. The table prints the smallest margin of each check per row.
 
     python tools/supervisor_margin.py                    # the full sweep, 2 processes
     python tools/supervisor_margin.py --duration 10 --json
@@ -27,18 +29,27 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from robustness import variations  # noqa: E402  (the same variations, one place)
 
+import numpy as np  # noqa: E402
+
 from eha_hil.gateway import GatewayConfig, SafetyConfig, TimingConfig  # noqa: E402
 from eha_hil.runner import run_lockstep  # noqa: E402
+from eha_hil.supervisor import PLAUSIBLE_MARGIN_M  # noqa: E402
 from sim_target.faults import parse_fault  # noqa: E402
 from sim_target.node import DriveConfig  # noqa: E402
 from sim_target.plant import PlantConfig  # noqa: E402
+
+
+# Two variations at once, each at the end of its range: the single-parameter sweep missed a
+# false OVERLOAD (beta x0.5, -1000 N) and a piston at 0.52 m/s (beta x0.5, +1000 N).
+COMBINED = [(f"beta x{s:g} {f:+g} N", {"beta": s * 1.8e9, "FL": f}, {})
+            for s in (0.5, 1.5) for f in (-1000.0, 1000.0)]
 
 
 def jobs(duration: float, fidelities=("paper", "realistic"), scenarios=("sine", "step")
          ) -> list[tuple]:
     out = []
     for rate in (1000.0, 2000.0):
-        cases = [(label, pk, lk, "eso", []) for label, pk, lk in variations(rate)]
+        cases = [(label, pk, lk, "eso", []) for label, pk, lk in variations(rate) + COMBINED]
         cases += [("drops 1 %", {}, {}, "eso", ["drop@0,p=0.01"]),
                   ("pid", {}, {}, "pid", [])]
         for fidelity in fidelities:
@@ -60,7 +71,23 @@ def run(job: tuple) -> dict:
                      faults=[parse_fault(f) for f in faults])
     return {"rate_hz": rate, "fidelity": fidelity, "scenario": scenario, "variation": label,
             "faults": [e.as_dict() for e in r.gateway.fault_events],
-            **r.gateway.supervisor.margins()}
+            **r.gateway.supervisor.margins(), "reach": reach_margin(r, 1.0 / rate)}
+
+
+def reach_margin(result, ts: float) -> float:
+    """The plausibility reach over the largest step between two consecutive samples used (the
+    rows' readings at the instants they were taken)."""
+    rows = result.rows
+    rejected_here = np.diff(rows["rejected"], prepend=rows["rejected"][:1]) > 0
+    used = np.isfinite(rows["age"]) & ~rejected_here
+    y, taken = rows["y"][used], (rows["t"] - rows["age"])[used]
+    dt = np.diff(taken)
+    new = dt > 1e-9
+    dy, dt = np.abs(np.diff(y))[new], dt[new]
+    if not dy.size or not np.any(dy > 0):
+        return math.inf
+    reach = result.gateway.supervisor.reach_speed * np.maximum(dt, ts) + PLAUSIBLE_MARGIN_M
+    return float(np.min(reach[dy > 0] / dy[dy > 0]))
 
 
 def main() -> int:
@@ -80,14 +107,14 @@ def main() -> int:
         json.dump(results, sys.stdout, indent=2, default=lambda x: None)
         sys.stdout.write("\n")
     else:
-        print(f"{'rate':>6} {'fidelity':<9} {'scenario':<6} {'variation':<12} "
-              f"{'innovation':>10} {'force':>7} {'pressure':>8} {'estimate':>8}  faults")
+        print(f"{'rate':>6} {'fidelity':<9} {'scenario':<6} {'variation':<18} "
+              f"{'innovation':>10} {'force':>7} {'pressure':>8} {'estimate':>8} {'reach':>6}  faults")
         for r in results:
             print(f"{r['rate_hz']:>6g} {r['fidelity']:<9} {r['scenario']:<6} "
-                  f"{r['variation']:<12} {_m(r['innovation']):>10} {_m(r['force']):>7} "
-                  f"{_m(r['pressure']):>8} {_m(r['estimate']):>8}  "
+                  f"{r['variation']:<18} {_m(r['innovation']):>10} {_m(r['force']):>7} "
+                  f"{_m(r['pressure']):>8} {_m(r['estimate']):>8} {_m(r['reach']):>6}  "
                   f"{', '.join(f['code'] for f in r['faults']) or '-'}")
-        for key in ("innovation", "force", "pressure", "estimate"):
+        for key in ("innovation", "force", "pressure", "estimate", "reach"):
             worst = min(results, key=lambda r: r[key])
             print(f"smallest {key} margin: {_m(worst[key])} ({worst['rate_hz']:g} Hz "
                   f"{worst['fidelity']} {worst['scenario']} {worst['variation']})")
