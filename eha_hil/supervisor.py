@@ -240,7 +240,8 @@ class ModelCheck:
         # the same positions (model_check, "Force bound"). The real plant's charge circuit
         # holds its lower chamber at Pc; the model, without it, lets the level drift where the
         # valves and the cavitation floor move the real oil, and its force with it. The force
-        # test reads the force at the charge level (held_force).
+        # test reads the least force of the levels between the model's and the charge level
+        # (held_force).
         self._charge = plant.Pc if plant.fidelity == "realistic" else None
         self._area_excess = plant.SA - plant.SB
         self._frozen, self._frozen_at = 0, math.nan
@@ -345,16 +346,24 @@ class ModelCheck:
         return None
 
     def held_force(self, xs: tuple[float, ...]) -> float:
-        """|unknown force| of the estimate ``xs`` with its oil at the level the charge circuit
-        holds (the lower chamber at ``Pc``; the paper's plant has no charge circuit: as is).
+        """The least |unknown force| of the estimate ``xs`` over the oil levels between its own
+        and the one the charge circuit holds (the lower chamber at ``Pc``).
 
-        Without it a held load reads as more force than it is: beta x0.5 and -1000 N (the
-        -45 rad/s that makes up chamber B's leakage at 19 MPa) left the model's chambers at
-        -27 and -8 MPa after a step, the level 28 MPa low and the force 1991 N, a false
-        OVERLOAD; at the charge level, 1260 N (the 1200 N off the nominal load, and friction)."""
+        The model's own level is the one a closed circuit keeps (the paper's plant, without a
+        charge circuit: its pressures go below zero, and the charge level read it 2339 N at
+        the sine's turning point with beta x1.5 and +1000 N); the charge level is the
+        realistic plant's, where the model's drifts in a step's valve and cavitation phases:
+        beta x0.5 and -1000 N (the -45 rad/s that makes up chamber B's leakage at 19 MPa) left
+        the model's chambers at -27 and -8 MPa, the level 28 MPa low and the force 1991 N, a
+        false OVERLOAD; at the charge level, 1260 N (the 1200 N off the nominal load, and
+        friction). No level between them is excluded, so the least force of them counts."""
+        own = xs[5]
         if self._charge is None:
-            return abs(xs[5])
-        return abs(xs[5] - self._area_excess * (self._charge - min(xs[2], xs[3])))
+            return abs(own)
+        at_charge = own - self._area_excess * (self._charge - min(xs[2], xs[3]))
+        if (own > 0.0) != (at_charge > 0.0):
+            return 0.0          # a level between them needs no force at all
+        return min(abs(own), abs(at_charge))
 
     def horizon(self, n: int) -> tuple[float, np.ndarray | None, np.ndarray | None]:
         """(innovation bound, gain, predicted covariance) of a sample ``n`` periods after the
