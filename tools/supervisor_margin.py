@@ -41,17 +41,22 @@ from sim_target.plant import PlantConfig  # noqa: E402
 
 # Two variations at once, each at the end of its range: the single-parameter sweep missed a
 # false OVERLOAD (beta x0.5, -1000 N) and a piston at 0.52 m/s (beta x0.5, +1000 N).
-COMBINED = [(f"beta x{s:g} {f:+g} N", {"beta": s * 1.8e9, "FL": f}, {})
-            for s in (0.5, 1.5) for f in (-1000.0, 1000.0)]
+# (and the load's other sign alone: a pulling load holds chamber B up, where a pushing one
+# holds A)
+COMBINED = [("load -1000 N", {"FL": -1000.0}, {})]
+COMBINED += [(f"beta x{s:g} {f:+g} N", {"beta": s * 1.8e9, "FL": f}, {})
+             for s in (0.5, 1.5) for f in (-1000.0, 1000.0)]
 
 
-def jobs(duration: float, fidelities=("paper", "realistic"), scenarios=("sine", "step")
-         ) -> list[tuple]:
+def jobs(duration: float, fidelities=("paper", "realistic"), scenarios=("sine", "step"),
+         only: list[str] | None = None) -> list[tuple]:
     out = []
     for rate in (1000.0, 2000.0):
         cases = [(label, pk, lk, "eso", []) for label, pk, lk in variations(rate) + COMBINED]
         cases += [("drops 1 %", {}, {}, "eso", ["drop@0,p=0.01"]),
                   ("pid", {}, {}, "pid", [])]
+        if only:
+            cases = [c for c in cases if c[0] in only]
         for fidelity in fidelities:
             for scenario in scenarios:
                 out += [(rate, fidelity, scenario, *case, duration) for case in cases]
@@ -97,10 +102,14 @@ def main() -> int:
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--fidelity", action="append", choices=("paper", "realistic"))
     ap.add_argument("--scenario", action="append", choices=("sine", "step"))
+    ap.add_argument("--variation", action="append", metavar="LABEL",
+                    help="only this variation (its label in the table; repeatable)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     todo = jobs(args.duration, args.fidelity or ("paper", "realistic"),
-                args.scenario or ("sine", "step"))
+                args.scenario or ("sine", "step"), args.variation)
+    if not todo:
+        ap.error(f"no variation called {', '.join(args.variation)}")
     with Pool(args.jobs) as pool:
         results = pool.map(run, todo, chunksize=1)
     if args.json:
