@@ -58,6 +58,19 @@ beyond it, with the reading within one count for ``window`` samples, the reading
 the reading moves the force is no test: in fast steps the valves and the cavitation floor the
 linear model does not know put it past the chambers' whole range.)
 
+The force is read at the oil's level the plant's charge circuit holds. Both chambers' pressures
+raised together by ``dp``, with ``F`` lowered by ``(SA - SB)*dp``, is a mode of the model at
+``z = 1`` that no position shows (the one the Riccati recursion above leaves alone): the model
+cannot know its level, and where the valves and the cavitation floor move the real oil (a fast
+step), its level drifts and ``F`` with it, 25 N per MPa. The real plant's lower chamber is
+joined to the charge accumulator and sits at ``Pc``; a plant without a charge circuit (the
+paper's) keeps its level as the model does. The test takes the lesser of the two readings,
+the charge level's against what its higher chamber holds at the relief pressure
+(:meth:`eha_hil.supervisor.ModelCheck.held_force`). With beta x0.5 and a
+-1000 N load the model's chambers were left 28 MPa low after a step (-26.9 and -7.8 MPa against
+the plant's 1.0 and 19.3), its force at 1962 N where 1261 N is the load off the nominal one and
+friction; the raw force passed 1986 N holding the reading at rest, a false ``OVERLOAD``.
+
 Gaps
 ----
 A sample ``n`` periods after the last correction (samples lost or not trusted, a host stall) is

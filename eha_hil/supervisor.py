@@ -244,6 +244,14 @@ class ModelCheck:
         # (held_force).
         self._charge = plant.Pc if plant.fidelity == "realistic" else None
         self._area_excess = plant.SA - plant.SB
+        # At the charge level the higher chamber alone holds the piston, up to the relief
+        # pressure: a force pushing out (B high) up to SB*P_relief - SA*Pc + FL, one pushing
+        # in (A high) up to SA*P_relief - SB*Pc - FL (1479 and 1731 N), as fractions of the
+        # force_limit the test compares with.
+        self._charge_scale = (self.force_limit / (plant.SB * plant.P_relief - plant.SA * plant.Pc
+                                                  + plant.FL),
+                              self.force_limit / (plant.SA * plant.P_relief - plant.SB * plant.Pc
+                                                  - plant.FL))
         self._frozen, self._frozen_at = 0, math.nan
         self.peak_force = 0.0      # largest |unknown force| seen on a frozen reading
 
@@ -346,8 +354,10 @@ class ModelCheck:
         return None
 
     def held_force(self, xs: tuple[float, ...]) -> float:
-        """The least |unknown force| of the estimate ``xs`` over the oil levels between its own
-        and the one the charge circuit holds (the lower chamber at ``Pc``).
+        """The force holding the estimate ``xs`` takes, on the scale of ``force_limit``: the
+        lesser of |unknown force| at the model's own oil level and at the one the charge
+        circuit holds (the lower chamber at ``Pc``), the latter scaled by what the higher
+        chamber alone holds at the relief pressure (``_charge_scale``).
 
         The model's own level is the one a closed circuit keeps (the paper's plant, without a
         charge circuit: its pressures go below zero, and the charge level read it 2339 N at
@@ -356,14 +366,16 @@ class ModelCheck:
         beta x0.5 and -1000 N (the -45 rad/s that makes up chamber B's leakage at 19 MPa) left
         the model's chambers at -27 and -8 MPa, the level 28 MPa low and the force 1991 N, a
         false OVERLOAD; at the charge level, 1260 N (the 1200 N off the nominal load, and
-        friction). No level between them is excluded, so the least force of them counts."""
+        friction) of the 1479 N chamber B holds. Neither level is excluded, so the lesser
+        counts; zero where a level between them balances the piston by itself."""
         own = xs[5]
         if self._charge is None:
             return abs(own)
         at_charge = own - self._area_excess * (self._charge - min(xs[2], xs[3]))
         if (own > 0.0) != (at_charge > 0.0):
             return 0.0          # a level between them needs no force at all
-        return min(abs(own), abs(at_charge))
+        scale = self._charge_scale[0] if at_charge > 0.0 else self._charge_scale[1]
+        return min(abs(own), abs(at_charge) * scale)
 
     def horizon(self, n: int) -> tuple[float, np.ndarray | None, np.ndarray | None]:
         """(innovation bound, gain, predicted covariance) of a sample ``n`` periods after the

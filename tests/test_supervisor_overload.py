@@ -52,18 +52,24 @@ def test_the_oil_level_is_a_mode_the_position_cannot_see():
 
 def test_held_force_against_numbers():
     """The false OVERLOAD's state (beta x0.5, -1000 N, 1.30 s after the step): chambers at -26.9
-    and -7.8 MPa, force 1962 N; its lower chamber at Pc, 1261 N. The least force of the levels
-    between the model's own and the charge level counts (the paper's plant keeps its own)."""
+    and -7.8 MPa, force 1962 N; its lower chamber at Pc, 1261 N of the 1479 N chamber B holds
+    at the relief pressure (1693 N of the 1986 N limit). The least of the levels between the
+    model's own and the charge level counts (the paper's plant keeps its own)."""
     plant = PlantConfig()
     mc = _model_check(plant)
-    area = plant.SA - plant.SB
+    area, limit = plant.SA - plant.SB, mc.force_limit
+    out = plant.SB * plant.P_relief - plant.SA * plant.Pc + plant.FL     # B high
+    into = plant.SA * plant.P_relief - plant.SB * plant.Pc - plant.FL    # A high
+    assert 1478.0 < out < 1479.0 and 1731.0 < into < 1732.0
     xs = (0.01, 0.0, -26.92e6, -7.76e6, -45.0, 1962.0)
-    expected = 1962.0 - area * (plant.Pc + 26.92e6)
-    assert mc.held_force(xs) == pytest.approx(expected, rel=1e-12)
-    assert 1255.0 < expected < 1265.0 < mc.force_limit
-    # the model's level above the charge level, then below it: the smaller force counts
+    at_charge = 1962.0 - area * (plant.Pc + 26.92e6)
+    assert 1255.0 < at_charge < 1265.0
+    assert mc.held_force(xs) == pytest.approx(at_charge * limit / out, rel=1e-12)
+    assert mc.held_force(xs) < limit
+    # the model's level above the charge level, then below it: the smaller counts
     high = (0.0, 0.0, 30e6, 10e6, 0.0, -1500.0)
-    assert mc.held_force(high) == pytest.approx(1500.0 - area * 9e6, rel=1e-12)
+    assert mc.held_force(high) == pytest.approx((1500.0 - area * 9e6) * limit / into,
+                                                rel=1e-12)
     low = (0.0, 0.0, 3e6, -10e6, 0.0, -1500.0)
     assert mc.held_force(low) == 1500.0
     # a level between them that balances the piston by itself: no force
@@ -83,7 +89,7 @@ def test_a_held_load_on_soft_oil_is_no_overload():
     r = _run(-1000.0, 1.4)
     assert r.gateway.fault_events == [], r.summary()["fault_events"]
     mc = r.gateway.supervisor.model_check
-    assert 1000.0 < mc.peak_force < mc.force_limit / 1.3
+    assert 1000.0 < mc.peak_force < mc.force_limit / 1.1
 
 
 @pytest.mark.parametrize("scenario, load, inject, within", [
