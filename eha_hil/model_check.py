@@ -58,8 +58,8 @@ beyond it, with the reading within one count for ``window`` samples, the reading
 the reading moves the force is no test: in fast steps the valves and the cavitation floor the
 linear model does not know put it past the chambers' whole range.)
 
-The force is read at the oil's level the plant's charge circuit holds. Both chambers' pressures
-raised together by ``dp``, with ``F`` lowered by ``(SA - SB)*dp``, is a mode of the model at
+The force is read at two oil levels, the model's own and the charge level. Both chambers'
+pressures raised together by ``dp``, with ``F`` lowered by ``(SA - SB)*dp``, is a mode of the model at
 ``z = 1`` that no position shows (the one the Riccati recursion above leaves alone): the model
 cannot know its level, and where the valves and the cavitation floor move the real oil (a fast
 step), its level drifts and ``F`` with it, 25 N per MPa. The real plant's lower chamber is

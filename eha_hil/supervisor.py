@@ -240,7 +240,7 @@ class ModelCheck:
         # the same positions (model_check, "Force bound"). The real plant's charge circuit
         # holds its lower chamber at Pc; the model, without it, lets the level drift where the
         # valves and the cavitation floor move the real oil, and its force with it. The force
-        # test reads the least force of the levels between the model's and the charge level
+        # test takes the lesser of the model's own level's reading and the charge level's
         # (held_force).
         self._charge = plant.Pc if plant.fidelity == "realistic" else None
         self._area_excess = plant.SA - plant.SB
@@ -253,7 +253,7 @@ class ModelCheck:
                               self.force_limit / (plant.SA * plant.P_relief - plant.SB * plant.Pc
                                                   - plant.FL))
         self._frozen, self._frozen_at = 0, math.nan
-        self.peak_force = 0.0      # largest |unknown force| seen on a frozen reading
+        self.peak_force = 0.0      # largest held_force seen on a frozen reading
 
     def start(self, y: float, t_sample: float) -> None:
         self.model.reset(y, t_sample)

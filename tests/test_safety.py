@@ -73,9 +73,9 @@ MATRIX = [
     ("jump@1.5,mm=0.3", FaultCode.ENCODER_IMPLAUSIBLE, 3 * TS),
     ("stuck@1.5", FaultCode.ENCODER_STUCK, 0.015),
     ("load@1.5,newtons=5000", FaultCode.OVERLOAD, 0.01),
-    # a jam: the encoder is right. 24 ms since the force test reads the least force of the
-    # model's oil level and the charge level (20 ms on the model's own level alone); the true
-    # travel stays 1 um (TRAVEL)
+    # a jam: the encoder is right. 24 ms since the force test takes the lesser of the model's
+    # own oil level's reading and the charge level's (20 ms on its own level alone); the
+    # piston held all along (TRAVEL: 1 um)
     ("block@1.5", FaultCode.OVERLOAD, 0.025),
     ("drive-fault@1.5", FaultCode.DRIVE_FAULT, 0.025),
     (nan_in_observer, FaultCode.CONTROLLER_NONFINITE, TS),

@@ -117,7 +117,8 @@ def main() -> int:
         sys.stdout.write("\n")
     else:
         print(f"{'rate':>6} {'fidelity':<9} {'scenario':<6} {'variation':<18} "
-              f"{'innovation':>10} {'force':>7} {'pressure':>8} {'estimate':>8} {'reach':>6}  faults")
+              f"{'innovation':>10} {'force':>7} {'pressure':>8} {'estimate':>8} {'reach':>6}"
+              "  faults")
         for r in results:
             print(f"{r['rate_hz']:>6g} {r['fidelity']:<9} {r['scenario']:<6} "
                   f"{r['variation']:<18} {_m(r['innovation']):>10} {_m(r['force']):>7} "
