@@ -84,7 +84,10 @@ class SafetyConfig:
     # rides the speed limit for about 40 ms; a stuck encoder does both for good.
     tracking_error_m: float = 0.005
     tracking_error_time_s: float = 0.2
-    max_speed_m_s: float = 0.5           # a sample implying a faster piston is implausible
+    # The piston's speed under the pump alone (Dp*w_max/SB = 0.466 m/s at 300 rad/s); the
+    # plausibility reach adds what the oil can release on top of it (oil_release_speed): a
+    # sample implying a faster piston is implausible.
+    max_speed_m_s: float = 0.5
     bus_error_cycles: int = 10           # consecutive failed sends (or receives) before BUS_ERROR
     auto_rearm: bool = False
     rearm_delay_s: float = 1.0
@@ -165,6 +168,19 @@ class SafetyConfig:
                               f"must be an integer in 1..64, got {self.witness_span_periods!r}")
 
 
+def oil_release_speed(safety: SafetyConfig, plant: PlantConfig) -> float:
+    """The speed [m/s] the oil can add to the pump's: the rod-side chamber, at its largest
+    within the soft limits and in the softest oil the design tolerates, an undamped spring on
+    the piston, letting go of its whole range, from the relief pressure to none. (Beta
+    x0.5 and +1000 N drove the piston at 0.52 m/s after the 20 mm step, chamber B letting go
+    of 17 MPa as the pump slowed: 0.52 mm in one period against the 0.55 mm of the pump's
+    0.5 m/s alone.)"""
+    stroke = max(abs(x) for x in safety.soft_limits_m)
+    volume = plant.VB0 + plant.SB * stroke
+    beta = (1.0 - safety.bulk_modulus_tolerance) * plant.beta
+    return plant.P_relief * math.sqrt(volume / (beta * plant.m))
+
+
 def _require_range(name: str, value: float, lo: float, hi: float) -> None:
     if not (isinstance(value, int | float) and lo <= value <= hi):
         raise ConfigError(name, f"must lie in [{lo:g}, {hi:g}], got {value!r}")
@@ -225,8 +241,25 @@ class ModelCheck:
         self.active = False
         # The largest force the hydraulics can oppose: relief pressure on the piston.
         self.force_limit = plant.P_relief * plant.SA
+        # The oil's level, both chambers' pressures together, is a mode the position cannot
+        # see: raised by dp with the unknown force lowered by (SA - SB)*dp, the model predicts
+        # the same positions (model_check, "Force bound"). The real plant's charge circuit
+        # holds its lower chamber at Pc; the model, without it, lets the level drift where the
+        # valves and the cavitation floor move the real oil, and its force with it. The force
+        # test takes the lesser of the model's own level's reading and the charge level's
+        # (held_force).
+        self._charge = plant.Pc if plant.fidelity == "realistic" else None
+        self._area_excess = plant.SA - plant.SB
+        # At the charge level the higher chamber alone holds the piston, up to the relief
+        # pressure: a force pushing out (B high) up to SB*P_relief - SA*Pc + FL, one pushing
+        # in (A high) up to SA*P_relief - SB*Pc - FL (1479 and 1731 N), as fractions of the
+        # force_limit the test compares with.
+        self._charge_scale = (self.force_limit / (plant.SB * plant.P_relief - plant.SA * plant.Pc
+                                                  + plant.FL),
+                              self.force_limit / (plant.SA * plant.P_relief - plant.SB * plant.Pc
+                                                  - plant.FL))
         self._frozen, self._frozen_at = 0, math.nan
-        self.peak_force = 0.0      # largest |unknown force| seen on a frozen reading
+        self.peak_force = 0.0      # largest held_force seen on a frozen reading
 
     def start(self, y: float, t_sample: float) -> None:
         self.model.reset(y, t_sample)
@@ -308,13 +341,14 @@ class ModelCheck:
                 self._frozen, self._frozen_at = 0, y
         if stat > 1.0:
             return self._classify()
-        force = abs(model._xs[5])
         # Frozen for a whole window: a healthy piston turning round sits within a count for a
         # few samples, with the model's force high where the plant is off the nominal one.
-        frozen = self._frozen >= self._window
-        if frozen and force > self.peak_force:
+        if self._frozen < self._window:
+            return None
+        force = self.held_force(model._xs)
+        if force > self.peak_force:
             self.peak_force = force
-        if frozen and force > self.force_limit:
+        if force > self.force_limit:
             # No load the relief valves hold pushes this hard: the reading is held while the
             # piston moves. (While the reading moves, the model's force is no test: in a fast
             # step the valves and the cavitation floor it does not know put it past the
@@ -324,6 +358,30 @@ class ModelCheck:
                                              f"{force:.0f} N on the model, beyond the "
                                              f"{self.force_limit:.0f} N of the relief valves")
         return None
+
+    def held_force(self, xs: tuple[float, ...]) -> float:
+        """The force holding the estimate ``xs`` takes, on the scale of ``force_limit``: the
+        lesser of |unknown force| at the model's own oil level and at the one the charge
+        circuit holds (the lower chamber at ``Pc``), the latter scaled by what the higher
+        chamber alone holds at the relief pressure (``_charge_scale``).
+
+        The model's own level is the one a closed circuit keeps (the paper's plant, without a
+        charge circuit: its pressures go below zero, and the charge level read it 2339 N at
+        the sine's turning point with beta x1.5 and +1000 N); the charge level is the
+        realistic plant's, where the model's drifts in a step's valve and cavitation phases:
+        beta x0.5 and -1000 N (the -45 rad/s that makes up chamber B's leakage at 19 MPa) left
+        the model's chambers at -27 and -8 MPa, the level 28 MPa low and the force 1991 N, a
+        false OVERLOAD; at the charge level, 1260 N (the 1200 N off the nominal load, and
+        friction) of the 1479 N chamber B holds. Neither level is excluded, so the lesser
+        counts; zero where a level between them balances the piston by itself."""
+        own = xs[5]
+        if self._charge is None:
+            return abs(own)
+        at_charge = own - self._area_excess * (self._charge - min(xs[2], xs[3]))
+        if (own > 0.0) != (at_charge > 0.0):
+            return 0.0          # a level between them needs no force at all
+        scale = self._charge_scale[0] if at_charge > 0.0 else self._charge_scale[1]
+        return min(abs(own), abs(at_charge) * scale)
 
     def horizon(self, n: int) -> tuple[float, np.ndarray | None, np.ndarray | None]:
         """(innovation bound, gain, predicted covariance) of a sample ``n`` periods after the
@@ -416,7 +474,9 @@ class Supervisor:
         self._encoder_timeout = safety.encoder_timeout_periods
         self._bus_error_cycles = safety.bus_error_cycles
         self._soft_limits = safety.soft_limits_m
-        self._max_speed = safety.max_speed_m_s
+        # the fastest piston the plausibility check admits: the pump's speed and the oil's
+        self.reach_speed = self._max_speed = (safety.max_speed_m_s
+                                              + oil_release_speed(safety, plant))
         self._tracking_band, self._tracking_time = (safety.tracking_error_m,
                                                     safety.tracking_error_time_s)
         self._still_band = self.model_check.count * 1.001
@@ -463,7 +523,7 @@ class Supervisor:
                                f"{self.cfg.bad_frame_window_s:g} s")
 
     def plausible(self, y: float, t_sample: float, t: float) -> bool:
-        """A sample moved no faster than ``max_speed_m_s`` from the last one used.
+        """A sample moved no faster than :attr:`reach_speed` from the last one used.
 
         The reach grows with the time since the last used sample only over samples that never
         arrived: a sample that came and was rejected as implausible is evidence (it goes to the
