@@ -339,7 +339,9 @@ def test_signal_mid_run_stops_safely_and_closes_the_log(tmp_path, sig):
     proc = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "demo", "--duration", "60",
                              "--log", str(log), "--json"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    time.sleep(2.5)                  # armed and running (real time)
+    # armed and running (real time): over a thousand frames logged, whatever the start-up took
+    # on this host (about 3 s on a slow one: imports, the stability check, the drive's process)
+    _wait_for_bytes(log, 75_000, timeout=20.0)
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
@@ -389,14 +391,18 @@ def test_sigterm_to_the_service_leaves_a_complete_log(remote_server, tmp_path):
 def test_killed_gateway_is_caught_by_the_drive_watchdog(remote_server, tmp_path):
     cfg = tmp_path / "gw.toml"     # the loopback transport's jitter (see test_can_loop)
     cfg.write_text("[safety]\nencoder_timeout_periods = 20\n")
+    log = tmp_path / "frames.log"
     drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface",
-                              "remote", "--channel", remote_server, "--duration", "5"],
+                              "remote", "--channel", remote_server, "--duration", "10"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     gw = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "run", "--config", str(cfg),
                            "--interface", "remote", "--channel", remote_server, "--duration",
-                           "30"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                           "30", "--log", str(log)], stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
     try:
-        time.sleep(3.0)
+        # the gateway commanding the drive (frames logged both ways), however long the two
+        # start-ups took on this host; then killed with no chance to send a last frame
+        _wait_for_bytes(log, 50_000, timeout=8.0)
         gw.send_signal(signal.SIGKILL)
         gw.wait(5)
         out, _ = drive.communicate(timeout=30)
