@@ -316,30 +316,10 @@ class PressureWitness:
 
     def _angle(self, t0: float, t1: float, w0: float) -> tuple[float, float]:
         """(pump angle, speed at ``t1``) over ``t0 .. t1`` from speed ``w0`` under the commands
-        sent, through the nominal speed loop (first order, ``tau_w``; none: a speed source).
-
-        The pieces are :meth:`CommandSchedule.spans`' (its walk written out here, without the
-        list and the call per piece: once per status frame of a frozen reading)."""
+        sent, through the nominal speed loop (first order, ``tau_w``; none: a speed source)."""
         tau = self.plant.tau_w
         angle, w = 0.0, w0
-        commands = self._commands
-        u, t = commands.before, t0
-        for t_act, u_next in commands.pending:
-            if t_act <= t:
-                u = u_next
-                continue
-            if t_act >= t1:
-                break
-            h = t_act - t
-            if tau > 0.0:
-                e = math.exp(-h / tau)
-                angle += u * h + (w - u) * tau * (1.0 - e)
-                w = u + (w - u) * e
-            else:
-                angle, w = angle + u * h, u
-            t, u = t_act, u_next
-        if t1 > t:
-            h = t1 - t
+        for u, h in self._commands.spans(t0, t1):
             if tau > 0.0:
                 e = math.exp(-h / tau)
                 angle += u * h + (w - u) * tau * (1.0 - e)

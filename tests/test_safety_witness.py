@@ -1,7 +1,6 @@
 """The pressure witness (eha_hil.pressure_witness): its bound against numbers, its verdicts on
 frames whose physics is known, and the gateway's use of it (lock-step)."""
 
-import math
 import random
 
 import can
@@ -199,30 +198,6 @@ def test_the_fit_is_the_least_over_the_oils_admitted():
         if fit > 0.0:
             # (the grid's step times the steepest line: 1e-4 x 0.43 mm)
             assert least - 5e-8 <= fit <= least + 1e-12
-
-
-@pytest.mark.parametrize("tau_w", [1e-3, 0.0])
-def test_the_pump_angle_walks_the_command_spans(tau_w):
-    """PressureWitness._angle walks the schedule itself: bit for bit the speed loop stepped over
-    CommandSchedule.spans' pieces."""
-    rng = random.Random(3)
-    wit = PressureWitness(PlantConfig(tau_w=tau_w), P, 0.0002, count=1e-6, noise=2e-6,
-                          k_sigma=5.0, tolerance=0.5)
-    for k in range(12):
-        wit.commit(k * 0.5e-3 + rng.uniform(0.0, 0.2e-3), rng.uniform(-300.0, 300.0))
-    for _ in range(200):
-        t0 = rng.uniform(-1e-3, 6e-3)
-        t1 = t0 + rng.choice([0.0, rng.uniform(0.0, 3e-3)])
-        w0 = rng.uniform(-300.0, 300.0)
-        angle, w = 0.0, w0
-        for u, h in wit._commands.spans(t0, t1):
-            if tau_w > 0.0:
-                e = math.exp(-h / tau_w)
-                angle += u * h + (w - u) * tau_w * (1.0 - e)
-                w = u + (w - u) * e
-            else:
-                angle, w = angle + u * h, u
-        assert wit._angle(t0, t1, w0) == (angle, w)
 
 
 def test_no_verdict_where_the_valves_take_the_flow_or_the_frames_do_not_fit():
