@@ -84,6 +84,19 @@ INNOVATION_DEADBAND = 0.5e-6  # m
 IN_POSITION_K1 = 5.0
 IN_POSITION_K3 = 480.0
 IN_POSITION_K2 = {1000.0: 80.0, 2000.0: 480.0}
+# The window's error band of the default rate presets (seventh round, docs/control-quality.md):
+# within 3 um of the target the position error counts with a fifth of itself (k1 5 -> 1/s).
+# Why: without load the chambers stand near the charge pressure (B at 1.46 MPa, A on the charge
+# circuit) and a creep towards +x lowers B's pressure into the range where its check valve
+# opens faster than the pressure falls (plant-spec's smoothed change-over: a negative
+# conductance, an unstable pressure mode of 150-1500/s within 0.1-0.35 MPa of the charge
+# pressure). The full window's k1 asks 15 um/s (7.5 N through the stick band's damping) for a
+# 3 um error, which takes B there: its pressure collapses onto the charge pressure, 25 N of
+# area-ratio force is left and the loop hunts (213 um peak to peak). A fifth of it asks 3 um/s
+# and keeps B above that range. The cost: the loaded hold's start slip comes back more
+# slowly (hold pp 0.33 -> 3.05 um at 1 kHz).
+IN_POSITION_ERROR_BAND = 3e-6    # m
+IN_POSITION_ERROR_SLOPE = 0.2
 
 # The ``-plus`` presets (issue 12) add the options beyond the paper's structure: friction
 # feedforward with plant-spec.md's model, the disturbance-rate state while the reference moves,
@@ -198,6 +211,10 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
                                       deadband_slope_moving=MOVING_DEADBAND_SLOPE,
                                       cruise=MOVING_CRUISE,
                                       deadband_slope_rest=REST_DEADBAND_SLOPE)
+            if eso.in_position is not None:
+                eso = dataclasses.replace(eso, in_position=dataclasses.replace(
+                    eso.in_position, error_band=IN_POSITION_ERROR_BAND,
+                    error_slope=IN_POSITION_ERROR_SLOPE))
         return GainPreset(name, eso, PAPER.pid, rate_hz,
                           f"designed for {rate_hz:g} Hz by the rate design rule")
     if variant == "basic":
