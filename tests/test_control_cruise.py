@@ -158,10 +158,13 @@ def test_cruise_is_in_both_rate_presets_with_the_same_schedule(rate):
 def test_soft_band_at_rest_ends_the_start_transient_of_the_hold():
     # the realistic plant's start (chamber B from 2 MPa to the 1 MPa charge pressure) is what
     # the hold's figure is made of: started at the charge pressure there is nothing to hold
-    hard = _summary(_variant("hard-band-at-rest", deadband_slope_rest=0.0),
+    # (the window's damping at the rule's cap: the sixth round's figures; the seventh round's
+    # cap in tests/test_control_noload.py)
+    ip = dataclasses.replace(PRESETS["1khz"].eso.in_position, kd_max=None)
+    hard = _summary(_variant("hard-band-at-rest", deadband_slope_rest=0.0, in_position=ip),
                     scenario="hold", duration=4.0)
-    now = simulate(SimulationConfig(scenario="hold", duration=4.0, gains="1khz")).summary()
-    settled = simulate(SimulationConfig(scenario="hold", duration=4.0, gains="1khz",
-                                        plant=PlantConfig.preset("realistic", PB0=1.0e6)))
+    now = _summary(_variant("rule-kd-cap", in_position=ip), scenario="hold", duration=4.0)
+    settled = _summary(_variant("rule-kd-cap", in_position=ip), scenario="hold", duration=4.0,
+                       plant=PlantConfig.preset("realistic", PB0=1.0e6))
     assert hard["position_pp_m"] > 2e-6 > 1e-6 > now["position_pp_m"]
-    assert settled.summary()["position_pp_m"] < 0.1e-6
+    assert settled["position_pp_m"] < 0.1e-6

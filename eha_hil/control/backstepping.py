@@ -141,11 +141,15 @@ class InPositionGains:
     error_band: float = 0.0     # [m] |e1| within which the position error counts with
                                 # ``error_slope`` (0: off; see the module doc)
     error_slope: float = 1.0    # the share of e1 within the band (beyond it: the rest, 1)
+    kd_max: float | None = None  # [1/s] cap on the damping gain within the window (None: the
+                                 # one that keeps k3 + kd where the rule put it)
 
     def __post_init__(self) -> None:
         for name in ("window", "speed_window", "k1", "k2", "k3"):
             require_positive(f"in_position.{name}", getattr(self, name))
         require_non_negative("in_position.error_band", self.error_band)
+        if self.kd_max is not None:
+            require_non_negative("in_position.kd_max", self.kd_max)
         if not 0.0 < self.error_slope <= 1.0:
             raise ConfigError("in_position.error_slope",
                               f"must be within (0, 1], got {self.error_slope!r}")
@@ -328,6 +332,8 @@ class ESOBacksteppingController(PositionController):
         # within the window k3 + kd stays within what the rule allowed the moving gains
         self._kd_max_in_position = (max(0.0, gains.k3 + gains.kd_max - ip.k3)
                                     if ip is not None else gains.kd_max)
+        if ip is not None and ip.kd_max is not None:
+            self._kd_max_in_position = min(self._kd_max_in_position, ip.kd_max)
         self._cruise = gains.cruise   # its share in the observer's gain: observer.blend
         self._forced_blend: float | None = None
         if gains.cruise is not None:
@@ -541,6 +547,7 @@ class ESOBacksteppingController(PositionController):
         ip = self.gains.in_position
         if ip is not None:
             lo, hi = self.kd_range(2.0 * ip.window, 1000.0, False)
+            lo = min(lo, self._kd_max_in_position)   # a cap below the range: kd is the cap
             # beyond the error band and within it (its slope: a slower position loop)
             slopes = (1.0, ip.error_slope) if ip.error_band else (1.0,)
             points += [(f"kd={kd:.4g}, in position"

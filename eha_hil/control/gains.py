@@ -84,19 +84,14 @@ INNOVATION_DEADBAND = 0.5e-6  # m
 IN_POSITION_K1 = 5.0
 IN_POSITION_K3 = 480.0
 IN_POSITION_K2 = {1000.0: 80.0, 2000.0: 480.0}
-# The window's error band of the default rate presets (seventh round, docs/control-quality.md):
-# within 3 um of the target the position error counts with a fifth of itself (k1 5 -> 1/s).
-# Why: without load the chambers stand near the charge pressure (B at 1.46 MPa, A on the charge
-# circuit) and a creep towards +x lowers B's pressure into the range where its check valve
-# opens faster than the pressure falls (plant-spec's smoothed change-over: a negative
-# conductance, an unstable pressure mode of 150-1500/s within 0.1-0.35 MPa of the charge
-# pressure). The full window's k1 asks 15 um/s (7.5 N through the stick band's damping) for a
-# 3 um error, which takes B there: its pressure collapses onto the charge pressure, 25 N of
-# area-ratio force is left and the loop hunts (213 um peak to peak). A fifth of it asks 3 um/s
-# and keeps B above that range. The cost: the loaded hold's start slip comes back more
-# slowly (hold pp 0.33 -> 3.05 um at 1 kHz).
-IN_POSITION_ERROR_BAND = 3e-6    # m
-IN_POSITION_ERROR_SLOPE = 0.2
+# Seventh round (docs/control-quality.md): within the window the rate presets (and -plus) cap the
+# damping gain at 20/s (the rule's cap there: 170/s at 1 kHz, 600/s at 2 kHz). Why: at rest the
+# estimate d is mostly the encoder's noise passed through the observer, and kd2*|d| turned it
+# into a gain of up to the cap on e3: with 2 um of noise the hold was 41 um peak to peak at
+# 1 kHz (20 at 2 kHz); with the cap 2.1 (10.6). Without noise the window's loop then takes the
+# start's offset (+1.5 um) to -0.5 um between 1 and 2 s, which is what the hold's peak to peak
+# now measures (0.33 -> 2.06 um at 1 kHz, 0.25 -> 0.60 at 2 kHz); steps unchanged.
+IN_POSITION_KD_MAX = 20.0        # 1/s
 
 # The ``-plus`` presets (issue 12) add the options beyond the paper's structure: friction
 # feedforward with plant-spec.md's model, the disturbance-rate state while the reference moves,
@@ -201,7 +196,8 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
         eso = dataclasses.replace(eso, kd1=RATE_DAMPING_KD1, kd2=kd_max / RATE_DAMPING_D_AT_CAP)
         if rate_hz in IN_POSITION_K2:
             eso = dataclasses.replace(eso, in_position=InPositionGains(
-                IN_POSITION_K1, IN_POSITION_K2[rate_hz], IN_POSITION_K3))
+                IN_POSITION_K1, IN_POSITION_K2[rate_hz], IN_POSITION_K3,
+                kd_max=IN_POSITION_KD_MAX))
     if variant == "":
         if rate_hz in MOVING_D_AT_CAP:
             eso = dataclasses.replace(eso, k_moving=MOVING_K,
@@ -211,10 +207,6 @@ def design_for_rate(rate_hz: float, variant: str = "") -> GainPreset:
                                       deadband_slope_moving=MOVING_DEADBAND_SLOPE,
                                       cruise=MOVING_CRUISE,
                                       deadband_slope_rest=REST_DEADBAND_SLOPE)
-            if eso.in_position is not None:
-                eso = dataclasses.replace(eso, in_position=dataclasses.replace(
-                    eso.in_position, error_band=IN_POSITION_ERROR_BAND,
-                    error_slope=IN_POSITION_ERROR_SLOPE))
         return GainPreset(name, eso, PAPER.pid, rate_hz,
                           f"designed for {rate_hz:g} Hz by the rate design rule")
     if variant == "basic":
