@@ -105,6 +105,14 @@ In-position window (option ``in_position``, :class:`InPositionGains`, on in the 
     through the target is not being in position); leaving needs twice the window
     (hysteresis: no switching on the quantum), and any reference motion leaves at once. The
     stability check probes the window's gains as a mode of their own.
+    Within the window the damping gain has its own cap (``kd_max``, 20/s in the rate presets
+    since the seventh round): at rest the estimate d is mostly encoder noise through the
+    observer, and the d part of kd made a gain of it (hold with 2 um of noise 41 -> 2.1 um).
+    The error band (``error_band``, ``error_slope``; off in the presets) takes a share of e1
+    near the target, continuous at the band's edge, its slope in x2d's derivatives; the check
+    probes the window at both slopes. Why it is off: it keeps the unloaded realistic plant from
+    collapsing chamber B onto the charge pressure from plant-spec's start only, not from every
+    start (docs/control-quality.md, seventh round).
 """
 
 from __future__ import annotations
