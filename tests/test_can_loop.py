@@ -144,8 +144,9 @@ def test_realtime_threads_on_the_virtual_bus():
 
 
 def _over_python_can_remote(remote_server, cfg):
+    # the drive outlives the gateway's start-up (2-3 s on a slow host) and its 3 s run
     drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface", "remote",
-                              "--channel", remote_server, "--duration", "4.5", "--watchdog", "0.5"],
+                              "--channel", remote_server, "--duration", "8", "--watchdog", "0.5"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         gw = subprocess.run([sys.executable, "-m", "eha_hil.cli", "run", "--config", str(cfg),
