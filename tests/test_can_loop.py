@@ -1,9 +1,11 @@
 """The gateway and the simulated drive over the bus: lock-step, real time, two processes."""
 
 import json
+import signal
 import subprocess
 import sys
 import threading
+import time
 
 import can
 import numpy as np
@@ -143,17 +145,34 @@ def test_realtime_threads_on_the_virtual_bus():
     assert 0 < np.median(ages) < 2e-3        # real ages, from the drive's stamps
 
 
+def _wait_for_a_steady_drive(remote_server, timeout=20.0):
+    """Until the drive's frames flow: python-can-remote delivers the first tens of milliseconds
+    of a new sender in a burst, each frame stamped when forwarded, so samples that waited
+    beyond half their stamp's wrap there pass for fresh ones and the genuine ones after them
+    fail as replays (a transport's start-up, not the gateway's; on CAN frames never wait so)."""
+    sniffer = can.Bus(interface="remote", channel=remote_server)
+    try:
+        t0 = time.monotonic()
+        while sniffer.recv(0.5) is None:
+            assert time.monotonic() - t0 < timeout, "the drive never sent a frame"
+        time.sleep(1.0)                      # its start-up burst through
+    finally:
+        sniffer.shutdown()
+
+
 def _over_python_can_remote(remote_server, cfg):
     # the drive outlives the gateway's start-up (2-3 s on a slow host) and its 3 s run
     drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface", "remote",
                               "--channel", remote_server, "--duration", "8", "--watchdog", "0.5"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
+        _wait_for_a_steady_drive(remote_server)
         gw = subprocess.run([sys.executable, "-m", "eha_hil.cli", "run", "--config", str(cfg),
                              "--duration", "3", "--json"], capture_output=True, text=True,
                             timeout=60)
         assert gw.returncode == 0, gw.stderr
         s = json.loads(gw.stdout)
+        drive.send_signal(signal.SIGTERM)    # its run's end: the gateway's is over
         d_out, _ = drive.communicate(timeout=30)
     finally:
         if drive.poll() is None:

@@ -405,6 +405,8 @@ def test_killed_gateway_is_caught_by_the_drive_watchdog(remote_server, tmp_path)
         _wait_for_bytes(log, 50_000, timeout=8.0)
         gw.send_signal(signal.SIGKILL)
         gw.wait(5)
+        time.sleep(0.5)              # ten times the drive's 50 ms command watchdog
+        drive.send_signal(signal.SIGTERM)
         out, _ = drive.communicate(timeout=30)
     finally:
         for p in (gw, drive):

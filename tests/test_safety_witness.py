@@ -4,6 +4,7 @@ frames whose physics is known, and the gateway's use of it (lock-step)."""
 import random
 
 import can
+import numpy as np
 import pytest
 
 from eha_hil.config import ConfigError
@@ -186,14 +187,14 @@ def test_the_fit_is_the_least_over_the_oils_admitted():
     """Against the fit taken on a fine grid of the oil's stiffness: exact above 0 (corners at
     the frames' crossings), at or below 0 exactly where the grid's least is."""
     rng = random.Random(7)
-    grid = [0.5 + k / 10000 for k in range(10001)]
+    grid = 0.5 + np.arange(10001) / 10000
     for _ in range(300):
         n = rng.randint(2, 5)
         disp = [rng.uniform(-200e-6, 200e-6) for _ in range(n)]
         comp = [rng.uniform(-150e-6, 150e-6) for _ in range(n)]
         fit = _fit(disp, comp)
-        least = min(max(s * a - b for a, b in zip(disp, comp))
-                    - min(s * a - b for a, b in zip(disp, comp)) - s * 23e-6 for s in grid)
+        lines = grid[:, None] * np.array(disp) - np.array(comp)    # s*D_k - C_k, per s
+        least = float(np.min(lines.max(axis=1) - lines.min(axis=1) - grid * 23e-6))
         assert (fit <= 0.0) == (least <= 0.0)
         if fit > 0.0:
             # (the grid's step times the steepest line: 1e-4 x 0.43 mm)

@@ -54,6 +54,7 @@ def test_refuses_paper_gains_at_1khz_and_names_a_preset_that_works():
     assert err.value.report.spectral_radius > 1.5
 
 
+@pytest.mark.slow      # 10 s: the check's points at 100 kHz
 def test_paper_gains_even_at_100khz_need_the_delay_below_one_sample():
     # kd reaches 1e5 at |d| = 1000 m/s^3: kd*Ts = 1 with a one-sample delay is past the edge.
     with pytest.raises(UnstableLoopError):
