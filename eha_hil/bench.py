@@ -81,9 +81,10 @@ def _interpreter_workload(n: int = 500) -> float:
 
 
 def interpreter_reference_us(repeats: int = 31) -> float:
-    """Median time of :func:`_interpreter_workload`: the interpreter's speed on this machine,
-    so that cycle times measured on two machines can be compared (``ratios``'
-    ``cycle_over_interpreter_reference``)."""
+    """Median time of :func:`_interpreter_workload`: how fast the interpreter runs on this host
+    at the start of the bench. Its working set fits the first-level caches, the cycle's does
+    not: on one shared host it moved 227-365 us over a day while the cycle stayed at 60-64 us,
+    so it tells a slow host from a busy one, not the cycle's time on another."""
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -578,8 +579,8 @@ ABOUT = {
               "to the scheduler",
     "machine": "where and under what load this ran: absolute figures move with the load; "
                "interpreter_reference_us: the median time of a fixed piece of plain Python "
-               "(none of this project's code), the machine's speed for Python: "
-               "ratios.cycle_over_interpreter_reference compares cycles across machines",
+               "(none of this project's code) at the start: the interpreter's speed on this "
+               "host, small enough for the first-level caches (it does not scale the cycle)",
 }
 
 
@@ -632,8 +633,6 @@ def ratios(r: dict) -> dict:
         / parts["encode_command"],
         "decode_cantools_over_ours": parts["decode_encoder_cantools"] / parts["decode_encoder"],
         "control_step_share_of_cycle": step / r["cycle_us"]["p50"],
-        "cycle_over_interpreter_reference": (r["cycle_us"]["p50"]
-                                             / r["machine"]["interpreter_reference_us"]),
         **{f"lateness_p{q}_{name}_over_naive": (None if lat[name] is None else
                                                lat[name][f"p{q}"] / lat["naive"][f"p{q}"])
            for q in PERCENTILES[1:] for name in ("ours", "ours_rt", "ours_spin")},
@@ -663,8 +662,7 @@ def report(r: dict) -> str:
     lines += [
         f"  cantools/ours: CRC x{q['crc_cantools_over_table']:.1f}, encode "
         f"x{q['encode_cantools_over_ours']:.1f}, decode x{q['decode_cantools_over_ours']:.1f}; "
-        f"control step = {q['control_step_share_of_cycle'] * 100:.0f} % of the cycle; cycle = "
-        f"{q['cycle_over_interpreter_reference']:.3f} interpreter references",
+        f"control step = {q['control_step_share_of_cycle'] * 100:.0f} % of the cycle",
         "",
         f"1 kHz loop lateness, {lat['settings']['seconds_each']:g} s each in "
         f"{lat['settings']['slices_each']} turns (us; % of deadlines beyond a period):",

@@ -53,7 +53,6 @@ def test_every_figure_is_measured_and_reported():
     m = r["machine"]
     assert m["cores"] >= 1 and m["python"].startswith("3.")
     assert m["interpreter_reference_us"] > 0
-    assert q["cycle_over_interpreter_reference"] == c["p50"] / m["interpreter_reference_us"]
     json.dumps(r)                                     # --json prints it as it is
     assert set(r["about"]) <= set(r)                  # every key it explains is there
     text = report(r)
