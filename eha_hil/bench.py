@@ -650,8 +650,8 @@ def report(r: dict) -> str:
         f"machine: {m['cores']} cores ({m['cores_usable']} usable), load average at start "
         f"{' '.join(f'{x:.2f}' for x in load) if load else 'n/a'}, Python {m['python']}"
         + ("  [--quick]" if r["quick"] else ""),
-        f"  interpreter reference (a fixed piece of plain Python, the machine's speed): "
-        f"{m['interpreter_reference_us']:.0f} us",
+        f"  interpreter reference (a fixed piece of plain Python: the interpreter's speed at "
+        f"the start): {m['interpreter_reference_us']:.0f} us",
         "",
         f"gateway cycle (lock-step, virtual bus): p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us "
         f"over {c['n']} cycles",

@@ -475,8 +475,7 @@ class Supervisor:
         self._bus_error_cycles = safety.bus_error_cycles
         self._soft_limits = safety.soft_limits_m
         # the fastest piston the plausibility check admits: the pump's speed and the oil's
-        self.reach_speed = self._max_speed = (safety.max_speed_m_s
-                                              + oil_release_speed(safety, plant))
+        self.reach_speed = safety.max_speed_m_s + oil_release_speed(safety, plant)
         self._tracking_band, self._tracking_time = (safety.tracking_error_m,
                                                     safety.tracking_error_time_s)
         self._still_band = self.model_check.count * 1.001
@@ -533,7 +532,7 @@ class Supervisor:
         self._last_arrival = t_sample
         if last is not None and previous is not None:
             span = t_sample - self._reach_from      # (at least one period)
-            if abs(y - last[0]) > self._max_speed * (span if span > self.ts else self.ts) \
+            if abs(y - last[0]) > self.reach_speed * (span if span > self.ts else self.ts) \
                     + PLAUSIBLE_MARGIN_M:
                 self._reach_from += t_sample - previous     # covered by a sample, not a gap
                 self.encoder_rejections[FaultCode.ENCODER_IMPLAUSIBLE] += 1

@@ -23,6 +23,7 @@ import numpy as np
 
 from eha_hil.clock import LEAD_EVERY, LEAD_MARGIN_S, LEAD_QUANTILE, LEAD_WINDOW, MAX_LEAD_SHARE
 from eha_hil.clock import WakeLead
+from eha_hil.bench import _naive_loop
 from eha_hil.cpu_latency import held
 from eha_hil.scheduler import short_slice, tight_timer_slack
 
@@ -37,14 +38,8 @@ def record(seconds: float, period: float) -> np.ndarray:
     def loop():
         tight_timer_slack()
         short_slice()
-        with held(0):
-            t0 = time.monotonic() + 0.01
-            for k in range(n):
-                wake = t0 + k * period
-                remaining = wake - time.monotonic()
-                if remaining > 0:
-                    time.sleep(remaining)
-                out[k] = time.monotonic() - wake
+        with held(0):     # bench's naive loop, with run's slack, slice and latency request
+            out[:] = _naive_loop(period, n, time.monotonic() + 0.01)
 
     th = threading.Thread(target=loop)
     th.start()
