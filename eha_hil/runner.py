@@ -16,6 +16,7 @@ what differs is who supplies the time:
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -255,7 +256,12 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
             log_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
             log = FrameLog(log_path)
             stack.callback(log.close)
-        drive = DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send, start_time=0.0,
+        # The drive's side through BusIO as the gateway's: the virtual bus's fast path, half
+        # of what the drive costs a period otherwise. Every frame the node sends is made for
+        # that send, so it hands it over (owned).
+        drive_io = BusIO(drive_bus, max_drain=1024)
+        drive = DriveNode(plant_cfg, drive_cfg, Protocol(schema),
+                          functools.partial(drive_io.send, owned=True), start_time=0.0,
                           injector=_injector(faults, drive_cfg))
         gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
                           reference=reference)
@@ -269,7 +275,7 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                 if host_stall is not None and host_stall(k):
                     continue
                 t = k * ts
-                for msg in drain(drive_bus):    # sent ``late`` after their stamp, the deadline
+                for msg in drive_io.drain():    # sent ``late`` after their stamp, the deadline
                     drive.on_frame(msg, msg.timestamp + late + delay)
                 late = 0.0 if late_wakeup is None else late_wakeup(k)
                 if not 0.0 <= late < ts:
@@ -289,7 +295,7 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
         finally:
             t_end = t + ts
             gateway.shutdown(t_end)
-            for msg in drain(drive_bus):
+            for msg in drive_io.drain():
                 drive.on_frame(msg, msg.timestamp + late + delay)
             drive.advance_to(t_end + ts)
             if log is not None:

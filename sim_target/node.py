@@ -41,6 +41,10 @@ from sim_target.plant import EHAPlant, PlantConfig
 TIMINGS = ("free", "sync")
 POSITION_RANGE = 0.5     # the EHA_ENCODER Position signal covers +-0.5 m
 PRESSURE_RANGE = (-40.96e6, 40.94e6)
+# The signals of the two frames the node publishes each period, in the order it passes them
+# (frame_fields: no dict a frame); a schema with other signals is refused at start.
+ENCODER_FIELDS = ("EncoderStatus", "Position", "SampleTime", "SampleSeq")
+STATUS_FIELDS = ("DriveState", "DriveFault", "MotorSpeed", "PressureA", "PressureB")
 
 
 @dataclass(frozen=True)
@@ -108,6 +112,12 @@ class DriveNode:
         self.plant = EHAPlant(plant_config)
         self.encoder = Encoder(plant_config.encoder_resolution, plant_config.encoder_noise,
                                config.seed)
+        for codec, fields in ((protocol.encoder, ENCODER_FIELDS),
+                              (protocol.drive_status, STATUS_FIELDS)):
+            if codec.fields != fields:
+                raise ConfigError("dbc", f"{codec.message.name}: the simulated drive sends the "
+                                         f"signals {', '.join(fields)}, the schema has "
+                                         f"{', '.join(codec.fields)}")
         self.protocol = protocol
         self.receiver = FrameReceiver(protocol, ("EHA_SPEED_CMD",),
                                       max_counter_delta=config.max_counter_delta)
@@ -269,10 +279,9 @@ class DriveNode:
         # the motor's true speed: the speed loop's state, or the command of an ideal source
         self.record.add(self.t, xp, self.state.xv, self.motor_command,
                         self.state.wm if self.plant.realistic else self.motor_command)
-        values = {"EncoderStatus": 0, "Position": position,
-                  "SampleTime": int(round(self.t * 1e6)) & 0xFFFF, "SampleSeq": self._seq & 0xFF}
+        frame = self.protocol.encoder.frame_fields(   # ENCODER_FIELDS
+            self.t, 0, position, int(round(self.t * 1e6)) & 0xFFFF, self._seq & 0xFF)
         self._seq += 1
-        frame = self.protocol.encoder.frame(values, timestamp=self.t)
         self.samples_sent += 1
         if self.injector is None:
             self._emit(frame)
@@ -291,17 +300,18 @@ class DriveNode:
     def _send_status(self) -> None:
         s = self.state
         lo, hi = PRESSURE_RANGE
-        values = {"DriveState": int(self.drive_state), "DriveFault": int(self.fault),
-                  "MotorSpeed": min(655.34, max(-655.36, s.wm if self.plant.realistic
-                                                else self.motor_command)),
-                  "PressureA": min(hi, max(lo, s.PA)), "PressureB": min(hi, max(lo, s.PB))}
-        self._emit(self.protocol.drive_status.frame(values, timestamp=self.t))
+        self._emit(self.protocol.drive_status.frame_fields(   # STATUS_FIELDS
+            self.t, int(self.drive_state), int(self.fault),
+            min(655.34, max(-655.36, s.wm if self.plant.realistic else self.motor_command)),
+            min(hi, max(lo, s.PA)), min(hi, max(lo, s.PB))))
 
     def _emit(self, msg: can.Message) -> None:
         if self.injector is not None and self.injector.silent(self.t - self._t0):
             return
         msg.timestamp = self.t
         try:
-            self._send(msg)
+            # python-can's send returns None or raises; BusIO's returns False for a failure
+            if self._send(msg) is False:
+                self.send_failures += 1
         except (can.CanError, OSError):
             self.send_failures += 1

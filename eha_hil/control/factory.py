@@ -50,11 +50,39 @@ def check_plants(kind: str, g0: float, hydraulic: LinearPlant | None) -> list[Li
     return plants
 
 
+# The check is a function of the configuration alone, and its report is immutable: a process
+# that starts many runs of one configuration (a sweep, a service restarting its loop, the
+# tests) pays its 0.1-0.3 s once. Keyed on values, the plant's arrays by their bytes.
+_CHECKED: dict[tuple, StabilityReport] = {}
+_CHECKED_MAX = 256
+
+
+def _plant_key(plant: LinearPlant | None) -> tuple | None:
+    if plant is None:
+        return None
+    return (plant.label, *((m.shape, m.dtype.str, m.tobytes()) for m in plant[:3]))
+
+
 def check_loop(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay: float,
                limits: CommandLimits, hydraulic: LinearPlant | None,
                model_delay: float | None = None, sample_age: float = 0.0) -> StabilityReport:
     """Spectral radius of this configuration's loop (does not raise); for the ESO loops of
     the rate designs also the large-signal probe, on the hydraulic model when there is one."""
+    key = (kind, preset, rate_hz, g0, delay, limits, _plant_key(hydraulic), model_delay,
+           sample_age)
+    report = _CHECKED.get(key)
+    if report is None:
+        report = _check_loop(kind, preset, rate_hz, g0, delay, limits, hydraulic, model_delay,
+                             sample_age)
+        if len(_CHECKED) >= _CHECKED_MAX:
+            _CHECKED.pop(next(iter(_CHECKED)))
+        _CHECKED[key] = report
+    return report
+
+
+def _check_loop(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay: float,
+                limits: CommandLimits, hydraulic: LinearPlant | None,
+                model_delay: float | None, sample_age: float) -> StabilityReport:
     controller = make_controller(kind, preset, rate_hz, g0, limits,
                                  delay if model_delay is None else model_delay)
     plants = check_plants(kind, g0, hydraulic)

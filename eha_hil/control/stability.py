@@ -238,19 +238,21 @@ def large_signal_probe(controller: PositionController, plant: LinearPlant, delay
     ctl.reset(0.0, 0.0)
     ts = ctl.ts
     phi, gammas = zoh_delayed(plant.a, plant.b * input_gain, ts, delay + sample_age)
-    gammas = [g[:, 0] for g in gammas]
+    # x[k+1] = phi x[k] + sum_j gamma_j u[k-j]: the gammas side by side, one product a step
+    gamma = np.column_stack([g[:, 0] for g in gammas])
     c_out = plant.c[0]
     w_max = ctl.limits.w_max
     n = int(round(PROBE_DURATION / ts))
     ref = RefSample(PROBE_STEP, 0.0, 0.0, 0.0)
     x = np.zeros(phi.shape[0])
-    commands = [0.0] * len(gammas)              # u[k], u[k-1], ...
+    commands = np.zeros(len(gammas))             # u[k], u[k-1], ...
     lo, hi, limited = math.inf, -math.inf, False
     for k in range(n):
         y = float(c_out @ x)
         u = ctl.step(y, ref, sample_age)
-        commands = [u] + commands[:-1]
-        x = phi @ x + sum(g * cj for g, cj in zip(gammas, commands))
+        commands[1:] = commands[:-1]
+        commands[0] = u
+        x = phi @ x + gamma @ commands
         if k >= n // 2:
             lo, hi = min(lo, y), max(hi, y)
             limited = limited or abs(u) >= w_max or ctl.saturated
