@@ -184,3 +184,31 @@ def test_schema_that_disagrees_with_the_code_is_refused(tmp_path):
         load_schema(bad)
     with pytest.raises(ConfigError, match="not found"):
         load_schema(tmp_path / "missing.dbc")
+
+
+def test_the_simulated_drive_refuses_a_schema_whose_frames_carry_other_signals():
+    from sim_target.node import DriveConfig, DriveNode
+    from sim_target.plant import PlantConfig
+
+    protocol = Protocol(load_schema())
+    DriveNode(PlantConfig.preset("paper"), DriveConfig(), protocol, lambda msg: None)
+    # the node passes its values in signal order (no dict a frame): another order is refused
+    protocol.drive_status.fields = tuple(reversed(protocol.drive_status.fields))
+    with pytest.raises(ConfigError) as err:
+        DriveNode(PlantConfig.preset("paper"), DriveConfig(), protocol, lambda msg: None)
+    assert "EHA_DRIVE_STATUS" in str(err.value) and "PressureB" in str(err.value)
+
+
+def test_a_send_the_drive_bus_refuses_is_counted_whether_it_raises_or_returns_false():
+    from sim_target.node import DriveConfig, DriveNode
+    from sim_target.plant import PlantConfig
+
+    def raising(msg):
+        raise can.CanError("bus off")
+
+    for send in (lambda msg: False, raising):        # BusIO.send's way, python-can's way
+        drive = DriveNode(PlantConfig.preset("paper"), DriveConfig(), Protocol(load_schema()),
+                          send)
+        drive.advance_to(0.0095)       # ten encoder and ten status frames
+        assert drive.samples_sent == 10
+        assert drive.send_failures == 20

@@ -157,3 +157,36 @@ def test_default_1khz_comes_to_rest_with_the_bulk_modulus_at_1_5_and_half_a_peri
     late = r.t >= 1.5
     assert np.ptp(r.xp[late]) < 50e-6
     assert np.max(np.abs(r.command[late])) < 50.0
+
+
+def test_the_check_is_computed_once_per_configuration_and_keyed_on_its_values(monkeypatch):
+    import dataclasses
+
+    from eha_hil.control import factory
+    from eha_hil.control.stability import hydraulic_plant
+    from sim_target.plant import EHAPlant
+
+    cfg = _cfg(rate_hz=1000.0)
+    preset = PRESETS["1khz"]
+    hydraulic = hydraulic_plant(*EHAPlant(cfg.plant).linearise(0.0))
+    args = (1000.0, cfg.g0, 0.2e-3, cfg.limits)
+    first = factory.check_loop("eso", preset, *args, hydraulic)
+    # equal values, new objects: the same report, not a new check
+    copy = hydraulic._replace(a=hydraulic.a.copy(), b=hydraulic.b.copy(), c=hydraulic.c.copy())
+    assert factory.check_loop("eso", dataclasses.replace(preset), *args, copy) is first
+    # any value that differs is another configuration: a plant of another bulk modulus, a gain
+    stiffer = hydraulic_plant(*EHAPlant(dataclasses.replace(
+        cfg.plant, beta=1.5 * cfg.plant.beta)).linearise(0.0))
+    other_plant = factory.check_loop("eso", preset, *args, stiffer)
+    assert other_plant is not first
+    assert other_plant != first           # (its hydraulic points differ)
+    weaker = dataclasses.replace(preset, eso=dataclasses.replace(preset.eso, kd_max=10.0))
+    assert factory.check_loop("eso", weaker, *args, hydraulic) is not first
+    # bounded: beyond its size the oldest entry goes, and is checked anew when asked again
+    monkeypatch.setattr(factory, "_CHECKED", {})
+    monkeypatch.setattr(factory, "_CHECKED_MAX", 1)
+    again = factory.check_loop("eso", preset, *args, hydraulic)
+    assert again is not first and again == first
+    factory.check_loop("eso", weaker, *args, hydraulic)
+    assert list(factory._CHECKED.values()) != [again]
+    assert factory.check_loop("eso", preset, *args, hydraulic) is not again
