@@ -21,6 +21,25 @@ import numpy as np  # noqa: E402
 
 UM = 1e6
 MM = 1e3
+# A line of more points than this is drawn from its M4 aggregate (tsdownsample): per pixel
+# column the first, last, lowest and highest point, which renders the same pixels as the whole
+# line (Jugel et al., "M4", VLDB 2014), for a figure of at most LINE_COLUMNS columns. The
+# paper's 100 kHz runs have 10^6 points a trace: 4.4 s of its figures went into drawing them.
+LINE_COLUMNS = 2000
+DECIMATE_ABOVE = 4 * LINE_COLUMNS
+
+
+def _line(ax, t: np.ndarray, y: np.ndarray, *args, **kwargs):
+    """``ax.plot(t, y, ...)`` of a long time series through its M4 aggregate (NaN gaps kept)."""
+    t, y = np.asarray(t), np.asarray(y)
+    if y.size > DECIMATE_ABOVE and t.shape == y.shape:
+        from tsdownsample import NaNM4Downsampler
+
+        keep = NaNM4Downsampler().downsample(np.ascontiguousarray(t, dtype=float),
+                                             np.ascontiguousarray(y, dtype=float),
+                                             n_out=4 * LINE_COLUMNS)
+        t, y = t[keep], y[keep]
+    return ax.plot(t, y, *args, **kwargs)
 
 
 def _save(fig, path: str | Path, layout: bool = True) -> Path:
@@ -39,20 +58,20 @@ def plot_run(path: str | Path, t: np.ndarray, ref: np.ndarray, xp: np.ndarray,
     """Reference and position, error, command, and estimated vs true disturbance."""
     panels = 4 if dist_true is not None or dist_est is not None else 3
     fig, ax = plt.subplots(panels, 1, figsize=(9, 2.3 * panels), sharex=True)
-    ax[0].plot(t, ref * MM, "k--", lw=1, label="reference x1d")
-    ax[0].plot(t, xp * MM, lw=1.2, label="position x1")
+    _line(ax[0], t, ref * MM, "k--", lw=1, label="reference x1d")
+    _line(ax[0], t, xp * MM, lw=1.2, label="position x1")
     ax[0].set_ylabel("position [mm]")
     ax[0].legend(loc="upper right")
     ax[0].set_title(title)
-    ax[1].plot(t, (ref - xp) * UM, lw=1)
+    _line(ax[1], t, (ref - xp) * UM, lw=1)
     ax[1].set_ylabel("error x1d - x1 [um]")
-    ax[2].plot(t, command, lw=1)
+    _line(ax[2], t, command, lw=1)
     ax[2].set_ylabel("command w [rad/s]")
     if panels == 4:
         if dist_true is not None:
-            ax[3].plot(t, dist_true, lw=1.2, label="true d")
+            _line(ax[3], t, dist_true, lw=1.2, label="true d")
         if dist_est is not None:
-            ax[3].plot(t, dist_est, "--", lw=1, label="estimated d")
+            _line(ax[3], t, dist_est, "--", lw=1, label="estimated d")
         ax[3].set_ylabel("disturbance [m/s^3]")
         ax[3].legend(loc="upper right")
         _clip_to_body(ax[3], dist_true if dist_true is not None else dist_est)
@@ -79,9 +98,9 @@ def plot_comparison(path: str | Path, t: np.ndarray,
                              squeeze=False)
     for ax, series in zip(axes[:, 0], panels):
         if reference is not None:
-            ax.plot(t, reference, "k--", lw=1, label="desired")
+            _line(ax, t, reference, "k--", lw=1, label="desired")
         for label, y in series:
-            ax.plot(t, y, lw=1.1, label=label)
+            _line(ax, t, y, lw=1.1, label=label)
         if clip:
             _clip_to_body(ax, np.concatenate([y for _, y in series]))
         ax.set_ylabel(ylabel)
@@ -101,12 +120,12 @@ def plot_estimates(path: str | Path, t: np.ndarray, truth: Sequence[np.ndarray],
     for i in range(4):
         if errors:
             err = (truth[i] - estimates[:, i]) * scale[i]
-            ax[i].plot(t, err, lw=1)
+            _line(ax[i], t, err, lw=1)
             ax[i].set_ylabel("error " + names[i])
             _clip_to_body(ax[i], err)
         else:
-            ax[i].plot(t, truth[i] * scale[i], lw=1.2, label="true")
-            ax[i].plot(t, estimates[:, i] * scale[i], "--", lw=1, label="estimated")
+            _line(ax[i], t, truth[i] * scale[i], lw=1.2, label="true")
+            _line(ax[i], t, estimates[:, i] * scale[i], "--", lw=1, label="estimated")
             ax[i].set_ylabel(names[i])
             ax[i].legend(loc="upper right")
             _clip_to_body(ax[i], truth[i] * scale[i])

@@ -1,0 +1,44 @@
+"""Long traces are drawn from their M4 aggregate: the same pixels, a fraction of the points."""
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from eha_hil import plotting  # noqa: E402
+
+
+def _pixels(draw) -> np.ndarray:
+    fig, ax = plt.subplots(figsize=(9, 3), dpi=110)
+    line = draw(ax)
+    ax.set_xlim(0.0, 10.0)
+    ax.set_ylim(-1.5, 1.5)
+    fig.canvas.draw()
+    pixels = np.asarray(fig.canvas.buffer_rgba())[..., :3].astype(int)
+    plt.close(fig)
+    return pixels, line
+
+
+def test_a_long_trace_draws_the_same_pixels_from_a_fraction_of_its_points():
+    t = np.arange(1_000_000) / 1e5
+    rng = np.random.default_rng(1)
+    # a 0.5 Hz sine with noise and one spike of a single sample: the spike must stay
+    y = np.sin(np.pi * t) + rng.normal(0.0, 0.05, t.size)
+    y[654_321] = 1.4
+    y[200_000:200_050] = np.nan        # a gap stays a gap
+    full, _ = _pixels(lambda ax: ax.plot(t, y, lw=1))
+    thin, lines = _pixels(lambda ax: plotting._line(ax, t, y, lw=1))
+    drawn = lines[0].get_xdata().size
+    assert drawn <= 4 * plotting.LINE_COLUMNS + 4 and drawn < t.size / 100
+    differ = np.any(np.abs(full - thin) > 64, axis=-1)
+    # anti-aliasing at the edges of the band aside, the same pixels
+    assert differ.mean() < 0.002, differ.mean()
+    column = int(round(full.shape[1] * (0.125 + 0.775 * 6.54321 / 10.0)))   # the spike's
+    assert differ[:, column - 3:column + 4].sum() < 10
+
+
+def test_a_short_trace_is_drawn_as_it_is():
+    t = np.linspace(0.0, 10.0, 1000)
+    _, lines = _pixels(lambda ax: plotting._line(ax, t, np.sin(t)))
+    assert lines[0].get_xdata().size == 1000
