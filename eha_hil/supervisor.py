@@ -181,6 +181,12 @@ def oil_release_speed(safety: SafetyConfig, plant: PlantConfig) -> float:
     return plant.P_relief * math.sqrt(volume / (beta * plant.m))
 
 
+def reach_speed(safety: SafetyConfig, plant: PlantConfig) -> float:
+    """The fastest piston [m/s] the checks admit: the pump's speed and the oil's. The
+    plausibility check's reach and the innovation bound's sample-age term both use it."""
+    return safety.max_speed_m_s + oil_release_speed(safety, plant)
+
+
 def _require_range(name: str, value: float, lo: float, hi: float) -> None:
     if not (isinstance(value, int | float) and lo <= value <= hi):
         raise ConfigError(name, f"must lie in [{lo:g}, {hi:g}], got {value!r}")
@@ -219,7 +225,7 @@ class ModelCheck:
         self.bound: InnovationBound = innovation_bound(
             plant, ts, noise=noise, resolution=resolution, d_bound=DAMPING_D_AT_CAP,
             slew_max=slew_max, delay_uncertainty=safety.delay_uncertainty_periods * ts,
-            v_max=safety.max_speed_m_s, age_resolution=age_resolution,
+            v_max=reach_speed(safety, plant), age_resolution=age_resolution,
             k_sigma=safety.innovation_k_sigma, design=design)
         self._steady_bound = self.bound.total
         gain = design[1]
@@ -474,8 +480,7 @@ class Supervisor:
         self._encoder_timeout = safety.encoder_timeout_periods
         self._bus_error_cycles = safety.bus_error_cycles
         self._soft_limits = safety.soft_limits_m
-        # the fastest piston the plausibility check admits: the pump's speed and the oil's
-        self.reach_speed = safety.max_speed_m_s + oil_release_speed(safety, plant)
+        self.reach_speed = reach_speed(safety, plant)
         self._tracking_band, self._tracking_time = (safety.tracking_error_m,
                                                     safety.tracking_error_time_s)
         self._still_band = self.model_check.count * 1.001

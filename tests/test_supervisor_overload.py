@@ -127,6 +127,12 @@ def test_the_plausibility_reach_against_numbers():
     assert sup.plausible(0.00089, 0.002, 0.002)
     assert not sup.plausible(0.00089 + 0.00090, 0.003, 0.003)
     assert trips == []
+    # the innovation bound's sample-age term: the same reach over the age's uncertainty, one
+    # frame's wire time when the age comes from the receive time (135 us at 1 Mbit/s)
+    receive = ModelCheck(safety, plant, TS, 0.0002, 1e5 * TS, 135e-6)
+    assert receive.bound.age == pytest.approx((0.5 + release) * 135e-6, rel=1e-12)
+    assert 0.113e-3 < receive.bound.age < 0.115e-3
+    assert _model_check().bound.age == pytest.approx((0.5 + release) * 1e-6, rel=1e-12)
 
 
 def test_a_piston_driven_by_load_and_soft_oil_is_plausible():

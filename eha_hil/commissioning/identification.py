@@ -26,7 +26,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from eha_hil.config import ConfigError
 from eha_hil.control.factory import check_loop
@@ -269,6 +268,10 @@ def _levy_start(frf: PlantFRF, delay: float) -> np.ndarray | None:
 def fit_dynamics(frf: PlantFRF, ts: float) -> DynamicsFit:
     """Weighted least squares on the log of the response (magnitude and phase alike), each
     line weighted by its measured spread; standard errors from the Jacobian."""
+    # here, not at the top: scipy.optimize is 0.3 s of every command's start, and only
+    # identify fits
+    from scipy.optimize import least_squares
+
     weights = 1.0 / np.maximum(frf.spread, 0.02)
     best = None
     for delay0 in (0.0, 0.5 * ts, ts, 2 * ts):
