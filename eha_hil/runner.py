@@ -251,9 +251,10 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                                              preserve_timestamps=True))
         drive_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel,
                                                 preserve_timestamps=True))
-        log = log_bus = None
+        log = log_io = None
         if log_path is not None:
-            log_bus = stack.enter_context(can.Bus(interface="virtual", channel=channel))
+            log_io = BusIO(stack.enter_context(can.Bus(interface="virtual", channel=channel)),
+                           max_drain=1024)
             log = FrameLog(log_path)
             stack.callback(log.close)
         # The drive's side through BusIO as the gateway's: the virtual bus's fast path, half
@@ -288,7 +289,7 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                 if after_cycle is not None:
                     after_cycle(gateway)
                 if log is not None:
-                    for msg in drain(log_bus):
+                    for msg in log_io.drain():
                         log.write(msg)
                 if record is not None:
                     record.poll()
@@ -299,7 +300,7 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
                 drive.on_frame(msg, msg.timestamp + late + delay)
             drive.advance_to(t_end + ts)
             if log is not None:
-                for msg in drain(log_bus):
+                for msg in log_io.drain():
                     log.write(msg)
     return _finished(RunResult(gateway, gateway.recorder.rows(), stability, "lockstep",
                                wall_time_s=time.perf_counter() - wall0, drive=drive, log=log,

@@ -154,8 +154,12 @@ class DriveNode:
             return
         speed = float(got.values["MotorSpeedCmd"])
         enable = bool(got.values["Enable"])
-        self._pending.append((max(arrival, self.t) + self.config.apply_latency_s, speed, enable))
-        self._pending.sort(key=lambda p: p[0])
+        pending = self._pending
+        pending.append((max(arrival, self.t) + self.config.apply_latency_s, speed, enable))
+        # in apply-time order (stable: equal times keep their arrival order); frames nearly
+        # always arrive in it
+        if len(pending) > 1 and pending[-2][0] > pending[-1][0]:
+            pending.sort(key=lambda p: p[0])
 
     # -- time --------------------------------------------------------------------------------
     def advance_to(self, t_end: float) -> None:
