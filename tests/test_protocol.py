@@ -212,3 +212,38 @@ def test_a_send_the_drive_bus_refuses_is_counted_whether_it_raises_or_returns_fa
         drive.advance_to(0.0095)       # ten encoder and ten status frames
         assert drive.samples_sent == 10
         assert drive.send_failures == 20
+
+
+def test_a_schema_is_parsed_once_until_its_file_changes(tmp_path):
+    import os
+
+    dbc = tmp_path / "eha.dbc"
+    text = default_dbc_path().read_text()
+    dbc.write_text(text)
+    first = load_schema(dbc)
+    assert load_schema(dbc) is first
+    assert load_schema(dbc, axis=1) is not first and load_schema(dbc, axis=1).axis == 1
+    # changed on disk: read anew, and a broken file is refused, never served from before
+    # (the same size, the modification time one microsecond on)
+    mtime = dbc.stat().st_mtime_ns
+    dbc.write_text(text.replace("EHA_RESET_REQ", "EHA_RESET_XXX"))
+    os.utime(dbc, ns=(mtime, mtime + 1000))
+    with pytest.raises(ConfigError, match="lacks message EHA_RESET_REQ"):
+        load_schema(dbc)
+    dbc.write_text(text)
+    again = load_schema(dbc)
+    assert again is not first and again.specs.keys() == first.specs.keys()
+
+
+def test_two_nodes_share_the_generated_codecs_but_not_their_counters():
+    schema = load_schema()
+    a, b = Protocol(schema), Protocol(schema)
+    assert a.encoder.decode is b.encoder.decode          # one generated decoder
+    assert a.encoder._layout is b.encoder._layout
+    frame_a1 = a.encoder.frame_fields(0.0, 0, 0.001, 1, 1)
+    frame_a2 = a.encoder.frame_fields(0.0, 0, 0.001, 1, 1)
+    frame_b1 = b.encoder.frame_fields(0.0, 0, 0.001, 1, 1)
+    counters = [f.data[1] & 0x0F for f in (frame_a1, frame_a2, frame_b1)]
+    assert counters == [0, 1, 0]                          # each sender its own alive counter
+    assert frame_a1.data == frame_b1.data
+    assert a.encoder.decode(frame_a2.data)["Position"] == pytest.approx(0.001, abs=1e-6)

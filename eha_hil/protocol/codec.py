@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 from copy import deepcopy
 from enum import Enum
+from collections.abc import Callable
 from typing import Any
 
 import can
@@ -96,6 +97,33 @@ class Frame(can.Message):
 _new_frame = object.__new__
 
 
+# The generated functions of a message's codec (its layout and protected decoder) depend on
+# the message and its data IDs alone, and hold no state: made once per process for each
+# (every node of every run has a codec of each message; 20 ms a node to generate them).
+_GENERATED: dict[tuple, tuple] = {}
+_GENERATED_MAX = 128
+
+
+def _generated(spec: MessageSpec, ranges: list, choices: list
+               ) -> tuple[PackedLayout | None, Callable | None]:
+    """(layout, protected decoder) of ``spec``, (None, None) for a message the layout does
+    not replay. The layout packs the application's signals; the E2E ones (byte 0 the CRC,
+    the low nibble of byte 1 the counter: the profile 2 layout the schema requires) are
+    ours."""
+    key = (spec, tuple(ranges), tuple(choices))
+    made = _GENERATED.get(key)
+    if made is None:
+        layout = protected = None
+        if spec.message.length == 8 and PackedLayout.eligible(spec.message):
+            layout = PackedLayout(spec.message, ranges, choices, e2e_profile2=True)
+            protected = layout.protected_decoder(spec.data_ids, Rejection.WRONG_DLC,
+                                                 Rejection.E2E_CRC, Rejection.OUT_OF_RANGE)
+        if len(_GENERATED) >= _GENERATED_MAX:
+            _GENERATED.pop(next(iter(_GENERATED)))
+        made = _GENERATED[key] = (layout, protected)
+    return made
+
+
 class MessageCodec:
     """Encode/decode of one message of one axis."""
 
@@ -121,20 +149,15 @@ class MessageCodec:
                          and not _always_named(s)]
         self._data_ids = spec.data_ids
         self._crc_of = profile2_crc8 if self.length == 8 else profile2_crc
-        # The layout packs the application's signals; the E2E ones (byte 0 the CRC, the low
-        # nibble of byte 1 the counter: the profile 2 layout the schema requires) are ours.
-        self._layout = (PackedLayout(spec.message, self._ranges, self._choices,
-                                     e2e_profile2=True)
-                        if self.length == 8 and PackedLayout.eligible(spec.message) else None)
         self._tx_counter = 0
         # the application's signals (all but the E2E ones), in DBC order: frame_fields' order
         self.fields = tuple(s.name for s in spec.message.signals
                             if s.name not in ("E2E_CRC", "E2E_Counter"))
-        if self._layout is not None:
+        self._layout, protected = _generated(spec, self._ranges, self._choices)
+        if protected is not None:
             # decode() as one generated function (every check below, in the same order): an
             # instance attribute in place of the method, a Python call less per frame
-            self.decode = self._layout.protected_decoder(
-                self._data_ids, Rejection.WRONG_DLC, Rejection.E2E_CRC, Rejection.OUT_OF_RANGE)
+            self.decode = protected
 
     def crc(self, payload: bytes | bytearray, counter: int) -> int:
         """``cantools.autosar.compute_profile2_crc`` with the data ID of ``counter``."""

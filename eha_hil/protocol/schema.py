@@ -54,11 +54,36 @@ class Schema:
         return {spec.frame_id: name for name, spec in self.specs.items()}
 
 
+# A schema loaded is read, never changed: a process that opens many runs on one file (the
+# tests, a sweep; a lock-step run makes two nodes) parses and checks it once. Keyed on the
+# file's identity and modification, so that a file changed on disk is read anew.
+_LOADED: dict[tuple, Schema] = {}
+_LOADED_MAX = 32
+
+
 def load_schema(path: str | Path | None = None, axis: int = 0) -> Schema:
     """Load the DBC strictly and check it against what the code expects."""
     path = Path(path) if path is not None else default_dbc_path()
     if not (0 <= axis < MAX_AXES):
         raise ConfigError("axis", f"must lie in 0..{MAX_AXES - 1}, got {axis}")
+    try:
+        st = path.stat()
+    except OSError:
+        key = None           # the load below says what is wrong
+    else:
+        key = (str(path.resolve()), st.st_ino, st.st_mtime_ns, st.st_size, axis)
+        schema = _LOADED.get(key)
+        if schema is not None:
+            return schema
+    schema = _load(path, axis)
+    if key is not None:
+        if len(_LOADED) >= _LOADED_MAX:
+            _LOADED.pop(next(iter(_LOADED)))
+        _LOADED[key] = schema
+    return schema
+
+
+def _load(path: Path, axis: int) -> Schema:
     try:
         db = cantools.database.load_file(str(path), strict=True)
     except FileNotFoundError:
