@@ -196,7 +196,8 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
         frac_ts = 0.0
 
     rec = {k: np.zeros(n) for k in ("t", "ref", "y", "xp", "xv", "pa", "pb", "u", "w")}
-    xhat_rec = np.zeros((n, 4)) if controller.name == "eso" else None
+    # the estimates by column (one row assigned from a tuple costs as much as four floats)
+    xhat_cols = [np.zeros(n) for _ in range(4)] if controller.name == "eso" else None
     kd_rec = np.zeros(n) if controller.name == "eso" else None
     # the truth (acceleration, disturbance) is evaluated over the whole record after the loop,
     # from the state and the command held at each sample
@@ -235,8 +236,9 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
             t_rec[k], ref_rec[k], y_rec[k] = t, ref.x, y
             xp_rec[k], xv_rec[k], pa_rec[k], pb_rec[k] = xp, xv, pa, pb
             u_rec[k] = u
-            if xhat_rec is not None:
-                xhat_rec[k] = controller.estimates()
+            if xhat_cols is not None:
+                xhat_cols[0][k], xhat_cols[1][k], xhat_cols[2][k], xhat_cols[3][k] = \
+                    controller.estimates()
                 kd_rec[k] = controller.kd
                 w_rec[k] = controller.unlimited_command
             else:
@@ -258,6 +260,8 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
 
     def cut(a):
         return None if a is None else a[:n]
+
+    xhat_rec = None if xhat_cols is None else np.column_stack(xhat_cols)
 
     accel_rec = dist_rec = None
     if wm_rec is not None:
