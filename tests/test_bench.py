@@ -147,3 +147,31 @@ def test_lateness_loops_take_turns_and_cover_every_deadline(monkeypatch):
     assert host["floor_us"]["beyond_period_pct"] == 100 * 4 / 1000
     assert host["floor_us"]["max"] == 2000.0
     assert lat["ours"]["beyond_period_pct"] == 100.0 and lat["naive"]["beyond_period_pct"] == 0.0
+
+
+def test_ab_compare_alternates_the_trees_and_reports_the_paired_ratio(tmp_path):
+    """tools/ab_compare.py: each run in its own tree (working directory and PYTHONPATH), the
+    first number of the output or a JSON field, the median of the paired ratios."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    for name, factor in (("a", 2.0), ("b", 3.0)):
+        tree = tmp_path / name
+        (tree / "eha_hil").mkdir(parents=True)
+        (tree / "figure.py").write_text(f"import json\nprint(json.dumps({{'x': {{'y': {factor}}}}}))\n")
+    out = subprocess.run([sys.executable, str(root / "tools" / "ab_compare.py"),
+                          str(tmp_path / "a"), str(tmp_path / "b"), "--runs", "3",
+                          "--key", "x.y", "--", sys.executable, "figure.py"],
+                         capture_output=True, text=True, check=True).stdout
+    assert "median A 2, B 3, median of B/A 1.500 (3 alternating pairs)" in out
+    first = subprocess.run([sys.executable, str(root / "tools" / "ab_compare.py"),
+                            str(tmp_path / "a"), str(tmp_path / "b"), "--runs", "1", "--",
+                            sys.executable, "-c", "print('took 4.5e-3 s')"],
+                           capture_output=True, text=True, check=True).stdout
+    assert "median A 0.0045, B 0.0045, median of B/A 1.000" in first
+    bad = subprocess.run([sys.executable, str(root / "tools" / "ab_compare.py"),
+                          str(tmp_path), str(tmp_path / "b"), "--", "true"],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "is not a source tree" in bad.stderr
