@@ -70,13 +70,17 @@ def check_loop(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay: 
     the rate designs also the large-signal probe, on the hydraulic model when there is one."""
     key = (kind, preset, rate_hz, g0, delay, limits, _plant_key(hydraulic), model_delay,
            sample_age)
-    report = _CHECKED.get(key)
+    try:
+        report = _CHECKED.get(key)
+    except TypeError:       # a preset or limits holding something unhashable: not cached
+        key, report = None, None
     if report is None:
         report = _check_loop(kind, preset, rate_hz, g0, delay, limits, hydraulic, model_delay,
                              sample_age)
-        if len(_CHECKED) >= _CHECKED_MAX:
-            _CHECKED.pop(next(iter(_CHECKED)))
-        _CHECKED[key] = report
+        if key is not None:
+            if len(_CHECKED) >= _CHECKED_MAX:
+                _CHECKED.pop(next(iter(_CHECKED)))
+            _CHECKED[key] = report
     return report
 
 

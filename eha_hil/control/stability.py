@@ -124,9 +124,10 @@ def controllable_part(a: np.ndarray, b: np.ndarray, c: np.ndarray, rtol: float =
 
 
 def closed_loop_matrix(plant: LinearPlant, controller: DiscreteLinearModel, ts: float,
-                       delay: float) -> np.ndarray:
-    """Transition matrix of ``X[k] = [x_plant[k], xi[k-1], u[k-1], ..., u[k-N]]``."""
-    phi, gammas = zoh_delayed(plant.a, plant.b, ts, delay)
+                       delay: float, sampled: tuple | None = None) -> np.ndarray:
+    """Transition matrix of ``X[k] = [x_plant[k], xi[k-1], u[k-1], ..., u[k-N]]``;
+    ``sampled``: the plant's ``zoh_delayed(a, b, ts, delay)`` where the caller has it."""
+    phi, gammas = zoh_delayed(plant.a, plant.b, ts, delay) if sampled is None else sampled
     n_p = phi.shape[0]
     n_c = controller.b.size
     n_u = len(gammas) - 1
@@ -213,8 +214,10 @@ def assess(controller: PositionController, plants: list[LinearPlant], delay: flo
     models = controller.linear_models(sample_age)
     points = []
     for plant in plants:
+        # the plant sampled once for all the controller's operating points
+        sampled = zoh_delayed(plant.a, plant.b, controller.ts, delay + sample_age)
         for model in models:
-            m = closed_loop_matrix(plant, model, controller.ts, delay + sample_age)
+            m = closed_loop_matrix(plant, model, controller.ts, delay + sample_age, sampled)
             points.append(LoopPoint(plant.label, model.label, spectral_radius(m)))
     return StabilityReport(1.0 / controller.ts, delay, tuple(points))
 
