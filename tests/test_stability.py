@@ -182,6 +182,10 @@ def test_the_check_is_computed_once_per_configuration_and_keyed_on_its_values(mo
     assert other_plant != first           # (its hydraulic points differ)
     weaker = dataclasses.replace(preset, eso=dataclasses.replace(preset.eso, kd_max=10.0))
     assert factory.check_loop("eso", weaker, *args, hydraulic) is not first
+    # a configuration that cannot be a key (a list where a name should be) is checked each time
+    odd = dataclasses.replace(preset, name=["1khz"])
+    once, twice = (factory.check_loop("eso", odd, *args, hydraulic) for _ in range(2))
+    assert once is not twice and once == twice == first
     # bounded: beyond its size the oldest entry goes, and is checked anew when asked again
     monkeypatch.setattr(factory, "_CHECKED", {})
     monkeypatch.setattr(factory, "_CHECKED_MAX", 1)
