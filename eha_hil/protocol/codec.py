@@ -13,9 +13,9 @@ reference the tests compare them with, and the path of every value the layout do
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from copy import deepcopy
 from enum import Enum
-from collections.abc import Callable
 from typing import Any
 
 import can
