@@ -35,9 +35,7 @@ Two deterministic terms are added to ``k_sigma * s``:
   ``delay_uncertainty`` shifts a command change of at most ``slew_max*Ts`` by as much, a position
   error of at most ``(Dp/SA) * slew_max*Ts * delay_uncertainty`` over the period;
 - sample age: the instant a sample was taken is known to ``age_resolution`` (the 1 us stamp of
-  ``EHA_ENCODER``; with ``age_source = "receive"``, one frame's wire time): ``v_max*age_resolution``,
-  ``v_max`` the plausibility check's reach (the pump's speed and what the oil can release,
-  :func:`eha_hil.supervisor.reach_speed`).
+  ``EHA_ENCODER``; with ``age_source = "receive"``, one frame's wire time): ``v_max*age_resolution``.
 
 Decision
 --------

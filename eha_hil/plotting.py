@@ -23,21 +23,23 @@ UM = 1e6
 MM = 1e3
 # A line of more points than this is drawn from its M4 aggregate (tsdownsample): per pixel
 # column the first, last, lowest and highest point, which renders the same pixels as the whole
-# line (Jugel et al., "M4", VLDB 2014), for a figure of at most LINE_COLUMNS columns. The
-# paper's 100 kHz runs have 10^6 points a trace: 4.4 s of its figures went into drawing them.
+# line (Jugel et al., "M4", VLDB 2014), for a figure of at most LINE_COLUMNS columns; a dashed
+# line's dashes fall elsewhere along the shorter path. The paper's 100 kHz runs have 10^6
+# points a trace: 4.4 s of its figures went into drawing them. A trace with a NaN or an
+# infinity (a run that diverged) is drawn whole: M4 keeps only a bin's ends around a gap.
 LINE_COLUMNS = 2000
 DECIMATE_ABOVE = 4 * LINE_COLUMNS
 
 
 def _line(ax, t: np.ndarray, y: np.ndarray, *args, **kwargs):
-    """``ax.plot(t, y, ...)`` of a long time series through its M4 aggregate (NaN gaps kept)."""
+    """``ax.plot(t, y, ...)`` of a long time series through its M4 aggregate."""
     t, y = np.asarray(t), np.asarray(y)
-    if y.size > DECIMATE_ABOVE and t.shape == y.shape:
-        from tsdownsample import NaNM4Downsampler
+    if y.size > DECIMATE_ABOVE and t.shape == y.shape and np.isfinite(y).all():
+        from tsdownsample import M4Downsampler
 
-        keep = NaNM4Downsampler().downsample(np.ascontiguousarray(t, dtype=float),
-                                             np.ascontiguousarray(y, dtype=float),
-                                             n_out=4 * LINE_COLUMNS)
+        keep = M4Downsampler().downsample(np.ascontiguousarray(t, dtype=float),
+                                          np.ascontiguousarray(y, dtype=float),
+                                          n_out=4 * LINE_COLUMNS)
         t, y = t[keep], y[keep]
     return ax.plot(t, y, *args, **kwargs)
 

@@ -182,8 +182,11 @@ def oil_release_speed(safety: SafetyConfig, plant: PlantConfig) -> float:
 
 
 def reach_speed(safety: SafetyConfig, plant: PlantConfig) -> float:
-    """The fastest piston [m/s] the checks admit: the pump's speed and the oil's. The
-    plausibility check's reach and the innovation bound's sample-age term both use it."""
+    """The fastest piston [m/s] the plausibility check admits: the pump's speed and the oil's.
+    (Not the innovation bound's sample-age term, which keeps the pump's speed alone: with
+    ``age_source = "receive"`` the reach there, 114 um instead of 68, let a 0.3 mm jump on the
+    sine pass the model unnamed; the oil's release is a transient of a few periods, which
+    the plausibility check covers.)"""
     return safety.max_speed_m_s + oil_release_speed(safety, plant)
 
 
@@ -225,7 +228,7 @@ class ModelCheck:
         self.bound: InnovationBound = innovation_bound(
             plant, ts, noise=noise, resolution=resolution, d_bound=DAMPING_D_AT_CAP,
             slew_max=slew_max, delay_uncertainty=safety.delay_uncertainty_periods * ts,
-            v_max=reach_speed(safety, plant), age_resolution=age_resolution,
+            v_max=safety.max_speed_m_s, age_resolution=age_resolution,
             k_sigma=safety.innovation_k_sigma, design=design)
         self._steady_bound = self.bound.total
         gain = design[1]

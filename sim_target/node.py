@@ -42,9 +42,25 @@ TIMINGS = ("free", "sync")
 POSITION_RANGE = 0.5     # the EHA_ENCODER Position signal covers +-0.5 m
 PRESSURE_RANGE = (-40.96e6, 40.94e6)
 # The signals of the two frames the node publishes each period, in the order it passes them
-# (frame_fields: no dict a frame); a schema with other signals is refused at start.
+# (frame_fields: no dict a frame); a schema with other signals is refused at start, one with
+# them in another order is given them in its own.
 ENCODER_FIELDS = ("EncoderStatus", "Position", "SampleTime", "SampleSeq")
 STATUS_FIELDS = ("DriveState", "DriveFault", "MotorSpeed", "PressureA", "PressureB")
+
+
+def _signal_order(codec, fields: tuple[str, ...]) -> tuple[int, ...] | None:
+    """None where the schema's signals are ``fields`` in this order, else the index into
+    ``fields`` of each of the schema's; ConfigError where the schema has other signals."""
+    if codec.fields == fields:
+        return None
+    if sorted(codec.fields) != sorted(fields):
+        raise ConfigError("dbc", f"{codec.message.name}: the simulated drive sends the signals "
+                                 f"{', '.join(fields)}, the schema has {', '.join(codec.fields)}")
+    return tuple(fields.index(name) for name in codec.fields)
+
+
+def _frame(codec, order: tuple[int, ...] | None, t: float, *values) -> can.Message:
+    return codec.frame_fields(t, *(values if order is None else [values[i] for i in order]))
 
 
 @dataclass(frozen=True)
@@ -112,12 +128,8 @@ class DriveNode:
         self.plant = EHAPlant(plant_config)
         self.encoder = Encoder(plant_config.encoder_resolution, plant_config.encoder_noise,
                                config.seed)
-        for codec, fields in ((protocol.encoder, ENCODER_FIELDS),
-                              (protocol.drive_status, STATUS_FIELDS)):
-            if codec.fields != fields:
-                raise ConfigError("dbc", f"{codec.message.name}: the simulated drive sends the "
-                                         f"signals {', '.join(fields)}, the schema has "
-                                         f"{', '.join(codec.fields)}")
+        self._encoder_order = _signal_order(protocol.encoder, ENCODER_FIELDS)
+        self._status_order = _signal_order(protocol.drive_status, STATUS_FIELDS)
         self.protocol = protocol
         self.receiver = FrameReceiver(protocol, ("EHA_SPEED_CMD",),
                                       max_counter_delta=config.max_counter_delta)
@@ -283,8 +295,8 @@ class DriveNode:
         # the motor's true speed: the speed loop's state, or the command of an ideal source
         self.record.add(self.t, xp, self.state.xv, self.motor_command,
                         self.state.wm if self.plant.realistic else self.motor_command)
-        frame = self.protocol.encoder.frame_fields(   # ENCODER_FIELDS
-            self.t, 0, position, int(round(self.t * 1e6)) & 0xFFFF, self._seq & 0xFF)
+        frame = _frame(self.protocol.encoder, self._encoder_order,   # ENCODER_FIELDS
+                       self.t, 0, position, int(round(self.t * 1e6)) & 0xFFFF, self._seq & 0xFF)
         self._seq += 1
         self.samples_sent += 1
         if self.injector is None:
@@ -304,7 +316,8 @@ class DriveNode:
     def _send_status(self) -> None:
         s = self.state
         lo, hi = PRESSURE_RANGE
-        self._emit(self.protocol.drive_status.frame_fields(   # STATUS_FIELDS
+        self._emit(_frame(
+            self.protocol.drive_status, self._status_order,   # STATUS_FIELDS
             self.t, int(self.drive_state), int(self.fault),
             min(655.34, max(-655.36, s.wm if self.plant.realistic else self.motor_command)),
             min(hi, max(lo, s.PA)), min(hi, max(lo, s.PB))))

@@ -26,7 +26,6 @@ def test_a_long_trace_draws_the_same_pixels_from_a_fraction_of_its_points():
     # a 0.5 Hz sine with noise and one spike of a single sample: the spike must stay
     y = np.sin(np.pi * t) + rng.normal(0.0, 0.05, t.size)
     y[654_321] = 1.4
-    y[200_000:200_050] = np.nan        # a gap stays a gap
     full, _ = _pixels(lambda ax: ax.plot(t, y, lw=1))
     thin, lines = _pixels(lambda ax: plotting._line(ax, t, y, lw=1))
     drawn = lines[0].get_xdata().size
@@ -42,3 +41,12 @@ def test_a_short_trace_is_drawn_as_it_is():
     t = np.linspace(0.0, 10.0, 1000)
     _, lines = _pixels(lambda ax: plotting._line(ax, t, np.sin(t)))
     assert lines[0].get_xdata().size == 1000
+
+
+def test_a_long_trace_with_gaps_is_drawn_whole():
+    """M4 around a NaN keeps only the bin's ends: a trace of sparse gaps would nearly vanish."""
+    t = np.arange(1_000_000) / 1e5
+    y = np.sin(np.pi * t) + np.random.default_rng(2).normal(0.0, 0.05, t.size)
+    y[::500] = np.nan
+    _, lines = _pixels(lambda ax: plotting._line(ax, t, y, lw=1))
+    assert lines[0].get_xdata().size == t.size

@@ -190,13 +190,26 @@ def test_the_simulated_drive_refuses_a_schema_whose_frames_carry_other_signals()
     from sim_target.node import DriveConfig, DriveNode
     from sim_target.plant import PlantConfig
 
-    protocol = Protocol(load_schema())
-    DriveNode(PlantConfig.preset("paper"), DriveConfig(), protocol, lambda msg: None)
-    # the node passes its values in signal order (no dict a frame): another order is refused
-    protocol.drive_status.fields = tuple(reversed(protocol.drive_status.fields))
+    def frames(protocol):
+        sent = []
+        drive = DriveNode(PlantConfig.preset("paper"), DriveConfig(), protocol, sent.append)
+        drive.advance_to(0.0025)
+        return sent
+
+    schema = load_schema()
+    plain = frames(Protocol(schema))
+    # the node passes its values in signal order (no dict a frame): a schema that orders them
+    # otherwise is given them in its own order, the same frames
+    shuffled = Protocol(schema)
+    shuffled.drive_status.fields = tuple(reversed(shuffled.drive_status.fields))
+    shuffled.drive_status._layout = None       # (encoded by name through cantools)
+    assert [(f.arbitration_id, f.data) for f in frames(shuffled)] == \
+        [(f.arbitration_id, f.data) for f in plain]
+    other = Protocol(schema)
+    other.drive_status.fields = other.drive_status.fields[:-1] + ("PressureC",)
     with pytest.raises(ConfigError) as err:
-        DriveNode(PlantConfig.preset("paper"), DriveConfig(), protocol, lambda msg: None)
-    assert "EHA_DRIVE_STATUS" in str(err.value) and "PressureB" in str(err.value)
+        DriveNode(PlantConfig.preset("paper"), DriveConfig(), other, lambda msg: None)
+    assert "EHA_DRIVE_STATUS" in str(err.value) and "PressureC" in str(err.value)
 
 
 def test_a_send_the_drive_bus_refuses_is_counted_whether_it_raises_or_returns_false():
@@ -223,14 +236,15 @@ def test_a_schema_is_parsed_once_until_its_file_changes(tmp_path):
     first = load_schema(dbc)
     assert load_schema(dbc) is first
     assert load_schema(dbc, axis=1) is not first and load_schema(dbc, axis=1).axis == 1
-    # changed on disk: read anew, and a broken file is refused, never served from before
-    # (the same size, the modification time one microsecond on)
-    mtime = dbc.stat().st_mtime_ns
+    # changed on disk: read and checked anew, even rewritten in place at the same size with
+    # its time stamps put back (cp -p, rsync -t): a broken file is refused, never served
+    stamps = dbc.stat()
     dbc.write_text(text.replace("EHA_RESET_REQ", "EHA_RESET_XXX"))
-    os.utime(dbc, ns=(mtime, mtime + 1000))
+    os.utime(dbc, ns=(stamps.st_atime_ns, stamps.st_mtime_ns))
     with pytest.raises(ConfigError, match="lacks message EHA_RESET_REQ"):
         load_schema(dbc)
-    dbc.write_text(text)
+    other = text + "\n"            # a byte more, still valid
+    dbc.write_text(other)
     again = load_schema(dbc)
     assert again is not first and again.specs.keys() == first.specs.keys()
 

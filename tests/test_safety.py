@@ -546,8 +546,8 @@ def test_innovation_bound_after_a_gap_against_numbers():
         assert total == pytest.approx(5 * math.sqrt(p[0, 0] + r) + n * b.delay + b.age,
                                       rel=1e-9)
         assert gain[0] == pytest.approx(p[0, 0] / (p[0, 0] + r), rel=1e-9)
-    assert mc.horizon(2)[0] == pytest.approx(146.5e-6, rel=2e-3)     # 1.9x the steady bound
-    assert mc.horizon(6)[0] == pytest.approx(515.8e-6, rel=2e-3)
+    assert mc.horizon(2)[0] == pytest.approx(146.1e-6, rel=2e-3)     # 1.9x the steady bound
+    assert mc.horizon(6)[0] == pytest.approx(515.5e-6, rel=2e-3)
     # the delay term stops at the command's whole range, 2*w_max, over the delay's uncertainty
     cap = 2 * 300.0 * plant.Dp / plant.SA * 0.5 * TS
     grown = mc.horizon(40)[0] - mc.horizon(39)[0]

@@ -186,11 +186,20 @@ def test_the_check_is_computed_once_per_configuration_and_keyed_on_its_values(mo
     odd = dataclasses.replace(preset, name=["1khz"])
     once, twice = (factory.check_loop("eso", odd, *args, hydraulic) for _ in range(2))
     assert once is not twice and once == twice == first
+    # the probe's own settings are part of the key: changed, it is another check
+    from eha_hil.control import stability
+
+    monkeypatch.setattr(stability, "PROBE_DURATION", 0.5)
+    shorter = factory.check_loop("eso", preset, *args, hydraulic)
+    assert shorter is not first
+    monkeypatch.undo()
+    assert factory.check_loop("eso", preset, *args, hydraulic) is first
     # bounded: beyond its size the oldest entry goes, and is checked anew when asked again
-    monkeypatch.setattr(factory, "_CHECKED", {})
-    monkeypatch.setattr(factory, "_CHECKED_MAX", 1)
+    from eha_hil.memo import Memo
+
+    monkeypatch.setattr(factory, "_CHECKED", Memo(1))
     again = factory.check_loop("eso", preset, *args, hydraulic)
     assert again is not first and again == first
     factory.check_loop("eso", weaker, *args, hydraulic)
-    assert list(factory._CHECKED.values()) != [again]
+    assert len(factory._CHECKED) == 1
     assert factory.check_loop("eso", preset, *args, hydraulic) is not again

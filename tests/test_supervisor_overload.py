@@ -127,12 +127,10 @@ def test_the_plausibility_reach_against_numbers():
     assert sup.plausible(0.00089, 0.002, 0.002)
     assert not sup.plausible(0.00089 + 0.00090, 0.003, 0.003)
     assert trips == []
-    # the innovation bound's sample-age term: the same reach over the age's uncertainty, one
-    # frame's wire time when the age comes from the receive time (135 us at 1 Mbit/s)
+    # not in the innovation bound's sample-age term: the pump's speed over the age's
+    # uncertainty (one frame's wire time, 135 us, where the age comes from the receive time)
     receive = ModelCheck(safety, plant, TS, 0.0002, 1e5 * TS, 135e-6)
-    assert receive.bound.age == pytest.approx((0.5 + release) * 135e-6, rel=1e-12)
-    assert 0.113e-3 < receive.bound.age < 0.115e-3
-    assert _model_check().bound.age == pytest.approx((0.5 + release) * 1e-6, rel=1e-12)
+    assert receive.bound.age == pytest.approx(0.5 * 135e-6, rel=1e-12)
 
 
 def test_a_piston_driven_by_load_and_soft_oil_is_plausible():
@@ -146,3 +144,18 @@ def test_a_piston_driven_by_load_and_soft_oil_is_plausible():
     assert 0.5e-3 < step                       # the fast case it is meant to be
     assert (r.gateway.supervisor.reach_speed * TS + 50e-6) / step > 1.5
     assert r.drive.record.arrays()["xv"].min() < -0.51
+
+
+def test_a_small_jump_is_named_when_the_age_comes_from_the_receive_time():
+    """With age_source = "receive" the sample-age term is one frame's wire time at the pump's
+    speed (68 um). At the plausibility reach instead (114 um) this 0.3 mm jump passed the
+    model unnamed, the controller holding the piston 0.3 mm off for the rest of the run."""
+    from eha_hil.gateway import TimingConfig
+
+    gw = GatewayConfig(scenario="sine", timing=TimingConfig(age_source="receive"))
+    r = run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), 1.6,
+                     faults=[parse_fault("jump@1.5,mm=0.3")])
+    (event,) = r.gateway.fault_events
+    assert event.code.name == "ENCODER_IMPLAUSIBLE"
+    assert 1.5 < event.t <= 1.5 + 0.003
+    assert r.rows["command"][-1] == 0.0

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 
+from eha_hil.memo import Memo
+
+from . import stability
 from .backstepping import ESOBacksteppingController
 from .base import PositionController
 from .gains import PRESETS, GainPreset, preset_for
@@ -52,9 +55,9 @@ def check_plants(kind: str, g0: float, hydraulic: LinearPlant | None) -> list[Li
 
 # The check is a function of the configuration alone, and its report is immutable: a process
 # that starts many runs of one configuration (a sweep, a service restarting its loop, the
-# tests) pays its 0.1-0.3 s once. Keyed on values, the plant's arrays by their bytes.
-_CHECKED: dict[tuple, StabilityReport] = {}
-_CHECKED_MAX = 256
+# tests) pays its 0.1-0.3 s once. Keyed on values: the plant's arrays by their bytes, and the
+# probe's own settings (a change to them is another check).
+_CHECKED: Memo[StabilityReport] = Memo(256)
 
 
 def _plant_key(plant: LinearPlant | None) -> tuple | None:
@@ -68,20 +71,12 @@ def check_loop(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay: 
                model_delay: float | None = None, sample_age: float = 0.0) -> StabilityReport:
     """Spectral radius of this configuration's loop (does not raise); for the ESO loops of
     the rate designs also the large-signal probe, on the hydraulic model when there is one."""
+    probe = (stability.PROBE_STEP, stability.PROBE_DURATION, stability.PROBE_RESIDUAL,
+             stability.INPUT_GAIN_RANGE, stability.COMBINED_DELAY_MAX_TS)
     key = (kind, preset, rate_hz, g0, delay, limits, _plant_key(hydraulic), model_delay,
-           sample_age)
-    try:
-        report = _CHECKED.get(key)
-    except TypeError:       # a preset or limits holding something unhashable: not cached
-        key, report = None, None
-    if report is None:
-        report = _check_loop(kind, preset, rate_hz, g0, delay, limits, hydraulic, model_delay,
-                             sample_age)
-        if key is not None:
-            if len(_CHECKED) >= _CHECKED_MAX:
-                _CHECKED.pop(next(iter(_CHECKED)))
-            _CHECKED[key] = report
-    return report
+           sample_age, probe)
+    return _CHECKED.get(key, lambda: _check_loop(kind, preset, rate_hz, g0, delay, limits,
+                                                 hydraulic, model_delay, sample_age))
 
 
 def _check_loop(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay: float,

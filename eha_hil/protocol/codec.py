@@ -21,6 +21,8 @@ from typing import Any
 import can
 from cantools.database.errors import DecodeError
 
+from eha_hil.memo import Memo
+
 from .fastpath import PackedLayout, profile2_crc, profile2_crc8
 
 from .schema import MESSAGES, MessageSpec, Schema
@@ -100,8 +102,7 @@ _new_frame = object.__new__
 # The generated functions of a message's codec (its layout and protected decoder) depend on
 # the message and its data IDs alone, and hold no state: made once per process for each
 # (every node of every run has a codec of each message; 20 ms a node to generate them).
-_GENERATED: dict[tuple, tuple] = {}
-_GENERATED_MAX = 128
+_GENERATED: Memo[tuple] = Memo(128)
 
 
 def _generated(spec: MessageSpec, ranges: list, choices: list
@@ -110,18 +111,14 @@ def _generated(spec: MessageSpec, ranges: list, choices: list
     not replay. The layout packs the application's signals; the E2E ones (byte 0 the CRC,
     the low nibble of byte 1 the counter: the profile 2 layout the schema requires) are
     ours."""
-    key = (spec, tuple(ranges), tuple(choices))
-    made = _GENERATED.get(key)
-    if made is None:
-        layout = protected = None
-        if spec.message.length == 8 and PackedLayout.eligible(spec.message):
-            layout = PackedLayout(spec.message, ranges, choices, e2e_profile2=True)
-            protected = layout.protected_decoder(spec.data_ids, Rejection.WRONG_DLC,
-                                                 Rejection.E2E_CRC, Rejection.OUT_OF_RANGE)
-        if len(_GENERATED) >= _GENERATED_MAX:
-            _GENERATED.pop(next(iter(_GENERATED)))
-        made = _GENERATED[key] = (layout, protected)
-    return made
+    def make() -> tuple[PackedLayout | None, Callable | None]:
+        if spec.message.length != 8 or not PackedLayout.eligible(spec.message):
+            return None, None
+        layout = PackedLayout(spec.message, ranges, choices, e2e_profile2=True)
+        return layout, layout.protected_decoder(spec.data_ids, Rejection.WRONG_DLC,
+                                                Rejection.E2E_CRC, Rejection.OUT_OF_RANGE)
+
+    return _GENERATED.get((spec, tuple(ranges), tuple(choices)), make)
 
 
 class MessageCodec:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import os
 import sys
 from dataclasses import dataclass
@@ -11,6 +12,7 @@ import cantools
 from cantools.database.can import Message
 
 from eha_hil.config import ConfigError
+from eha_hil.memo import Memo
 from eha_hil.states import DriveFault, DriveState, FaultCode, GatewayState
 
 MESSAGES = ("EHA_SPEED_CMD", "EHA_ENCODER", "EHA_DRIVE_STATUS", "EHA_GW_STATUS", "EHA_RESET_REQ")
@@ -56,9 +58,9 @@ class Schema:
 
 # A schema loaded is read, never changed: a process that opens many runs on one file (the
 # tests, a sweep; a lock-step run makes two nodes) parses and checks it once. Keyed on the
-# file's identity and modification, so that a file changed on disk is read anew.
-_LOADED: dict[tuple, Schema] = {}
-_LOADED_MAX = 32
+# file's bytes (a digest of 10 kB is 1 % of the parse), so that a file changed on disk is
+# read and checked anew whatever its time stamps say.
+_LOADED: Memo[Schema] = Memo(32)
 
 
 def load_schema(path: str | Path | None = None, axis: int = 0) -> Schema:
@@ -67,20 +69,10 @@ def load_schema(path: str | Path | None = None, axis: int = 0) -> Schema:
     if not (0 <= axis < MAX_AXES):
         raise ConfigError("axis", f"must lie in 0..{MAX_AXES - 1}, got {axis}")
     try:
-        st = path.stat()
+        digest = hashlib.sha256(path.read_bytes()).hexdigest()
     except OSError:
-        key = None           # the load below says what is wrong
-    else:
-        key = (str(path.resolve()), st.st_ino, st.st_mtime_ns, st.st_size, axis)
-        schema = _LOADED.get(key)
-        if schema is not None:
-            return schema
-    schema = _load(path, axis)
-    if key is not None:
-        if len(_LOADED) >= _LOADED_MAX:
-            _LOADED.pop(next(iter(_LOADED)))
-        _LOADED[key] = schema
-    return schema
+        return _load(path, axis)         # which says what is wrong
+    return _LOADED.get((str(path.resolve()), digest, axis), lambda: _load(path, axis))
 
 
 def _load(path: Path, axis: int) -> Schema:
