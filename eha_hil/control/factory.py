@@ -13,7 +13,7 @@ from .gains import PRESETS, GainPreset, preset_for
 from .limits import CommandLimits
 from .pid import PIDController
 from .stability import (LinearPlant, StabilityReport, assess, assess_large_signal, chain_plant,
-                        combined_delay)
+                        combined_delay, undelayed_probes)
 
 CONTROLLERS = ("eso", "pid")
 
@@ -58,6 +58,14 @@ def check_plants(kind: str, g0: float, hydraulic: LinearPlant | None) -> list[Li
 # tests) pays its 0.1-0.3 s once. Keyed on values: the plant's arrays by their bytes, and the
 # probe's own settings (a change to them is another check).
 _CHECKED: Memo[StabilityReport] = Memo(256)
+# The probes of the design without delay: the same at each sample age and delay of a loop
+# (the two ages of a free-running drive probed them twice, 35 ms of the check's 0.26 s).
+_UNDELAYED: Memo[tuple] = Memo(64)
+
+
+def _probe_settings() -> tuple:
+    return (stability.PROBE_STEP, stability.PROBE_DURATION, stability.PROBE_RESIDUAL,
+            stability.INPUT_GAIN_RANGE, stability.COMBINED_DELAY_MAX_TS)
 
 
 def _plant_key(plant: LinearPlant | None) -> tuple | None:
@@ -71,10 +79,8 @@ def check_loop(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay: 
                model_delay: float | None = None, sample_age: float = 0.0) -> StabilityReport:
     """Spectral radius of this configuration's loop (does not raise); for the ESO loops of
     the rate designs also the large-signal probe, on the hydraulic model when there is one."""
-    probe = (stability.PROBE_STEP, stability.PROBE_DURATION, stability.PROBE_RESIDUAL,
-             stability.INPUT_GAIN_RANGE, stability.COMBINED_DELAY_MAX_TS)
     key = (kind, preset, rate_hz, g0, delay, limits, _plant_key(hydraulic), model_delay,
-           sample_age, probe)
+           sample_age, _probe_settings())
     return _CHECKED.get(key, lambda: _check_loop(kind, preset, rate_hz, g0, delay, limits,
                                                  hydraulic, model_delay, sample_age))
 
@@ -87,12 +93,16 @@ def _check_loop(kind: str, preset: GainPreset, rate_hz: float, g0: float, delay:
     plants = check_plants(kind, g0, hydraulic)
     report = assess(controller, plants, delay, sample_age)
     if kind == "eso" and preset.rate_hz is not None:
-        undelayed = make_controller(kind, preset, rate_hz, g0, limits, 0.0)
+        plant = plants[-1]
+        undelayed = _UNDELAYED.get(
+            (kind, preset, rate_hz, g0, limits, _plant_key(plant), _probe_settings()),
+            lambda: undelayed_probes(make_controller(kind, preset, rate_hz, g0, limits, 0.0),
+                                     plant))
         both = combined_delay(delay, sample_age, 1.0 / rate_hz)
         combined = None if both == delay + sample_age else make_controller(
             kind, preset, rate_hz, g0, limits, both)
         report = dataclasses.replace(report, large_signal=assess_large_signal(
-            controller, undelayed, plants[-1], delay, sample_age, combined))
+            controller, undelayed, plant, delay, sample_age, combined))
     return report
 
 

@@ -276,15 +276,23 @@ def combined_delay(delay: float, sample_age: float, ts: float) -> float:
     return min(delay + sample_age, COMBINED_DELAY_MAX_TS * ts)
 
 
-def assess_large_signal(controller: PositionController, undelayed: PositionController,
-                        plant: LinearPlant, delay: float, sample_age: float = 0.0,
+def undelayed_probes(undelayed: PositionController, plant: LinearPlant
+                     ) -> tuple[LargeSignalPoint, ...]:
+    """The probe over the input-gain range with ``undelayed``, the design for a loop without
+    delay: the same for every delay and sample age of a loop."""
+    return tuple(large_signal_probe(undelayed, plant, 0.0, g) for g in INPUT_GAIN_RANGE)
+
+
+def assess_large_signal(controller: PositionController,
+                        undelayed: tuple[LargeSignalPoint, ...], plant: LinearPlant,
+                        delay: float, sample_age: float = 0.0,
                         combined: PositionController | None = None
                         ) -> tuple[LargeSignalPoint, ...]:
-    """The probe over the input-gain range with ``undelayed`` (the same design for a loop
-    without delay), at the loop's delay and sample age with ``controller``, and over the
-    range again with ``combined`` (the design for :func:`combined_delay`; None: the loop's
-    own delay is within it, ``controller`` serves)."""
-    points = [large_signal_probe(undelayed, plant, 0.0, g) for g in INPUT_GAIN_RANGE]
+    """The points of :func:`undelayed_probes` (``undelayed``), the probe at the loop's delay
+    and sample age with ``controller``, and over the input-gain range again with
+    ``combined`` (the design for :func:`combined_delay`; None: the loop's own delay is within
+    it, ``controller`` serves)."""
+    points = list(undelayed)
     if delay + sample_age > 0.0:
         points.append(large_signal_probe(controller, plant, delay, 1.0, sample_age))
         if combined is None:
