@@ -59,6 +59,8 @@ def _sweep(signal, n=25):
     vals += [round(float(v) / scale + 0.5) * scale for v in RNG.uniform(lo, hi, size=5)]
     if scale == 1 and signal.offset == 0:
         vals = [int(round(v)) for v in vals if lo <= round(v) <= hi] + [int(lo), int(hi)]
+    elif type(scale) is int:        # an integer conversion: integers too, multiples or not
+        vals += [int(v) for v in vals if lo <= int(v) <= hi] + [3 * scale + 1, -7 * scale]
     if signal.choices:
         vals += [int(k) for k in signal.choices]
     return vals

@@ -25,7 +25,8 @@ import struct
 from typing import Any
 
 from cantools.database.can import Message
-from cantools.database.conversion import IdentityConversion, LinearConversion
+from cantools.database.conversion import (IdentityConversion, LinearConversion,
+                                          LinearIntegerConversion)
 from crccheck.crc import Crc8Autosar
 
 
@@ -59,13 +60,17 @@ def profile2_crc8(payload: bytes | bytearray, data_id: int) -> int:
 
 def _scaled_to_raw(conv, i: int) -> str:
     """cantools' ``numeric_scaled_to_raw`` of the conversion, written out where it is one of
-    the two plain ones (identity, linear, as cantools.database.conversion writes them), else
-    the call of the method itself."""
+    the plain ones (identity, linear, linear with integer scale and offset, as
+    cantools.database.conversion writes them), else the call of the method itself."""
     inner = getattr(conv, "_conversion", conv)     # a conversion with choices wraps one
     if type(inner) is IdentityConversion and not inner.is_float:
         return f"v{i} if type(v{i}) is int else round(v{i})"    # (round of an int: itself)
     if type(inner) is LinearConversion and not inner.is_float:
         return f"round((v{i} - offset{i}) / scale{i})"
+    if type(inner) is LinearIntegerConversion:
+        # its rule: the quotient where the scale divides exactly, else the division, rounded
+        return (f"round(dm{i}[0] if (dm{i} := divmod(v{i} - offset{i}, scale{i}))[1] == 0 "
+                f"else (v{i} - offset{i}) / scale{i})")
     return f"to_raw{i}(v{i})"
 
 
