@@ -86,10 +86,9 @@ class WakeLead:
         """The lead's upper bound from now on (the loop's :data:`MAX_LEAD_SHARE` of a period)."""
         if not max_s >= 0:
             raise ValueError(f"max_s must be >= 0, got {max_s!r}")
-        if self.observed == 0:
-            self.lead_s = max_s
         self.max_s = max_s
-        self.lead_s = min(self.lead_s, max_s)
+        # before any sleep the lead is its bound (on time from the first cycle), then within it
+        self.lead_s = max_s if self.observed == 0 else min(self.lead_s, max_s)
 
     def observe(self, oversleep_s: float) -> None:
         """One sleep's oversleep (an early return, which sleeps do not make, counts as 0)."""

@@ -181,15 +181,6 @@ def oil_release_speed(safety: SafetyConfig, plant: PlantConfig) -> float:
     return plant.P_relief * math.sqrt(volume / (beta * plant.m))
 
 
-def reach_speed(safety: SafetyConfig, plant: PlantConfig) -> float:
-    """The fastest piston [m/s] the plausibility check admits: the pump's speed and the oil's.
-    (Not the innovation bound's sample-age term, which keeps the pump's speed alone: with
-    ``age_source = "receive"`` the reach there, 114 um instead of 68, let a 0.3 mm jump on the
-    sine pass the model unnamed; the oil's release is a transient of a few periods, which
-    the plausibility check covers.)"""
-    return safety.max_speed_m_s + oil_release_speed(safety, plant)
-
-
 def _require_range(name: str, value: float, lo: float, hi: float) -> None:
     if not (isinstance(value, int | float) and lo <= value <= hi):
         raise ConfigError(name, f"must lie in [{lo:g}, {hi:g}], got {value!r}")
@@ -228,6 +219,9 @@ class ModelCheck:
         self.bound: InnovationBound = innovation_bound(
             plant, ts, noise=noise, resolution=resolution, d_bound=DAMPING_D_AT_CAP,
             slew_max=slew_max, delay_uncertainty=safety.delay_uncertainty_periods * ts,
+            # the pump's speed, not the plausibility reach: the oil's release is a transient
+            # of a few periods, which that reach covers; here (114 um instead of 68 with
+            # age_source = "receive") it let a 0.3 mm jump on the sine pass unnamed
             v_max=safety.max_speed_m_s, age_resolution=age_resolution,
             k_sigma=safety.innovation_k_sigma, design=design)
         self._steady_bound = self.bound.total
@@ -483,7 +477,8 @@ class Supervisor:
         self._encoder_timeout = safety.encoder_timeout_periods
         self._bus_error_cycles = safety.bus_error_cycles
         self._soft_limits = safety.soft_limits_m
-        self.reach_speed = reach_speed(safety, plant)
+        # the fastest piston the plausibility check admits: the pump's speed and the oil's
+        self.reach_speed = safety.max_speed_m_s + oil_release_speed(safety, plant)
         self._tracking_band, self._tracking_time = (safety.tracking_error_m,
                                                     safety.tracking_error_time_s)
         self._still_band = self.model_check.count * 1.001

@@ -1,5 +1,4 @@
-"""The seventh round: the in-position window's damping cap (the hold under encoder noise) and
-its error band (an option, off in the presets: the realistic plant without load)."""
+"""The seventh round: the in-position window's damping cap (the hold under encoder noise)."""
 
 import dataclasses
 
@@ -14,7 +13,6 @@ from sim_target.plant import PlantConfig
 
 G0 = 24.69
 NOISY = PlantConfig.preset("realistic", encoder_noise=2e-6)
-UNLOADED = PlantConfig.preset("realistic", FL=0.0)
 
 
 def _window(base: str, **in_position) -> GainPreset:
@@ -36,32 +34,14 @@ def _hold_pp(preset: GainPreset, plant: PlantConfig, rate: float) -> float:
             del PRESETS[preset.name]
 
 
-def test_error_band_shapes_the_error_continuously_with_its_slope():
-    ip = InPositionGains(5.0, 80.0, 480.0, error_band=3e-6, error_slope=0.2)
-    assert ip.shaped_error(1e-6) == pytest.approx((0.2e-6, 0.2))
-    assert ip.shaped_error(-3e-6) == pytest.approx((-0.6e-6, 0.2))
-    assert ip.shaped_error(5e-6) == pytest.approx((2.6e-6, 1.0))   # 5 - 3*(1 - 0.2)
-    assert ip.shaped_error(-5e-6) == pytest.approx((-2.6e-6, 1.0))
-    edge = 3e-6 * (1 + 1e-12)
-    assert ip.shaped_error(edge)[0] == pytest.approx(ip.shaped_error(3e-6)[0])
-    assert InPositionGains(5.0, 80.0, 480.0).shaped_error(4e-6) == (4e-6, 1.0)
-
-
 def test_window_options_named_when_invalid():
-    with pytest.raises(ConfigError, match="in_position.error_slope"):
-        InPositionGains(5.0, 80.0, 480.0, error_band=3e-6, error_slope=0.0)
-    with pytest.raises(ConfigError, match="in_position.error_band"):
-        InPositionGains(5.0, 80.0, 480.0, error_band=-1e-6)
-    with pytest.raises(ConfigError, match="in_position.error_band"):
-        InPositionGains(5.0, 80.0, 480.0, window=20e-6, error_band=20e-6)
     with pytest.raises(ConfigError, match="in_position.kd_max"):
         InPositionGains(5.0, 80.0, 480.0, kd_max=-1.0)
 
 
-def test_damping_cap_is_in_the_rate_presets_and_the_error_band_in_none():
+def test_damping_cap_is_in_the_rate_presets():
     for name in ("1khz", "2khz", "1khz-plus", "2khz-plus"):
         assert PRESETS[name].eso.in_position.kd_max == IN_POSITION_KD_MAX
-        assert PRESETS[name].eso.in_position.error_band == 0.0
     for name in ("1khz-basic", "paper"):
         assert PRESETS[name].eso.in_position is None
 
@@ -75,24 +55,6 @@ def test_window_law_uses_the_cap_and_the_check_probes_up_to_it():
     probed = [p for p in ctl.check_points() if "in position" in p[0]]
     assert max(float(label.split(",")[0][3:]) for label, _ in probed) == \
         pytest.approx(IN_POSITION_KD_MAX, rel=1e-3)
-
-
-def test_stability_check_probes_the_error_band_as_a_mode_of_its_own():
-    preset = _window("1khz", error_band=3e-6, error_slope=0.2)
-    ctl = ESOBacksteppingController(preset.eso, G0, 1e-3, UNLIMITED)
-    models = {m.label: m for m in ctl.linear_models()}
-    within = [label for label in models if "error slope 0.2" in label]
-    beyond = [label for label in models if "in position" in label and "slope" not in label]
-    assert within and len(within) == len(beyond)
-    # another law within the band (a slower position loop), not a relabelled copy
-    assert models[within[0]].c.tolist() != models[beyond[0]].c.tolist()
-    PRESETS[preset.name] = preset
-    try:
-        report = SimulationConfig(scenario="hold", gains=preset.name).stability()
-    finally:
-        del PRESETS[preset.name]
-    slopes = [p for p in report.points if "error slope 0.2" in p.operating_point]
-    assert slopes and max(p.spectral_radius for p in slopes) < 1.0 and report.stable
 
 
 @pytest.mark.parametrize("rate, now_max, old_min", [(1000.0, 4e-6, 30e-6),
@@ -109,10 +71,3 @@ def test_damping_cap_brings_the_noisy_hold_down_and_off_gives_the_old_figure(rat
 def test_damping_cap_off_gives_the_sixth_rounds_hold():
     assert _hold_pp(_window("1khz", kd_max=None), PlantConfig.preset("realistic"),
                     1000.0) < 0.5e-6   # 0.33 um
-
-
-def test_error_band_holds_the_unloaded_plant_from_its_start_and_off_it_hunts():
-    # only from plant-spec's start (chamber B at 2 MPa): docs/control-quality.md, seventh round
-    now = _hold_pp(_window("1khz", error_band=3e-6, error_slope=0.2), UNLOADED, 1000.0)
-    old = _hold_pp(PRESETS["1khz"], UNLOADED, 1000.0)
-    assert now < 3e-6 and old > 100e-6   # 1.7 um and 214 um

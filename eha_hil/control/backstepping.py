@@ -108,11 +108,6 @@ In-position window (option ``in_position``, :class:`InPositionGains`, on in the 
     Within the window the damping gain has its own cap (``kd_max``, 20/s in the rate presets
     since the seventh round): at rest the estimate d is mostly encoder noise through the
     observer, and the d part of kd made a gain of it (hold with 2 um of noise 41 -> 2.1 um).
-    The error band (``error_band``, ``error_slope``; off in the presets) takes a share of e1
-    near the target, continuous at the band's edge, its slope in x2d's derivatives; the check
-    probes the window at both slopes. Why it is off: it keeps the unloaded realistic plant from
-    collapsing chamber B onto the charge pressure from plant-spec's start only, not from every
-    start (docs/control-quality.md, seventh round).
 """
 
 from __future__ import annotations
@@ -146,35 +141,14 @@ class InPositionGains:
     window: float = 20e-6      # [m] |x1_hat - r| to enter; leaving takes twice this
     speed_window: float = 5e-4  # [m/s] |x2_hat| to enter (a pass through the target is not
                                 # being in position)
-    error_band: float = 0.0     # [m] |e1| within which the position error counts with
-                                # ``error_slope`` (0: off; see the module doc)
-    error_slope: float = 1.0    # the share of e1 within the band (beyond it: the rest, 1)
     kd_max: float | None = None  # [1/s] cap on the damping gain within the window (None: the
                                  # one that keeps k3 + kd where the rule put it)
 
     def __post_init__(self) -> None:
         for name in ("window", "speed_window", "k1", "k2", "k3"):
             require_positive(f"in_position.{name}", getattr(self, name))
-        require_non_negative("in_position.error_band", self.error_band)
         if self.kd_max is not None:
             require_non_negative("in_position.kd_max", self.kd_max)
-        if not 0.0 < self.error_slope <= 1.0:
-            raise ConfigError("in_position.error_slope",
-                              f"must be within (0, 1], got {self.error_slope!r}")
-        if self.error_band >= self.window:
-            raise ConfigError("in_position.error_band", f"must be below the window "
-                              f"({self.window!r}), got {self.error_band!r}")
-
-    def shaped_error(self, e1: float) -> tuple[float, float]:
-        """The position error the window's law uses and its slope: ``error_slope*e1`` within
-        ``error_band``, beyond it e1 less what the band took off (continuous, slope 1)."""
-        band = self.error_band
-        if not band:
-            return e1, 1.0
-        if -band <= e1 <= band:
-            return self.error_slope * e1, self.error_slope
-        taken = band * (1.0 - self.error_slope)
-        return (e1 - taken if e1 > 0.0 else e1 + taken), 1.0
 
 
 @dataclass(frozen=True)
@@ -335,7 +309,6 @@ class ESOBacksteppingController(PositionController):
         self._lateness = 0.0    # this period's command leaves that late (sends_late)
         self.in_position = False
         self._forced_in_position: bool | None = None
-        self._forced_error_slope: float | None = None   # the window's band slope (check)
         ip = gains.in_position
         # within the window k3 + kd stays within what the rule allowed the moving gains
         self._kd_max_in_position = (max(0.0, gains.k3 + gains.kd_max - ip.k3)
@@ -400,27 +373,16 @@ class ESOBacksteppingController(PositionController):
                 self.in_position or abs(x2) <= ip.speed_window)
         in_position = self.in_position if self._forced_in_position is None \
             else self._forced_in_position
-        e1_law = e1   # the position error the law regulates (the window's band shapes it)
         if in_position:
             k1, k2, k3 = ip.k1, ip.k2, ip.k3
-            if ip.error_band:
-                slope = self._forced_error_slope
-                if slope is None:
-                    e1_law, slope = ip.shaped_error(e1)
-                else:
-                    e1_law = slope * e1
-                k1_rate = k1 * slope   # x2d's derivative: the band's slope in it
-            else:
-                k1_rate = k1
         elif moving and g.k_moving is not None:
-            k1 = k2 = k3 = k1_rate = g.k_moving
+            k1 = k2 = k3 = g.k_moving
         else:
             k1, k2, k3 = g.k1, g.k2, g.k3
-            k1_rate = k1
-        e2 = x2 - (-k1 * e1_law + r1)
-        x2d_dot = -k1_rate * (x2 - r1) + r2
+        e2 = x2 - (-k1 * e1 + r1)
+        x2d_dot = -k1 * (x2 - r1) + r2
         e3 = x3 - (-k2 * e2 + x2d_dot)
-        x2d_ddot = -k1_rate * (x3 - r2) + r3
+        x2d_ddot = -k1 * (x3 - r2) + r3
         x3d_dot = -k2 * (x3 - x2d_dot) + x2d_ddot
         sqrt_damping = self._sqrt_damping
         if self._frozen_kd is not None:
@@ -556,27 +518,19 @@ class ESOBacksteppingController(PositionController):
         if ip is not None:
             lo, hi = self.kd_range(2.0 * ip.window, 1000.0, False)
             lo = min(lo, self._kd_max_in_position)   # a cap below the range: kd is the cap
-            # beyond the error band and within it (its slope: a slower position loop)
-            slopes = (1.0, ip.error_slope) if ip.error_band else (1.0,)
-            points += [(f"kd={kd:.4g}, in position"
-                        + (f", error slope {slope:g}" if slope != 1.0 else ""),
-                        self._frozen(kd, False, True, error_slope=slope))
-                       for slope in slopes
+            points += [(f"kd={kd:.4g}, in position", self._frozen(kd, False, True))
                        for kd in _kd_values(lo, min(hi, self._kd_max_in_position), 6)]
         return points
 
     @contextlib.contextmanager
     def _frozen(self, kd: float, moving: bool | None = None, in_position: bool = False,
-                blend: float | None = None, error_slope: float = 1.0):
+                blend: float | None = None):
         """The linear part: kd frozen, the observer mode, the gain set (in position or
         not) and the cruise share (None: 0, at rest) fixed, and the innovation deadband open,
-        as it is for innovations beyond it (the cruise's gate on large ones off); in position,
-        the slope of the window's error band as given (1: beyond the band)."""
+        as it is for innovations beyond it (the cruise's gate on large ones off)."""
         obs = self.observer
         saved = (self._frozen_kd, self._forced_moving, obs.deadband,
-                 self._forced_in_position, self._forced_blend, obs.innovation_full,
-                 self._forced_error_slope)
-        self._forced_error_slope = float(error_slope)
+                 self._forced_in_position, self._forced_blend, obs.innovation_full)
         self._frozen_kd = float(kd)
         self._forced_moving = moving
         self._forced_in_position = in_position
@@ -587,5 +541,4 @@ class ESOBacksteppingController(PositionController):
             yield
         finally:
             (self._frozen_kd, self._forced_moving, obs.deadband,
-             self._forced_in_position, self._forced_blend, obs.innovation_full,
-             self._forced_error_slope) = saved
+             self._forced_in_position, self._forced_blend, obs.innovation_full) = saved
