@@ -31,6 +31,7 @@ import math
 import os
 import platform
 import statistics
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -93,6 +94,35 @@ def interpreter_reference_us(repeats: int = 31) -> float:
     return statistics.median(times) * 1e6
 
 
+# The configure options that make an interpreter fast on plain Python, where its build recorded
+# them. Debian's and Ubuntu's python3 have both without recording them (Debian's changelog:
+# "Don't propagate lto flags to the _sysconfigdata module"); pyenv's default build has neither.
+SPEED_OPTIONS = ("--enable-optimizations", "--with-lto")
+
+
+def interpreter_build() -> dict:
+    """Which interpreter ran, as far as it can tell: its executable, whether libpython is
+    linked into it or a shared library (what the process has mapped, not what the build
+    recorded: Debian records ``--enable-shared`` for its static executable too), and the speed
+    options its build recorded. Side by side on one host, Debian's python3.11 (static, PGO and
+    LTO) ran the cycle in 0.85 times the time of pyenv's default build (shared, neither) and
+    lock-step 1.22 times as fast (docs/speed.md, ninth round)."""
+    import sysconfig
+
+    libpython = "static"
+    try:
+        with open("/proc/self/maps") as fh:
+            for line in fh:
+                if "libpython" in line:
+                    libpython = line.split()[-1]
+                    break
+    except OSError:
+        libpython = None
+    configured = sysconfig.get_config_var("CONFIG_ARGS") or ""
+    return {"executable": os.path.realpath(sys.executable), "libpython": libpython,
+            "speed_options_recorded": [o for o in SPEED_OPTIONS if o in configured]}
+
+
 def machine() -> dict:
     try:
         usable = len(os.sched_getaffinity(0))
@@ -111,6 +141,7 @@ def machine() -> dict:
             "python": platform.python_version(), "implementation": platform.python_implementation(),
             "platform": platform.platform(), "timer_slack_ns_default": timer_slack_ns(),
             "cpuidle_driver": cpuidle, "cpu_latency_in_force_us_at_start": in_force_us(),
+            "interpreter": interpreter_build(),
             "interpreter_reference_us": interpreter_reference_us()}
 
 
@@ -136,6 +167,27 @@ def lockstep(gw_cfg: GatewayConfig, duration: float) -> dict:
     del cycle["max"]
     return {"cycle_us": cycle, "lockstep_x_realtime": duration / r.wall_time_s,
             "lockstep_rms_error_m": s["rms_error_m"], "lockstep_faults": len(s["fault_events"])}
+
+
+def realtime_cycle(gw_cfg: GatewayConfig, duration: float) -> dict:
+    """The same cycle in real time: the demo as ``eha-hil demo`` runs it (the drive in a
+    process of its own over the socket-pair bus, both on their own clocks, SCHED_FIFO where
+    granted), its cycles timed as the lock-step ones are. In lock-step each cycle follows the
+    drive's work in the same process; here it follows a sleep, and a sleeping virtual CPU
+    halts, so the cycle starts with what the host left in the caches (docs/speed.md, ninth
+    round)."""
+    from eha_hil.realtime_demo import run_realtime_demo
+    from sim_target.node import DriveConfig
+    from sim_target.plant import PlantConfig
+
+    r = run_realtime_demo(gw_cfg, PlantConfig.preset("realistic"),
+                          DriveConfig(period_s=gw_cfg.timing.period), duration,
+                          spin_s=gw_cfg.timing.spin_s)
+    s = r.summary()
+    cycle = _us(r.rows["compute"])
+    del cycle["max"]
+    return {"cycle_us_realtime": cycle, "realtime_faults": len(s["fault_events"]),
+            "realtime_gateway_priority": s["timing"]["gateway_priority"]}
 
 
 def _median_call_us(fn: Callable[[], object], n: int) -> float:
@@ -538,6 +590,10 @@ def simulate_speed(duration: float) -> dict:
 ABOUT = {
     "cycle_us": "gateway cycle as the gateway times it (drain .. send; the record after it is "
                 "not in it), lock-step run on the virtual bus; p50/p99 over n cycles",
+    "cycle_us_realtime": "the same cycle timed the same way in a real-time demo (the drive in a "
+                         "process of its own, socket-pair bus, SCHED_FIFO where granted: "
+                         "realtime_gateway_priority), where every cycle starts after a sleep; "
+                         "realtime_faults: the faults of that run",
     "cycle_parts_us": "median time of one call of each piece alone, next to the cantools call "
                       "it replaces; virtual_bus_send_and_drain: python-can's send and recv(0), "
                       "*_busio: the gateway's (BusIO's direct path on the virtual bus); "
@@ -580,7 +636,10 @@ ABOUT = {
     "machine": "where and under what load this ran: absolute figures move with the load; "
                "interpreter_reference_us: the median time of a fixed piece of plain Python "
                "(none of this project's code) at the start: the interpreter's speed on this "
-               "host, small enough for the first-level caches (it does not scale the cycle)",
+               "host, small enough for the first-level caches (it does not scale the cycle); "
+               "interpreter: its executable, libpython linked in ('static') or the shared "
+               "library mapped, and the speed options its build recorded (Debian's python3 "
+               "records none but is built with PGO and LTO)",
 }
 
 
@@ -591,6 +650,8 @@ def run_bench(gw_cfg: GatewayConfig, quick: bool, progress: Callable[[str], None
     wall0 = time.perf_counter()
     progress("gateway cycle, lock-step on the virtual bus")
     out.update(lockstep(gw_cfg, (5.0 if quick else 10.0) * scale))
+    progress("the same cycle in real time: the demo, its drive in a process of its own")
+    out.update(realtime_cycle(gw_cfg, (3.0 if quick else 5.0) * scale))
     progress("pieces of the cycle alone")
     out["cycle_parts_us"] = cycle_parts(gw_cfg, max(20, int((5000 if quick else 20000) * scale)))
     progress("1 kHz loop lateness: naive, ours, ours_rt, ours_spin, ours_released; the host's "
@@ -633,6 +694,7 @@ def ratios(r: dict) -> dict:
         / parts["encode_command"],
         "decode_cantools_over_ours": parts["decode_encoder_cantools"] / parts["decode_encoder"],
         "control_step_share_of_cycle": step / r["cycle_us"]["p50"],
+        "cycle_p50_realtime_over_lockstep": r["cycle_us_realtime"]["p50"] / r["cycle_us"]["p50"],
         **{f"lateness_p{q}_{name}_over_naive": (None if lat[name] is None else
                                                lat[name][f"p{q}"] / lat["naive"][f"p{q}"])
            for q in PERCENTILES[1:] for name in ("ours", "ours_rt", "ours_spin")},
@@ -640,6 +702,14 @@ def ratios(r: dict) -> dict:
                                                       / lat["ours_released"][f"p{q}"])
            for q in PERCENTILES},
     }
+
+
+def _interpreter_line(build: dict) -> str:
+    lib = build["libpython"]
+    linked = ("libpython linked in" if lib == "static" else
+              "libpython not known" if lib is None else f"libpython shared ({lib})")
+    options = " ".join(build["speed_options_recorded"]) or "no speed options recorded"
+    return f"{build['executable']}, {linked}, {options}"
 
 
 def report(r: dict) -> str:
@@ -652,9 +722,14 @@ def report(r: dict) -> str:
         + ("  [--quick]" if r["quick"] else ""),
         f"  interpreter reference (a fixed piece of plain Python: the interpreter's speed at "
         f"the start): {m['interpreter_reference_us']:.0f} us",
+        f"  interpreter: {_interpreter_line(m['interpreter'])}",
         "",
         f"gateway cycle (lock-step, virtual bus): p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us "
         f"over {c['n']} cycles",
+        f"  in real time (the demo, its drive in a process of its own; "
+        f"{r['realtime_gateway_priority']}; {r['realtime_faults']} faults): p50 "
+        f"{r['cycle_us_realtime']['p50']:.1f} us, p99 {r['cycle_us_realtime']['p99']:.1f} us, "
+        f"x{q['cycle_p50_realtime_over_lockstep']:.2f} the lock-step p50",
         "  pieces alone (median of one call):",
     ]
     for k, v in p.items():

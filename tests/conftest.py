@@ -61,7 +61,9 @@ def remote_server():
     try:
         yield f"ws://127.0.0.1:{port}/"
     finally:
-        proc.send_signal(signal.SIGINT)
+        # SIGTERM: a SIGINT is ignored by a server started from a shell's background job (the
+        # test run's, inherited), and the teardown then waited out the 5 s below
+        proc.send_signal(signal.SIGTERM)
         try:
             proc.wait(5.0)
         except subprocess.TimeoutExpired:

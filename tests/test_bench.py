@@ -14,9 +14,14 @@ from eha_hil.gateway import GatewayConfig
 def test_every_figure_is_measured_and_reported():
     seen = []
     r = run_bench(GatewayConfig(), quick=True, progress=seen.append, scale=0.05)
-    assert len(seen) == 4
+    assert len(seen) == 5
     c = r["cycle_us"]
     assert c["n"] == 250 and 0 < c["p50"] <= c["p99"]
+    rt = r["cycle_us_realtime"]
+    # a real-time run: a deadline the host made it miss has no cycle
+    assert 100 <= rt["n"] <= 150 and 0 < rt["p50"] <= rt["p99"] and "max" not in rt
+    assert type(r["realtime_faults"]) is int and r["realtime_gateway_priority"]
+    assert r["ratios"]["cycle_p50_realtime_over_lockstep"] == rt["p50"] / c["p50"]
     assert r["lockstep_faults"] == 0 and r["lockstep_x_realtime"] > 0
     assert r["simulate_x_realtime"] > 0 and "simulate_rms_error_m" in r
     parts = r["cycle_parts_us"]
@@ -53,11 +58,12 @@ def test_every_figure_is_measured_and_reported():
     m = r["machine"]
     assert m["cores"] >= 1 and m["python"].startswith("3.")
     assert m["interpreter_reference_us"] > 0
+    assert m["interpreter"]["executable"] and "libpython" in m["interpreter"]
     json.dumps(r)                                     # --json prints it as it is
     assert set(r["about"]) <= set(r)                  # every key it explains is there
     text = report(r)
-    for words in ("gateway cycle", "naive", "ours_rt", "lock-step", "simulate", "load average",
-                  "CPU latency request", "host_held", "interpreter reference"):
+    for words in ("gateway cycle", "in real time (the demo", "naive", "ours_rt", "lock-step", "simulate", "load average",
+                  "CPU latency request", "host_held", "interpreter reference", "interpreter: "):
         assert words in text
 
 
@@ -175,3 +181,53 @@ def test_ab_compare_alternates_the_trees_and_reports_the_paired_ratio(tmp_path):
                           str(tmp_path), str(tmp_path / "b"), "--", "true"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "is not a source tree" in bad.stderr
+
+
+def test_ab_compare_runs_one_tree_under_two_interpreters(tmp_path):
+    """--python-a/--python-b: the command's leading ``python`` is each side's interpreter."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    (tmp_path / "eha_hil").mkdir()
+    pythons = []
+    for name, factor in (("pa", 5.0), ("pb", 4.0)):
+        # a stand-in interpreter: prints its own figure, whatever it is asked to run
+        wrapper = tmp_path / name
+        wrapper.write_text(f"#!/bin/sh\necho {factor}\n")
+        wrapper.chmod(0o755)
+        pythons.append(str(wrapper))
+    out = subprocess.run([sys.executable, str(root / "tools" / "ab_compare.py"),
+                          str(tmp_path), str(tmp_path), "--runs", "2",
+                          "--python-a", pythons[0], "--python-b", pythons[1],
+                          "--", "python", "-c", "print(1)"],
+                         capture_output=True, text=True, check=True).stdout
+    assert "median A 5, B 4, median of B/A 0.800 (2 alternating pairs)" in out
+    assert f"({pythons[0]})" in out and f"({pythons[1]})" in out
+    bad = subprocess.run([sys.executable, str(root / "tools" / "ab_compare.py"),
+                          str(tmp_path), str(tmp_path), "--python-a", pythons[0], "--",
+                          "eha-hil", "bench"], capture_output=True, text=True,
+                         env=dict(os.environ))
+    assert bad.returncode == 1 and "need a command that starts with python" in bad.stderr
+
+
+def test_the_interpreter_build_is_what_the_process_has_mapped():
+    """bench's machine.interpreter: the executable that runs, and libpython as mapped (a
+    static executable says 'static'; a shared one names a library that exists)."""
+    import os
+    import sys
+
+    from eha_hil.bench import SPEED_OPTIONS, _interpreter_line, interpreter_build
+
+    b = interpreter_build()
+    assert b["executable"] == os.path.realpath(sys.executable)
+    with open("/proc/self/maps") as fh:
+        mapped = [line.split()[-1] for line in fh if "libpython" in line]
+    if mapped:
+        assert b["libpython"] == mapped[0] and os.path.exists(b["libpython"])
+        assert "libpython shared" in _interpreter_line(b)
+    else:
+        assert b["libpython"] == "static" and "libpython linked in" in _interpreter_line(b)
+    assert set(b["speed_options_recorded"]) <= set(SPEED_OPTIONS)

@@ -220,3 +220,31 @@ def test_run_reports_its_wake_up_lead(spin_s, learned, capsys):
         assert w["lead_us"] == pytest.approx(100.0)
     print_run_summary(s)
     assert "wake-up lead: " + ("learned" if learned else "fixed") in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("config, spin_s, learned", [
+    (None, AUTO, True), ("[timing]\nspin_s = 0.0001\n", 0.0001, False),
+    ("[timing]\nspin_s = 0\n", 0.0, False)])
+def test_sim_waits_with_the_lead_of_its_configuration(tmp_path, capsys, config, spin_s, learned):
+    """``eha-hil sim``'s ticks wait as the demo's drive does: the learned lead by default, the
+    one ``[timing] spin_s`` of its --config fixes otherwise; its JSON says which."""
+    import json
+    import uuid
+
+    from eha_hil.cli import main
+
+    args = ["sim", "--interface", "virtual", "--channel", f"eha-{uuid.uuid4().hex}",
+            "--duration", "0.05"]
+    if config is not None:
+        path = tmp_path / "gateway.toml"
+        path.write_text(config)
+        args += ["--config", str(path)]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["samples_sent"] >= 40
+    w = out["wake_lead"]
+    assert w["spin_s"] == spin_s and w["learned"] is learned
+    if learned:
+        assert 0.0 < w["lead_us"] <= MAX_LEAD_SHARE * 1e3 + 1e-9    # within 0.3 of the period
+    else:
+        assert w["lead_us"] == pytest.approx(spin_s * 1e6)

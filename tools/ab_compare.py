@@ -9,6 +9,12 @@ Each run's working directory and ``PYTHONPATH`` are its tree (``python -m`` puts
 directory first on ``sys.path``, so both are needed for the tree's code to be the one
 imported). Make the base tree with ``git worktree add /tmp/base <rev>``.
 
+``--python-a``/``--python-b`` run a command that starts with ``python`` under two interpreters
+(each with the project's dependencies installed); the two trees may then be the same one:
+
+    python tools/ab_compare.py . . --python-a .venv/bin/python --python-b /tmp/deb/bin/python \
+        --key lockstep_x_realtime -- python -m eha_hil.cli bench --quick --json
+
     python tools/ab_compare.py /tmp/base . --runs 4 --key lockstep_x_realtime -- \
         eha-hil bench --quick --json
     python tools/ab_compare.py /tmp/base . --runs 4 --wall -- eha-hil paper --out /tmp/p
@@ -42,6 +48,16 @@ def figure(stdout: str, key: str | None) -> float:
     return float(match.group())
 
 
+def with_interpreter(command: list[str], python: str | None) -> list[str]:
+    """The command with its leading ``python`` replaced by ``python`` (None: as it is)."""
+    if python is None:
+        return command
+    if command[0] not in ("python", "python3"):
+        raise SystemExit(f"--python-a/--python-b need a command that starts with python, "
+                         f"got {command[0]!r} (eha-hil ...: python -m eha_hil.cli ...)")
+    return [python, *command[1:]]
+
+
 def run_once(tree: Path, command: list[str], key: str | None, wall: bool) -> float:
     env = dict(os.environ, PYTHONPATH=str(tree))
     t0 = time.perf_counter()
@@ -63,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
                                   "its first number")
     ap.add_argument("--wall", action="store_true",
                     help="the command's wall time instead of a number it prints")
+    ap.add_argument("--python-a", metavar="PATH", help="the interpreter of A's runs")
+    ap.add_argument("--python-b", metavar="PATH", help="the interpreter of B's runs")
     argv = sys.argv[1:] if argv is None else argv
     if "--" not in argv:
         ap.error("give the command after --")
@@ -76,17 +94,20 @@ def main(argv: list[str] | None = None) -> int:
     for tree in trees:
         if not (tree / "eha_hil").is_dir():
             ap.error(f"{tree} is not a source tree of eha-hil (no eha_hil/ in it)")
+    commands = (with_interpreter(command, args.python_a), with_interpreter(command, args.python_b))
     got: tuple[list[float], list[float]] = ([], [])
     for i in range(args.runs):
         order = (0, 1) if i % 2 == 0 else (1, 0)
         for which in order:
-            got[which].append(run_once(trees[which], command, args.key, args.wall))
+            got[which].append(run_once(trees[which], commands[which], args.key, args.wall))
         sys.stderr.write(f"\r{i + 1}/{args.runs}")
     sys.stderr.write("\n")
     a, b = got
     ratios = [y / x for x, y in zip(a, b)]
-    print(f"A {trees[0]}: " + " ".join(f"{x:.4g}" for x in a))
-    print(f"B {trees[1]}: " + " ".join(f"{x:.4g}" for x in b))
+    names = [f"{tree}" + (f" ({cmd[0]})" if python else "")
+             for tree, cmd, python in zip(trees, commands, (args.python_a, args.python_b))]
+    print(f"A {names[0]}: " + " ".join(f"{x:.4g}" for x in a))
+    print(f"B {names[1]}: " + " ".join(f"{x:.4g}" for x in b))
     print(f"median A {statistics.median(a):.4g}, B {statistics.median(b):.4g}, "
           f"median of B/A {statistics.median(ratios):.3f} ({args.runs} alternating pairs)")
     return 0

@@ -9,7 +9,7 @@
 #
 # Overrides (environment): PREFIX (/opt/eha-hil), CONFIG_DIR (/etc/eha-hil),
 # UNIT_DIR (/etc/systemd/system), UDEV_DIR (/etc/udev/rules.d), SERVICE_USER (eha-hil),
-# PYTHON (python3).
+# PYTHON (the distribution's /usr/bin/python3 where there is one, else python3 on the PATH).
 set -euo pipefail
 
 SRC=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -18,7 +18,12 @@ CONFIG_DIR=${CONFIG_DIR:-/etc/eha-hil}
 UNIT_DIR=${UNIT_DIR:-/etc/systemd/system}
 UDEV_DIR=${UDEV_DIR:-/etc/udev/rules.d}
 SERVICE_USER=${SERVICE_USER:-eha-hil}
-PYTHON=${PYTHON:-python3}
+# The distribution's interpreter by default: Debian's and Ubuntu's python3 are built with PGO and
+# LTO, and side by side on one host it ran the gateway cycle in 0.85 times the time of pyenv's
+# default build (docs/speed.md, ninth round), which may well be the first python3 on root's PATH.
+if [ -z "${PYTHON:-}" ]; then
+    if [ -x /usr/bin/python3 ]; then PYTHON=/usr/bin/python3; else PYTHON=python3; fi
+fi
 CONFIG=$CONFIG_DIR/gateway.toml
 UNIT=$UNIT_DIR/eha-hil.service
 RULE=$UDEV_DIR/60-eha-hil-cpu-latency.rules
@@ -38,7 +43,7 @@ fi
 # 2. The venv, and the package (re)installed into it.
 if [ ! -x "$PREFIX/bin/python" ]; then
     "$PYTHON" -m venv "$PREFIX"
-    say "created venv $PREFIX"
+    say "created venv $PREFIX with $("$PYTHON" -c 'import os, sys; print(os.path.realpath(sys.executable), sys.version.split()[0])')"
 fi
 "$PREFIX/bin/pip" install --quiet --disable-pip-version-check "$SRC"
 say "installed $("$PREFIX/bin/pip" show eha-hil 2>/dev/null | sed -n 's/^Version: /eha-hil /p') into $PREFIX"

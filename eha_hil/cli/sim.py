@@ -12,6 +12,7 @@ import json
 import sys
 import threading
 
+from eha_hil.clock import MonotonicClock
 from eha_hil.runner import run_drive
 from eha_hil.settings import RunSettings, load_settings, with_overrides
 from sim_target.node import TIMINGS, DriveConfig
@@ -26,7 +27,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim", help="the simulated drive alone on a bus",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", type=existing_file, metavar="FILE.toml",
-                   help="bus settings as for 'eha-hil run'")
+                   help="bus settings as for 'eha-hil run', and its [timing] spin_s (the "
+                        "wake-up lead of the drive's ticks; default auto)")
     add_bus_options(p)
     p.add_argument("--plant", choices=FIDELITIES, default="realistic")
     p.add_argument("--plant-config", type=existing_file, metavar="FILE.toml")
@@ -53,11 +55,15 @@ def run(args: argparse.Namespace) -> int:
                             status_period_s=s.gateway.safety.drive_status_period_s)
     stop = threading.Event()
     install_stop_signals(stop)
+    # The wake-up lead of the gateway's [timing] spin_s ("auto" by default), as the demo's
+    # drive has it: with sleeps alone a sample went out 23-85 us after its instant on this VM.
+    clock = MonotonicClock(s.gateway.timing.spin_s)
     drive = run_drive(plant, drive_cfg, s.bus, args.duration, stop, dbc=s.dbc, axis=axis,
-                      faults=list(args.inject))
+                      faults=list(args.inject), clock=clock)
     json.dump({"samples_sent": drive.samples_sent, "final_state": drive.drive_state.name,
                "fault": drive.fault.name, "motor_command_rad_s": drive.motor_command,
                "motor_speed_rad_s": drive.state.wm, "rx": drive.receiver.summary(),
-               "send_failures": drive.send_failures}, sys.stdout)
+               "send_failures": drive.send_failures, "wake_lead": clock.wake_lead_report()},
+              sys.stdout)
     sys.stdout.write("\n")
     return 0
