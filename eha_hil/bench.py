@@ -100,27 +100,33 @@ def interpreter_reference_us(repeats: int = 31) -> float:
 SPEED_OPTIONS = ("--enable-optimizations", "--with-lto")
 
 
-def interpreter_build() -> dict:
+def interpreter_build(maps: str = "/proc/self/maps") -> dict:
     """Which interpreter ran, as far as it can tell: its executable, whether libpython is
     linked into it or a shared library (what the process has mapped, not what the build
-    recorded: Debian records ``--enable-shared`` for its static executable too), and the speed
-    options its build recorded. Side by side on one host, Debian's python3.11 (static, PGO and
-    LTO) ran the cycle in 0.85 times the time of pyenv's default build (shared, neither) and
-    lock-step 1.22 times as fast (docs/speed.md, ninth round)."""
+    recorded: Debian records ``--enable-shared`` for its static executable too; None where
+    ``maps`` cannot be read), and the speed options its build recorded. Why it matters:
+    docs/speed.md, ninth round."""
     import sysconfig
 
-    libpython = "static"
     try:
-        with open("/proc/self/maps") as fh:
-            for line in fh:
-                if "libpython" in line:
-                    libpython = line.split()[-1]
-                    break
+        with open(maps) as fh:
+            libpython = _mapped_libpython(fh)
     except OSError:
         libpython = None
     configured = sysconfig.get_config_var("CONFIG_ARGS") or ""
     return {"executable": os.path.realpath(sys.executable), "libpython": libpython,
             "speed_options_recorded": [o for o in SPEED_OPTIONS if o in configured]}
+
+
+def _mapped_libpython(lines) -> str:
+    """The shared libpython among the mappings of ``/proc/PID/maps`` lines, or "static"."""
+    for line in lines:
+        fields = line.split(maxsplit=5)   # address perms offset dev inode [path]
+        if len(fields) == 6:
+            path = fields[5].rstrip("\n").removesuffix(" (deleted)")
+            if os.path.basename(path).startswith("libpython"):
+                return path
+    return "static"
 
 
 def machine() -> dict:
@@ -172,20 +178,31 @@ def lockstep(gw_cfg: GatewayConfig, duration: float) -> dict:
 def realtime_cycle(gw_cfg: GatewayConfig, duration: float) -> dict:
     """The same cycle in real time: the demo as ``eha-hil demo`` runs it (the drive in a
     process of its own over the socket-pair bus, both on their own clocks, SCHED_FIFO where
-    granted), its cycles timed as the lock-step ones are. In lock-step each cycle follows the
-    drive's work in the same process; here it follows a sleep, and a sleeping virtual CPU
-    halts, so the cycle starts with what the host left in the caches (docs/speed.md, ninth
-    round)."""
+    granted), its cycles up to a fault timed as the lock-step ones are. In lock-step each cycle
+    follows the drive's work in the same process; here it follows a sleep, and a sleeping
+    virtual CPU halts, so the cycle starts with what the host left in the caches
+    (docs/speed.md, ninth round). A demo that cannot run gives null and the reason: the other
+    figures stand without it."""
     from eha_hil.realtime_demo import run_realtime_demo
     from sim_target.node import DriveConfig
     from sim_target.plant import PlantConfig
 
-    r = run_realtime_demo(gw_cfg, PlantConfig.preset("realistic"),
-                          DriveConfig(period_s=gw_cfg.timing.period), duration,
-                          spin_s=gw_cfg.timing.spin_s)
+    try:
+        r = run_realtime_demo(gw_cfg, PlantConfig.preset("realistic"),
+                              DriveConfig(period_s=gw_cfg.timing.period), duration,
+                              spin_s=gw_cfg.timing.spin_s)
+    except Exception as err:    # noqa: BLE001 (any failure of the demo: reported, not raised)
+        return {"cycle_us_realtime": None, "realtime_faults": None,
+                "realtime_gateway_priority": f"the demo did not run: {err}"}
     s = r.summary()
-    cycle = _us(r.rows["compute"])
-    del cycle["max"]
+    compute = r.rows["compute"]
+    if r.gateway.fault_events:    # a faulted gateway's cycles no longer control
+        compute = compute[r.rows["t"] < r.gateway.fault_events[0].t]
+    if compute.size == 0:
+        cycle = None
+    else:
+        cycle = _us(compute)
+        del cycle["max"]
     return {"cycle_us_realtime": cycle, "realtime_faults": len(s["fault_events"]),
             "realtime_gateway_priority": s["timing"]["gateway_priority"]}
 
@@ -592,8 +609,9 @@ ABOUT = {
                 "not in it), lock-step run on the virtual bus; p50/p99 over n cycles",
     "cycle_us_realtime": "the same cycle timed the same way in a real-time demo (the drive in a "
                          "process of its own, socket-pair bus, SCHED_FIFO where granted: "
-                         "realtime_gateway_priority), where every cycle starts after a sleep; "
-                         "realtime_faults: the faults of that run",
+                         "realtime_gateway_priority), its cycles up to a fault, each of "
+                         "which starts after a sleep; realtime_faults: the faults of that run; null "
+                         "where the demo did not run (the reason in realtime_gateway_priority)",
     "cycle_parts_us": "median time of one call of each piece alone, next to the cantools call "
                       "it replaces; virtual_bus_send_and_drain: python-can's send and recv(0), "
                       "*_busio: the gateway's (BusIO's direct path on the virtual bus); "
@@ -694,7 +712,9 @@ def ratios(r: dict) -> dict:
         / parts["encode_command"],
         "decode_cantools_over_ours": parts["decode_encoder_cantools"] / parts["decode_encoder"],
         "control_step_share_of_cycle": step / r["cycle_us"]["p50"],
-        "cycle_p50_realtime_over_lockstep": r["cycle_us_realtime"]["p50"] / r["cycle_us"]["p50"],
+        "cycle_p50_realtime_over_lockstep": (
+            None if r["cycle_us_realtime"] is None
+            else r["cycle_us_realtime"]["p50"] / r["cycle_us"]["p50"]),
         **{f"lateness_p{q}_{name}_over_naive": (None if lat[name] is None else
                                                lat[name][f"p{q}"] / lat["naive"][f"p{q}"])
            for q in PERCENTILES[1:] for name in ("ours", "ours_rt", "ours_spin")},
@@ -702,6 +722,15 @@ def ratios(r: dict) -> dict:
                                                       / lat["ours_released"][f"p{q}"])
            for q in PERCENTILES},
     }
+
+
+def _realtime_line(r: dict, ratio: float | None) -> str:
+    rt, why = r["cycle_us_realtime"], r["realtime_gateway_priority"]
+    if rt is None:
+        return f"{why}): no figure" + ("" if r["realtime_faults"] is None else
+                                       " (a fault in the first cycle)")
+    return (f"{why}; {r['realtime_faults']} faults): p50 {rt['p50']:.1f} us, p99 "
+            f"{rt['p99']:.1f} us, x{ratio:.2f} the lock-step p50")
 
 
 def _interpreter_line(build: dict) -> str:
@@ -726,10 +755,8 @@ def report(r: dict) -> str:
         "",
         f"gateway cycle (lock-step, virtual bus): p50 {c['p50']:.1f} us, p99 {c['p99']:.1f} us "
         f"over {c['n']} cycles",
-        f"  in real time (the demo, its drive in a process of its own; "
-        f"{r['realtime_gateway_priority']}; {r['realtime_faults']} faults): p50 "
-        f"{r['cycle_us_realtime']['p50']:.1f} us, p99 {r['cycle_us_realtime']['p99']:.1f} us, "
-        f"x{q['cycle_p50_realtime_over_lockstep']:.2f} the lock-step p50",
+        "  in real time (the demo, its drive in a process of its own; "
+        + _realtime_line(r, q["cycle_p50_realtime_over_lockstep"]),
         "  pieces alone (median of one call):",
     ]
     for k, v in p.items():

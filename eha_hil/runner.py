@@ -404,14 +404,13 @@ def gateway_cycle(gateway: Gateway, clock: MonotonicClock,
 
 def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig,
               duration: float | None, stop: threading.Event, dbc: str | Path | None = None,
-              axis: int = 0, spin_s: float | str = 0.0,
-              faults: list[FaultSpec] | None = None,
+              axis: int = 0, faults: list[FaultSpec] | None = None,
               clock: MonotonicClock | None = None) -> DriveNode:
     """The simulated drive alone on a bus, standing in for the hardware; its ticks wait on
-    ``clock`` (default: a :class:`MonotonicClock` with the wake-up lead ``spin_s``)."""
+    ``clock`` (default: a :class:`MonotonicClock` that only sleeps)."""
     schema = load_schema(dbc, axis)
     protocol = Protocol(schema)
-    clock = MonotonicClock(spin_s) if clock is None else clock
+    clock = MonotonicClock(0.0) if clock is None else clock
     cycles = None if duration is None else int(math.ceil(duration / drive_cfg.period_s))
     with ExitStack() as stack:
         bus = open_bus(bus_cfg, protocol.ids_of(DRIVE_RX))

@@ -62,7 +62,8 @@ def test_every_figure_is_measured_and_reported():
     json.dumps(r)                                     # --json prints it as it is
     assert set(r["about"]) <= set(r)                  # every key it explains is there
     text = report(r)
-    for words in ("gateway cycle", "in real time (the demo", "naive", "ours_rt", "lock-step", "simulate", "load average",
+    for words in ("gateway cycle", "in real time (the demo", "naive", "ours_rt", "lock-step",
+                  "simulate", "load average",
                   "CPU latency request", "host_held", "interpreter reference", "interpreter: "):
         assert words in text
 
@@ -183,51 +184,78 @@ def test_ab_compare_alternates_the_trees_and_reports_the_paired_ratio(tmp_path):
     assert bad.returncode == 2 and "is not a source tree" in bad.stderr
 
 
-def test_ab_compare_runs_one_tree_under_two_interpreters(tmp_path):
-    """--python-a/--python-b: the command's leading ``python`` is each side's interpreter."""
-    import os
+def test_ab_compare_runs_under_two_interpreters(tmp_path):
+    """--python-a/--python-b: the command's leading ``python`` is each side's interpreter, a
+    relative path taken from where the tool runs (not from each tree); a bad one is refused
+    before any run."""
     import subprocess
     import sys
     from pathlib import Path
 
     root = Path(__file__).resolve().parents[1]
-    (tmp_path / "eha_hil").mkdir()
-    pythons = []
+    for tree in ("ta", "tb"):
+        (tmp_path / tree / "eha_hil").mkdir(parents=True)
     for name, factor in (("pa", 5.0), ("pb", 4.0)):
         # a stand-in interpreter: prints its own figure, whatever it is asked to run
         wrapper = tmp_path / name
         wrapper.write_text(f"#!/bin/sh\necho {factor}\n")
         wrapper.chmod(0o755)
-        pythons.append(str(wrapper))
-    out = subprocess.run([sys.executable, str(root / "tools" / "ab_compare.py"),
-                          str(tmp_path), str(tmp_path), "--runs", "2",
-                          "--python-a", pythons[0], "--python-b", pythons[1],
-                          "--", "python", "-c", "print(1)"],
+    tool = [sys.executable, str(root / "tools" / "ab_compare.py"), "ta", "tb"]
+    out = subprocess.run([*tool, "--runs", "2", "--python-a", "./pa", "--python-b", "./pb",
+                          "--", "python3.11", "-c", "print(1)"], cwd=tmp_path,
                          capture_output=True, text=True, check=True).stdout
     assert "median A 5, B 4, median of B/A 0.800 (2 alternating pairs)" in out
-    assert f"({pythons[0]})" in out and f"({pythons[1]})" in out
-    bad = subprocess.run([sys.executable, str(root / "tools" / "ab_compare.py"),
-                          str(tmp_path), str(tmp_path), "--python-a", pythons[0], "--",
-                          "eha-hil", "bench"], capture_output=True, text=True,
-                         env=dict(os.environ))
-    assert bad.returncode == 1 and "need a command that starts with python" in bad.stderr
+    assert f"({tmp_path / 'pa'})" in out and f"({tmp_path / 'pb'})" in out
+    for extra, words in ((["--python-b", "./missing", "--", "python", "-V"],
+                          "'./missing' is not an executable interpreter"),
+                         (["--python-a", "./pa", "--", "eha-hil", "bench"],
+                          "need a command that starts with python")):
+        bad = subprocess.run([*tool, *extra], cwd=tmp_path, capture_output=True, text=True)
+        assert bad.returncode == 2 and words in bad.stderr
 
 
-def test_the_interpreter_build_is_what_the_process_has_mapped():
-    """bench's machine.interpreter: the executable that runs, and libpython as mapped (a
-    static executable says 'static'; a shared one names a library that exists)."""
+def test_libpython_is_read_from_the_mappings():
+    """bench's machine.interpreter: libpython as the process has it mapped (a static executable
+    says 'static'; a shared one names its library), the executable that runs; unreadable
+    mappings give None, and the report says so."""
     import os
     import sys
 
-    from eha_hil.bench import SPEED_OPTIONS, _interpreter_line, interpreter_build
+    from eha_hil.bench import SPEED_OPTIONS, _interpreter_line, _mapped_libpython, \
+        interpreter_build
 
+    lib = "/usr/lib/libpython3.11.so.1.0"
+    numpy_so = "/opt/libpython-venv/lib/python3.11/site-packages/numpy/core/_multiarray.so"
+    line = "7f1c2a000000-7f1c2a100000 r-xp 00000000 08:01 1234        {}\n"
+    assert _mapped_libpython([line.format("/usr/bin/python3.11"),
+                              "7ffd1000-7ffd2000 rw-p 00000000 00:00 0 \n",
+                              line.format(numpy_so)]) == "static"
+    assert _mapped_libpython([line.format(numpy_so), line.format(lib)]) == lib
+    assert _mapped_libpython([line.format(lib + " (deleted)")]) == lib
+    assert _mapped_libpython([line.format("/opt/my libs/libpython3.11.so")]) == \
+        "/opt/my libs/libpython3.11.so"
     b = interpreter_build()
     assert b["executable"] == os.path.realpath(sys.executable)
-    with open("/proc/self/maps") as fh:
-        mapped = [line.split()[-1] for line in fh if "libpython" in line]
-    if mapped:
-        assert b["libpython"] == mapped[0] and os.path.exists(b["libpython"])
-        assert "libpython shared" in _interpreter_line(b)
-    else:
-        assert b["libpython"] == "static" and "libpython linked in" in _interpreter_line(b)
     assert set(b["speed_options_recorded"]) <= set(SPEED_OPTIONS)
+    assert ("libpython linked in" if b["libpython"] == "static" else "libpython shared") \
+        in _interpreter_line(b)
+    unread = interpreter_build(maps="/nonexistent/maps")
+    assert unread["libpython"] is None and "libpython not known" in _interpreter_line(unread)
+
+
+def test_a_demo_that_cannot_run_leaves_the_other_figures(monkeypatch):
+    """The real-time cycle is null with the reason where the demo fails; ratio and report
+    carry on without it."""
+    import eha_hil.realtime_demo
+    from eha_hil.bench import _realtime_line, realtime_cycle
+
+    def fails(*args, **kwargs):
+        raise RuntimeError("the simulated drive failed: boom")
+
+    monkeypatch.setattr(eha_hil.realtime_demo, "run_realtime_demo", fails)
+    r = realtime_cycle(GatewayConfig(), 0.1)
+    assert r == {"cycle_us_realtime": None, "realtime_faults": None,
+                 "realtime_gateway_priority":
+                     "the demo did not run: the simulated drive failed: boom"}
+    assert _realtime_line(r, None) == "the demo did not run: the simulated drive failed: boom)" \
+        ": no figure"

@@ -248,3 +248,16 @@ def test_sim_waits_with_the_lead_of_its_configuration(tmp_path, capsys, config, 
         assert 0.0 < w["lead_us"] <= MAX_LEAD_SHARE * 1e3 + 1e-9    # within 0.3 of the period
     else:
         assert w["lead_us"] == pytest.approx(spin_s * 1e6)
+
+
+def test_sim_refuses_a_lead_of_its_whole_period(tmp_path, capsys):
+    """A fixed lead the gateway's 1 kHz allows is the whole period of a 5 kHz drive: refused
+    with the field and the reason, before the bus is opened."""
+    from eha_hil.cli import main
+
+    path = tmp_path / "gateway.toml"
+    path.write_text("[timing]\nspin_s = 0.0005\n")
+    assert main(["sim", "--interface", "virtual", "--channel", "unused", "--rate", "5000",
+                 "--duration", "0.01", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "timing.spin_s" in err and "the drive's whole period (0.0002 s at --rate 5000)" in err

@@ -26,6 +26,7 @@ import argparse
 import json
 import os
 import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -48,12 +49,24 @@ def figure(stdout: str, key: str | None) -> float:
     return float(match.group())
 
 
+PYTHON_COMMAND = re.compile(r"python[0-9.]*")
+
+
+def interpreter(path: str) -> str:
+    """An interpreter given on the command line, as an absolute path (each run's working
+    directory is its tree, so a relative one would be looked up there)."""
+    found = shutil.which(path)
+    if found is None:
+        raise ValueError(f"{path!r} is not an executable interpreter")
+    return os.path.abspath(found)
+
+
 def with_interpreter(command: list[str], python: str | None) -> list[str]:
     """The command with its leading ``python`` replaced by ``python`` (None: as it is)."""
     if python is None:
         return command
-    if command[0] not in ("python", "python3"):
-        raise SystemExit(f"--python-a/--python-b need a command that starts with python, "
+    if not PYTHON_COMMAND.fullmatch(os.path.basename(command[0])):
+        raise ValueError(f"--python-a/--python-b need a command that starts with python, "
                          f"got {command[0]!r} (eha-hil ...: python -m eha_hil.cli ...)")
     return [python, *command[1:]]
 
@@ -94,7 +107,11 @@ def main(argv: list[str] | None = None) -> int:
     for tree in trees:
         if not (tree / "eha_hil").is_dir():
             ap.error(f"{tree} is not a source tree of eha-hil (no eha_hil/ in it)")
-    commands = (with_interpreter(command, args.python_a), with_interpreter(command, args.python_b))
+    try:
+        pythons = [None if p is None else interpreter(p) for p in (args.python_a, args.python_b)]
+        commands = tuple(with_interpreter(command, p) for p in pythons)
+    except ValueError as err:
+        ap.error(str(err))
     got: tuple[list[float], list[float]] = ([], [])
     for i in range(args.runs):
         order = (0, 1) if i % 2 == 0 else (1, 0)
@@ -105,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     a, b = got
     ratios = [y / x for x, y in zip(a, b)]
     names = [f"{tree}" + (f" ({cmd[0]})" if python else "")
-             for tree, cmd, python in zip(trees, commands, (args.python_a, args.python_b))]
+             for tree, cmd, python in zip(trees, commands, pythons)]
     print(f"A {names[0]}: " + " ".join(f"{x:.4g}" for x in a))
     print(f"B {names[1]}: " + " ".join(f"{x:.4g}" for x in b))
     print(f"median A {statistics.median(a):.4g}, B {statistics.median(b):.4g}, "

@@ -9,8 +9,11 @@
 #
 # Overrides (environment): PREFIX (/opt/eha-hil), CONFIG_DIR (/etc/eha-hil),
 # UNIT_DIR (/etc/systemd/system), UDEV_DIR (/etc/udev/rules.d), SERVICE_USER (eha-hil),
-# PYTHON (the distribution's /usr/bin/python3 where there is one, else python3 on the PATH).
+# PYTHON (the distribution's /usr/bin/python3 where it is 3.11 or later and has venv, else
+# python3 on the PATH).
 set -euo pipefail
+
+say() { printf 'install-service: %s\n' "$*"; }
 
 SRC=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 PREFIX=${PREFIX:-/opt/eha-hil}
@@ -18,18 +21,25 @@ CONFIG_DIR=${CONFIG_DIR:-/etc/eha-hil}
 UNIT_DIR=${UNIT_DIR:-/etc/systemd/system}
 UDEV_DIR=${UDEV_DIR:-/etc/udev/rules.d}
 SERVICE_USER=${SERVICE_USER:-eha-hil}
-# The distribution's interpreter by default: Debian's and Ubuntu's python3 are built with PGO and
-# LTO, and side by side on one host it ran the gateway cycle in 0.85 times the time of pyenv's
-# default build (docs/speed.md, ninth round), which may well be the first python3 on root's PATH.
+# The distribution's interpreter by default, where it is 3.11 or later and can make a venv:
+# Debian's and Ubuntu's python3 are built with PGO and LTO, a default pyenv build (which may be
+# the first python3 on root's PATH) with neither (docs/speed.md, ninth round).
 if [ -z "${PYTHON:-}" ]; then
-    if [ -x /usr/bin/python3 ]; then PYTHON=/usr/bin/python3; else PYTHON=python3; fi
+    PYTHON=python3
+    if [ -x /usr/bin/python3 ]; then
+        if /usr/bin/python3 -c 'import sys, ensurepip; sys.exit(sys.version_info < (3, 11))' \
+                2>/dev/null; then
+            PYTHON=/usr/bin/python3
+        else
+            say "not /usr/bin/python3 ($(/usr/bin/python3 -V 2>&1); 3.11 or later and its venv" \
+                "module needed: apt install python3-venv): python3 from the PATH"
+        fi
+    fi
 fi
 CONFIG=$CONFIG_DIR/gateway.toml
 UNIT=$UNIT_DIR/eha-hil.service
 RULE=$UDEV_DIR/60-eha-hil-cpu-latency.rules
 LATENCY_DEVICE=/dev/cpu_dma_latency
-
-say() { printf 'install-service: %s\n' "$*"; }
 
 # 1. An unprivileged system user and group of its own: raw CAN sockets need no capability.
 if getent passwd "$SERVICE_USER" >/dev/null; then
