@@ -193,7 +193,7 @@ def realtime_cycle(gw_cfg: GatewayConfig, duration: float) -> dict:
                               spin_s=gw_cfg.timing.spin_s)
     except Exception as err:    # noqa: BLE001 (any failure of the demo: reported, not raised)
         return {"cycle_us_realtime": None, "realtime_faults": None,
-                "realtime_gateway_priority": f"the demo did not run: {err}"}
+                "realtime_gateway_priority": None, "realtime_error": f"{err}"}
     s = r.summary()
     compute = r.rows["compute"]
     if r.gateway.fault_events:    # a faulted gateway's cycles no longer control
@@ -204,7 +204,7 @@ def realtime_cycle(gw_cfg: GatewayConfig, duration: float) -> dict:
         cycle = _us(compute)
         del cycle["max"]
     return {"cycle_us_realtime": cycle, "realtime_faults": len(s["fault_events"]),
-            "realtime_gateway_priority": s["timing"]["gateway_priority"]}
+            "realtime_gateway_priority": s["timing"]["gateway_priority"], "realtime_error": None}
 
 
 def _median_call_us(fn: Callable[[], object], n: int) -> float:
@@ -610,8 +610,8 @@ ABOUT = {
     "cycle_us_realtime": "the same cycle timed the same way in a real-time demo (the drive in a "
                          "process of its own, socket-pair bus, SCHED_FIFO where granted: "
                          "realtime_gateway_priority), its cycles up to a fault, each of "
-                         "which starts after a sleep; realtime_faults: the faults of that run; null "
-                         "where the demo did not run (the reason in realtime_gateway_priority)",
+                         "which starts after a sleep; realtime_faults: the faults of that "
+                         "run; null where the demo did not run (realtime_error: why)",
     "cycle_parts_us": "median time of one call of each piece alone, next to the cantools call "
                       "it replaces; virtual_bus_send_and_drain: python-can's send and recv(0), "
                       "*_busio: the gateway's (BusIO's direct path on the virtual bus); "
@@ -725,12 +725,14 @@ def ratios(r: dict) -> dict:
 
 
 def _realtime_line(r: dict, ratio: float | None) -> str:
-    rt, why = r["cycle_us_realtime"], r["realtime_gateway_priority"]
+    rt = r["cycle_us_realtime"]
+    if r["realtime_error"] is not None:
+        return f"it did not run: {r['realtime_error']})"
+    head = f"{r['realtime_gateway_priority']}; {r['realtime_faults']} faults)"
     if rt is None:
-        return f"{why}): no figure" + ("" if r["realtime_faults"] is None else
-                                       " (a fault in the first cycle)")
-    return (f"{why}; {r['realtime_faults']} faults): p50 {rt['p50']:.1f} us, p99 "
-            f"{rt['p99']:.1f} us, x{ratio:.2f} the lock-step p50")
+        return f"{head}: no cycle before the first fault"
+    return (f"{head}: p50 {rt['p50']:.1f} us, p99 {rt['p99']:.1f} us, x{ratio:.2f} the "
+            f"lock-step p50")
 
 
 def _interpreter_line(build: dict) -> str:

@@ -21,6 +21,7 @@ def test_every_figure_is_measured_and_reported():
     # a real-time run: a deadline the host made it miss has no cycle
     assert 100 <= rt["n"] <= 150 and 0 < rt["p50"] <= rt["p99"] and "max" not in rt
     assert type(r["realtime_faults"]) is int and r["realtime_gateway_priority"]
+    assert r["realtime_error"] is None
     assert r["ratios"]["cycle_p50_realtime_over_lockstep"] == rt["p50"] / c["p50"]
     assert r["lockstep_faults"] == 0 and r["lockstep_x_realtime"] > 0
     assert r["simulate_x_realtime"] > 0 and "simulate_rms_error_m" in r
@@ -255,7 +256,6 @@ def test_a_demo_that_cannot_run_leaves_the_other_figures(monkeypatch):
     monkeypatch.setattr(eha_hil.realtime_demo, "run_realtime_demo", fails)
     r = realtime_cycle(GatewayConfig(), 0.1)
     assert r == {"cycle_us_realtime": None, "realtime_faults": None,
-                 "realtime_gateway_priority":
-                     "the demo did not run: the simulated drive failed: boom"}
-    assert _realtime_line(r, None) == "the demo did not run: the simulated drive failed: boom)" \
-        ": no figure"
+                 "realtime_gateway_priority": None,
+                 "realtime_error": "the simulated drive failed: boom"}
+    assert _realtime_line(r, None) == "it did not run: the simulated drive failed: boom)"
