@@ -740,7 +740,12 @@ def _interpreter_line(build: dict) -> str:
     linked = ("libpython linked in" if lib == "static" else
               "libpython not known" if lib is None else f"libpython shared ({lib})")
     options = " ".join(build["speed_options_recorded"]) or "no speed options recorded"
-    return f"{build['executable']}, {linked}, {options}"
+    # shared and nothing recorded: pyenv's or a plain ./configure's build (a distribution's
+    # PGO/LTO executable links libpython in)
+    hint = ("; likely a build without PGO and LTO, slower on plain Python (README, \"Which "
+            "interpreter\")" if lib not in ("static", None)
+            and not build["speed_options_recorded"] else "")
+    return f"{build['executable']}, {linked}, {options}{hint}"
 
 
 def report(r: dict) -> str:

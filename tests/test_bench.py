@@ -240,6 +240,13 @@ def test_libpython_is_read_from_the_mappings():
     assert set(b["speed_options_recorded"]) <= set(SPEED_OPTIONS)
     assert ("libpython linked in" if b["libpython"] == "static" else "libpython shared") \
         in _interpreter_line(b)
+    def line(libpython, options):
+        return _interpreter_line({"executable": "/x/python3", "libpython": libpython,
+                                  "speed_options_recorded": options})
+
+    assert "without PGO and LTO" in line(lib, [])
+    assert "without PGO" not in line(lib, ["--enable-optimizations"])
+    assert "without PGO" not in line("static", []) and "without PGO" not in line(None, [])
     unread = interpreter_build(maps="/nonexistent/maps")
     assert unread["libpython"] is None and "libpython not known" in _interpreter_line(unread)
 
