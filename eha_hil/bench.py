@@ -151,6 +151,13 @@ def machine() -> dict:
             "interpreter_reference_us": interpreter_reference_us()}
 
 
+def _cycle_us(compute: np.ndarray) -> dict:
+    """A cycle's figures: p50, p99 (us) and n; no max, which one host stall decides."""
+    out = _us(compute)
+    del out["max"]
+    return out
+
+
 def _us(x: np.ndarray, percentiles=(50, 99)) -> dict:
     x = np.asarray(x) * 1e6
     return {**{f"p{q}": float(np.percentile(x, q)) for q in percentiles},
@@ -169,9 +176,8 @@ def lockstep(gw_cfg: GatewayConfig, duration: float) -> dict:
     r = run_lockstep(gw_cfg, PlantConfig.preset("realistic"),
                      DriveConfig(period_s=gw_cfg.timing.period), duration)
     s = r.summary()
-    cycle = _us(r.rows["compute"])
-    del cycle["max"]
-    return {"cycle_us": cycle, "lockstep_x_realtime": duration / r.wall_time_s,
+    return {"cycle_us": _cycle_us(r.rows["compute"]),
+            "lockstep_x_realtime": duration / r.wall_time_s,
             "lockstep_rms_error_m": s["rms_error_m"], "lockstep_faults": len(s["fault_events"])}
 
 
@@ -179,10 +185,10 @@ def realtime_cycle(gw_cfg: GatewayConfig, duration: float) -> dict:
     """The same cycle in real time: the demo as ``eha-hil demo`` runs it (the drive in a
     process of its own over the socket-pair bus, both on their own clocks, SCHED_FIFO where
     granted), its cycles up to a fault timed as the lock-step ones are. In lock-step each cycle
-    follows the drive's work in the same process; here it follows a sleep, and a sleeping
-    virtual CPU halts, so the cycle starts with what the host left in the caches
-    (docs/speed.md, ninth round). A demo that cannot run gives null and the reason: the other
-    figures stand without it."""
+    follows the drive's work in the same process; here it follows a sleep, its frames come
+    through the socket-pair bus, and the drive's process shares its core (what each costs:
+    ``python tools/realtime_cycle.py``). A demo that cannot run gives null and the reason: the
+    other figures stand without it."""
     from eha_hil.realtime_demo import run_realtime_demo
     from sim_target.node import DriveConfig
     from sim_target.plant import PlantConfig
@@ -198,12 +204,7 @@ def realtime_cycle(gw_cfg: GatewayConfig, duration: float) -> dict:
     compute = r.rows["compute"]
     if r.gateway.fault_events:    # a faulted gateway's cycles no longer control
         compute = compute[r.rows["t"] < r.gateway.fault_events[0].t]
-    if compute.size == 0:
-        cycle = None
-    else:
-        cycle = _us(compute)
-        del cycle["max"]
-    return {"cycle_us_realtime": cycle, "realtime_faults": len(s["fault_events"]),
+    return {"cycle_us_realtime": _cycle_us(compute) if compute.size else None, "realtime_faults": len(s["fault_events"]),
             "realtime_gateway_priority": s["timing"]["gateway_priority"], "realtime_error": None}
 
 

@@ -37,8 +37,11 @@ MAX_LEAD_SHARE = 0.3
 DEFAULT_MAX_LEAD_S = 3e-4     # until the loop says its period (pace): 0.3 of 1 kHz's
 
 
-def check_spin_s(field: str, value: float | str) -> None:
-    """A value of ``[timing] spin_s``: ``"auto"`` or a finite number of seconds >= 0."""
+def check_spin_s(field: str, value: float | str, period: float | None = None,
+                 period_of: str = "a period") -> None:
+    """A value of ``[timing] spin_s``: ``"auto"`` or a finite number of seconds >= 0, and
+    shorter than the ``period`` of the loop that waits with it (``period_of`` names it in the
+    message), or that loop would never sleep."""
     if value == AUTO:
         return
     if isinstance(value, str):
@@ -48,6 +51,9 @@ def check_spin_s(field: str, value: float | str) -> None:
             math.isfinite(value) and value >= 0):
         raise ConfigError(field, f'must be a finite number of seconds >= 0 or "{AUTO}"; got '
                                  f"{value!r}")
+    if period is not None and value >= period:
+        raise ConfigError(field, f"{value:g} s is {period_of} ({period:g} s) or more: the loop "
+                                 f"would never sleep")
 
 
 class WakeLead:

@@ -104,11 +104,7 @@ class TimingConfig:
     def __post_init__(self) -> None:
         require_positive("timing.rate_hz", self.rate_hz)
         check_cpu_latency_us("timing.cpu_latency_us", self.cpu_latency_us)
-        check_spin_s("timing.spin_s", self.spin_s)
-        if self.spin_s != AUTO and self.spin_s >= self.period:
-            raise ConfigError("timing.spin_s", f"{self.spin_s:g} s is a whole period "
-                                               f"({self.period:g} s) or more: the loop would "
-                                               f"never sleep")
+        check_spin_s("timing.spin_s", self.spin_s, self.period, "a whole period")
         require_choice("timing.drive_timing", self.drive_timing, ("free", "sync"))
         if self.rate_hz > 10_000:
             raise ConfigError("timing.rate_hz", f"{self.rate_hz:g} Hz is beyond what a CAN loop "

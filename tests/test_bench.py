@@ -269,3 +269,27 @@ def test_a_demo_that_cannot_run_leaves_the_other_figures(monkeypatch):
                  "realtime_gateway_priority": None,
                  "realtime_error": "the simulated drive failed: boom"}
     assert _realtime_line(r, None) == "it did not run: the simulated drive failed: boom)"
+
+
+def test_realtime_cycle_tool_times_each_mode_and_both_buses():
+    """tools/realtime_cycle.py: both buses' drain and send, and each mode asked for, lock-step
+    and real-time alike; an unknown mode is refused before any run."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    tool = str(Path(__file__).resolve().parents[1] / "tools" / "realtime_cycle.py")
+    out = subprocess.run([sys.executable, tool, "--duration", "0.2", "--turns", "1", "--json",
+                          "--pieces", "--modes", "back-to-back,sleep,shared"],
+                         capture_output=True, text=True, check=True, timeout=120).stdout
+    r = json.loads(out)
+    assert set(r["bus"]) == {"virtual", "socket_pair"}
+    for b in r["bus"].values():
+        assert b["drain_two_us"] > 0 and b["send_one_us"] > 0
+    assert list(r["modes"]) == ["back-to-back", "sleep", "shared"]
+    for m in r["modes"].values():
+        assert m["turns"] == 1 and 0 < m["p50_us"] <= m["p99_us"]
+        assert set(m["pieces_p50_us"]) == {"receive", "supervisor.feedback", "control", "send"}
+    bad = subprocess.run([sys.executable, tool, "--modes", "warp"], capture_output=True,
+                         text=True)
+    assert bad.returncode == 2 and "unknown warp" in bad.stderr

@@ -245,7 +245,9 @@ def test_sim_waits_with_the_lead_of_its_configuration(tmp_path, capsys, config, 
     w = out["wake_lead"]
     assert w["spin_s"] == spin_s and w["learned"] is learned
     if learned:
-        assert 0.0 < w["lead_us"] <= MAX_LEAD_SHARE * 1e3 + 1e-9    # within 0.3 of the period
+        # what it learns is WakeLead's (tested above); here only that it learns, within the
+        # drive's bound: 50 ticks leave it at the bound it starts from
+        assert 0.0 < w["lead_us"] <= MAX_LEAD_SHARE * 1e3 + 1e-9
     else:
         assert w["lead_us"] == pytest.approx(spin_s * 1e6)
 
@@ -260,4 +262,4 @@ def test_sim_refuses_a_lead_of_its_whole_period(tmp_path, capsys):
     assert main(["sim", "--interface", "virtual", "--channel", "unused", "--rate", "5000",
                  "--duration", "0.01", "--config", str(path)]) == 2
     err = capsys.readouterr().err
-    assert "timing.spin_s" in err and "the drive's whole period (0.0002 s at --rate 5000)" in err
+    assert "timing.spin_s" in err and "the drive's whole period at --rate 5000 (0.0002 s)" in err

@@ -12,8 +12,7 @@ import json
 import sys
 import threading
 
-from eha_hil.clock import AUTO, MonotonicClock
-from eha_hil.config import ConfigError
+from eha_hil.clock import MonotonicClock, check_spin_s
 from eha_hil.runner import run_drive
 from eha_hil.settings import RunSettings, load_settings, with_overrides
 from sim_target.node import TIMINGS, DriveConfig
@@ -59,10 +58,8 @@ def run(args: argparse.Namespace) -> int:
     # The wake-up lead of the gateway's [timing] spin_s ("auto" by default), as the demo's
     # drive has it: with sleeps alone a sample went out 23-85 us after its instant on this VM.
     spin_s = s.gateway.timing.spin_s
-    if spin_s != AUTO and spin_s >= drive_cfg.period_s:
-        raise ConfigError("timing.spin_s", f"{spin_s:g} s is the drive's whole period "
-                                           f"({drive_cfg.period_s:g} s at --rate "
-                                           f"{args.rate:g}) or more: it would never sleep")
+    check_spin_s("timing.spin_s", spin_s, drive_cfg.period_s,
+                 f"the drive's whole period at --rate {args.rate:g}")
     clock = MonotonicClock(spin_s)
     drive = run_drive(plant, drive_cfg, s.bus, args.duration, stop, dbc=s.dbc, axis=axis,
                       faults=list(args.inject), clock=clock)
