@@ -2,8 +2,12 @@
 
 Its speed figures are the benchmark's business, not the tests': nothing here is timed."""
 
+import argparse
 import contextlib
+import importlib.util
 import json
+
+import pytest
 
 from eha_hil.bench import report, run_bench
 from eha_hil.cli import main
@@ -293,3 +297,47 @@ def test_realtime_cycle_tool_times_each_mode_and_both_buses():
     bad = subprocess.run([sys.executable, tool, "--modes", "warp"], capture_output=True,
                          text=True)
     assert bad.returncode == 2 and "unknown warp" in bad.stderr
+
+
+def _cycle_bound_tool():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "cycle_bound.py"
+    spec = importlib.util.spec_from_file_location("cycle_bound", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_cycle_bound_replays_the_recorded_cycles():
+    """tools/cycle_bound.py: each replayed mode sends the recorded run's commands (the tool
+    stops otherwise) and hands back every recorded controller step; a numba call per replayed
+    piece where numba is installed."""
+    tool = _cycle_bound_tool()
+    modes = ["real", "controller-free", "model-check-free", "both-free"]
+    if importlib.util.find_spec("numba") is not None:
+        modes.append("both-numba")
+    r = tool.measure(0.3, 1, modes)
+    assert 250 <= r["cycles_recorded"] <= 300 and r["model_check_samples"] > 200
+    assert list(r["modes"]) == modes
+    for m in r["modes"].values():
+        assert m["turns"] == 1 and 0 < m["p10_us"] <= m["p50_us"]
+    assert r["modes"]["real"]["saving_us"] == 0.0
+
+
+def test_cycle_bound_refuses_a_replay_of_other_cycles(monkeypatch):
+    """A tape that does not fit the run (one command changed) is named, not timed."""
+    tool = _cycle_bound_tool()
+    replay = tool.replay
+
+    def off_by_one(gw, tape, mode, used):
+        u, *rest = tape.controller[100]
+        tape.controller[100] = (u + 1.0, *rest)
+        replay(gw, tape, mode, used)
+
+    monkeypatch.setattr(tool, "replay", off_by_one)
+    with pytest.raises(SystemExit, match="controller-free: the run's commands differ"):
+        tool.measure(0.2, 1, ["controller-free"])
+    with pytest.raises(argparse.ArgumentTypeError, match="unknown warp"):
+        tool._modes("real,warp")

@@ -8,19 +8,27 @@ and to the calls around it: read the figures against each other and against the 
 (`tools/status_cost.py`, `eha-hil bench`), not as absolute costs. Compare two trees with
 ``PYTHONPATH=<tree> python tools/cycle_pieces.py``.
 
+``--unspecialised`` asks which of those bytecodes CPython 3.11's adaptive interpreter left
+generic: the cycles after the first ``--warm`` running ones are counted by instruction, and
+each instruction is read in its quickened form (``dis``, ``adaptive=True``) at the end. A
+generic instruction costs a few times its specialised form: a numpy scalar in the float
+arithmetic, an attribute of an object whose layout changed, a call of a class. Integer bit
+operations, ``/`` and ``for`` have no specialised form in 3.11.
+
 ``--bytecodes`` counts instead of timing: the Python bytecodes each function executes per
 cycle (``sys.settrace`` opcode events; Python functions only, C calls are one bytecode of
 their caller). The count does not move with the machine's load, so two trees compare on a
 busy shared host where their times do not; it is a proxy, not a time (a bytecode costs
 5-50 ns by kind: ``LOAD_FAST`` the least, a call or an attribute miss the most).
 
-    python tools/cycle_pieces.py [--duration 3] [--bytecodes]
+    python tools/cycle_pieces.py [--duration 3] [--bytecodes | --unspecialised [--warm 2000]]
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import dis
 import statistics
 import sys
 import time
@@ -52,9 +60,16 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=3.0)
     ap.add_argument("--bytecodes", action="store_true",
                     help="count bytecodes per cycle by function instead of timing pieces")
+    ap.add_argument("--unspecialised", action="store_true",
+                    help="the bytecodes per cycle the adaptive interpreter left generic")
+    ap.add_argument("--warm", type=int, default=2000,
+                    help="running cycles before the count (--unspecialised)")
     args = ap.parse_args()
     if args.bytecodes:
         count_bytecodes(args.duration)
+        return
+    if args.unspecialised:
+        report_unspecialised(unspecialised(args.duration, args.warm))
         return
     times: dict[str, list[int]] = collections.defaultdict(list)
     clock = time.perf_counter_ns
@@ -138,6 +153,87 @@ def count_bytecodes(duration: float) -> None:
     total = sum(by_function.values())
     for name, k in sorted(by_function.items(), key=lambda kv: -kv[1])[:30]:
         print(f"{name:44s} {k / n:8.1f} per cycle  {100 * k / total:5.1f} %")
+
+
+def _generic(instr: dis.Instruction, previous: dis.Instruction | None) -> bool:
+    """Left in its generic or adaptive form (a ``CALL`` after a specialised ``PRECALL`` of a
+    builtin or a C method is never reached: that ``PRECALL`` makes the call)."""
+    name = instr.opname
+    if name == "CALL_ADAPTIVE" and previous is not None and previous.opname.startswith(
+            "PRECALL_") and previous.opname not in ("PRECALL_ADAPTIVE", "PRECALL_PYFUNC",
+                                                    "PRECALL_BOUND_METHOD"):
+        return False
+    return name.endswith("_ADAPTIVE") or name in dis.opmap and dis.opmap[name] in _SPECIALISABLE
+
+
+# the instructions 3.11 has specialised forms of (dis.opmap holds the generic names only)
+_SPECIALISABLE = {dis.opmap[n] for n in (
+    "LOAD_ATTR", "STORE_ATTR", "LOAD_GLOBAL", "LOAD_METHOD", "BINARY_OP", "COMPARE_OP",
+    "BINARY_SUBSCR", "STORE_SUBSCR", "UNPACK_SEQUENCE", "PRECALL", "CALL") if n in dis.opmap}
+
+
+def unspecialised(duration: float, warm: int) -> dict:
+    """Bytecodes per running cycle after ``warm`` of them (all, and by function), and those
+    left generic: per cycle, by instruction, and by site (function, line, instruction)."""
+    counts: collections.Counter = collections.Counter()
+    cycles = [0]
+
+    def tracer(frame, event, arg):
+        if event == "opcode":
+            counts[frame.f_code, frame.f_lasti] += 1
+        elif event == "call":
+            frame.f_trace_opcodes, frame.f_trace_lines = True, False
+        return tracer
+
+    cycle = gateway.Gateway.cycle
+
+    def counted(self, *a, **k):
+        # Only counted cycles are traced: a traced frame runs the generic instructions, so the
+        # warm cycles before are what quickens the code.
+        if self.state != gateway.GatewayState.RUNNING or self.cycle_index < warm:
+            return cycle(self, *a, **k)
+        cycles[0] += 1
+        sys.settrace(tracer)
+        try:
+            return cycle(self, *a, **k)
+        finally:
+            sys.settrace(None)
+
+    gateway.Gateway.cycle = counted
+    try:
+        _run(duration)
+    finally:
+        gateway.Gateway.cycle = cycle
+    n = cycles[0]
+    if n == 0:
+        raise SystemExit(f"no running cycle after the first {warm}: give a longer --duration")
+    total, by_name, sites = 0, collections.Counter(), collections.Counter()
+    by_function: collections.Counter = collections.Counter()
+    for code in {c for c, _ in counts}:
+        instructions = list(dis.get_instructions(code, adaptive=True))
+        previous = dict(zip((i.offset for i in instructions[1:]), instructions))
+        for instr in instructions:
+            k = counts.get((code, instr.offset), 0)
+            total += k
+            by_function[code.co_qualname] += k
+            if k and _generic(instr, previous.get(instr.offset)):
+                by_name[instr.opname] += k
+                sites[code.co_qualname, instr.positions.lineno, instr.opname, instr.argrepr] += k
+    return {"cycles": n, "bytecodes": total / n,
+            "by_function": {name: k / n for name, k in by_function.most_common()},
+            "generic": sum(by_name.values()) / n,
+            "by_instruction": {name: k / n for name, k in by_name.most_common()},
+            "sites": [(*site, k / n) for site, k in sites.most_common()]}
+
+
+def report_unspecialised(r: dict) -> None:
+    print(f"running cycles {r['cycles']}: {r['bytecodes']:.0f} bytecodes a cycle, "
+          f"{r['generic']:.0f} of them generic ({100 * r['generic'] / r['bytecodes']:.1f} %)")
+    for name, k in r["by_instruction"].items():
+        print(f"  {name:28s} {k:7.1f} per cycle")
+    print("sites:")
+    for function, line, name, arg, k in r["sites"][:25]:
+        print(f"  {k:5.2f}  {function}:{line}  {name} {arg}")
 
 
 if __name__ == "__main__":
