@@ -36,6 +36,18 @@ _ok, _why = socketcan_available()
 requires_vcan = pytest.mark.skipif(not _ok, reason=_why)
 
 
+def load_tool(name: str):
+    """The script ``tools/<name>.py`` as a module (tools/ is not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 @pytest.fixture
 def remote_server():
     """A python-can-remote server on 127.0.0.1 (port chosen by the kernel), stopped after."""

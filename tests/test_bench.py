@@ -8,6 +8,7 @@ import importlib.util
 import json
 
 import pytest
+from conftest import load_tool
 
 from eha_hil.bench import report, run_bench
 from eha_hil.cli import main
@@ -299,22 +300,11 @@ def test_realtime_cycle_tool_times_each_mode_and_both_buses():
     assert bad.returncode == 2 and "unknown warp" in bad.stderr
 
 
-def _cycle_bound_tool():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "tools" / "cycle_bound.py"
-    spec = importlib.util.spec_from_file_location("cycle_bound", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def test_cycle_bound_replays_the_recorded_cycles():
     """tools/cycle_bound.py: each replayed mode sends the recorded run's commands (the tool
     stops otherwise) and hands back every recorded controller step; a numba call per replayed
     piece where numba is installed."""
-    tool = _cycle_bound_tool()
+    tool = load_tool("cycle_bound")
     modes = ["real", "controller-free", "model-check-free", "both-free"]
     if importlib.util.find_spec("numba") is not None:
         modes.append("both-numba")
@@ -328,7 +318,7 @@ def test_cycle_bound_replays_the_recorded_cycles():
 
 def test_cycle_bound_refuses_a_replay_of_other_cycles(monkeypatch):
     """A tape that does not fit the run (one command changed) is named, not timed."""
-    tool = _cycle_bound_tool()
+    tool = load_tool("cycle_bound")
     replay = tool.replay
 
     def off_by_one(gw, tape, mode, used):

@@ -4,12 +4,11 @@ specialised: a numpy scalar or an int among its operands makes every operation a
 generic, a few times slower, and nothing else would show it."""
 
 import dis
-import importlib.util
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import load_tool
 
 pytestmark = pytest.mark.skipif(
     sys.version_info[:2] != (3, 11),
@@ -20,14 +19,6 @@ KERNELS = {"zoh2", "correct", "integrate_chain", "DiscreteESO.update",
            "FrictionFeedforward.jerk", "CommandLimits.apply"}
 
 
-def _tool():
-    path = Path(__file__).resolve().parents[1] / "tools" / "cycle_pieces.py"
-    spec = importlib.util.spec_from_file_location("cycle_pieces", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _product(a, b):
     return a * b + a
 
@@ -35,7 +26,7 @@ def _product(a, b):
 def test_a_numpy_scalar_leaves_the_arithmetic_generic():
     """The classifier itself: the same function specialised for floats, generic for numpy
     scalars (each code object quickened by its own calls)."""
-    tool = _tool()
+    tool = load_tool("cycle_pieces")
     floats = _product.__code__.replace()
     scalars = _product.__code__.replace()
     f = type(_product)(floats, globals())
@@ -54,7 +45,7 @@ def test_a_numpy_scalar_leaves_the_arithmetic_generic():
 
 
 def test_the_control_kernels_float_arithmetic_is_specialised():
-    tool = _tool()
+    tool = load_tool("cycle_pieces")
     r = tool.unspecialised(0.8, 400)
     assert r["cycles"] >= 200 and r["bytecodes"] > 2000
     assert r["generic"] < 0.1 * r["bytecodes"]

@@ -49,6 +49,9 @@ from sim_target.plant import PlantConfig
 MODES = ("real", "controller-free", "model-check-free", "both-free", "controller-numba",
          "both-numba")
 NUMBA_MODES = ("controller-numba", "both-numba")
+REPLAYED = {"real": (), "controller-free": ("controller",), "model-check-free": ("model_check",),
+            "both-free": ("controller", "model_check"), "controller-numba": ("controller",),
+            "both-numba": ("controller", "model_check")}
 
 
 def lockstep(duration: float):
@@ -126,7 +129,7 @@ def record(gw, tape: Tape) -> None:
 def replay(gw, tape: Tape, mode: str, used: dict) -> None:
     """The pieces ``mode`` makes free handed back from ``tape`` (``used`` counts them)."""
     call = _numba_call() if mode in NUMBA_MODES else None
-    if mode != "model-check-free":
+    if "controller" in REPLAYED[mode]:
         ctrl, steps, now = gw.controller, iter(tape.controller), [None]
 
         def replayed_step(y, ref, age=0.0):
@@ -139,7 +142,7 @@ def replay(gw, tape: Tape, mode: str, used: dict) -> None:
 
         ctrl.step = replayed_step
         ctrl.estimates = lambda: now[0][1]
-    if mode in ("model-check-free", "both-free", "both-numba"):
+    if "model_check" in REPLAYED[mode]:
         verdicts = iter(tape.model_check)
 
         def replayed_sample(y, t_sample, trusted):
@@ -168,9 +171,12 @@ def measure(duration: float, turns: int, modes: list[str]) -> dict:
             if not np.array_equal(r.rows["command"], commands):
                 raise SystemExit(f"{mode}: the run's commands differ from the recorded run's: "
                                  f"the replay is not of the same cycles")
-            if mode != "real" and used["controller"] not in (0, len(tape.controller)):
-                raise SystemExit(f"{mode}: {used['controller']} controller steps replayed of "
-                                 f"{len(tape.controller)} recorded")
+            for piece, recorded_count in (("controller", len(tape.controller)),
+                                          ("model_check", len(tape.model_check))):
+                expected = recorded_count if piece in REPLAYED[mode] else 0
+                if used[piece] != expected:
+                    raise SystemExit(f"{mode}: {used[piece]} of {piece} replayed, "
+                                     f"{expected} expected")
             compute = r.rows["compute"] * 1e6
             figures[mode].append((float(np.percentile(compute, 50)),
                                   float(np.percentile(compute, 10))))

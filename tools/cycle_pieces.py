@@ -9,7 +9,7 @@ and to the calls around it: read the figures against each other and against the 
 ``PYTHONPATH=<tree> python tools/cycle_pieces.py``.
 
 ``--unspecialised`` asks which of those bytecodes CPython 3.11's adaptive interpreter left
-generic: the cycles after the first ``--warm`` running ones are counted by instruction, and
+generic: the running cycles after the run's first ``--warm`` are counted by instruction, and
 each instruction is read in its quickened form (``dis``, ``adaptive=True``) at the end. A
 generic instruction costs a few times its specialised form: a numpy scalar in the float
 arithmetic, an attribute of an object whose layout changed, a call of a class. Integer bit
@@ -63,7 +63,7 @@ def main() -> None:
     ap.add_argument("--unspecialised", action="store_true",
                     help="the bytecodes per cycle the adaptive interpreter left generic")
     ap.add_argument("--warm", type=int, default=2000,
-                    help="running cycles before the count (--unspecialised)")
+                    help="cycles of the run before the count (--unspecialised)")
     args = ap.parse_args()
     if args.bytecodes:
         count_bytecodes(args.duration)
@@ -173,8 +173,9 @@ _SPECIALISABLE = {dis.opmap[n] for n in (
 
 
 def unspecialised(duration: float, warm: int) -> dict:
-    """Bytecodes per running cycle after ``warm`` of them (all, and by function), and those
-    left generic: per cycle, by instruction, and by site (function, line, instruction)."""
+    """Bytecodes per running cycle after the run's first ``warm`` cycles (all, and by
+    function), and those left generic: per cycle, by instruction, and by site (function,
+    line, instruction)."""
     counts: collections.Counter = collections.Counter()
     cycles = [0]
 
