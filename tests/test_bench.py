@@ -301,33 +301,40 @@ def test_realtime_cycle_tool_times_each_mode_and_both_buses():
 
 
 def test_cycle_bound_replays_the_recorded_cycles():
-    """tools/cycle_bound.py: each replayed mode sends the recorded run's commands (the tool
-    stops otherwise) and hands back every recorded controller step; a numba call per replayed
-    piece where numba is installed."""
+    """tools/cycle_bound.py: each replayed mode records the recorded run's cycles in every
+    field but their time (the tool stops otherwise), hands back every recorded step, and
+    leaves the controller saturated exactly when it was; a numba call per replayed piece where
+    numba is installed."""
     tool = load_tool("cycle_bound")
     modes = ["real", "controller-free", "model-check-free", "both-free"]
     if importlib.util.find_spec("numba") is not None:
-        modes.append("both-numba")
-    r = tool.measure(0.3, 1, modes)
+        modes += ["controller-numba", "both-numba"]
+    r = tool.measure(0.3, 2, modes, verify=True)
     assert 250 <= r["cycles_recorded"] <= 300 and r["model_check_samples"] > 200
+    assert r["saturated_steps"] == 0 and r["model_check_verdicts"] == 0
     assert list(r["modes"]) == modes
     for m in r["modes"].values():
-        assert m["turns"] == 1 and 0 < m["p10_us"] <= m["p50_us"]
-    assert r["modes"]["real"]["saving_us"] == 0.0
+        assert m["turns"] == 2 and 0 < m["p10_us"] <= m["p50_us"]
 
 
 def test_cycle_bound_refuses_a_replay_of_other_cycles(monkeypatch):
-    """A tape that does not fit the run (one command changed) is named, not timed."""
+    """A tape that does not fit the run (one command changed) and a mode that did not replay
+    what it names are named, not timed; an unknown mode is refused."""
     tool = load_tool("cycle_bound")
     replay = tool.replay
 
-    def off_by_one(gw, tape, mode, used):
+    def off_by_one(gw, tape, mode, used, verify=False):
         u, *rest = tape.controller[100]
         tape.controller[100] = (u + 1.0, *rest)
-        replay(gw, tape, mode, used)
+        replay(gw, tape, mode, used, verify)
 
     monkeypatch.setattr(tool, "replay", off_by_one)
-    with pytest.raises(SystemExit, match="controller-free: the run's commands differ"):
+    with pytest.raises(SystemExit, match=r"controller-free: the run's cycles differ from the "
+                                         r"recorded run's \(.*command"):
         tool.measure(0.2, 1, ["controller-free"])
+    monkeypatch.setattr(tool, "replay", lambda gw, tape, mode, used, verify=False: replay(
+        gw, tape, "controller-free", used, verify))
+    with pytest.raises(SystemExit, match="both-free: 0 of model_check replayed"):
+        tool.measure(0.2, 1, ["both-free"])
     with pytest.raises(argparse.ArgumentTypeError, match="unknown warp"):
         tool._modes("real,warp")

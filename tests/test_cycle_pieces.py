@@ -10,9 +10,13 @@ import numpy as np
 import pytest
 from conftest import load_tool
 
-pytestmark = pytest.mark.skipif(
-    sys.version_info[:2] != (3, 11),
-    reason="reads the quickened instructions of CPython 3.11 (their names change in 3.12)")
+pytestmark = [
+    pytest.mark.skipif(sys.version_info[:2] != (3, 11),
+                       reason="reads the quickened instructions of CPython 3.11 (their names "
+                              "change in 3.12)"),
+    pytest.mark.skipif(sys.gettrace() is not None,
+                       reason="a tracer (coverage, a debugger) keeps the code from specialising"),
+]
 
 KERNELS = {"zoh2", "correct", "integrate_chain", "DiscreteESO.update",
            "ESOBacksteppingController.law", "ESOBacksteppingController.step",
@@ -46,7 +50,7 @@ def test_a_numpy_scalar_leaves_the_arithmetic_generic():
 
 def test_the_control_kernels_float_arithmetic_is_specialised():
     tool = load_tool("cycle_pieces")
-    r = tool.unspecialised(0.8, 400)
+    r = tool.unspecialised(1.2, 300)
     assert r["cycles"] >= 200 and r["bytecodes"] > 2000
     assert r["generic"] < 0.1 * r["bytecodes"]
     generic_float_ops = [s for s in r["sites"] if s[0] in KERNELS

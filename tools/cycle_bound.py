@@ -16,9 +16,15 @@ piece free. Each mode is a default lock-step run of ``--duration`` seconds (real
   (an array of state it owns, an array of results, eight floats in, a float out, its results
   read back as a tuple): the price of the call a compiled piece cannot avoid.
 
-Every replayed run must send the recorded run's commands bit for bit, or the tool stops: the
-figures are of the same cycles. Printed per mode: the median over its turns of the cycle's p50
-and p10 (``compute``, as the gateway times it) and the p50's saving against ``real``.
+Every replayed run must record what the recorded run did, bit for bit, in every field of its
+cycle record but the cycle's own time: commands, states, faults, estimates, damping gain,
+samples and counters; and it must have replayed exactly the pieces its mode names. Otherwise
+the tool stops. In the default run no command is cut by the limits and the model check has
+no verdict to give (every one recorded is None): the bound is the healthy running cycle's.
+A replayed piece still costs its replay, a call and a tuple (about 0.2-0.4 us), and the
+modes take turns in a rotating order. Printed per mode: the median over its turns of the
+cycle's p50 and p10 (``compute``, as the gateway times it) and the p50's saving against
+``real``.
 
 ``--plain`` prints only the p50 of one default lock-step run, through the calls the project's
 earliest trees have too, so that ``tools/ab_compare.py`` can set today's cycle beside an old
@@ -33,7 +39,7 @@ tree's on the same host::
 from __future__ import annotations
 
 import argparse
-import contextlib
+import functools
 import importlib.util
 import json
 import statistics
@@ -54,13 +60,15 @@ REPLAYED = {"real": (), "controller-free": ("controller",), "model-check-free": 
             "both-numba": ("controller", "model_check")}
 
 
-def lockstep(duration: float):
+def lockstep(duration: float, on_cycle=None):
+    """The default lock-step run (through calls the project's first trees have too)."""
     return run_lockstep(GatewayConfig(), PlantConfig.preset("realistic"), DriveConfig(),
-                        duration)
+                        duration, on_cycle=on_cycle)
 
 
-def _numba_call():
-    """A call of a compiled piece's shape: state and results in arrays, eight floats in."""
+@functools.cache
+def _kernel():
+    """Compiled once per process, before any run that calls it."""
     import numba
 
     @numba.njit(cache=False)
@@ -72,8 +80,13 @@ def _numba_call():
         out[0], out[1], out[2], out[3] = y, r1, r2, acc * 1e-300
         return u
 
-    state, out = np.zeros(40), np.zeros(4)
-    kernel(state, out, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)   # compiled before any clock
+    kernel(np.zeros(40), np.zeros(4), 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return kernel
+
+
+def _numba_call():
+    """A call of a compiled piece's shape: state and results in arrays, eight floats in."""
+    kernel, state, out = _kernel(), np.zeros(40), np.zeros(4)
 
     def call(u: float, y: float, age: float) -> float:
         got = kernel(state, out, y, age, 0.0, 0.0, 0.0, 0.0, 0.0, u)
@@ -91,22 +104,13 @@ class Tape:
         self.model_check: list[object] = []
 
 
-@contextlib.contextmanager
-def _patched(setup):
-    """``setup(gateway)`` applied to every gateway made meanwhile."""
-    from eha_hil import gateway as gateway_module
-
-    init = gateway_module.Gateway.__init__
-
-    def patched(self, *args, **kwargs):
-        init(self, *args, **kwargs)
-        setup(self)
-
-    gateway_module.Gateway.__init__ = patched
-    try:
-        yield
-    finally:
-        gateway_module.Gateway.__init__ = init
+def _installer(setup):
+    """An ``on_cycle`` hook of ``run_lockstep`` that applies ``setup(gateway)`` before the
+    first cycle (every mode runs with the hook, so that the runner's loop is the same)."""
+    def on_cycle(k, gateway, drive):
+        if k == 0 and setup is not None:
+            setup(gateway)
+    return on_cycle
 
 
 def record(gw, tape: Tape) -> None:
@@ -115,7 +119,8 @@ def record(gw, tape: Tape) -> None:
 
     def recorded_step(y, ref, age=0.0):
         u = step(y, ref, age)
-        tape.controller.append((u, ctrl.estimates(), ctrl.kd, ctrl.unlimited_command))
+        tape.controller.append((u, ctrl.estimates(), ctrl.kd, ctrl.unlimited_command,
+                                ctrl.saturated))
         return u
 
     def recorded_sample(*args):
@@ -126,22 +131,31 @@ def record(gw, tape: Tape) -> None:
     ctrl.step, mc.sample = recorded_step, recorded_sample
 
 
-def replay(gw, tape: Tape, mode: str, used: dict) -> None:
-    """The pieces ``mode`` makes free handed back from ``tape`` (``used`` counts them)."""
+def replay(gw, tape: Tape, mode: str, used: dict, verify: bool = False) -> None:
+    """The pieces ``mode`` makes free handed back from ``tape`` (``used`` counts them).
+
+    ``verify``: each replayed step also checks that the controller then reads as saturated
+    exactly when it did (the supervisor's tracking check reads it; the rows do not show it).
+    The model check's own state is left as it was at arming: with ``sample`` replayed, no
+    sample corrects it, and the commands the supervisor commits pile up in its schedule,
+    which nothing else reads."""
     call = _numba_call() if mode in NUMBA_MODES else None
     if "controller" in REPLAYED[mode]:
         ctrl, steps, now = gw.controller, iter(tape.controller), [None]
 
         def replayed_step(y, ref, age=0.0):
-            u, estimates, kd, unlimited = now[0] = next(steps)
+            u, estimates, kd, unlimited, saturated = now[0] = next(steps)
             if call is not None:
                 u = call(u, 0.0 if y is None else y, age)
             ctrl.kd, ctrl.unlimited_command, ctrl.last_command = kd, unlimited, u
             used["controller"] += 1
+            if verify and ctrl.saturated != saturated:
+                raise SystemExit(f"{mode}: the replayed controller reads saturated "
+                                 f"{ctrl.saturated} at step {used['controller']}")
             return u
 
         ctrl.step = replayed_step
-        ctrl.estimates = lambda: now[0][1]
+        ctrl.estimates = lambda: now[0][1]   # read only after a step (the gateway's order)
     if "model_check" in REPLAYED[mode]:
         verdicts = iter(tape.model_check)
 
@@ -154,23 +168,29 @@ def replay(gw, tape: Tape, mode: str, used: dict) -> None:
         gw.supervisor.model_check.sample = replayed_sample
 
 
-def measure(duration: float, turns: int, modes: list[str]) -> dict:
+def _same_cycles(rows: np.ndarray, recorded: np.ndarray) -> list[str]:
+    """The fields of the cycle records that differ, the cycle's own time aside."""
+    if rows.shape != recorded.shape:
+        return ["the number of cycles"]
+    return [name for name in rows.dtype.names if name != "compute"
+            and not np.array_equal(rows[name], recorded[name], equal_nan=True)]
+
+
+def measure(duration: float, turns: int, modes: list[str], verify: bool = False) -> dict:
     tape = Tape()
-    with _patched(lambda gw: record(gw, tape)):
-        recorded = lockstep(duration)
+    recorded = lockstep(duration, _installer(lambda gw: record(gw, tape)))
     if recorded.summary()["fault_events"]:
         raise SystemExit("the recorded run faulted: its cycles are not the running ones")
-    commands = recorded.rows["command"]
     figures: dict[str, list[tuple[float, float]]] = {m: [] for m in modes}
-    for _ in range(turns):
-        for mode in modes:
+    for turn in range(turns):
+        for mode in modes[turn % len(modes):] + modes[:turn % len(modes)]:
             used = {"controller": 0, "model_check": 0}
-            with (_patched(lambda gw: replay(gw, tape, mode, used)) if mode != "real"
-                  else contextlib.nullcontext()):
-                r = lockstep(duration)
-            if not np.array_equal(r.rows["command"], commands):
-                raise SystemExit(f"{mode}: the run's commands differ from the recorded run's: "
-                                 f"the replay is not of the same cycles")
+            r = lockstep(duration, _installer(
+                None if mode == "real" else lambda gw: replay(gw, tape, mode, used, verify)))
+            differ = _same_cycles(r.rows, recorded.rows)
+            if differ:
+                raise SystemExit(f"{mode}: the run's cycles differ from the recorded run's "
+                                 f"({', '.join(differ)}): the replay is not of the same cycles")
             for piece, recorded_count in (("controller", len(tape.controller)),
                                           ("model_check", len(tape.model_check))):
                 expected = recorded_count if piece in REPLAYED[mode] else 0
@@ -186,8 +206,12 @@ def measure(duration: float, turns: int, modes: list[str]) -> dict:
     if "real" in out:
         for m, f in out.items():
             f["saving_us"] = out["real"]["p50_us"] - f["p50_us"]
+    tape_saturated = sum(1 for step in tape.controller if step[4])
     return {"duration_s": duration, "cycles_recorded": len(tape.controller),
-            "model_check_samples": len(tape.model_check), "modes": out}
+            "model_check_samples": len(tape.model_check),
+            "saturated_steps": tape_saturated,
+            "model_check_verdicts": sum(1 for v in tape.model_check if v is not None),
+            "modes": out}
 
 
 def _modes(text: str) -> list[str]:
@@ -221,8 +245,9 @@ def main() -> None:
         json.dump(r, sys.stdout, indent=2)
         print()
         return
-    print(f"{r['cycles_recorded']} controller steps and {r['model_check_samples']} model-check "
-          f"samples recorded; every replay sent the recorded commands bit for bit")
+    print(f"{r['cycles_recorded']} controller steps ({r['saturated_steps']} saturated) and "
+          f"{r['model_check_samples']} model-check samples ({r['model_check_verdicts']} "
+          f"verdicts) recorded; every replay recorded the same cycles bit for bit")
     for mode, f in r["modes"].items():
         saving = f"  saving {f['saving_us']:5.1f} us" if "saving_us" in f else ""
         print(f"{mode:18s} cycle p50 {f['p50_us']:6.1f} us  p10 {f['p10_us']:6.1f} us{saving}")

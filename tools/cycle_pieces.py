@@ -9,8 +9,9 @@ and to the calls around it: read the figures against each other and against the 
 ``PYTHONPATH=<tree> python tools/cycle_pieces.py``.
 
 ``--unspecialised`` asks which of those bytecodes CPython 3.11's adaptive interpreter left
-generic: the running cycles after the run's first ``--warm`` are counted by instruction, and
-each instruction is read in its quickened form (``dis``, ``adaptive=True``) at the end. A
+generic: the running cycles after the first ``--warm`` of them are counted by instruction,
+and each instruction is read in its quickened form (``dis``, ``adaptive=True``) at the end
+(the calls and jumps a specialised instruction makes itself are left out of the count). A
 generic instruction costs a few times its specialised form: a numpy scalar in the float
 arithmetic, an attribute of an object whose layout changed, a call of a class. Integer bit
 operations, ``/`` and ``for`` have no specialised form in 3.11.
@@ -19,7 +20,9 @@ operations, ``/`` and ``for`` have no specialised form in 3.11.
 cycle (``sys.settrace`` opcode events; Python functions only, C calls are one bytecode of
 their caller). The count does not move with the machine's load, so two trees compare on a
 busy shared host where their times do not; it is a proxy, not a time (a bytecode costs
-5-50 ns by kind: ``LOAD_FAST`` the least, a call or an attribute miss the most).
+5-50 ns by kind: ``LOAD_FAST`` the least, a call or an attribute miss the most), and it
+includes the calls and jumps that specialised instructions make themselves when the cycle runs
+untraced (about 5 % of the count: ``--unspecialised`` leaves them out).
 
     python tools/cycle_pieces.py [--duration 3] [--bytecodes | --unspecialised [--warm 2000]]
 """
@@ -63,7 +66,7 @@ def main() -> None:
     ap.add_argument("--unspecialised", action="store_true",
                     help="the bytecodes per cycle the adaptive interpreter left generic")
     ap.add_argument("--warm", type=int, default=2000,
-                    help="cycles of the run before the count (--unspecialised)")
+                    help="running cycles before the count (--unspecialised)")
     args = ap.parse_args()
     if args.bytecodes:
         count_bytecodes(args.duration)
@@ -155,13 +158,24 @@ def count_bytecodes(duration: float) -> None:
         print(f"{name:44s} {k / n:8.1f} per cycle  {100 * k / total:5.1f} %")
 
 
+def _skipped(instr: dis.Instruction, previous: dis.Instruction | None) -> bool:
+    """Never reached untraced: a ``CALL`` after a ``PRECALL`` specialised for a builtin or a C
+    method (that ``PRECALL`` makes the call), a jump after a ``COMPARE_OP_*_JUMP`` (which
+    jumps itself). A traced frame runs both, so the trace counts them."""
+    if previous is None:
+        return False
+    before = previous.opname
+    if instr.opname.startswith("CALL"):
+        return before.startswith("PRECALL_") and before not in (
+            "PRECALL_ADAPTIVE", "PRECALL_PYFUNC", "PRECALL_BOUND_METHOD")
+    return (instr.opname.startswith("POP_JUMP") and before.startswith("COMPARE_OP_")
+            and before.endswith("_JUMP"))
+
+
 def _generic(instr: dis.Instruction, previous: dis.Instruction | None) -> bool:
-    """Left in its generic or adaptive form (a ``CALL`` after a specialised ``PRECALL`` of a
-    builtin or a C method is never reached: that ``PRECALL`` makes the call)."""
+    """Left in its generic or adaptive form, and reached untraced."""
     name = instr.opname
-    if name == "CALL_ADAPTIVE" and previous is not None and previous.opname.startswith(
-            "PRECALL_") and previous.opname not in ("PRECALL_ADAPTIVE", "PRECALL_PYFUNC",
-                                                    "PRECALL_BOUND_METHOD"):
+    if _skipped(instr, previous):
         return False
     return name.endswith("_ADAPTIVE") or name in dis.opmap and dis.opmap[name] in _SPECIALISABLE
 
@@ -173,11 +187,11 @@ _SPECIALISABLE = {dis.opmap[n] for n in (
 
 
 def unspecialised(duration: float, warm: int) -> dict:
-    """Bytecodes per running cycle after the run's first ``warm`` cycles (all, and by
-    function), and those left generic: per cycle, by instruction, and by site (function,
+    """Bytecodes per running cycle after the first ``warm`` running cycles (all, and by
+    function, as the cycle runs them untraced), and those left generic: per cycle, by instruction, and by site (function,
     line, instruction)."""
     counts: collections.Counter = collections.Counter()
-    cycles = [0]
+    cycles, running = [0], [0]
 
     def tracer(frame, event, arg):
         if event == "opcode":
@@ -190,8 +204,11 @@ def unspecialised(duration: float, warm: int) -> dict:
 
     def counted(self, *a, **k):
         # Only counted cycles are traced: a traced frame runs the generic instructions, so the
-        # warm cycles before are what quickens the code.
-        if self.state != gateway.GatewayState.RUNNING or self.cycle_index < warm:
+        # untraced running cycles before are what specialises the running path's code.
+        if self.state != gateway.GatewayState.RUNNING:
+            return cycle(self, *a, **k)
+        running[0] += 1
+        if running[0] <= warm:
             return cycle(self, *a, **k)
         cycles[0] += 1
         sys.settrace(tracer)
@@ -207,7 +224,8 @@ def unspecialised(duration: float, warm: int) -> dict:
         gateway.Gateway.cycle = cycle
     n = cycles[0]
     if n == 0:
-        raise SystemExit(f"no running cycle after the first {warm}: give a longer --duration")
+        raise SystemExit(f"no running cycle after the first {warm} of them: give a longer "
+                         f"--duration")
     total, by_name, sites = 0, collections.Counter(), collections.Counter()
     by_function: collections.Counter = collections.Counter()
     for code in {c for c, _ in counts}:
@@ -215,9 +233,12 @@ def unspecialised(duration: float, warm: int) -> dict:
         previous = dict(zip((i.offset for i in instructions[1:]), instructions))
         for instr in instructions:
             k = counts.get((code, instr.offset), 0)
+            before = previous.get(instr.offset)
+            if not k or _skipped(instr, before):
+                continue
             total += k
             by_function[code.co_qualname] += k
-            if k and _generic(instr, previous.get(instr.offset)):
+            if _generic(instr, before):
                 by_name[instr.opname] += k
                 sites[code.co_qualname, instr.positions.lineno, instr.opname, instr.argrepr] += k
     return {"cycles": n, "bytecodes": total / n,
