@@ -204,7 +204,8 @@ def realtime_cycle(gw_cfg: GatewayConfig, duration: float) -> dict:
     compute = r.rows["compute"]
     if r.gateway.fault_events:    # a faulted gateway's cycles no longer control
         compute = compute[r.rows["t"] < r.gateway.fault_events[0].t]
-    return {"cycle_us_realtime": _cycle_us(compute) if compute.size else None, "realtime_faults": len(s["fault_events"]),
+    return {"cycle_us_realtime": _cycle_us(compute) if compute.size else None,
+            "realtime_faults": len(s["fault_events"]),
             "realtime_gateway_priority": s["timing"]["gateway_priority"], "realtime_error": None}
 
 

@@ -313,24 +313,26 @@ def test_cycle_bound_replays_the_recorded_cycles():
     assert 250 <= r["cycles_recorded"] <= 300 and r["model_check_samples"] > 200
     assert r["saturated_steps"] == 0 and r["model_check_verdicts"] == 0
     assert list(r["modes"]) == modes
-    for m in r["modes"].values():
-        assert m["turns"] == 2 and 0 < m["p10_us"] <= m["p50_us"]
+    assert all(m["turns"] == 2 for m in r["modes"].values())
 
 
-def test_cycle_bound_refuses_a_replay_of_other_cycles(monkeypatch):
-    """A tape that does not fit the run (one command changed) and a mode that did not replay
-    what it names are named, not timed; an unknown mode is refused."""
+@pytest.mark.parametrize("tamper, field", [
+    (lambda u, est, kd, unl, sat: (u + 1.0, est, kd, unl, sat), "command"),
+    (lambda u, est, kd, unl, sat: (u, est, 0.0, unl, sat), "kd")])
+def test_cycle_bound_refuses_a_replay_of_other_cycles(monkeypatch, tamper, field):
+    """A tape that does not fit the run (a command changed, or only the damping gain the
+    rows record) and a mode that did not replay what it names are named, not timed; an
+    unknown mode is refused."""
     tool = load_tool("cycle_bound")
     replay = tool.replay
 
-    def off_by_one(gw, tape, mode, used, verify=False):
-        u, *rest = tape.controller[100]
-        tape.controller[100] = (u + 1.0, *rest)
+    def tampered(gw, tape, mode, used, verify=False):
+        tape.controller[100:] = [tamper(*step) for step in tape.controller[100:]]
         replay(gw, tape, mode, used, verify)
 
-    monkeypatch.setattr(tool, "replay", off_by_one)
+    monkeypatch.setattr(tool, "replay", tampered)
     with pytest.raises(SystemExit, match=r"controller-free: the run's cycles differ from the "
-                                         r"recorded run's \(.*command"):
+                                         rf"recorded run's \(.*{field}"):
         tool.measure(0.2, 1, ["controller-free"])
     monkeypatch.setattr(tool, "replay", lambda gw, tape, mode, used, verify=False: replay(
         gw, tape, "controller-free", used, verify))

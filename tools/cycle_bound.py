@@ -21,7 +21,7 @@ cycle record but the cycle's own time: commands, states, faults, estimates, damp
 samples and counters; and it must have replayed exactly the pieces its mode names. Otherwise
 the tool stops. In the default run no command is cut by the limits and the model check has
 no verdict to give (every one recorded is None): the bound is the healthy running cycle's.
-A replayed piece still costs its replay, a call and a tuple (about 0.2-0.4 us), and the
+A replayed piece still costs its replay, a Python call and a tuple, and the
 modes take turns in a rotating order. Printed per mode: the median over its turns of the
 cycle's p50 and p10 (``compute``, as the gateway times it) and the p50's saving against
 ``real``.

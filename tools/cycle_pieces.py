@@ -188,8 +188,8 @@ _SPECIALISABLE = {dis.opmap[n] for n in (
 
 def unspecialised(duration: float, warm: int) -> dict:
     """Bytecodes per running cycle after the first ``warm`` running cycles (all, and by
-    function, as the cycle runs them untraced), and those left generic: per cycle, by instruction, and by site (function,
-    line, instruction)."""
+    function, as the cycle runs them untraced), and those left generic: per cycle, by
+    instruction, and by site (function, line, instruction)."""
     counts: collections.Counter = collections.Counter()
     cycles, running = [0], [0]
 
