@@ -22,11 +22,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from eha_hil.busio import BusConfig
+from eha_hil.bus.io import BusConfig
 from eha_hil.config import ConfigError, from_mapping, load_toml, table_errors
 from eha_hil.control.limits import CommandLimits
-from eha_hil.gateway import ArmingConfig, GatewayConfig, SafetyConfig, TimingConfig
+from eha_hil.gateway.config import ArmingConfig, GatewayConfig
 from eha_hil.model import PlantConfig
+from eha_hil.safety.config import SafetyConfig
+from eha_hil.timing.config import TimingConfig
 
 RUN_KEYS = ("axis", "dbc", "duration_s", "log")
 SECTIONS = ("bus", "gateway", "timing", "limits", "safety", "arming", "plant")

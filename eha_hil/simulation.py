@@ -20,13 +20,29 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from eha_hil.config import ConfigError, require_non_negative, require_positive
-from eha_hil.control.factory import CONTROLLERS, make_controller, require_stable, check_loop
+from eha_hil.control.factory import (
+    CONTROLLERS,
+    check_loop,
+    make_controller,
+    require_stable,
+)
 from eha_hil.control.gains import GainPreset, preset_for
 from eha_hil.control.limits import CommandLimits
-from eha_hil.control.references import SCENARIOS, JerkLimits, Reference, scenario_reference
+from eha_hil.control.references import (
+    SCENARIOS,
+    JerkLimits,
+    Reference,
+    scenario_reference,
+)
 from eha_hil.control.stability import StabilityReport, hydraulic_plant
-from eha_hil.metrics import (StepMetrics, command_hf_rms, position_peak_to_peak, rms, step_metrics,
-                             tracking_window)
+from eha_hil.records.metrics import (
+    StepMetrics,
+    command_hf_rms,
+    position_peak_to_peak,
+    rms,
+    step_metrics,
+    tracking_window,
+)
 from sim_target.encoder import Encoder
 from sim_target.plant import EHAPlant, PlantConfig
 

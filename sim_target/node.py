@@ -31,9 +31,14 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from eha_hil.config import ConfigError, require_choice, require_non_negative, require_positive
+from eha_hil.config import (
+    ConfigError,
+    require_choice,
+    require_non_negative,
+    require_positive,
+)
 from eha_hil.protocol import FrameReceiver, Protocol, Received
-from eha_hil.states import DriveFault, DriveState
+from eha_hil.safety.states import DriveFault, DriveState
 from sim_target.encoder import Encoder
 from sim_target.faults import FaultInjector
 from sim_target.plant import EHAPlant, PlantConfig
@@ -69,7 +74,7 @@ class DriveConfig:
     timing: str = "free"
     sample_phase_s: float = 0.0     # free timing: samples at phase + j*period on the drive clock
     watchdog_s: float = 0.05
-    # EHA_DRIVE_STATUS: the pressures the gateway's witness needs (eha_hil.pressure_witness)
+    # EHA_DRIVE_STATUS: the pressures the gateway's witness needs (eha_hil.safety.pressure_witness)
     status_period_s: float = 0.001
     apply_latency_s: float = 0.0    # from a command's arrival to the motor acting on it
     max_counter_delta: int = 3

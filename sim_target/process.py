@@ -1,13 +1,13 @@
 """The simulated drive in a process of its own, on one end of a socket-pair bus.
 
-The real-time demo (:mod:`eha_hil.realtime_demo`) starts it with :class:`DriveProcess`: the
+The real-time demo (:mod:`eha_hil.runs.realtime_demo`) starts it with :class:`DriveProcess`: the
 child imports and prepares everything (schema, protocol, the compiled plant kernel, its
 real-time request), then waits; on :meth:`DriveProcess.start` it makes the drive, whose clock
 starts there, and answers with that instant; on :meth:`DriveProcess.stop` it ends its loop
 and sends back what the run's summary needs of the drive (:class:`DriveOutcome`).
 
 The parent talks to the child over its stdin and stdout (pickles: both ends are this
-package), the frames go over the socket pair (:mod:`eha_hil.localbus`), the child's stderr
+package), the frames go over the socket pair (:mod:`eha_hil.bus.local`), the child's stderr
 is the parent's. Both processes read CLOCK_MONOTONIC, one clock on one host: the drive's
 sample stamps are on the gateway's clock, as with the drive in a thread.
 
@@ -40,7 +40,7 @@ class DriveJob:
     drive: DriveConfig
     dbc: str | None
     faults: tuple[FaultSpec, ...]
-    spin_s: float | str          # [timing] spin_s: "auto" or seconds (eha_hil.clock)
+    spin_s: float | str          # [timing] spin_s: "auto" or seconds (eha_hil.timing.clock)
     real_time: bool
     priority: int
     core: int | None
@@ -180,12 +180,12 @@ def _reply(kind: str, value: Any) -> None:
 
 def _child(fd: int) -> int:
     # what the drive needs and no more (not the gateway's modules): its start is the demo's
-    from eha_hil import realtime
-    from eha_hil.clock import MonotonicClock
-    from eha_hil.drive_timing import DriveLateness, describe_grant
-    from eha_hil.localbus import SocketPairBus
+    from eha_hil.bus.local import SocketPairBus
     from eha_hil.protocol import Protocol, load_schema
-    from eha_hil.scheduler import realtime_gc, run_fixed_rate
+    from eha_hil.timing import realtime
+    from eha_hil.timing.clock import MonotonicClock
+    from eha_hil.timing.drive_lateness import DriveLateness, describe_grant
+    from eha_hil.timing.scheduler import realtime_gc, run_fixed_rate
     from sim_target.faults import FaultInjector
     from sim_target.node import DriveNode
     from sim_target.plant import load_kernel

@@ -10,10 +10,10 @@ import json
 import pytest
 from conftest import load_tool
 
-from eha_hil.bench import report, run_bench
+from eha_hil.bench.report import report, run_bench
 from eha_hil.cli import main
-from eha_hil.cpu_latency import MAX_US, NO_REQUEST, CpuLatencyGrant
-from eha_hil.gateway import GatewayConfig
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.timing.cpu_latency import MAX_US, NO_REQUEST, CpuLatencyGrant
 
 
 def test_every_figure_is_measured_and_reported():
@@ -89,7 +89,7 @@ def test_lateness_loops_take_turns_and_cover_every_deadline(monkeypatch):
     the host's load falls on each alike; together the slices are every deadline of each."""
     import numpy as np
 
-    from eha_hil import bench
+    from eha_hil.bench import lateness as bench
 
     calls = []
     holding = []                  # the CPU latency request's value while a slice holds it
@@ -230,8 +230,8 @@ def test_libpython_is_read_from_the_mappings():
     import os
     import sys
 
-    from eha_hil.bench import SPEED_OPTIONS, _interpreter_line, _mapped_libpython, \
-        interpreter_build
+    from eha_hil.bench.machine import SPEED_OPTIONS, _mapped_libpython, interpreter_build
+    from eha_hil.bench.report import _interpreter_line
 
     lib = "/usr/lib/libpython3.11.so.1.0"
     numpy_so = "/opt/libpython-venv/lib/python3.11/site-packages/numpy/core/_multiarray.so"
@@ -262,13 +262,14 @@ def test_libpython_is_read_from_the_mappings():
 def test_a_demo_that_cannot_run_leaves_the_other_figures(monkeypatch):
     """The real-time cycle is null with the reason where the demo fails; ratio and report
     carry on without it."""
-    import eha_hil.realtime_demo
-    from eha_hil.bench import _realtime_line, realtime_cycle
+    import eha_hil.runs.realtime_demo
+    from eha_hil.bench.cycle import realtime_cycle
+    from eha_hil.bench.report import _realtime_line
 
     def fails(*args, **kwargs):
         raise RuntimeError("the simulated drive failed: boom")
 
-    monkeypatch.setattr(eha_hil.realtime_demo, "run_realtime_demo", fails)
+    monkeypatch.setattr(eha_hil.runs.realtime_demo, "run_realtime_demo", fails)
     r = realtime_cycle(GatewayConfig(), 0.1)
     assert r == {"cycle_us_realtime": None, "realtime_faults": None,
                  "realtime_gateway_priority": None,

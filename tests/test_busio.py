@@ -7,7 +7,7 @@ import time
 import can
 import pytest
 
-from eha_hil.busio import BusIO
+from eha_hil.bus.io import BusIO
 from eha_hil.protocol import Protocol, load_schema
 
 FIELDS = ("arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame", "dlc",

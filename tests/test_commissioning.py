@@ -15,16 +15,22 @@ import pytest
 from eha_hil.cli import main
 from eha_hil.commissioning import frequency as fr
 from eha_hil.commissioning import identification as ident
-from eha_hil.commissioning.excitation import (Glide, Multisine, Windowed, parse_steps,
-                                              step_reference, sweep_plan)
+from eha_hil.commissioning.excitation import (
+    Glide,
+    Multisine,
+    Windowed,
+    parse_steps,
+    step_reference,
+    sweep_plan,
+)
 from eha_hil.commissioning.session import Progress, Target, run
 from eha_hil.config import ConfigError
 from eha_hil.control.factory import make_controller
 from eha_hil.control.gains import preset_for
 from eha_hil.control.limits import CommandLimits
 from eha_hil.control.stability import closed_loop_matrix, hydraulic_plant
-from eha_hil.gateway import GatewayConfig
-from eha_hil.states import DriveState, GatewayState
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.safety.states import DriveState, GatewayState
 from sim_target.node import DriveConfig
 from sim_target.plant import EHAPlant, PlantConfig
 

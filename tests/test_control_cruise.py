@@ -13,7 +13,11 @@ from eha_hil.control.factory import make_controller
 from eha_hil.control.gains import MOVING_CRUISE, PRESETS, GainPreset
 from eha_hil.control.limits import UNLIMITED
 from eha_hil.control.references import RefSample
-from eha_hil.control.stability import closed_loop_matrix, hydraulic_plant, spectral_radius
+from eha_hil.control.stability import (
+    closed_loop_matrix,
+    hydraulic_plant,
+    spectral_radius,
+)
 from eha_hil.simulation import SimulationConfig, simulate
 from sim_target.plant import EHAPlant, PlantConfig
 

@@ -12,11 +12,17 @@ from eha_hil.control.backstepping import ESOBacksteppingController
 from eha_hil.control.discretise import zoh_delayed
 from eha_hil.control.eso import DiscreteESO
 from eha_hil.control.friction import FrictionFeedforward
-from eha_hil.control.gains import (MOVING_DEADBAND_SLOPE, PLUS_FLOW_FEEDFORWARD, PRESETS,
-                                   REST_DEADBAND_SLOPE, GainPreset, design_for_rate)
+from eha_hil.control.gains import (
+    MOVING_DEADBAND_SLOPE,
+    PLUS_FLOW_FEEDFORWARD,
+    PRESETS,
+    REST_DEADBAND_SLOPE,
+    GainPreset,
+    design_for_rate,
+)
 from eha_hil.control.limits import UNLIMITED
 from eha_hil.control.references import RefSample, Sine
-from eha_hil.metrics import command_hf_rms, position_peak_to_peak
+from eha_hil.records.metrics import command_hf_rms, position_peak_to_peak
 from eha_hil.simulation import SimulationConfig, SimulationResult, simulate
 from sim_target.plant import PlantConfig, friction
 
@@ -244,8 +250,9 @@ def test_kd2_moving_applies_only_while_the_reference_moves():
 
 
 def test_plus_preset_over_the_bus_tracks_the_offline_loop():
-    from eha_hil.gateway import GatewayConfig, TimingConfig
-    from eha_hil.runner import run_lockstep
+    from eha_hil.gateway.config import GatewayConfig
+    from eha_hil.runs.lockstep import run_lockstep
+    from eha_hil.timing.config import TimingConfig
     from sim_target.node import DriveConfig
 
     gw = GatewayConfig(scenario="sine", gains="1khz-plus", timing=TimingConfig(drive_timing="free"))
@@ -318,7 +325,11 @@ def test_disturbance_rate_state_is_unstable_on_the_held_chamber_plant_at_half_th
     # Why 1khz-plus oscillates on the realistic plant at beta x0.5 (1366 um RMS) while the
     # check on eq. 1 at nominal beta accepts it.
     from eha_hil.control.factory import make_controller
-    from eha_hil.control.stability import closed_loop_matrix, held_chamber_plant, spectral_radius
+    from eha_hil.control.stability import (
+        closed_loop_matrix,
+        held_chamber_plant,
+        spectral_radius,
+    )
 
     plant_cfg = PlantConfig.preset("realistic")
     cfg = SimulationConfig(plant=plant_cfg)

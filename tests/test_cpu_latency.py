@@ -1,4 +1,4 @@
-"""The PM QoS CPU latency request (eha_hil.cpu_latency): held while a run lasts, read back from
+"""The PM QoS CPU latency request (eha_hil.timing.cpu_latency): held while a run lasts, read back from
 the kernel, given back after; refused requests reported, or a refusal to start where required."""
 
 import errno
@@ -10,14 +10,21 @@ import uuid
 
 import pytest
 
-from eha_hil import cpu_latency
-from eha_hil.busio import BusConfig
+from eha_hil.bus.io import BusConfig
 from eha_hil.cli import main
 from eha_hil.config import ConfigError
-from eha_hil.cpu_latency import (DEVICE, MAX_US, NO_REQUEST, cpu_latency_request, held,
-                                 in_force_us)
-from eha_hil.gateway import GatewayConfig, TimingConfig
-from eha_hil.runner import run_gateway
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.runs.live import run_gateway
+from eha_hil.timing import cpu_latency
+from eha_hil.timing.config import TimingConfig
+from eha_hil.timing.cpu_latency import (
+    DEVICE,
+    MAX_US,
+    NO_REQUEST,
+    cpu_latency_request,
+    held,
+    in_force_us,
+)
 
 UNUSUAL_US = 777        # a value no other process on the machine is likely to hold
 

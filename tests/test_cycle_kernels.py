@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from eha_hil.model import PlantConfig
-from eha_hil.model_check import FeedbackModel, kalman_design
+from eha_hil.safety.feedback_model import FeedbackModel, kalman_design
 
 TS = 1e-3
 

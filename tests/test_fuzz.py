@@ -2,10 +2,11 @@
 
 import numpy as np
 
-from eha_hil.gateway import GatewayConfig, SafetyConfig
+from eha_hil.gateway.config import GatewayConfig
 from eha_hil.protocol import FrameReceiver, Protocol, Rejection, load_schema
 from eha_hil.protocol.fuzz import FrameFuzzer, FuzzedDrain, run_fuzzed_lockstep
-from eha_hil.runner import run_lockstep
+from eha_hil.runs.lockstep import run_lockstep
+from eha_hil.safety.config import SafetyConfig
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
 
@@ -77,8 +78,9 @@ def test_corrupted_live_samples_that_pass_the_crc_move_the_position_by_a_bounded
     """CRC-8 misses about 1 in 256 multi-bit corruptions. A corrupted copy of the genuine
     sample, arriving in its place, is then caught by the sequence and plausibility checks
     unless the position it carries lies within what the piston could have moved."""
-    from eha_hil.gateway import Gateway, PLAUSIBLE_MARGIN_M
-    from eha_hil.busio import BusIO
+    from eha_hil.bus.io import BusIO
+    from eha_hil.gateway.cycle import Gateway
+    from eha_hil.safety.supervisor import PLAUSIBLE_MARGIN_M
 
     proto = Protocol(load_schema())
     rng = np.random.Generator(np.random.PCG64(5))

@@ -8,8 +8,8 @@ import pytest
 
 from eha_hil.control.discretise import integrator_chain, zoh_delayed
 from eha_hil.control.eso import DiscreteESO
-from eha_hil.gateway import GatewayConfig
-from eha_hil.runner import run_lockstep
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.runs.lockstep import run_lockstep
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
 

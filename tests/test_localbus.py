@@ -5,8 +5,8 @@ import time
 import can
 import pytest
 
-from eha_hil.busio import BusIO
-from eha_hil.localbus import SocketPairBus, socket_pair
+from eha_hil.bus.io import BusIO
+from eha_hil.bus.local import SocketPairBus, socket_pair
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.protocol.codec import Frame
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from eha_hil.control.references import StepSegment
-from eha_hil.metrics import step_metrics
+from eha_hil.records.metrics import step_metrics
 
 TS = 1e-4
 SEG = StepSegment(1.0, 3.0, 0.0, 0.010)

@@ -6,7 +6,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from eha_hil import plotting  # noqa: E402
+from eha_hil.records import plotting  # noqa: E402
 
 
 def _pixels(draw) -> np.ndarray:

@@ -13,7 +13,7 @@ from cantools.database.errors import EncodeError
 from eha_hil.config import ConfigError
 from eha_hil.protocol import FrameReceiver, Protocol, Rejection, load_schema
 from eha_hil.protocol.schema import default_dbc_path
-from eha_hil.states import FaultCode, GatewayState
+from eha_hil.safety.states import FaultCode, GatewayState
 
 DBC = default_dbc_path()
 

@@ -5,10 +5,17 @@ import time
 import numpy as np
 import pytest
 
-from eha_hil.gateway import FaultEvent, GatewayConfig, SafetyConfig
-from eha_hil.realtime_demo import (DriveLateness, Stall, fault_cause, run_realtime_demo,
-                                   samples_after_deadline)
-from eha_hil.states import FaultCode, GatewayState
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.gateway.cycle import FaultEvent
+from eha_hil.runs.realtime_demo import (
+    DriveLateness,
+    Stall,
+    fault_cause,
+    run_realtime_demo,
+    samples_after_deadline,
+)
+from eha_hil.safety.config import SafetyConfig
+from eha_hil.safety.states import FaultCode, GatewayState
 from sim_target.node import DriveConfig, DriveNode
 from sim_target.plant import PlantConfig
 
@@ -143,7 +150,6 @@ def test_the_drive_process_stopped_by_the_host_is_named_as_the_cause(tmp_path):
     frame log has both ends' frames."""
     import os
     import signal
-
     import threading
 
     state = {"k": 0}

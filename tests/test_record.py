@@ -12,11 +12,11 @@ import pyarrow.parquet as pq
 import pytest
 
 from eha_hil.cli import main
-from eha_hil.gateway import GatewayConfig
-from eha_hil.record import RecordSink, load_record
-from eha_hil.recorder import CycleRecorder
-from eha_hil.runner import run_lockstep
-from eha_hil.states import FaultCode, GatewayState
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.records.recorder import CycleRecorder
+from eha_hil.records.sink import RecordSink, load_record
+from eha_hil.runs.lockstep import run_lockstep
+from eha_hil.safety.states import FaultCode, GatewayState
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
 

@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from eha_hil.control.references import (
-    JerkLimits, RampHold, Sine, StepSequence, scenario_reference)
+    JerkLimits,
+    RampHold,
+    Sine,
+    StepSequence,
+    scenario_reference,
+)
 
 
 def _check_derivatives(ref, times, h=1e-6, rel=1e-4, abs_=1e-9):

@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 
 from eha_hil.cli import main
-from eha_hil.gateway import GatewayConfig, SafetyConfig
+from eha_hil.gateway.config import GatewayConfig
 from eha_hil.protocol import Protocol, Rejection, load_schema
-from eha_hil.runner import run_lockstep
-from eha_hil.states import DriveFault, FaultCode, GatewayState
+from eha_hil.runs.lockstep import run_lockstep
+from eha_hil.safety.config import SafetyConfig
+from eha_hil.safety.states import DriveFault, FaultCode, GatewayState
 from sim_target.faults import parse_fault
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
@@ -527,8 +528,8 @@ def test_a_lying_encoder_is_still_caught_among_random_drops():
 
 
 def test_innovation_bound_after_a_gap_against_numbers():
-    from eha_hil.model_check import kalman_design
-    from eha_hil.supervisor import ModelCheck
+    from eha_hil.safety.feedback_model import kalman_design
+    from eha_hil.safety.model_check import ModelCheck
 
     plant = PlantConfig()
     mc = ModelCheck(SafetyConfig(), plant, TS, 2e-4, 1e5, 1e-6)
@@ -561,7 +562,7 @@ def test_innovation_bound_after_a_gap_against_numbers():
 
 
 def test_innovation_bound_derivation_against_numbers():
-    from eha_hil.model_check import innovation_bound, kalman_design
+    from eha_hil.safety.feedback_model import innovation_bound, kalman_design
     plant = PlantConfig()
     b = innovation_bound(plant, TS, noise=2e-6, resolution=1e-6, d_bound=1000.0, slew_max=1e5,
                          delay_uncertainty=0.5 * TS, v_max=0.5, age_resolution=1e-6,
@@ -586,7 +587,7 @@ def test_innovation_bound_derivation_against_numbers():
 
 
 def test_one_outlier_does_not_trip_the_window_test():
-    from eha_hil.model_check import Evidence, WindowTest
+    from eha_hil.safety.feedback_model import Evidence, WindowTest
     w = WindowTest(8, 3)
     ratios = [0.1, 50.0, 0.2, 40.0, 0.1, 0.3, 0.1, 0.1, 0.1, 0.1, 30.0]   # never 3 in 8
     assert all(w.add(Evidence(i, 0.0, 0.0, r, 0.0)) <= 1.0 for i, r in enumerate(ratios))
@@ -606,7 +607,7 @@ def test_new_safety_thresholds_are_refused_out_of_range():
 def test_realtime_fault_times_are_run_relative():
     """Real time: fault times count from the run's start (the drive's, whose clock the
     injections use), not from the host's monotonic clock (hundreds of seconds)."""
-    from eha_hil.runner import run_realtime_demo
+    from eha_hil.runs.realtime_demo import run_realtime_demo
 
     gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=10))
     r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 2.3,
@@ -627,7 +628,7 @@ def test_model_transitions_from_cached_pieces_equal_one_exponential(h_us):
     from scipy.linalg import expm
 
     from eha_hil.model import PlantConfig
-    from eha_hil.model_check import _Transitions, plant_matrices
+    from eha_hil.safety.feedback_model import _Transitions, plant_matrices
 
     a, b, b_load = plant_matrices(PlantConfig())
     pieces = _Transitions(a, b, b_load).pieces(h_us * 1e-6)

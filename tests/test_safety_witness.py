@@ -1,4 +1,4 @@
-"""The pressure witness (eha_hil.pressure_witness): its bound against numbers, its verdicts on
+"""The pressure witness (eha_hil.safety.pressure_witness): its bound against numbers, its verdicts on
 frames whose physics is known, and the gateway's use of it (lock-step)."""
 
 import random
@@ -8,12 +8,13 @@ import numpy as np
 import pytest
 
 from eha_hil.config import ConfigError
-from eha_hil.gateway import GatewayConfig, SafetyConfig
+from eha_hil.gateway.config import GatewayConfig
 from eha_hil.model import PlantConfig
-from eha_hil.pressure_witness import PressureWitness, _held_fit, witness_bound
 from eha_hil.protocol import Rejection
-from eha_hil.runner import run_lockstep
-from eha_hil.states import FaultCode
+from eha_hil.runs.lockstep import run_lockstep
+from eha_hil.safety.config import SafetyConfig
+from eha_hil.safety.pressure_witness import PressureWitness, _held_fit, witness_bound
+from eha_hil.safety.states import FaultCode
 from sim_target.faults import parse_fault
 from sim_target.node import DriveConfig
 

@@ -5,9 +5,14 @@ import threading
 
 import pytest
 
-from eha_hil.clock import SimClock
-from eha_hil.scheduler import (LOOP_SLICE_NS, run_fixed_rate, short_slice, time_slice_ns,
-                               timer_slack_ns)
+from eha_hil.timing.clock import SimClock
+from eha_hil.timing.scheduler import (
+    LOOP_SLICE_NS,
+    run_fixed_rate,
+    short_slice,
+    time_slice_ns,
+    timer_slack_ns,
+)
 
 
 def _in_thread(fn):

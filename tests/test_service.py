@@ -24,17 +24,20 @@ import can
 import numpy as np
 import pytest
 
-from eha_hil import realtime
-from eha_hil.busio import BusConfig
+from eha_hil.bus.io import BusConfig
 from eha_hil.cli import main
-from eha_hil.eventlog import EventLog, _JournalFormatter, logging_to_stderr
-from eha_hil.gateway import GatewayConfig, SafetyConfig, TimingConfig
-from eha_hil.notify import Notifier
+from eha_hil.gateway.config import GatewayConfig
 from eha_hil.protocol import Protocol, load_schema
-from eha_hil.runner import run_drive, run_gateway, run_lockstep
-from eha_hil.service import ServiceMonitor
+from eha_hil.records.eventlog import EventLog, _JournalFormatter, logging_to_stderr
+from eha_hil.runs.live import run_drive, run_gateway
+from eha_hil.runs.lockstep import run_lockstep
+from eha_hil.safety.config import SafetyConfig
+from eha_hil.safety.states import DriveFault, DriveState, GatewayState
+from eha_hil.service.notify import Notifier
+from eha_hil.service.systemd import ServiceMonitor
 from eha_hil.settings import RunSettings, load_settings
-from eha_hil.states import DriveFault, DriveState, GatewayState
+from eha_hil.timing import realtime
+from eha_hil.timing.config import TimingConfig
 from sim_target.faults import parse_fault
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig

@@ -4,10 +4,11 @@ oil softened is no overload, a real overload and a jam still are."""
 import numpy as np
 import pytest
 
-from eha_hil.gateway import GatewayConfig, SafetyConfig
-from eha_hil.model_check import plant_matrices
-from eha_hil.runner import run_lockstep
-from eha_hil.supervisor import ModelCheck
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.runs.lockstep import run_lockstep
+from eha_hil.safety.config import SafetyConfig
+from eha_hil.safety.feedback_model import plant_matrices
+from eha_hil.safety.model_check import ModelCheck
 from sim_target.faults import parse_fault
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
@@ -112,7 +113,8 @@ def test_an_overload_and_a_jam_on_soft_loaded_oil_are_still_named(scenario, load
 def test_the_plausibility_reach_against_numbers():
     """The pump's 0.5 m/s and the oil's release: chamber B at its largest within the soft
     limits (1.37e-5 m^3) in oil of 0.9 GPa letting go of 25 MPa on the 80 kg, 0.344 m/s."""
-    from eha_hil.supervisor import Supervisor, oil_release_speed
+    from eha_hil.safety.config import oil_release_speed
+    from eha_hil.safety.supervisor import Supervisor
     plant, safety = PlantConfig(), SafetyConfig()
     release = oil_release_speed(safety, plant)
     volume = plant.VB0 + plant.SB * 0.095
@@ -150,7 +152,7 @@ def test_a_small_jump_is_named_when_the_age_comes_from_the_receive_time():
     """With age_source = "receive" the sample-age term is one frame's wire time at the pump's
     speed (68 um). At the plausibility reach instead (114 um) this 0.3 mm jump passed the
     model unnamed, the controller holding the piston 0.3 mm off for the rest of the run."""
-    from eha_hil.gateway import TimingConfig
+    from eha_hil.timing.config import TimingConfig
 
     gw = GatewayConfig(scenario="sine", timing=TimingConfig(age_source="receive"))
     r = run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), 1.6,

@@ -6,12 +6,19 @@ import threading
 import numpy as np
 import pytest
 
-from eha_hil.clock import (AUTO, LEAD_MARGIN_S, LEAD_QUANTILE, LEAD_WINDOW, MAX_LEAD_SHARE,
-                           MonotonicClock, WakeLead)
 from eha_hil.config import ConfigError
-from eha_hil.gateway import TimingConfig
-from eha_hil.scheduler import run_fixed_rate
 from eha_hil.settings import settings_errors, settings_from_mapping
+from eha_hil.timing.clock import (
+    AUTO,
+    LEAD_MARGIN_S,
+    LEAD_QUANTILE,
+    LEAD_WINDOW,
+    MAX_LEAD_SHARE,
+    MonotonicClock,
+    WakeLead,
+)
+from eha_hil.timing.config import TimingConfig
+from eha_hil.timing.scheduler import run_fixed_rate
 
 
 def _fed(lead: WakeLead, oversleeps) -> WakeLead:
@@ -205,9 +212,10 @@ def test_run_reports_its_wake_up_lead(spin_s, learned, capsys):
     at the bound and a short run may not leave it), or the fixed one as set."""
     import uuid
 
+    from eha_hil.bus.io import BusConfig
     from eha_hil.cli.common import print_run_summary
-    from eha_hil.gateway import GatewayConfig
-    from eha_hil.runner import BusConfig, run_gateway
+    from eha_hil.gateway.config import GatewayConfig
+    from eha_hil.runs.live import run_gateway
 
     gw = GatewayConfig(timing=TimingConfig(spin_s=spin_s, cpu_latency_us=-1))
     bus = BusConfig(interface="virtual", channel=f"eha-{uuid.uuid4().hex}")

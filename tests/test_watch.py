@@ -14,13 +14,14 @@ import can
 import numpy as np
 import pytest
 
-from eha_hil.busview import BusView, frame_log_columns
+from eha_hil.bus.view import BusView, frame_log_columns
 from eha_hil.cli import main
-from eha_hil.gateway import GatewayConfig
-from eha_hil.monitor import MonitorModel
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.monitor.model import MonitorModel
 from eha_hil.protocol import Protocol, load_schema
-from eha_hil.record import RecordSink, load_record
-from eha_hil.runner import run_lockstep, virtual_channel
+from eha_hil.records.sink import RecordSink, load_record
+from eha_hil.runs.common import virtual_channel
+from eha_hil.runs.lockstep import run_lockstep
 from sim_target.faults import parse_fault
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
@@ -113,7 +114,7 @@ def test_monitor_model_reads_state_fault_and_drive_from_status_frames(faulted_ru
 def test_monitor_tui_shows_the_state_change_and_sends_a_confirmed_reset(faulted_run):
     """The textual app, headless: frames of a run that faults are put on a virtual bus in
     two halves; the state widget follows. Then r, y: one valid reset request on the bus."""
-    from eha_hil.monitor_tui import ConfirmReset, MonitorApp
+    from eha_hil.monitor.tui import ConfirmReset, MonitorApp
 
     d, result = faulted_run
     t_fault = result.gateway.fault_events[0].t

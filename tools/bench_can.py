@@ -31,9 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from eha_hil.busio import wire_time_s
-from eha_hil.gateway import GatewayConfig
-from eha_hil.runner import run_lockstep, run_realtime_demo
+from eha_hil.bus.io import wire_time_s
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.runs.lockstep import run_lockstep
+from eha_hil.runs.realtime_demo import run_realtime_demo
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
 

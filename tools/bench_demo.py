@@ -22,7 +22,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from eha_hil.realtime_demo import DRIVE_IN
+from eha_hil.runs.realtime_demo import DRIVE_IN
 
 
 def demo(*extra: str) -> dict:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from eha_hil.record import load_record  # noqa: E402
+from eha_hil.records.sink import load_record  # noqa: E402
 
 
 def status_kb(pid: int, key: str) -> int | None:

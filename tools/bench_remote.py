@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Frame latency across processes at 1 kHz: python-can-remote on 127.0.0.1 beside the demo's
-socket-pair bus (``eha_hil.localbus``), in one run.
+socket-pair bus (``eha_hil.bus.local``), in one run.
 
 The question it answers: which transport can carry the demo's simulated drive in a process of
 its own, off the gateway's interpreter lock? Two figures per transport:
@@ -118,7 +118,7 @@ bus.shutdown()
 
 def round_trip(frames: int, transport: str, nodelay: bool = False) -> dict:
     """This process sends at 1 kHz; an echo in another process sends each frame back."""
-    from eha_hil.localbus import SocketPairBus, socket_pair
+    from eha_hil.bus.local import SocketPairBus, socket_pair
 
     server = None
     if transport == "remote":
@@ -131,7 +131,7 @@ def round_trip(frames: int, transport: str, nodelay: bool = False) -> dict:
     else:
         mine, theirs = socket_pair()
         echo = subprocess.Popen([sys.executable, "-c", ECHO.format(
-            open_bus="from eha_hil.localbus import SocketPairBus\n"
+            open_bus="from eha_hil.bus.local import SocketPairBus\n"
                      f"bus = SocketPairBus({theirs.fileno()})")], pass_fds=(theirs.fileno(),))
         theirs.close()
         bus = SocketPairBus(mine)
@@ -199,7 +199,7 @@ def main() -> int:
           f"(load average {load[0]:.2f}): {_described(r['remote_one_way']['one_way_us'])}; "
           f"{r['remote_one_way']['over_1ms']} of {args.frames} over 1 ms")
     for key, name in (("remote_round_trip", "python-can-remote"),
-                      ("socketpair_round_trip", "socket pair (eha_hil.localbus)")):
+                      ("socketpair_round_trip", "socket pair (eha_hil.bus.local)")):
         x = r[key]
         print(f"{name}, round trip: {x['received']}/{x['frames']} back, "
               f"{_described(x['round_trip_us'])}; {x['over_1ms']} over 1 ms")

@@ -4,7 +4,7 @@ own oversleeps.
 
 Records how late ``time.sleep`` returns in a 1 kHz loop with the scheduler's settings (1 ns
 timer slack, 0.1 ms time slice, the CPU latency request ``run`` holds), sleeping to each
-absolute deadline, then replays that record through :class:`eha_hil.clock.WakeLead` for each
+absolute deadline, then replays that record through :class:`eha_hil.timing.clock.WakeLead` for each
 quantile: a wake-up whose oversleep exceeds the lead comes late by the excess, one below it
 spins the difference. The replay takes the oversleeps as independent of the lead (the sleep
 is shorter by the lead, the wake-up path the same); ``eha-hil bench`` measures the real thing.
@@ -21,11 +21,17 @@ import time
 
 import numpy as np
 
-from eha_hil.clock import LEAD_EVERY, LEAD_MARGIN_S, LEAD_QUANTILE, LEAD_WINDOW, MAX_LEAD_SHARE
-from eha_hil.clock import WakeLead
-from eha_hil.bench import _naive_loop
-from eha_hil.cpu_latency import held
-from eha_hil.scheduler import short_slice, tight_timer_slack
+from eha_hil.bench.lateness import _naive_loop
+from eha_hil.timing.clock import (
+    LEAD_EVERY,
+    LEAD_MARGIN_S,
+    LEAD_QUANTILE,
+    LEAD_WINDOW,
+    MAX_LEAD_SHARE,
+    WakeLead,
+)
+from eha_hil.timing.cpu_latency import held
+from eha_hil.timing.scheduler import short_slice, tight_timer_slack
 
 QUANTILES = (0.0, 0.90, 0.95, 0.98, 0.99, 0.995)   # 0.0: no lead learned, as a lead of 0 does
 

@@ -47,8 +47,8 @@ import sys
 
 import numpy as np
 
-from eha_hil.gateway import GatewayConfig
-from eha_hil.runner import run_lockstep
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.runs.lockstep import run_lockstep
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
 

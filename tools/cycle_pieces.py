@@ -36,11 +36,12 @@ import statistics
 import sys
 import time
 
-from eha_hil import gateway, supervisor
-from eha_hil.busio import BusIO
+from eha_hil.bus.io import BusIO
 from eha_hil.control import backstepping, eso, friction, limits, references
-from eha_hil.gateway import GatewayConfig
-from eha_hil.runner import run_lockstep
+from eha_hil.gateway import cycle as gateway
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.runs.lockstep import run_lockstep
+from eha_hil.safety import supervisor
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig, load_kernel
 

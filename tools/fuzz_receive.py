@@ -19,8 +19,9 @@ import time
 
 import numpy as np
 
-from eha_hil.gateway import GatewayConfig, SafetyConfig
+from eha_hil.gateway.config import GatewayConfig
 from eha_hil.protocol.fuzz import run_fuzzed_lockstep
+from eha_hil.safety.config import SafetyConfig
 
 PER_CYCLE = 50
 

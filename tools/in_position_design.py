@@ -28,8 +28,12 @@ import numpy as np
 from eha_hil.control.backstepping import InPositionGains
 from eha_hil.control.factory import make_controller
 from eha_hil.control.gains import design_for_rate
-from eha_hil.control.stability import (LinearPlant, closed_loop_matrix, hydraulic_plant,
-                                       spectral_radius)
+from eha_hil.control.stability import (
+    LinearPlant,
+    closed_loop_matrix,
+    hydraulic_plant,
+    spectral_radius,
+)
 from eha_hil.model import PlantConfig
 from eha_hil.simulation import SimulationConfig
 from sim_target.plant import EHAPlant

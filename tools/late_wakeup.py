@@ -16,8 +16,9 @@ import argparse
 
 import numpy as np
 
-from eha_hil.gateway import GatewayConfig, GatewayState
-from eha_hil.runner import run_lockstep
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.runs.lockstep import run_lockstep
+from eha_hil.safety.states import GatewayState
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
 

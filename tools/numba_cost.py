@@ -3,7 +3,7 @@
 
 Prints, on this machine: the time of a numba call by its arguments (2, 10 and 30 floats; an
 array and four floats) beside a Python call; the supervisor model's two-span transition
-(``zoh2`` of ``eha_hil.model_check``, 54 multiply-adds on six states: the most arithmetic per
+(``zoh2`` of ``eha_hil.safety.feedback_model``, 54 multiply-adds on six states: the most arithmetic per
 argument in the cycle) in Python and compiled from the same generated rows, alone; then the
 same inside the running lock-step cycle (``ModelCheck.sample`` timed, the Python and the
 compiled transition taking turns in one process) and the extra start-up a gateway would pay
@@ -59,7 +59,7 @@ def compiled_zoh2(n: int):
     """zoh2 from the Python kernel's own generated text, the map read as an array."""
     import numba
 
-    from eha_hil import model_check
+    from eha_hil.safety import feedback_model as model_check
 
     captured = []
     real_compile = compile
@@ -87,7 +87,7 @@ def compiled_zoh2(n: int):
 
 
 def standalone(zoh2_nb) -> dict[str, float]:
-    from eha_hil.model_check import _kernels
+    from eha_hil.safety.feedback_model import _kernels
 
     _, zoh2, _ = _kernels(6)
     m = tuple(random.random() for _ in range(54))
@@ -98,9 +98,9 @@ def standalone(zoh2_nb) -> dict[str, float]:
 
 
 def in_cycle(zoh2_nb, rounds: int, duration: float) -> dict[str, float]:
-    from eha_hil import supervisor
-    from eha_hil.gateway import GatewayConfig
-    from eha_hil.runner import run_lockstep
+    from eha_hil.gateway.config import GatewayConfig
+    from eha_hil.runs.lockstep import run_lockstep
+    from eha_hil.safety import supervisor
     from sim_target.node import DriveConfig
     from sim_target.plant import PlantConfig, load_kernel
 

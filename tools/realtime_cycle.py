@@ -43,11 +43,11 @@ from collections import defaultdict
 
 import numpy as np
 
-from eha_hil import gateway as gateway_module
-from eha_hil import supervisor as supervisor_module
-from eha_hil.gateway import GatewayConfig
-from eha_hil.realtime_demo import run_realtime_demo
-from eha_hil.runner import run_lockstep
+from eha_hil.gateway import cycle as gateway_module
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.runs.lockstep import run_lockstep
+from eha_hil.runs.realtime_demo import run_realtime_demo
+from eha_hil.safety import supervisor as supervisor_module
 from sim_target import process as drive_process
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig, load_kernel
@@ -119,8 +119,8 @@ def bus_costs(n: int = 5000) -> dict:
     """Median us of draining two frames and of sending one through BusIO, on each bus."""
     import can
 
-    from eha_hil.busio import BusIO
-    from eha_hil.localbus import SocketPairBus, socket_pair
+    from eha_hil.bus.io import BusIO
+    from eha_hil.bus.local import SocketPairBus, socket_pair
     from eha_hil.protocol import Protocol, load_schema
 
     proto = Protocol(load_schema())

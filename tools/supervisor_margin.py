@@ -27,17 +27,17 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import numpy as np  # noqa: E402
 from robustness import variations  # noqa: E402  (the same variations, one place)
 
-import numpy as np  # noqa: E402
-
-from eha_hil.gateway import GatewayConfig, SafetyConfig, TimingConfig  # noqa: E402
-from eha_hil.runner import run_lockstep  # noqa: E402
-from eha_hil.supervisor import PLAUSIBLE_MARGIN_M  # noqa: E402
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.runs.lockstep import run_lockstep  # noqa: E402
+from eha_hil.safety.config import SafetyConfig
+from eha_hil.safety.supervisor import PLAUSIBLE_MARGIN_M  # noqa: E402
+from eha_hil.timing.config import TimingConfig
 from sim_target.faults import parse_fault  # noqa: E402
 from sim_target.node import DriveConfig  # noqa: E402
 from sim_target.plant import PlantConfig  # noqa: E402
-
 
 # Two variations at once, each at the end of its range: the single-parameter sweep missed a
 # false OVERLOAD (beta x0.5, -1000 N) and a piston at 0.52 m/s (beta x0.5, +1000 N).

@@ -8,10 +8,24 @@ from collections.abc import Sequence
 
 from eha_hil.config import ConfigError
 from eha_hil.control.factory import UnstableLoopError
-from eha_hil.eventlog import logging_to_stderr
+from eha_hil.records.eventlog import logging_to_stderr
 
-from . import (bench, check_config, demo, identify, log, monitor, paper, plot, reset, run, sim,
-               simulate, step_test, sweep)
+from . import (
+    bench,
+    check_config,
+    demo,
+    identify,
+    log,
+    monitor,
+    paper,
+    plot,
+    reset,
+    run,
+    sim,
+    simulate,
+    step_test,
+    sweep,
+)
 
 # Exit codes shared by every subcommand.
 EXIT_OK = 0                # (an error of ours escaping as a traceback exits 1)

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from eha_hil.gateway import GatewayConfig
+from eha_hil.gateway.config import GatewayConfig
 from eha_hil.settings import load_settings
 
 from .common import print_json
@@ -42,7 +42,7 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from eha_hil.bench import report, run_bench
+    from eha_hil.bench.report import report, run_bench
 
     gw = load_settings(args.config).gateway if args.config else GatewayConfig()
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from eha_hil.preflight import STABILITY, check_file
+from eha_hil.service.preflight import STABILITY, check_file
 
 from .common import existing_file, print_json
 

@@ -16,14 +16,24 @@ from collections.abc import Sequence
 from eha_hil.commissioning.session import Progress, Target
 from eha_hil.config import ConfigError
 from eha_hil.control.gains import PRESETS
-from eha_hil.gateway import GatewayConfig
+from eha_hil.gateway.config import GatewayConfig
 from eha_hil.settings import RunSettings, load_settings, with_overrides
 from sim_target.node import DriveConfig
 from sim_target.plant import FIDELITIES
 
+from .common import (
+    add_bus_options,
+    existing_file,
+    fault_spec,
+    gain_preset,
+    install_stop_signals,
+    non_negative_float,
+    non_negative_int,
+    output_file,
+    plant_config,
+    rate_hz,
+)
 from .recording import add_record_options, record_sink
-from .common import (add_bus_options, existing_file, fault_spec, gain_preset, install_stop_signals,
-                     non_negative_float, non_negative_int, output_file, plant_config, rate_hz)
 
 TARGETS_EPILOG = """\
 targets:

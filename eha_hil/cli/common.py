@@ -28,8 +28,8 @@ from eha_hil.control.factory import CONTROLLERS
 from eha_hil.control.gains import PRESETS
 from eha_hil.control.limits import CommandLimits
 from eha_hil.control.references import SCENARIOS
-from eha_hil.cpu_latency import CpuLatencyGrant
-from eha_hil.eventlog import LOG_LEVELS
+from eha_hil.records.eventlog import LOG_LEVELS
+from eha_hil.timing.cpu_latency import CpuLatencyGrant
 from sim_target.plant import FIDELITIES, PlantConfig
 
 # What a CAN loop carries (TimingConfig refuses more), and what the offline loop integrates.

@@ -13,19 +13,30 @@ import argparse
 import dataclasses
 import threading
 
-from eha_hil.eventlog import EventLog
-from eha_hil.gateway import GatewayConfig
-from eha_hil.realtime_demo import DRIVE_IN
-from eha_hil.runner import RunResult, run_lockstep, run_realtime_demo
+from eha_hil.config import ConfigError
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.records.eventlog import EventLog
+from eha_hil.runs.common import RunResult
+from eha_hil.runs.lockstep import run_lockstep
+from eha_hil.runs.realtime_demo import DRIVE_IN, run_realtime_demo
 from eha_hil.settings import load_settings
 from sim_target import faults as fault_injection
 from sim_target.node import TIMINGS, DriveConfig
 
-from eha_hil.config import ConfigError
-
-from .common import (add_log_level_option, add_loop_options, existing_file, fault_spec,
-                     install_stop_signals, non_negative_float, non_negative_int, output_file,
-                     plant_config, print_json, print_run_summary, require_a_period)
+from .common import (
+    add_log_level_option,
+    add_loop_options,
+    existing_file,
+    fault_spec,
+    install_stop_signals,
+    non_negative_float,
+    non_negative_int,
+    output_file,
+    plant_config,
+    print_json,
+    print_run_summary,
+    require_a_period,
+)
 from .recording import add_record_options, record_sink
 
 EPILOG = """\
@@ -153,7 +164,7 @@ def finish(args: argparse.Namespace, result: RunResult) -> None:
 
 def plot(path: str, r: RunResult) -> None:
     """The figure ``eha-hil plot`` draws of this run's record."""
-    from eha_hil.plotting import plot_record
+    from eha_hil.records.plotting import plot_record
 
     cfg = r.gateway.cfg
     title = (f"{cfg.controller} over CAN ({r.mode}), {cfg.scenario}, {cfg.timing.rate_hz:g} Hz, "

@@ -27,8 +27,13 @@ from pathlib import Path
 import numpy as np
 
 from eha_hil.commissioning import session
-from eha_hil.commissioning.identification import (GLIDE_SPEED, LINE_ACCEL,
-                                                  identification_plan, identify, model_response)
+from eha_hil.commissioning.identification import (
+    GLIDE_SPEED,
+    LINE_ACCEL,
+    identification_plan,
+    identify,
+    model_response,
+)
 from eha_hil.config import ConfigError
 
 from . import commission
@@ -128,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
                 fh.write(ident.fragment(source))
             result["out"] = args.out
         if args.plot:
-            from eha_hil.plotting import plot_identification
+            from eha_hil.records.plotting import plot_identification
 
             frf, d = ident.frf, ident.dynamics
             params = np.array([math.log(d.g0.value), math.log(d.wh.value),

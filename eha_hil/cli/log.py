@@ -21,17 +21,23 @@ import time
 
 import can
 
-from eha_hil.busio import BusConfig, open_bus
-from eha_hil.busview import META_COLUMNS, BusView, RateMeter
+from eha_hil.bus.io import BusConfig, open_bus
+from eha_hil.bus.view import META_COLUMNS, BusView, RateMeter
 from eha_hil.config import ConfigError
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.protocol.schema import MESSAGES
-from eha_hil.record import check_output_path
-from eha_hil.runner import FrameLog
+from eha_hil.records.sink import check_output_path
+from eha_hil.runs.common import FrameLog
 from eha_hil.settings import RunSettings, load_settings, with_overrides
 
-from .common import (add_bus_options, axis_number, existing_file, install_stop_signals,
-                     positive_float, print_json)
+from .common import (
+    add_bus_options,
+    axis_number,
+    existing_file,
+    install_stop_signals,
+    positive_float,
+    print_json,
+)
 
 EPILOG = """\
 examples:

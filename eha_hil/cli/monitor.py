@@ -19,15 +19,20 @@ import sys
 import threading
 import time
 
-from eha_hil.busio import BusConfig, open_bus
-from eha_hil.busview import BusView
+from eha_hil.bus.io import BusConfig, open_bus
+from eha_hil.bus.view import BusView
 from eha_hil.config import ConfigError
-from eha_hil.monitor import MonitorModel
+from eha_hil.monitor.model import MonitorModel
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.settings import RunSettings, load_settings, with_overrides
 
-from .common import (add_bus_options, axis_number, existing_file, install_stop_signals,
-                     positive_float)
+from .common import (
+    add_bus_options,
+    axis_number,
+    existing_file,
+    install_stop_signals,
+    positive_float,
+)
 
 TEXTUAL_HINT = "the terminal view needs textual: pip install 'eha-hil[monitor]' (or use --plain)"
 
@@ -56,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--interval", f"must be > 0 s, got {args.interval}")
     if not args.plain:
         try:
-            from eha_hil.monitor_tui import MonitorApp
+            from eha_hil.monitor.tui import MonitorApp
         except ImportError:
             raise ConfigError("monitor", TEXTUAL_HINT) from None
     view = BusView(protocol)

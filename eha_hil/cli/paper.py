@@ -20,8 +20,14 @@ from eha_hil.control import gains as gain_presets
 from eha_hil.simulation import SimulationConfig, SimulationResult, simulate
 from sim_target.plant import PlantConfig
 
-from .common import (command_limits, format_um, limit_float, offline_rate_hz, positive_float,
-                     positive_int)
+from .common import (
+    command_limits,
+    format_um,
+    limit_float,
+    offline_rate_hz,
+    positive_float,
+    positive_int,
+)
 
 NO_DAMPING = "paper-kd0"
 
@@ -161,7 +167,7 @@ def markdown(table: dict, rate: float) -> str:
 
 
 def write_figures(out: Path, r: dict[str, SimulationResult]) -> None:
-    from eha_hil.plotting import plot_comparison, plot_estimates
+    from eha_hil.records.plotting import plot_comparison, plot_estimates
 
     prop, pid = r["sine_proposed"], r["sine_pid"]
     truth = [prop.xp, prop.xv, prop.accel, prop.disturbance]

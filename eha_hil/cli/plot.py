@@ -16,10 +16,10 @@ from pathlib import Path
 
 import can
 
-from eha_hil.busview import frame_log_columns
+from eha_hil.bus.view import frame_log_columns
 from eha_hil.config import ConfigError
 from eha_hil.protocol import Protocol, load_schema
-from eha_hil.record import PARTIAL, check_output_path, load_record
+from eha_hil.records.sink import PARTIAL, check_output_path, load_record
 
 from .common import axis_number, existing_file, finite_float
 
@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("plot", f"{path}: no rows")
         runs[Path(path).name] = cols
         descr.append(f"{Path(path).name} ({what})")
-    from eha_hil.plotting import plot_record
+    from eha_hil.records.plotting import plot_record
 
     plot_record(out, runs, " vs ".join(descr), args.t_from, args.t_to)
     print(f"wrote {out}")

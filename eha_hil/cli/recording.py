@@ -1,14 +1,14 @@
 """``--record`` and its options, shared by every command that runs the gateway.
 
 A command adds them with :func:`add_record_options` and hands :func:`record_sink`'s result to
-its runner (``record=``); see :mod:`eha_hil.record` for what is written and how.
+its runner (``record=``); see :mod:`eha_hil.records.sink` for what is written and how.
 """
 
 from __future__ import annotations
 
 import argparse
 
-from eha_hil.record import RecordSink, check_output_path
+from eha_hil.records.sink import RecordSink, check_output_path
 
 from .common import positive_float, positive_int
 

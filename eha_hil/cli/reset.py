@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import argparse
 
-from eha_hil.busio import BusConfig, open_bus
+from eha_hil.bus.io import BusConfig, open_bus
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.settings import RunSettings, load_settings, with_overrides
 

@@ -3,7 +3,7 @@
 Real time, at absolute deadlines, until ``duration_s`` passes or SIGTERM/SIGINT: then the
 disabled zero-speed commands go out, the log is flushed and closed, and the exit status is 0.
 This is what the systemd unit runs (``tools/systemd/eha-hil.service``): under systemd it
-reports readiness, feeds the watchdog from the loop and keeps a status line (eha_hil.service);
+reports readiness, feeds the watchdog from the loop and keeps a status line (eha_hil.service.systemd);
 events (state changes, faults, resets, missed deadlines, the real-time grant) are logged as
 they happen, at ``--log-level``.
 """
@@ -16,14 +16,22 @@ import threading
 
 from eha_hil.config import ConfigError
 from eha_hil.control.factory import UnstableLoopError
-from eha_hil.eventlog import EventLog
-from eha_hil.notify import Notifier
-from eha_hil.runner import run_gateway
-from eha_hil.service import ServiceMonitor
+from eha_hil.records.eventlog import EventLog
+from eha_hil.runs.live import run_gateway
+from eha_hil.service.notify import Notifier
+from eha_hil.service.systemd import ServiceMonitor
 from eha_hil.settings import RunSettings, load_settings, with_overrides
 
-from .common import (add_bus_options, add_log_level_option, duration_s, existing_file,
-                     install_stop_signals, output_file, print_json, print_run_summary)
+from .common import (
+    add_bus_options,
+    add_log_level_option,
+    duration_s,
+    existing_file,
+    install_stop_signals,
+    output_file,
+    print_json,
+    print_run_summary,
+)
 from .recording import add_record_options, record_sink
 
 

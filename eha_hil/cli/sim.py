@@ -12,15 +12,24 @@ import json
 import sys
 import threading
 
-from eha_hil.clock import MonotonicClock, check_spin_s
-from eha_hil.runner import run_drive
+from eha_hil.runs.live import run_drive
 from eha_hil.settings import RunSettings, load_settings, with_overrides
+from eha_hil.timing.clock import MonotonicClock, check_spin_s
 from sim_target.node import TIMINGS, DriveConfig
 from sim_target.plant import FIDELITIES
 
-from .common import (add_bus_options, axis_number, existing_file, fault_spec,
-                     install_stop_signals, non_negative_float, non_negative_int, plant_config,
-                     positive_float, rate_hz)
+from .common import (
+    add_bus_options,
+    axis_number,
+    existing_file,
+    fault_spec,
+    install_stop_signals,
+    non_negative_float,
+    non_negative_int,
+    plant_config,
+    positive_float,
+    rate_hz,
+)
 
 
 def add_subparser(sub: argparse._SubParsersAction) -> None:

@@ -9,9 +9,20 @@ import numpy as np
 
 from eha_hil.simulation import SimulationConfig, SimulationResult, simulate
 
-from .common import (add_loop_options, command_limits, finite_float, format_um,
-                     non_negative_float, non_negative_int, offline_rate_hz, output_file,
-                     plant_config, positive_float, print_json, require_a_period)
+from .common import (
+    add_loop_options,
+    command_limits,
+    finite_float,
+    format_um,
+    non_negative_float,
+    non_negative_int,
+    offline_rate_hz,
+    output_file,
+    plant_config,
+    positive_float,
+    print_json,
+    require_a_period,
+)
 
 EPILOG = """\
 examples:
@@ -82,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def plot(path: str, r: SimulationResult) -> None:
-    from eha_hil.plotting import plot_run
+    from eha_hil.records.plotting import plot_run
 
     cfg = r.config
     title = (f"{cfg.controller} on the {cfg.plant.fidelity} plant, {cfg.scenario}, "

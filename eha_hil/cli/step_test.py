@@ -4,7 +4,7 @@ side by side.
 The steps (``--steps "T:TARGET_MM,..."``: from T seconds on, the reference is TARGET_MM) run
 from rest at the start level; ``--controller eso,pid`` runs the controllers one after the other
 on the same rig, each from rest, and overlays them in one figure (reference, position, error,
-command). The metrics are those of ``simulate`` (one code path: eha_hil.metrics.step_metrics),
+command). The metrics are those of ``simulate`` (one code path: eha_hil.records.metrics.step_metrics),
 taken on the encoder samples at the instants they were taken.
 """
 
@@ -137,7 +137,7 @@ def print_table(result: dict) -> None:
 
 
 def plot(path: str, traces: list[tuple[str, session.Excitation]]) -> None:
-    from eha_hil.plotting import plot_step_test
+    from eha_hil.records.plotting import plot_step_test
 
     series = []
     for name, ex in traces:

@@ -115,7 +115,7 @@ def print_table(r: dict) -> None:
 def plot(path: str, r: dict) -> None:
     """Measured points against the model at the same frequencies, each evaluated at the
     operating point of its own measurement."""
-    from eha_hil.plotting import plot_bode
+    from eha_hil.records.plotting import plot_bode
 
     pts, model = r["points"], r["model"]
     plot_bode(path, [p["f_hz"] for p in pts], [p["gain_db"] for p in pts],

@@ -13,8 +13,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from eha_hil.config import ConfigError
-from eha_hil.control.references import RefSample, Reference, StepSequence
-from eha_hil.gateway import GatewayConfig
+from eha_hil.control.references import Reference, RefSample, StepSequence
+from eha_hil.gateway.config import GatewayConfig
 
 
 class Schedule(Reference):

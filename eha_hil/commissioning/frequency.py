@@ -28,9 +28,9 @@ import numpy as np
 
 from eha_hil.control.backstepping import ESOBacksteppingController
 from eha_hil.control.base import DiscreteLinearModel, PositionController
+from eha_hil.control.discretise import zoh_delayed
 from eha_hil.control.references import RefSample
 from eha_hil.control.stability import LinearPlant, closed_loop_matrix
-from eha_hil.control.discretise import zoh_delayed
 
 
 def fundamental(t: np.ndarray, x: np.ndarray, omega: float) -> tuple[complex, float]:

@@ -32,7 +32,7 @@ from eha_hil.control.factory import check_loop
 from eha_hil.control.gains import PRESETS, preset_for
 from eha_hil.control.references import Reference
 from eha_hil.control.stability import LinearPlant, StabilityReport, hydraulic_plant
-from eha_hil.gateway import GatewayConfig
+from eha_hil.gateway.config import GatewayConfig
 from sim_target.plant import EHAPlant, PlantConfig
 
 from .excitation import Glide, Hold, Multisine, Schedule, Sum, Windowed, require_inside

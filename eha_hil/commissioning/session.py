@@ -17,12 +17,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from eha_hil.busio import BusConfig
+from eha_hil.bus.io import BusConfig
 from eha_hil.control.references import Reference
-from eha_hil.gateway import Gateway, GatewayConfig
-from eha_hil.record import RecordSink
-from eha_hil.runner import RunResult, run_gateway, run_lockstep, run_realtime_demo
-from eha_hil.states import GatewayState
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.gateway.cycle import Gateway
+from eha_hil.records.sink import RecordSink
+from eha_hil.runs.common import RunResult
+from eha_hil.runs.live import run_gateway
+from eha_hil.runs.lockstep import run_lockstep
+from eha_hil.runs.realtime_demo import run_realtime_demo
+from eha_hil.safety.states import GatewayState
 from sim_target.faults import FaultSpec
 from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig

@@ -118,7 +118,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from eha_hil.config import ConfigError, require_choice, require_non_negative, require_positive
+from eha_hil.config import (
+    ConfigError,
+    require_choice,
+    require_non_negative,
+    require_positive,
+)
 
 from .base import PositionController
 from .eso import OBSERVER_FORMS, make_observer

@@ -2,7 +2,7 @@
 plus the transport delay) until the next one does.
 
 The gateway's ESO (:mod:`eha_hil.control.eso`) and the supervisor's plant model
-(:mod:`eha_hil.model_check`) both predict along the commands actually sent, between instants
+(:mod:`eha_hil.safety.feedback_model`) both predict along the commands actually sent, between instants
 that fall anywhere within a period (sample ages, delays): the same piecewise-constant input,
 kept here once.
 """

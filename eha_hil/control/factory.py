@@ -12,8 +12,15 @@ from .base import PositionController
 from .gains import PRESETS, GainPreset, preset_for
 from .limits import CommandLimits
 from .pid import PIDController
-from .stability import (LinearPlant, StabilityReport, assess, assess_large_signal, chain_plant,
-                        combined_delay, undelayed_probes)
+from .stability import (
+    LinearPlant,
+    StabilityReport,
+    assess,
+    assess_large_signal,
+    chain_plant,
+    combined_delay,
+    undelayed_probes,
+)
 
 CONTROLLERS = ("eso", "pid")
 

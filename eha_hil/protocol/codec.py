@@ -24,7 +24,6 @@ from cantools.database.errors import DecodeError
 from eha_hil.memo import Memo
 
 from .fastpath import PackedLayout, profile2_crc, profile2_crc8
-
 from .schema import MESSAGES, MessageSpec, Schema
 
 

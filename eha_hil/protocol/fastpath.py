@@ -25,8 +25,11 @@ import struct
 from typing import Any
 
 from cantools.database.can import Message
-from cantools.database.conversion import (IdentityConversion, LinearConversion,
-                                          LinearIntegerConversion)
+from cantools.database.conversion import (
+    IdentityConversion,
+    LinearConversion,
+    LinearIntegerConversion,
+)
 from crccheck.crc import Crc8Autosar
 
 

@@ -98,8 +98,8 @@ def run_fuzzed_lockstep(duration: float, seed: int | None, per_cycle: int = 50,
     """Gateway and simulated drive in lock-step with ``per_cycle`` fuzz frames mixed into
     every cycle's receive queue (``seed=None``: none, the clean run to compare with).
     Returns (run result, the fuzzer, frames drained)."""
-    from eha_hil.gateway import GatewayConfig
-    from eha_hil.runner import run_lockstep
+    from eha_hil.gateway.config import GatewayConfig
+    from eha_hil.runs.lockstep import run_lockstep
     from sim_target.node import DriveConfig
     from sim_target.plant import PlantConfig
 

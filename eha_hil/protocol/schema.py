@@ -13,7 +13,7 @@ from cantools.database.can import Message
 
 from eha_hil.config import ConfigError
 from eha_hil.memo import Memo
-from eha_hil.states import DriveFault, DriveState, FaultCode, GatewayState
+from eha_hil.safety.states import DriveFault, DriveState, FaultCode, GatewayState
 
 MESSAGES = ("EHA_SPEED_CMD", "EHA_ENCODER", "EHA_DRIVE_STATUS", "EHA_GW_STATUS", "EHA_RESET_REQ")
 MAX_AXES = 16

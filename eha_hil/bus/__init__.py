@@ -1,0 +1,1 @@
+"""The CAN bus: opened from configuration, between two processes, and seen from outside."""

@@ -1,0 +1,1 @@
+"""The gateway: its configuration and its control cycle over the bus."""

@@ -1,0 +1,1 @@
+"""What stops the motor: the supervisor, its model checks, the pressure witness, states and fault codes."""
