@@ -3,6 +3,12 @@
 Every configuration object of eha-hil is a frozen dataclass whose ``__post_init__`` validates its
 fields with the helpers below. A bad value raises :class:`ConfigError` naming the dotted field and
 the reason, so that a service refuses to start with a message an operator can act on.
+
+Each field that is a key of a configuration file is declared with :func:`setting`: its default,
+a help text and, where its check has one, the range or the choices it accepts. The check stays in
+``__post_init__``; docs/configuration.md and tools/gateway.toml are generated from these
+declarations (``python -m eha_hil.config_reference``), and tests/test_config_reference.py holds
+each declared range against the check.
 """
 
 from __future__ import annotations
@@ -48,6 +54,112 @@ def require_choice(field: str, value: str, choices: Iterable[str]) -> None:
     choices = tuple(choices)
     if value not in choices:
         raise ConfigError(field, f"must be one of {', '.join(choices)}; got {value!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Range:
+    """The numbers a setting accepts, as its check decides: ``lo`` to ``hi``, each end open or
+    closed, and ``also`` the values accepted besides (``-1`` for "no request", ``"auto"``).
+    An end at ``-inf``/``inf`` is no bound: closed if an infinite value itself is accepted."""
+
+    lo: float = -math.inf
+    hi: float = math.inf
+    lo_open: bool = False
+    hi_open: bool = False
+    also: tuple[Any, ...] = ()
+
+    def __str__(self) -> str:
+        lo, hi = self.lo, self.hi
+        if math.isfinite(lo) and math.isfinite(hi):
+            if isinstance(lo, int) and isinstance(hi, int) and not (self.lo_open or self.hi_open):
+                text = f"{lo}..{hi}"
+            else:
+                text = (f"{'(' if self.lo_open else '['}{_num(lo)}, {_num(hi)}"
+                        f"{')' if self.hi_open else ']'}")
+        elif math.isfinite(lo):
+            text = f"{'>' if self.lo_open else '>='} {_num(lo)}"
+        elif math.isfinite(hi):
+            text = f"{'<' if self.hi_open else '<='} {_num(hi)}"
+        else:
+            text = "finite" if self.lo_open and self.hi_open else "any number"
+        if not self.hi_open and hi == math.inf:
+            text += " (inf allowed)"
+        if self.also:
+            text += "".join(f", or {_literal(v)}" for v in self.also)
+        return text
+
+
+def between(lo: float, hi: float) -> Range:
+    """``lo <= value <= hi``."""
+    return Range(lo, hi)
+
+
+def at_least(lo: float, *, inf: bool = False) -> Range:
+    """``value >= lo``, finite unless ``inf``."""
+    return Range(lo, math.inf, hi_open=not inf)
+
+
+def above(lo: float, *, inf: bool = False) -> Range:
+    """``value > lo``, finite unless ``inf``."""
+    return Range(lo, math.inf, lo_open=True, hi_open=not inf)
+
+
+FINITE = Range(-math.inf, math.inf, lo_open=True, hi_open=True)
+
+
+def _num(x: float) -> str:
+    return str(x) if isinstance(x, int) else f"{x:g}"
+
+
+def _literal(v: Any) -> str:
+    return f'"{v}"' if isinstance(v, str) else _num(v) if isinstance(v, int | float) else repr(v)
+
+
+@dataclasses.dataclass(frozen=True)
+class Setting:
+    """What a key of a configuration file is for: the metadata :func:`setting` attaches."""
+
+    help: str
+    range: Range | None = None
+    choices: tuple[str, ...] | None = None
+    note: str | None = None         # what only other keys decide ("< 1/rate_hz"), in words
+    # A default of None has no TOML spelling: ``file_default`` is the value that means the same
+    # in a file (duration_s = 0), else ``default_doc`` says it in words and an example shows
+    # the key commented out with ``example``.
+    file_default: Any = None
+    default_doc: str | None = None
+    example: Any = None
+    keys: Mapping[str, Setting] | None = None   # a nested table whose class has no help
+
+
+def describe(help: str, *, range: Range | tuple[float, float] | None = None,
+             choices: Iterable[str] | None = None, note: str | None = None,
+             file_default: Any = None, default_doc: str | None = None, example: Any = None,
+             keys: Mapping[str, Setting] | None = None) -> Setting:
+    """The description of one key (see :func:`setting`)."""
+    if not (isinstance(help, str) and help.strip()):
+        raise ValueError("a setting needs a help text")
+    if isinstance(range, tuple):
+        range = between(*range)
+    return Setting(" ".join(help.split()), range, None if choices is None else tuple(choices),
+                   note, file_default, default_doc, example, keys)
+
+
+def setting(default: Any = dataclasses.MISSING, *, factory: Any = dataclasses.MISSING,
+            help: str, **described: Any) -> Any:
+    """A dataclass field that is a key of a configuration file: ``default`` (or ``factory``)
+    as with :func:`dataclasses.field`, ``help`` and, as its check in ``__post_init__`` has them,
+    ``range=(lo, hi)`` (inclusive; :func:`at_least`, :func:`above`, :class:`Range` for other
+    ends) or ``choices=``. They describe the check; they do not replace it."""
+    metadata = {"setting": describe(help, **described)}
+    if factory is not dataclasses.MISSING:
+        return dataclasses.field(default_factory=factory, metadata=metadata)
+    return dataclasses.field(default=default, metadata=metadata)
+
+
+def setting_of(f: dataclasses.Field) -> Setting | None:
+    """The :class:`Setting` of a dataclass field, or None if it was declared without one."""
+    return f.metadata.get("setting")
 
 
 _KINDS = {float: "a number", int: "an integer", str: "a string", bool: "true or false"}

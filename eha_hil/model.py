@@ -16,12 +16,16 @@ from typing import Any, Mapping
 import numpy as np
 
 from eha_hil.config import (
+    FINITE,
     ConfigError,
+    above,
+    at_least,
     from_mapping,
     require_choice,
     require_finite,
     require_non_negative,
     require_positive,
+    setting,
 )
 
 FIDELITIES = ("paper", "realistic")
@@ -29,43 +33,107 @@ FIDELITIES = ("paper", "realistic")
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """Every parameter of the simulated EHA (SI units). Defaults: docs/model.md, ``realistic``."""
+    """Every parameter of the simulated EHA (SI units). Defaults: docs/control-design.md,
+    ``realistic``."""
 
-    fidelity: str = "realistic"
-    # Paper Table 1
-    k: float = 4000.0            # load spring [N/m]
-    b: float = 100.0             # viscous damping [N s/m]
-    m: float = 80.0              # moving mass [kg]
-    SA: float = 7.94226e-5       # piston area, chamber A [m^2]
-    SB: float = 5.43251e-5       # annulus area, chamber B [m^2]
-    Dp: float = 8.43521e-8       # pump displacement [m^3/rad]
-    Cp: float = 2e-13            # pump leakage [m^5/(N s)]
-    beta: float = 1.8e9          # true bulk modulus [Pa]; the controller only knows the nominal one
-    # Open values fixed in docs/model.md
-    xp_lim: float = 0.10         # stroke is -xp_lim .. +xp_lim [m]
-    VA0: float = 1.2e-5          # chamber A volume at xp = 0 [m^3]
-    VB0: float = 8.5e-6          # chamber B volume at xp = 0 [m^3]
-    FL: float = 200.0            # load force, opposing positive motion [N]
-    a0: float = 30.0             # Coulomb friction [N]
-    a1: float = 20.0             # Stribeck excess [N]
-    v0: float = 0.01             # Stribeck velocity [m/s]
-    a2: float = 50.0             # viscous friction on top of b [N s/m]
-    v_sign: float = 1e-4         # sgn(v) is smoothed as tanh(v / v_sign) [m/s]
-    xp0: float = 0.0             # initial position [m]
-    PB0: float = 2.0e6           # initial chamber B pressure [Pa]; PA follows from force balance
-    # Realistic fidelity only
-    Pc: float = 1.0e6            # charge accumulator pressure [Pa]
-    Kcv: float = 1e-10           # check-valve conductance to the accumulator [m^3/(s Pa)]
-    cv_band: float = 1e5         # pressure difference over which the check valves change over [Pa]
-    P_relief: float = 25e6       # relief-valve cracking pressure, both chambers [Pa]
-    K_relief: float = 1e-10      # relief-valve conductance above cracking [m^3/(s Pa)]
-    w_max: float = 300.0         # motor speed limit [rad/s]
-    tau_w: float = 1e-3          # drive speed-loop time constant [s] (0: ideal speed source)
-    stop_k: float = 1e7          # end-stop stiffness [N/m]
-    stop_c: float = 1e4          # end-stop damping [N s/m]
-    encoder_resolution: float = 1e-6  # position quantum [m] (0: none)
-    encoder_noise: float = 0.0   # Gaussian encoder noise, standard deviation [m]
-    step_hz: float = 10_000.0    # RK4 integration rate [Hz]
+    fidelity: str = setting(
+        "realistic", help="The base preset the other keys override: paper (eq. 1 of the paper: an "
+                          "ideal speed source and encoder) or realistic (docs/control-design.md: "
+                          "check and relief valves, the drive's speed loop, end stops, an encoder "
+                          "quantum).",
+        choices=FIDELITIES)
+    k: float = setting(4000.0, help="Load spring [N/m] (paper Table 1).", range=at_least(0))
+    b: float = setting(100.0, help="Viscous damping [N s/m] (paper Table 1).", range=at_least(0))
+    m: float = setting(80.0, help="Moving mass [kg] (paper Table 1).", range=above(0))
+    SA: float = setting(
+        7.94226e-5, help="Piston area, chamber A [m^2] (paper Table 1).",
+        range=above(0))
+    SB: float = setting(
+        5.43251e-5, help="Annulus area, chamber B [m^2] (paper Table 1).",
+        range=above(0))
+    Dp: float = setting(
+        8.43521e-8, help="Pump displacement [m^3/rad] (paper Table 1).",
+        range=above(0))
+    Cp: float = setting(2e-13, help="Pump leakage [m^5/(N s)] (paper Table 1).", range=at_least(0))
+    beta: float = setting(
+        1.8e9, help="Bulk modulus [Pa] (paper Table 1): the true one of a simulated plant; the "
+                    "controller knows only the nominal one (this table, for eha-hil run).",
+        range=above(0))
+    xp_lim: float = setting(
+        0.10, help="The stroke is -xp_lim .. +xp_lim [m] (docs/control-design.md).",
+        range=above(0))
+    VA0: float = setting(
+        1.2e-5, help="Chamber A volume at xp = 0 [m^3] (docs/control-design.md).",
+        range=above(0),
+        note="VA0 - SA*xp_lim > 0: the chamber does not empty inside the stroke")
+    VB0: float = setting(
+        8.5e-6, help="Chamber B volume at xp = 0 [m^3] (docs/control-design.md).",
+        range=above(0),
+        note="VB0 - SB*xp_lim > 0: the chamber does not empty inside the stroke")
+    FL: float = setting(
+        200.0, help="Load force, opposing positive motion [N] (docs/control-design.md).",
+        range=FINITE)
+    a0: float = setting(
+        30.0, help="Coulomb friction [N] (docs/control-design.md).",
+        range=at_least(0))
+    a1: float = setting(
+        20.0, help="Stribeck excess [N] (docs/control-design.md).",
+        range=at_least(0))
+    v0: float = setting(
+        0.01, help="Stribeck velocity [m/s] (docs/control-design.md).",
+        range=above(0))
+    a2: float = setting(
+        50.0, help="Viscous friction on top of b [N s/m] (docs/control-design.md).",
+        range=at_least(0))
+    v_sign: float = setting(
+        1e-4, help="sgn(v) is smoothed as tanh(v / v_sign) [m/s]: a numerical device, not damping.",
+        range=above(0))
+    xp0: float = setting(
+        0.0, help="Initial position [m].",
+        range=FINITE, note="inside the stroke: |xp0| < xp_lim")
+    PB0: float = setting(
+        2.0e6, help="Initial chamber B pressure [Pa]; PA follows from the force balance.",
+        range=at_least(0))
+    Pc: float = setting(
+        1.0e6, help="(realistic fidelity) Charge accumulator pressure [Pa].",
+        range=above(0))
+    Kcv: float = setting(
+        1e-10, help="(realistic fidelity) Check-valve conductance to the accumulator [m^3/(s Pa)].",
+        range=at_least(0))
+    cv_band: float = setting(
+        1e5, help="(realistic fidelity) Pressure difference over which the check valves change "
+                  "over [Pa].",
+        range=at_least(0))
+    P_relief: float = setting(
+        25e6, help="(realistic fidelity) Relief-valve cracking pressure, both chambers [Pa]; also "
+                   "the pressure the supervisor's plausibility reach lets the oil release from.",
+        range=above(0),
+        note="> Pc with fidelity = \"realistic\"")
+    K_relief: float = setting(
+        1e-10, help="(realistic fidelity) Relief-valve conductance above cracking [m^3/(s Pa)].",
+        range=at_least(0))
+    w_max: float = setting(
+        300.0, help="(realistic fidelity) Motor speed limit [rad/s].",
+        range=at_least(0, inf=True))
+    tau_w: float = setting(
+        1e-3, help="(realistic fidelity) Drive speed-loop time constant [s] (0: an ideal speed "
+                   "source).",
+        range=at_least(0))
+    stop_k: float = setting(
+        1e7, help="(realistic fidelity) End-stop stiffness [N/m].",
+        range=at_least(0))
+    stop_c: float = setting(
+        1e4, help="(realistic fidelity) End-stop damping [N s/m].",
+        range=at_least(0))
+    encoder_resolution: float = setting(
+        1e-6, help="Position quantum of the encoder [m] (0: none).",
+        range=at_least(0))
+    encoder_noise: float = setting(
+        0.0, help="Gaussian encoder noise, standard deviation [m].",
+        range=at_least(0))
+    step_hz: float = setting(
+        10_000.0, help="RK4 integration rate of the simulated plant [Hz].",
+        range=above(0))
 
     def __post_init__(self) -> None:
         require_choice("fidelity", self.fidelity, FIDELITIES)
@@ -93,7 +161,8 @@ class PlantConfig:
 
     @classmethod
     def preset(cls, fidelity: str = "realistic", **overrides: Any) -> "PlantConfig":
-        """The defaults of docs/model.md for one fidelity; ``paper`` has an ideal encoder."""
+        """The defaults of docs/control-design.md for one fidelity; ``paper`` has an ideal
+        encoder."""
         require_choice("fidelity", fidelity, FIDELITIES)
         base = {"fidelity": fidelity}
         if fidelity == "paper":
@@ -113,7 +182,7 @@ class PlantConfig:
 
     @property
     def g0(self) -> float:
-        """Input gain of the control-oriented model at xp = 0 (docs/model.md)."""
+        """Input gain of the control-oriented model at xp = 0 (docs/control-design.md)."""
         return self.beta * self.Dp * (self.SA / self.VA0 + self.SB / self.VB0) / self.m
 
     def hydraulic_natural_frequency(self, xp: float = 0.0) -> float:

@@ -1,18 +1,11 @@
 """The configuration file of ``eha-hil run`` (and ``demo --config``): TOML, refused by field.
 
-    [bus]       interface, channel, bitrate, kernel_filters, [bus.options] passed to can.Bus
-    [gateway]   controller, gains, scenario, jerk_limited, status_period_s, axis, dbc,
-                duration_s (0: until stopped), log
-    [timing]    rate_hz, transport_delay_s, age_source, drive_latency_s, drive_timing,
-                spin_s ("auto" or seconds), realtime, priority, cpu, lock_memory,
-                cpu_latency_us
-    [limits]    w_max, slew_max
-    [safety]    encoder_timeout_periods, bad_frame_limit, bad_frame_window_s, soft_limits_m, ...
-    [arming]    feedback_samples, blend_s
-    [plant]     the nominal plant the controller's g0 and the stability check come from
-
-Every key is optional; an unknown key or a bad value refuses to start with its dotted name.
-``tools/gateway.toml`` is a complete example with the defaults.
+Its tables are :data:`TABLES`: [bus], [gateway] (with [gateway.jerk_limits]), [timing],
+[limits], [safety], [arming] and [plant], each filled into its dataclass, whose fields declare
+their defaults, help, ranges and choices (:func:`eha_hil.config.setting`). Every key is
+optional; an unknown key or a bad value refuses to start with its dotted name.
+docs/configuration.md lists every key and ``tools/gateway.toml`` is a complete example at the
+defaults, both generated from those declarations (``python -m eha_hil.config_reference``).
 """
 
 from __future__ import annotations
@@ -23,25 +16,58 @@ from pathlib import Path
 from typing import Any
 
 from eha_hil.bus.io import BusConfig
-from eha_hil.config import ConfigError, from_mapping, load_toml, table_errors
+from eha_hil.config import (
+    ConfigError,
+    at_least,
+    from_mapping,
+    load_toml,
+    setting,
+    table_errors,
+)
 from eha_hil.control.limits import CommandLimits
 from eha_hil.gateway.config import ArmingConfig, GatewayConfig
 from eha_hil.model import PlantConfig
 from eha_hil.safety.config import SafetyConfig
 from eha_hil.timing.config import TimingConfig
 
-RUN_KEYS = ("axis", "dbc", "duration_s", "log")
-SECTIONS = ("bus", "gateway", "timing", "limits", "safety", "arming", "plant")
+RUN_KEYS = ("axis", "dbc", "duration_s", "log")    # of [gateway], kept by RunSettings
+#: The tables of the file, in order: the dataclass each fills and what it is for.
+TABLES: dict[str, tuple[type, str]] = {
+    "bus": (BusConfig, "The CAN bus, opened through python-can (eha_hil.bus.io)."),
+    "gateway": (GatewayConfig, ("The controller and the reference it follows, and the run: "
+                                "the axis, the DBC, how long, the frame log.")),
+    "timing": (TimingConfig, ("The loop's rate, the delays the observer models, how a "
+                              "sample's age is measured, and what real time to ask for.")),
+    "limits": (CommandLimits, ("Command limits applied before a command leaves: the limited "
+                               "value is what the controller records as sent, which keeps the "
+                               "loop free of windup.")),
+    "safety": (SafetyConfig, "Every threshold of the supervisor (eha_hil.safety)."),
+    "arming": (ArmingConfig, "How the gateway arms: WAIT_FEEDBACK -> ARMING -> RUNNING."),
+    "plant": (PlantConfig, ("The nominal plant: the controller's g0 and the model of the "
+                            "stability check. fidelity picks the preset; any other key "
+                            "overrides one of its values.")),
+}
+SECTIONS = tuple(TABLES)
 
 
 @dataclass(frozen=True)
 class RunSettings:
     gateway: GatewayConfig = field(default_factory=GatewayConfig)
     bus: BusConfig = field(default_factory=BusConfig)
-    axis: int = 0
-    dbc: str | None = None
-    duration_s: float | None = None
-    log: str | None = None
+    axis: int = setting(0, help="The axis: the identifiers of axis n are the DBC's + n.",
+                        range=(0, 15))
+    dbc: str | None = setting(
+        None, help="The DBC file of the protocol (a path), checked against what the code "
+                   "expects.",
+        default_doc="$EHA_HIL_DBC, else the repository's dbc/eha.dbc, else the installed copy",
+        example="/opt/eha-hil/share/eha-hil/eha.dbc")
+    duration_s: float | None = setting(
+        None, help="How long to run [s]; 0: until SIGTERM/SIGINT.", range=at_least(0, inf=True),
+        file_default=0)
+    log: str | None = setting(
+        None, help="Log the bus's raw frames to this file (a path; its suffix picks the "
+                   "format).",
+        default_doc="no frame log", example="/var/log/eha-hil/frames.log")
 
 
 def settings_from_mapping(doc: dict[str, Any]) -> RunSettings:

@@ -67,7 +67,7 @@ class SimulationConfig:
     check: bool = True
     record_truth: bool = False         # true acceleration and lumped disturbance (plots, figures)
     # the controller starts with the plant's holding command in force, as the plant does
-    # (False: with 0, the first round's start, which the paper reproduction keeps)
+    # (False: with 0, as the gateway starts and the paper reproduction keeps)
     start_at_holding_command: bool = True
 
     def __post_init__(self) -> None:

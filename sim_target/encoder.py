@@ -15,7 +15,8 @@ class Encoder:
 
     def __init__(self, resolution: float = 0.0, noise: float = 0.0, seed: int = 0):
         if resolution < 0 or noise < 0:
-            raise ValueError(f"encoder resolution and noise must be >= 0, got {resolution}, {noise}")
+            raise ValueError(f"encoder resolution and noise must be >= 0, "
+                             f"got {resolution}, {noise}")
         self.resolution = resolution
         self.noise = noise
         self._rng = np.random.Generator(np.random.PCG64(seed))

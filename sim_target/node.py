@@ -88,7 +88,8 @@ class DriveConfig:
         require_positive("status_period_s", self.status_period_s)
         require_non_negative("apply_latency_s", self.apply_latency_s)
         if not 1 <= self.max_counter_delta <= 14:
-            raise ConfigError("max_counter_delta", f"must lie in 1..14, got {self.max_counter_delta}")
+            raise ConfigError("max_counter_delta",
+                              f"must lie in 1..14, got {self.max_counter_delta}")
 
 
 @dataclass

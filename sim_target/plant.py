@@ -3,7 +3,7 @@
 States ``(xp, xv, PA, PB, wm)``: piston position [m] and velocity [m/s], chamber pressures [Pa],
 and the motor speed [rad/s] actually turning the pump (equal to the command in the ``paper``
 fidelity, the output of the drive's speed loop in the ``realistic`` one). Equations and symbols
-follow ``docs/model.md`` (section 1), which also gives the values the paper leaves open.
+follow docs/control-design.md (section 2), which also gives the values the paper leaves open.
 
 The parameters (:class:`~eha_hil.model.PlantConfig`) and the linearisation are the
 gateway's nominal model, :mod:`eha_hil.model`; this module adds the nonlinear integration.
@@ -76,7 +76,8 @@ class EHAPlant:
 
     # -- states -------------------------------------------------------------------------------
     def initial_state(self) -> PlantState:
-        """At rest at ``xp0`` with the chamber pressures in force balance (docs/model.md)."""
+        """At rest at ``xp0`` with the chamber pressures in force balance
+        (docs/control-design.md)."""
         c = self.config
         pa = (c.FL + c.SB * c.PB0 + c.k * c.xp0) / c.SA
         return PlantState(c.xp0, 0.0, pa, c.PB0, 0.0)

@@ -26,7 +26,8 @@ def socketcan_available(channel: str = "vcan0") -> tuple[bool, str]:
     try:
         s.bind((channel,))
     except OSError as err:
-        return False, f"{channel} is not up ({errno.errorcode.get(err.errno, err.errno)}): run tools/vcan-setup.sh"
+        return False, (f"{channel} is not up ({errno.errorcode.get(err.errno, err.errno)}): "
+                       f"run tools/vcan-setup.sh")
     finally:
         s.close()
     return True, ""
@@ -37,11 +38,11 @@ requires_vcan = pytest.mark.skipif(not _ok, reason=_why)
 
 
 def load_tool(name: str):
-    """The script ``tools/<name>.py`` as a module (tools/ is not a package)."""
+    """The developer script ``tools/dev/<name>.py`` as a module (tools/dev/ is not a package)."""
     import importlib.util
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "tools" / f"{name}.py"
+    path = Path(__file__).resolve().parents[1] / "tools" / "dev" / f"{name}.py"
     spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)

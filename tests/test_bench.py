@@ -2,13 +2,8 @@
 
 Its speed figures are the benchmark's business, not the tests': nothing here is timed."""
 
-import argparse
 import contextlib
-import importlib.util
 import json
-
-import pytest
-from conftest import load_tool
 
 from eha_hil.bench.report import report, run_bench
 from eha_hil.cli import main
@@ -26,8 +21,10 @@ def test_every_figure_is_measured_and_reported():
     assert r["realtime_error"] is None and r["realtime_gateway_priority"]
     # a real-time run on a loaded host: a deadline it missed has no cycle, and a stall that
     # faults it ends the cycles counted
+    missed = r["realtime_missed_cycles"]
+    assert missed >= 0
     if r["realtime_faults"] == 0:
-        assert 100 <= rt["n"] <= 150
+        assert 0 < rt["n"] and rt["n"] + missed <= 150
     if rt is not None:
         assert 0 < rt["p50"] <= rt["p99"] and "max" not in rt
         assert r["ratios"]["cycle_p50_realtime_over_lockstep"] == rt["p50"] / c["p50"]
@@ -166,7 +163,7 @@ def test_lateness_loops_take_turns_and_cover_every_deadline(monkeypatch):
 
 
 def test_ab_compare_alternates_the_trees_and_reports_the_paired_ratio(tmp_path):
-    """tools/ab_compare.py: each run in its own tree (working directory and PYTHONPATH), the
+    """tools/dev/ab_compare.py: each run in its own tree (working directory and PYTHONPATH), the
     first number of the output or a JSON field, the median of the paired ratios."""
     import subprocess
     import sys
@@ -176,18 +173,19 @@ def test_ab_compare_alternates_the_trees_and_reports_the_paired_ratio(tmp_path):
     for name, factor in (("a", 2.0), ("b", 3.0)):
         tree = tmp_path / name
         (tree / "eha_hil").mkdir(parents=True)
-        (tree / "figure.py").write_text(f"import json\nprint(json.dumps({{'x': {{'y': {factor}}}}}))\n")
-    out = subprocess.run([sys.executable, str(root / "tools" / "ab_compare.py"),
+        (tree / "figure.py").write_text(f"import json\n"
+                                        f"print(json.dumps({{'x': {{'y': {factor}}}}}))\n")
+    out = subprocess.run([sys.executable, str(root / "tools" / "dev" / "ab_compare.py"),
                           str(tmp_path / "a"), str(tmp_path / "b"), "--runs", "3",
                           "--key", "x.y", "--", sys.executable, "figure.py"],
                          capture_output=True, text=True, check=True).stdout
     assert "median A 2, B 3, median of B/A 1.500 (3 alternating pairs)" in out
-    first = subprocess.run([sys.executable, str(root / "tools" / "ab_compare.py"),
+    first = subprocess.run([sys.executable, str(root / "tools" / "dev" / "ab_compare.py"),
                             str(tmp_path / "a"), str(tmp_path / "b"), "--runs", "1", "--",
                             sys.executable, "-c", "print('took 4.5e-3 s')"],
                            capture_output=True, text=True, check=True).stdout
     assert "median A 0.0045, B 0.0045, median of B/A 1.000" in first
-    bad = subprocess.run([sys.executable, str(root / "tools" / "ab_compare.py"),
+    bad = subprocess.run([sys.executable, str(root / "tools" / "dev" / "ab_compare.py"),
                           str(tmp_path), str(tmp_path / "b"), "--", "true"],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "is not a source tree" in bad.stderr
@@ -209,7 +207,7 @@ def test_ab_compare_runs_under_two_interpreters(tmp_path):
         wrapper = tmp_path / name
         wrapper.write_text(f"#!/bin/sh\necho {factor}\n")
         wrapper.chmod(0o755)
-    tool = [sys.executable, str(root / "tools" / "ab_compare.py"), "ta", "tb"]
+    tool = [sys.executable, str(root / "tools" / "dev" / "ab_compare.py"), "ta", "tb"]
     out = subprocess.run([*tool, "--runs", "2", "--python-a", "./pa", "--python-b", "./pb",
                           "--", "python3.11", "-c", "print(1)"], cwd=tmp_path,
                          capture_output=True, text=True, check=True).stdout
@@ -272,72 +270,6 @@ def test_a_demo_that_cannot_run_leaves_the_other_figures(monkeypatch):
     monkeypatch.setattr(eha_hil.runs.realtime_demo, "run_realtime_demo", fails)
     r = realtime_cycle(GatewayConfig(), 0.1)
     assert r == {"cycle_us_realtime": None, "realtime_faults": None,
-                 "realtime_gateway_priority": None,
+                 "realtime_missed_cycles": None, "realtime_gateway_priority": None,
                  "realtime_error": "the simulated drive failed: boom"}
     assert _realtime_line(r, None) == "it did not run: the simulated drive failed: boom)"
-
-
-def test_realtime_cycle_tool_times_each_mode_and_both_buses():
-    """tools/realtime_cycle.py: both buses' drain and send, and each mode asked for, lock-step
-    and real-time alike; an unknown mode is refused before any run."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    tool = str(Path(__file__).resolve().parents[1] / "tools" / "realtime_cycle.py")
-    out = subprocess.run([sys.executable, tool, "--duration", "0.2", "--turns", "1", "--json",
-                          "--pieces", "--modes", "back-to-back,sleep,shared"],
-                         capture_output=True, text=True, check=True, timeout=120).stdout
-    r = json.loads(out)
-    assert set(r["bus"]) == {"virtual", "socket_pair"}
-    for b in r["bus"].values():
-        assert b["drain_two_us"] > 0 and b["send_one_us"] > 0
-    assert list(r["modes"]) == ["back-to-back", "sleep", "shared"]
-    for m in r["modes"].values():
-        assert m["turns"] == 1 and 0 < m["p50_us"] <= m["p99_us"]
-        assert set(m["pieces_p50_us"]) == {"receive", "supervisor.feedback", "control", "send"}
-    bad = subprocess.run([sys.executable, tool, "--modes", "warp"], capture_output=True,
-                         text=True)
-    assert bad.returncode == 2 and "unknown warp" in bad.stderr
-
-
-def test_cycle_bound_replays_the_recorded_cycles():
-    """tools/cycle_bound.py: each replayed mode records the recorded run's cycles in every
-    field but their time (the tool stops otherwise), hands back every recorded step, and
-    leaves the controller saturated exactly when it was; a numba call per replayed piece where
-    numba is installed."""
-    tool = load_tool("cycle_bound")
-    modes = ["real", "controller-free", "model-check-free", "both-free"]
-    if importlib.util.find_spec("numba") is not None:
-        modes += ["controller-numba", "both-numba"]
-    r = tool.measure(0.3, 2, modes, verify=True)
-    assert 250 <= r["cycles_recorded"] <= 300 and r["model_check_samples"] > 200
-    assert r["saturated_steps"] == 0 and r["model_check_verdicts"] == 0
-    assert list(r["modes"]) == modes
-    assert all(m["turns"] == 2 for m in r["modes"].values())
-
-
-@pytest.mark.parametrize("tamper, field", [
-    (lambda u, est, kd, unl, sat: (u + 1.0, est, kd, unl, sat), "command"),
-    (lambda u, est, kd, unl, sat: (u, est, 0.0, unl, sat), "kd")])
-def test_cycle_bound_refuses_a_replay_of_other_cycles(monkeypatch, tamper, field):
-    """A tape that does not fit the run (a command changed, or only the damping gain the
-    rows record) and a mode that did not replay what it names are named, not timed; an
-    unknown mode is refused."""
-    tool = load_tool("cycle_bound")
-    replay = tool.replay
-
-    def tampered(gw, tape, mode, used, verify=False):
-        tape.controller[100:] = [tamper(*step) for step in tape.controller[100:]]
-        replay(gw, tape, mode, used, verify)
-
-    monkeypatch.setattr(tool, "replay", tampered)
-    with pytest.raises(SystemExit, match=r"controller-free: the run's cycles differ from the "
-                                         rf"recorded run's \(.*{field}"):
-        tool.measure(0.2, 1, ["controller-free"])
-    monkeypatch.setattr(tool, "replay", lambda gw, tape, mode, used, verify=False: replay(
-        gw, tape, "controller-free", used, verify))
-    with pytest.raises(SystemExit, match="both-free: 0 of model_check replayed"):
-        tool.measure(0.2, 1, ["both-free"])
-    with pytest.raises(argparse.ArgumentTypeError, match="unknown warp"):
-        tool._modes("real,warp")

@@ -1,6 +1,8 @@
-"""The ``eha-hil simulate`` command line and its JSON contract."""
+"""The ``eha-hil simulate`` command line and its JSON contract; the human summary of a run
+(``demo``, ``run``) beside its unchanged JSON."""
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -8,6 +10,7 @@ import sys
 import pytest
 
 from eha_hil.cli import main
+from eha_hil.cli.common import describe_frames
 
 CONTRACT = {"controller": str, "scenario": str, "rate_hz": float, "plant": str, "stable": bool,
             "rms_error_m": float, "max_error_m": float, "max_abs_command_rad_s": float}
@@ -89,3 +92,37 @@ def test_console_script_is_installed():
     out = subprocess.run([*cmd, "simulate", "--duration", "1", "--json"], capture_output=True,
                          text=True, check=True)
     assert json.loads(out.stdout)["controller"] == "eso"
+
+
+def test_stale_samples_are_told_apart_from_rejections():
+    healthy = {"accepted": {"EHA_DRIVE_STATUS": 10010, "EHA_ENCODER": 9993}, "ignored": 0,
+               "rejected": {"EHA_ENCODER:sample_stale": 7}, "rejected_total": 7}
+    assert describe_frames(healthy) == ("20003 accepted, 7 stale samples (expected with two "
+                                        "clocks), 0 rejected")
+    faulty = {"accepted": {"EHA_ENCODER": 990}, "ignored": 2,
+              "rejected": {"EHA_ENCODER:sample_stale": 3, "EHA_ENCODER:e2e_crc": 8,
+                           "EHA_DRIVE_STATUS:e2e_jump": 1}, "rejected_total": 12}
+    assert describe_frames(faulty, two_clocks=False) == (
+        "990 accepted, 3 stale samples, 9 rejected (EHA_DRIVE_STATUS:e2e_jump 1, "
+        "EHA_ENCODER:e2e_crc 8)")
+
+
+def test_demo_summary_names_real_rejections_and_keeps_its_json(capsys):
+    argv = ["demo", "--lockstep", "--duration", "2", "--inject", "crc@1,n=4"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "rejected frames" not in text
+    line = next(ln for ln in text.splitlines() if "frames received:" in ln)
+    assert re.fullmatch(r"  frames received: \d+ accepted, 0 stale samples, 4 rejected "
+                        r"\(EHA_ENCODER:e2e_crc 4\)", line), line
+    assert main(argv + ["--json"]) == 0
+    rx = json.loads(capsys.readouterr().out)["frames"]["gateway_rx"]
+    assert set(rx) == {"accepted", "ignored", "rejected", "rejected_total"}
+    assert rx["rejected"] == {"EHA_ENCODER:e2e_crc": 4} and rx["rejected_total"] == 4
+
+
+def test_a_real_time_demo_counts_its_stale_samples_as_expected(capsys):
+    assert main(["demo", "--duration", "1"]) == 0
+    text = capsys.readouterr().out
+    assert re.search(r"^  frames received: \d+ accepted, \d+ stale samples \(expected with two "
+                     r"clocks\), \d+ rejected", text, re.M), text

@@ -1,6 +1,7 @@
 """Commissioning: step-test, sweep, identify. Lock-step runs checked against numbers; the
 analyses against signals of known content; refusals and a stop with partial results."""
 
+import csv
 import json
 import math
 import os
@@ -185,12 +186,12 @@ def test_step_test_records_every_cycle_of_each_controller(capsys, tmp_path):
                    "--record", str(rec))
     for run_summary in out["runs"]:
         path = tmp_path / f"r-{run_summary['controller']}.csv"
-        lines = path.read_text().splitlines()
-        assert lines[0].startswith("# eha-hil cycle record; units:")
-        header, rows = lines[1].split(","), lines[2:]
+        with open(path, newline="") as f:          # the header is the first line
+            rows = list(csv.DictReader(f))
         sidecar = json.loads((tmp_path / f"{path.name}.json").read_text())
         assert len(rows) == sidecar["summary"]["cycles"] > 900
-        assert {"t", "ref", "y", "command", "state"} <= set(header)
+        assert {"t", "ref", "y", "command", "state"} <= set(rows[0])
+        assert sidecar["units"]["y"] == "m" and sidecar["units"]["command"] == "rad/s"
     assert not rec.exists()          # two runs: one file each, none under the bare name
 
 
@@ -286,12 +287,26 @@ def test_identify_on_the_paper_plant_and_the_fragment_runs(beta_scale, tmp_path,
     assert not sim["diverged"]
 
 
+def test_identify_out_names_the_fidelity_that_ran(tmp_path, capsys):
+    """--plant-config's fidelity overrides --plant (default realistic): the fragment's header
+    names the plant that ran, not the option's default."""
+    plant = tmp_path / "plant.toml"
+    plant.write_text('[plant]\nfidelity = "paper"\n')
+    frag = tmp_path / "id.toml"
+    out = cli_json(capsys, "identify", "--demo", "--lockstep", "--plant-config", str(plant),
+                   "--out", str(frag))
+    assert out["complete"] and out["out"] == str(frag)
+    header = frag.read_text().splitlines()[0]
+    assert header == "# eha-hil identify: lockstep run, 1000 Hz, paper plant", header
+
+
 # -- across processes ----------------------------------------------------------------------------
 def test_step_test_and_sweep_against_a_drive_in_another_process(remote_server, tmp_path):
     """Both commands run against a drive in another process and leave it stopped. Their
     figures are the lock-step tests': real time on a shared 2-core host stalls either process
     for tens of milliseconds (the timeouts are widened as in test_can_loop), and a stall can
-    rightly end a run with a fault, which then must be reported and the motor stopped."""
+    rightly end a run with a fault (a lost feedback, or the estimate a stall throws off), which
+    then must be reported and the motor stopped, the drive's last command zero."""
     cfg = tmp_path / "rig.toml"
     cfg.write_text(f'[bus]\ninterface = "remote"\nchannel = "{remote_server}"\n'
                    "[safety]\nencoder_timeout_periods = 29\nmax_stall_periods = 40\n"
@@ -328,7 +343,13 @@ def test_step_test_and_sweep_against_a_drive_in_another_process(remote_server, t
     else:
         assert sweep["fault_events"], sweep
     d = json.loads(d_out)
-    assert d["rx"]["accepted"]["EHA_SPEED_CMD"] > 2000 and d["rx"]["rejected_total"] == 0
+    # Both runs whole: ~2 s of steps and ~3 s of sweep at 1 kHz. A run cut short by a fault
+    # commanded less, but the link carried commands and not one of them was bad: the
+    # transport loses and reorders nothing, and each gateway process starts a new counter
+    # sequence after a silence the drive resynchronises on.
+    both = r["complete"] and sweep["complete"]
+    assert d["rx"]["accepted"]["EHA_SPEED_CMD"] > (2000 if both else 100), d["rx"]
+    assert d["rx"]["rejected_total"] == 0, d["rx"]
     assert d["motor_command_rad_s"] == 0.0
 
 

@@ -88,7 +88,8 @@ def test_friction_feedforward_is_the_jerk_of_the_plant_friction_along_the_refere
     ref = Sine()
     for t in (0.98, 0.999, 1.0005, 1.3):
         h = 1e-6
-        dff = (friction(plant, ref.sample(t + h).dx) - friction(plant, ref.sample(t - h).dx)) / (2 * h)
+        dff = (friction(plant, ref.sample(t + h).dx)
+               - friction(plant, ref.sample(t - h).dx)) / (2 * h)
         assert ff.jerk(ref.sample(t)) == pytest.approx(-dff / plant.m, rel=1e-4, abs=1e-6)
     assert ff.jerk(RefSample(0.01, 0.0, 0.0, 0.0)) == 0.0   # nothing at rest
     # the jerk writes the slope out: bit for bit slope(v) * a / mass, with and without a lead
@@ -315,7 +316,7 @@ def test_flow_feedforward_takes_the_piston_speed_out_of_the_disturbance():
                          duration=3.5)[0]
             for name, ff in (("no-flow", 0.0), ("flow", PLUS_FLOW_FEEDFORWARD))]
     (rms_b, _), (rms_f, _) = runs[0].tracking(), runs[1].tracking()
-    assert rms_f < 0.55 * rms_b     # (10 s, docs/control-quality.md: 11.4 -> 4.9 um)
+    assert rms_f < 0.55 * rms_b     # (10 s, docs/control-design.md: 11.4 -> 4.9 um)
     late = runs[0].t >= 1.0
     d_b, d_f = (np.sqrt(np.mean(r.xhat[late, 3] ** 2)) for r in runs)
     assert d_f < 0.5 * d_b        # the ESO no longer carries the flow as its disturbance

@@ -1,5 +1,6 @@
-"""The PM QoS CPU latency request (eha_hil.timing.cpu_latency): held while a run lasts, read back from
-the kernel, given back after; refused requests reported, or a refusal to start where required."""
+"""The PM QoS CPU latency request (eha_hil.timing.cpu_latency): held while a run lasts, read
+back from the kernel, given back after; refused requests reported, or a refusal to start where
+required."""
 
 import errno
 import json

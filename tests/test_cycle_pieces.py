@@ -1,4 +1,4 @@
-"""tools/cycle_pieces.py --unspecialised: which of the running cycle's bytecodes CPython's
+"""tools/dev/cycle_pieces.py --unspecialised: which of the running cycle's bytecodes CPython's
 adaptive interpreter leaves generic. The control kernels' float arithmetic must stay
 specialised: a numpy scalar or an int among its operands makes every operation after it
 generic, a few times slower, and nothing else would show it."""

@@ -237,6 +237,7 @@ def test_frame_of_fields_equals_the_frame_of_the_dict(proto, name):
                 errors += 1
                 continue
             got = by_fields.frame_fields(2.5, *values.values())
-            assert (got.data, got.timestamp, got.arbitration_id) == (ref.data, 2.5, ref.arbitration_id)
+            assert ((got.data, got.timestamp, got.arbitration_id)
+                    == (ref.data, 2.5, ref.arbitration_id))
             compared += 1
     assert compared > 10 * len(app) and errors >= len(app)

@@ -1,5 +1,5 @@
 """The control loop after a stall of its host: the observer's correction after a gap, and the
-lock-step stall of 20 deadlines on the sine (docs/host-stall.md)."""
+lock-step stall of 20 deadlines on the sine (docs/performance.md)."""
 
 import math
 

@@ -1,4 +1,5 @@
-"""Metric definitions of docs/model.md section 8 on responses whose metrics are known in closed form."""
+"""Metric definitions of docs/control-design.md section 4 on responses whose metrics are known
+in closed form."""
 
 import math
 
@@ -38,8 +39,8 @@ def test_second_order_overshoot():
 
     t, x = _response(resp)
     m = step_metrics(t, x, SEG)
-    assert m.overshoot_pct == pytest.approx(100 * math.exp(-zeta * math.pi / math.sqrt(1 - zeta**2)),
-                                            rel=1e-3)
+    assert m.overshoot_pct == pytest.approx(
+        100 * math.exp(-zeta * math.pi / math.sqrt(1 - zeta**2)), rel=1e-3)
 
 
 def test_a_step_that_never_settles_reports_none():

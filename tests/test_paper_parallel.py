@@ -20,7 +20,8 @@ def test_parallel_runs_equal_the_serial_ones(tmp_path, capsys):
     assert list(par) == ["sine_proposed", "sine_proposed_kd0", "sine_pid", "step_proposed",
                          "step_pid"]
     assert par == ser
-    assert par["step_proposed"]["rms_error_m"] > 0 and par["sine_proposed"]["max_abs_command_rad_s"] > 0
+    assert (par["step_proposed"]["rms_error_m"] > 0
+            and par["sine_proposed"]["max_abs_command_rad_s"] > 0)
     assert (tmp_path / "par" / "fig6_tracking_error.png").stat().st_size > 0
     err = capsys.readouterr().err
     assert "5 runs in" in err and "(2 processes)" in err

@@ -1,4 +1,7 @@
-"""Long traces are drawn from their M4 aggregate: the same pixels, a fraction of the points."""
+"""Long traces are drawn from their M4 aggregate: the same pixels, a fraction of the points;
+`eha-hil plot` of a record, of this version and of an older one."""
+
+import csv
 
 import matplotlib
 
@@ -6,7 +9,13 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from eha_hil.cli import main  # noqa: E402
+from eha_hil.gateway.config import GatewayConfig  # noqa: E402
 from eha_hil.records import plotting  # noqa: E402
+from eha_hil.records.sink import RecordSink  # noqa: E402
+from eha_hil.runs.lockstep import run_lockstep  # noqa: E402
+from sim_target.node import DriveConfig  # noqa: E402
+from sim_target.plant import PlantConfig  # noqa: E402
 
 
 def _pixels(draw) -> np.ndarray:
@@ -50,3 +59,19 @@ def test_a_long_trace_with_gaps_is_drawn_whole():
     y[::500] = np.nan
     _, lines = _pixels(lambda ax: plotting._line(ax, t, y, lw=1))
     assert lines[0].get_xdata().size == t.size
+
+
+def test_plot_draws_a_record_whose_first_line_is_its_header_and_an_older_one(tmp_path):
+    rec = tmp_path / "r.csv"
+    run_lockstep(GatewayConfig(scenario="step"), PlantConfig.preset("realistic"), DriveConfig(),
+                 1.5, record=RecordSink(rec))
+    with open(rec, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 1500 and {"t", "y", "ref", "command", "state"} <= set(rows[0])
+    # an older version's record: a "# ... units" line before the header
+    old = tmp_path / "old.csv"
+    old.write_text("# eha-hil cycle record; units: t=s y=m command=rad/s\n" + rec.read_text())
+    for path in (rec, old):
+        assert main(["plot", str(path)]) == 0
+        png = path.with_suffix(".png")
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000

@@ -85,6 +85,11 @@ def _stalled_once(at_s: float, for_s: float):
     return advance_to
 
 
+def _gateway_loop_stalled(s: dict) -> bool:
+    return any(e.get("cause", "").startswith("gateway loop not scheduled")
+               for e in s["fault_events"])
+
+
 def _assert_the_drive_stall_is_named(s: dict) -> None:
     """A drive stopped for 12 ms, with a 3-period encoder timeout: the first sample fault
     (timeout, or the sample sequence after it) names the drive's stall, beyond the timeout (the
@@ -101,11 +106,18 @@ def _assert_the_drive_stall_is_named(s: dict) -> None:
 
 
 def test_a_stalled_drive_is_reported_as_the_cause_of_its_timeout(monkeypatch):
-    monkeypatch.setattr(DriveNode, "advance_to", _stalled_once(1.0, 0.012))
     gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=3))
-    r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 1.5,
-                          drive_in="thread")
-    s = r.summary()
+    # A stall of the gateway's own loop latches first and leaves nothing to name (see the
+    # process test below): try again then, at most three times.
+    original = DriveNode.advance_to
+    for _attempt in range(3):
+        monkeypatch.setattr(DriveNode, "advance_to", original)     # one stall per attempt
+        monkeypatch.setattr(DriveNode, "advance_to", _stalled_once(1.0, 0.012))
+        r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5),
+                              1.5, drive_in="thread")
+        s = r.summary()
+        if not _gateway_loop_stalled(s):
+            break
     _assert_the_drive_stall_is_named(s)
 
 
@@ -170,7 +182,8 @@ def test_the_drive_process_stopped_by_the_host_is_named_as_the_cause(tmp_path):
     gw = GatewayConfig(safety=SafetyConfig(encoder_timeout_periods=3))
     # A stall of the gateway's own loop (the host, in a loaded test run) latches first and
     # leaves nothing to name: that case is fault_cause's other branch, tested on its own
-    # (test_a_timeout_that_a_drive_stall_covers_is_named_as_such). Try again then, at most three times.
+    # (test_a_timeout_that_a_drive_stall_covers_is_named_as_such). Try again then, at most
+    # three times.
     for _attempt in range(3):
         state.clear()
         state["k"] = 0
@@ -179,8 +192,7 @@ def test_the_drive_process_stopped_by_the_host_is_named_as_the_cause(tmp_path):
         if "stall" in state:
             state["stall"].join()
         s = r.summary()
-        if not any(e.get("cause", "").startswith("gateway loop not scheduled")
-                   for e in s["fault_events"]):
+        if not _gateway_loop_stalled(s):
             break
     assert r.extra["drive_in"].startswith("process")
     _assert_the_drive_stall_is_named(s)

@@ -1,5 +1,6 @@
 """Per-cycle records on disk: one row per cycle, both formats, rotation, every exit path."""
 
+import csv
 import json
 import shutil
 import signal
@@ -12,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from eha_hil.cli import main
+from eha_hil.config import ConfigError
 from eha_hil.gateway.config import GatewayConfig
 from eha_hil.records.recorder import CycleRecorder
 from eha_hil.records.sink import RecordSink, load_record
@@ -36,10 +38,15 @@ def test_demo_record_has_one_row_per_cycle_with_units_and_verdict(tmp_path, caps
     assert {"t", "ref", "y", "command", "state", "fault", "age", "kd"} <= set(cols)
     assert np.allclose(np.diff(cols["t"]), 1e-3)
     assert GatewayState.RUNNING in set(cols["state"].tolist())
-    first = rec.read_text().splitlines()[:3]
-    assert first[0].startswith("#") and "command=rad/s" in first[0] and "y=m" in first[0]
-    assert first[2].split(",")[first[1].split(",").index("state")] == "WAIT_FEEDBACK"
+    # the header is the first line: csv.DictReader (and pandas, a spreadsheet) key the rows
+    # by the field names; the units are the sidecar's
+    with open(rec, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2000 and list(rows[0]) == list(cols)
+    assert rows[0]["state"] == "WAIT_FEEDBACK" and float(rows[1]["t"]) > float(rows[0]["t"])
     side = json.loads((tmp_path / "r.csv.json").read_text())
+    assert side["units"]["command"] == "rad/s" and side["units"]["y"] == "m"
+    assert set(side["units"]) == set(cols)
     assert side["stability"]["stable"] is True and side["stability"]["spectral_radius"] < 1
     assert side["config"]["controller"] == "eso" and side["units"]["ref"] == "m"
     assert side["summary"]["cycles"] == 2000 and side["complete"] is True
@@ -161,6 +168,23 @@ def test_sigterm_mid_run_leaves_a_complete_record(tmp_path):
     assert len(cols["t"]) == summary["cycles"] == summary["record"]["rows"] > 300
     assert not partial.exists()
     assert meta["summary"]["final_state"] == "STOPPED"
+
+
+def test_a_record_of_an_older_version_with_its_units_line_still_reads(tmp_path):
+    rec = tmp_path / "r.csv"
+    lockstep(0.5, RecordSink(rec))
+    old = tmp_path / "old.csv"
+    old.write_text("# eha-hil cycle record; units: t=s y=m command=rad/s\n" + rec.read_text())
+    new_cols, _ = load_record(rec)
+    old_cols, _ = load_record(old)
+    assert list(old_cols) == list(new_cols)
+    for name, col in new_cols.items():
+        assert np.array_equal(old_cols[name], col, equal_nan=True), name
+    bad = tmp_path / "bad.csv"
+    lines = rec.read_text().splitlines()
+    bad.write_text("# units\n" + "\n".join(lines[:3] + [lines[3] + ",1"]) + "\n")
+    with pytest.raises(ConfigError, match="row 5 has"):     # the file's own line number
+        load_record(bad)
 
 
 def test_copy_of_a_record_reads_without_its_sidecar(tmp_path):

@@ -363,17 +363,19 @@ def test_sigterm_to_the_service_leaves_a_complete_log(remote_server, tmp_path):
     cfg.write_text("[safety]\nencoder_timeout_periods = 20\n")
     log = tmp_path / "frames.log"
     drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface",
-                              "remote", "--channel", remote_server, "--duration", "6",
+                              "remote", "--channel", remote_server, "--duration", "60",
                               "--watchdog", "0.5"], stdout=subprocess.PIPE, text=True)
     gw = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "run", "--config", str(cfg),
                            "--interface", "remote", "--channel", remote_server, "--log",
                            str(log), "--json"], stdout=subprocess.PIPE,
                           stderr=subprocess.PIPE, text=True)
     try:
-        # ~1500 candump lines of ~50 bytes, well within the drive's 6 s
-        _wait_for_bytes(log, 75_000, timeout=4.5)
+        # ~1500 candump lines of ~50 bytes, however long the start-ups take on a loaded host;
+        # the drive outlives the gateway, which must stop it by its own last frames
+        _wait_for_bytes(log, 75_000, timeout=30.0)
         gw.send_signal(signal.SIGTERM)
         out, err = gw.communicate(timeout=20)
+        drive.send_signal(signal.SIGTERM)
         drive.communicate(timeout=30)
     finally:
         for p in (gw, drive):
@@ -381,9 +383,11 @@ def test_sigterm_to_the_service_leaves_a_complete_log(remote_server, tmp_path):
                 p.kill()
                 p.wait()
     assert gw.returncode == 0, err
-    assert json.loads(out)["final_state"] == "STOPPED"
+    summary = json.loads(out)
+    assert summary["final_state"] == "STOPPED"
     frames = list(can.LogReader(str(log)))
-    assert len(frames) == len(log.read_text().splitlines()) > 1000
+    # complete: every frame the gateway counted into its log is in the file, whole lines
+    assert len(frames) == len(log.read_text().splitlines()) == summary["log"]["frames"] > 1000
     cmds = [PROTO.speed_cmd.decode(f.data) for f in frames
             if f.arbitration_id == PROTO.speed_cmd.frame_id]
     assert all(c["Enable"] == 0 and c["MotorSpeedCmd"] == 0.0 for c in cmds[-3:])
@@ -478,7 +482,7 @@ def test_lying_encoder_caught_by_the_model(scenario, duration, inject, code, wit
 
 
 def test_no_false_alarm_from_the_model_check_short_sweep():
-    """Representative healthy runs (tools/supervisor_margin.py runs the 60 s sweep)."""
+    """Representative healthy runs (tools/dev/supervisor_margin.py runs the 60 s sweep)."""
     for scenario, plant, faults, kw in (
             ("step", {"encoder_noise": 2e-6}, ["drop@0,p=0.01"], {}),
             ("sine", {"beta": 0.9e9, "FL": 1000.0}, [], {}),
@@ -598,7 +602,8 @@ def test_one_outlier_does_not_trip_the_window_test():
 def test_new_safety_thresholds_are_refused_out_of_range():
     from eha_hil.config import ConfigError
     for bad in ({"innovation_hits": 1}, {"innovation_hits": 9, "innovation_window": 8},
-                {"innovation_k_sigma": 1.0}, {"estimate_bound_factor": 0.5}, {"delay_uncertainty_periods": 25.0}):
+                {"innovation_k_sigma": 1.0}, {"estimate_bound_factor": 0.5},
+                {"delay_uncertainty_periods": 25.0}):
         with pytest.raises(ConfigError) as err:
             SafetyConfig(**bad)
         assert err.value.field.startswith("safety.")
@@ -618,7 +623,9 @@ def test_realtime_fault_times_are_run_relative():
     (rep,) = s["injections"]
     if rep["detected_code"] is not None:        # (a host stall before 2 s trips earlier)
         assert rep["detected_code"] == "ENCODER_TIMEOUT"
-        assert 0.010 <= rep["detected_after_s"] <= 0.030    # 10 periods + one, and jitter
+        # 10 periods after the last sample, which the drive took up to a period before the
+        # silence began; then up to a cycle more, and jitter
+        assert 0.009 <= rep["detected_after_s"] <= 0.030
 
 
 @pytest.mark.parametrize("h_us", [37, 200, 800, 1234, 12_345, 250_001])

@@ -1,5 +1,5 @@
-"""The pressure witness (eha_hil.safety.pressure_witness): its bound against numbers, its verdicts on
-frames whose physics is known, and the gateway's use of it (lock-step)."""
+"""The pressure witness (eha_hil.safety.pressure_witness): its bound against numbers, its
+verdicts on frames whose physics is known, and the gateway's use of it (lock-step)."""
 
 import random
 
@@ -27,7 +27,8 @@ def test_witness_bound_against_numbers():
     # the piston may move 3 counts and 2*5 sigma of noise while the reading stays frozen
     assert b.motion == pytest.approx(3e-6 + 20e-6, rel=1e-12)
     # 20 kPa in each chamber, as metres of piston travel on the nominal oil:
-    # VA0*q/(beta*SA) = 1.2e-5*2e4/(1.8e9*7.94226e-5), VB0*q/(beta*SB) = 8.5e-6*2e4/(1.8e9*5.43251e-5)
+    # VA0*q/(beta*SA) = 1.2e-5*2e4/(1.8e9*7.94226e-5),
+    # VB0*q/(beta*SB) = 8.5e-6*2e4/(1.8e9*5.43251e-5)
     assert b.quantum_a == pytest.approx(1.6788e-6, rel=1e-4)
     assert b.quantum_b == pytest.approx(1.7385e-6, rel=1e-4)
     assert b.tolerance == 0.5

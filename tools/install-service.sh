@@ -23,7 +23,7 @@ UDEV_DIR=${UDEV_DIR:-/etc/udev/rules.d}
 SERVICE_USER=${SERVICE_USER:-eha-hil}
 # The distribution's interpreter by default, where it is 3.11 or later and can make a venv:
 # Debian's and Ubuntu's python3 are built with PGO and LTO, a default pyenv build (which may be
-# the first python3 on root's PATH) with neither (docs/speed.md, ninth round).
+# the first python3 on root's PATH) with neither (docs/performance.md).
 if [ -z "${PYTHON:-}" ]; then
     PYTHON=python3
     if [ -x /usr/bin/python3 ]; then

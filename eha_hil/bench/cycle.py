@@ -49,7 +49,7 @@ def realtime_cycle(gw_cfg: GatewayConfig, duration: float) -> dict:
     granted), its cycles up to a fault timed as the lock-step ones are. In lock-step each cycle
     follows the drive's work in the same process; here it follows a sleep, its frames come
     through the socket-pair bus, and the drive's process shares its core (what each costs:
-    ``python tools/realtime_cycle.py``). A demo that cannot run gives null and the reason: the
+    docs/performance.md). A demo that cannot run gives null and the reason: the
     other figures stand without it."""
     from eha_hil.runs.realtime_demo import run_realtime_demo
     from sim_target.node import DriveConfig
@@ -61,13 +61,15 @@ def realtime_cycle(gw_cfg: GatewayConfig, duration: float) -> dict:
                               spin_s=gw_cfg.timing.spin_s)
     except Exception as err:    # noqa: BLE001 (any failure of the demo: reported, not raised)
         return {"cycle_us_realtime": None, "realtime_faults": None,
-                "realtime_gateway_priority": None, "realtime_error": f"{err}"}
+                "realtime_missed_cycles": None, "realtime_gateway_priority": None,
+                "realtime_error": f"{err}"}
     s = r.summary()
     compute = r.rows["compute"]
     if r.gateway.fault_events:    # a faulted gateway's cycles no longer control
         compute = compute[r.rows["t"] < r.gateway.fault_events[0].t]
     return {"cycle_us_realtime": _cycle_us(compute) if compute.size else None,
             "realtime_faults": len(s["fault_events"]),
+            "realtime_missed_cycles": s["missed_cycles"],
             "realtime_gateway_priority": s["timing"]["gateway_priority"], "realtime_error": None}
 
 

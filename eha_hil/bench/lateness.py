@@ -76,8 +76,8 @@ def _ours_loop(period: float, n: int, t0: float, clock: MonotonicClock,
 
 def _host_probe(seconds: float) -> np.ndarray:
     """The stalls of a thread that never sleeps (the caller's policy and core): a tight loop on
-    the wall clock and on the thread's own CPU clock, every gap longer than ``PROBE_GAP_S`` as (start, end, CPU time
-    the thread was charged over it) in seconds.
+    the wall clock and on the thread's own CPU clock, every gap longer than ``PROBE_GAP_S`` as
+    (start, end, CPU time the thread was charged over it) in seconds.
 
     A gap in which the thread was charged its whole length is the host's: the virtual CPU
     was taken away while the guest believed the thread ran (a Firecracker guest sees no steal
@@ -134,8 +134,8 @@ def lateness(gw_cfg: GatewayConfig, seconds: float) -> dict:
 
     On a shared machine the load changes from one second to the next; a p99 is the 1 % worst
     wake-ups, which one burst of another process's work decides. Run one after the other for
-    whole seconds each, the same two loops gave p99 ratios from 0.2 to 4.7 (the ratio 1.96 the
-    bench printed twice was of that kind); in turn, each loop sees the same bursts."""
+    whole seconds each, the same two loops give p99 ratios from 0.2 to 4.7; in turn, each loop
+    sees the same bursts."""
     period = gw_cfg.timing.period
     n = int(round(seconds / period))
     slices = max(1, int(round(seconds / SLICE_S)))

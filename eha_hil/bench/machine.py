@@ -63,8 +63,9 @@ def interpreter_build(maps: str = "/proc/self/maps") -> dict:
     """Which interpreter ran, as far as it can tell: its executable, whether libpython is
     linked into it or a shared library (what the process has mapped, not what the build
     recorded: Debian records ``--enable-shared`` for its static executable too; None where
-    ``maps`` cannot be read), and the speed options its build recorded. Why it matters:
-    docs/speed.md, ninth round."""
+    ``maps`` cannot be read), and the speed options its build recorded. Why it matters: on one
+    host the gateway's cycle measured 44.7 us p50 under a PGO/LTO interpreter with libpython
+    linked in, 52.7 us under pyenv's default build (docs/performance.md)."""
     import sysconfig
 
     try:

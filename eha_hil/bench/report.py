@@ -17,10 +17,9 @@ side by side in the same run, and the machine's load at the start is part of the
   own oversleeps and spun out: its CPU share beside), ``ours_rt`` (the same under SCHED_FIFO,
   pinned to the last core, spinning the last ``RT_SPIN_S``; null where the kernel refuses
   SCHED_FIFO), taking turns in slices of ``SLICE_S`` so that all three see the same load
-  (:func:`lateness`). ``ours`` and
-  ``ours_rt`` hold the CPU latency request ``run`` holds (:mod:`eha_hil.timing.cpu_latency`) in their
-  slices, the others run with it released; ``host`` and ``host_held`` probe the host's own
-  stalls without and with it.
+  (:func:`lateness`). ``ours`` and ``ours_rt`` hold the CPU latency request ``run`` holds
+  (:mod:`eha_hil.timing.cpu_latency`) in their slices, the others run with it released; ``host``
+  and ``host_held`` probe the host's own stalls without and with it.
 - ``lockstep_x_realtime``, ``simulate_x_realtime``: simulated seconds per wall second.
 """
 
@@ -43,7 +42,9 @@ ABOUT = {
                          "process of its own, socket-pair bus, SCHED_FIFO where granted: "
                          "realtime_gateway_priority), its cycles up to a fault, each of "
                          "which starts after a sleep; realtime_faults: the faults of that "
-                         "run; null where the demo did not run (realtime_error: why)",
+                         "run, realtime_missed_cycles: the deadlines it missed (a deadline "
+                         "missed has no cycle); null where the demo did not run "
+                         "(realtime_error: why)",
     "cycle_parts_us": "median time of one call of each piece alone, next to the cantools call "
                       "it replaces; virtual_bus_send_and_drain: python-can's send and recv(0), "
                       "*_busio: the gateway's (BusIO's direct path on the virtual bus); "

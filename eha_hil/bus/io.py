@@ -17,13 +17,13 @@ from __future__ import annotations
 import errno
 import queue
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import can
 from can.interfaces.virtual import VirtualBus
 
-from eha_hil.config import ConfigError, require_positive
+from eha_hil.config import ConfigError, above, require_positive, setting
 
 SEND_ERRORS = (can.CanError, OSError, BrokenPipeError, ValueError)
 
@@ -41,18 +41,31 @@ def wire_time_s(dlc: int, bitrate: float, extended: bool = False) -> float:
 
 @dataclass(frozen=True)
 class BusConfig:
-    interface: str = "virtual"
-    channel: str = "eha0"
-    bitrate: int = 1_000_000
-    kernel_filters: bool | None = None   # default: on for socketcan, off elsewhere
-    options: dict[str, Any] = field(default_factory=dict)   # passed to can.Bus as is
+    interface: str = setting(
+        "virtual", help="The python-can interface: socketcan, virtual, remote (python-can-remote), "
+                        "pcan, kvaser, ...",
+        note="a python-can interface (can.interfaces.VALID_INTERFACES)")
+    channel: str = setting(
+        "eha0", help="The channel of that interface: can0 for a SocketCAN adapter, vcan0 for the "
+                     "simulated drive (tools/vcan-setup.sh), any name on the virtual bus.")
+    bitrate: int = setting(
+        1_000_000, help="The bus bitrate [bit/s]; not passed to the virtual and remote "
+                        "interfaces.", range=above(0))
+    kernel_filters: bool | None = setting(
+        None, help="Receive filters for the identifiers the node consumes, installed in the "
+                   "kernel on SocketCAN (foreign frames never reach the process); elsewhere "
+                   "python-can filters in software.",
+        default_doc="true on socketcan, false elsewhere", example=True)
+    options: dict[str, Any] = setting(  # noqa: RUF009 (a dataclasses.field, default_factory)
+        factory=dict, help="Passed to can.Bus as is, e.g. receive_own_messages = false.")
 
     def __post_init__(self) -> None:
         if not self.interface:
             raise ConfigError("bus.interface", "must name a python-can interface")
         if self.interface not in can.interfaces.VALID_INTERFACES:
-            raise ConfigError("bus.interface", f"unknown interface {self.interface!r}; python-can "
-                                               f"knows {', '.join(sorted(can.interfaces.VALID_INTERFACES))}")
+            raise ConfigError("bus.interface",
+                              f"unknown interface {self.interface!r}; python-can "
+                              f"knows {', '.join(sorted(can.interfaces.VALID_INTERFACES))}")
         require_positive("bus.bitrate", self.bitrate)
 
     @property

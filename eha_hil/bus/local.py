@@ -6,7 +6,7 @@ is far below the 1 ms period. python-can has none here: its ``virtual`` bus is o
 only, ``udp_multicast`` is ruled out by this project, ``socketcand`` needs SocketCAN behind it
 (the kernel here has no AF_CAN), and python-can-remote (a websocket server with two threads per
 client) took 0.2 ms one way at the median and 0.5-1.9 ms at the p99
-(``python tools/bench_remote.py``, which measures this bus beside it).
+(``python tools/dev/bench_remote.py``, which measures this bus beside it).
 
 A ``SOCK_SEQPACKET`` socket pair keeps frame boundaries and order, never drops silently (a full
 buffer refuses the send: counted by :class:`~eha_hil.bus.io.BusIO` like a full transmit queue),

@@ -2,8 +2,9 @@
 
 The gateway cycle on the virtual bus and its pieces next to cantools, the lateness of a 1 kHz
 loop (naive sleep, the project's scheduler, the same with SCHED_FIFO where granted, and with
-a short spin) beside the stalls the host itself makes (a thread that never sleeps), lock-step and offline simulation speed, and the machine they were measured on. On a shared
-machine the absolute figures move with the load; the ratios measured side by side do not.
+a short spin) beside the stalls the host itself makes (a thread that never sleeps), lock-step
+and offline simulation speed, and the machine they were measured on. On a shared machine the
+absolute figures move with the load; the ratios measured side by side do not.
 """
 
 from __future__ import annotations
@@ -24,8 +25,8 @@ examples:
 
 keys of --json: cycle_us {p50, p99, n}; cycle_parts_us; lateness_us {naive, ours, ours_rt,
 ours_spin: {p50, p90, p95, p99, max, n, beyond_period_pct} or null; host: {gaps per second,
-host_share_of_gap_time_pct, floor_us {...}}; settings}; lockstep_x_realtime; simulate_x_realtime; machine
-{cores, cores_usable, load_average_at_start, python, ...}; ratios; wall_time_s
+host_share_of_gap_time_pct, floor_us {...}}; settings}; lockstep_x_realtime; simulate_x_realtime;
+machine {cores, cores_usable, load_average_at_start, python, ...}; ratios; wall_time_s
 """
 
 

@@ -69,13 +69,15 @@ def add_target_options(p: argparse.ArgumentParser) -> None:
                    help="--demo: TOML with a [plant] table, the simulated drive's plant")
     p.add_argument("--noise", type=non_negative_float, default=None, metavar="M",
                    help="--demo: encoder noise, standard deviation [m]")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="--demo: seed of noise and faults")
+    p.add_argument("--seed", type=non_negative_int, default=0,
+                   help="--demo: seed of noise and faults")
     p.add_argument("--inject", type=fault_spec, action="append", default=[], metavar="SPEC",
                    help="--demo: a fault in the simulated drive (eha-hil demo --help)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.add_argument("--csv", type=output_file, metavar="FILE", help="write the results table as CSV")
     p.add_argument("--plot", type=output_file, metavar="FILE.png", help="write the figure")
-    p.add_argument("--log", type=output_file, metavar="FILE", help="raw frames (suffix picks the format)")
+    p.add_argument("--log", type=output_file, metavar="FILE",
+                   help="raw frames (suffix picks the format)")
     p.add_argument("--quiet", action="store_true", help="no progress line on stderr")
     add_record_options(p)
 

@@ -212,7 +212,7 @@ def add_loop_options(p: argparse.ArgumentParser, rate_type: Callable[[str], floa
                    help="sine: 15 mm at 0.25 Hz; step: +-10 mm steps at 1, 4, 7 s")
     p.add_argument("--rate", type=rate_type, default=1000.0, metavar="HZ", help="loop rate")
     p.add_argument("--plant", choices=FIDELITIES, default="realistic",
-                   help="fidelity of the simulated EHA (docs/model.md)")
+                   help="fidelity of the simulated EHA (docs/control-design.md)")
     p.add_argument("--plant-config", type=existing_file, metavar="FILE.toml",
                    help="TOML file with a [plant] table overriding the fidelity's defaults")
     p.add_argument("--duration", type=positive_float, default=10.0, metavar="S")
@@ -296,6 +296,27 @@ def add_bus_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bitrate", type=bitrate, default=None, metavar="BIT_S")
 
 
+# Rejections that are no fault of the drive or the bus: a sample older than a cycle may use
+# (a burst after a stall, the drive's clock a little ahead of the gateway's) is superseded by
+# a newer one and counts towards no fault (eha_hil.safety.supervisor.REJECTION_FAULT).
+EXPECTED_REJECTIONS = ("EHA_ENCODER:sample_stale",)
+
+
+def describe_frames(rx: dict, two_clocks: bool = True) -> str:
+    """The gateway's receive counts (``frames.gateway_rx`` of a summary) for a person: the
+    stale samples that two clocks bring apart from the rejections that mean something is wrong
+    (E2E CRC or counter, a bad frame, a replayed or implausible sample), which are named.
+    ``two_clocks``: the drive runs on a clock of its own (real time; lock-step has one)."""
+    stale = sum(rx["rejected"].get(k, 0) for k in EXPECTED_REJECTIONS)
+    real = {k: n for k, n in rx["rejected"].items() if k not in EXPECTED_REJECTIONS}
+    text = (f"{sum(rx['accepted'].values())} accepted, {stale} stale samples"
+            f"{' (expected with two clocks)' if two_clocks else ''}, "
+            f"{rx['rejected_total'] - stale} rejected")
+    if real:
+        text += " (" + ", ".join(f"{k} {n}" for k, n in sorted(real.items())) + ")"
+    return text
+
+
 def print_run_summary(s: dict) -> None:
     out = sys.stdout
     out.write(f"{s['mode']} run: {s['controller']} / {s['scenario']} / {s['rate_hz']:g} Hz / "
@@ -304,8 +325,9 @@ def print_run_summary(s: dict) -> None:
               f"{s['spectral_radius']:.6f}\n")
     out.write(f"  rms error {format_um(s['rms_error_m'])}, max error {format_um(s['max_error_m'])}"
               f" (encoder samples against the reference)\n")
-    out.write(f"  cycles {s['cycles']}, missed {s['missed_cycles']}, rejected frames "
-              f"{s['frames']['gateway_rx']['rejected_total']}\n")
+    out.write(f"  cycles {s['cycles']}, missed {s['missed_cycles']}\n")
+    out.write(f"  frames received: "
+              f"{describe_frames(s['frames']['gateway_rx'], s['mode'] != 'lockstep')}\n")
     tm = s["timing"]
     if tm["compute_p50_s"] is not None:
         out.write(f"  compute p50 {tm['compute_p50_s'] * 1e6:.0f} us, p99 "

@@ -127,8 +127,11 @@ def run(args: argparse.Namespace) -> int:
         result["test_g0"] = best[1]["test_g0"]
         result.update(ident.summary())
         if args.out:
+            # the fidelity the simulated drive ran: --plant-config's own, where it names one,
+            # overrides --plant
             source = (f"{target.mode} run, {cfg.timing.rate_hz:g} Hz"
-                      + (f", {args.plant} plant" if target.mode != "bus" else ""))
+                      + (f", {target.plant.fidelity} plant" if target.plant is not None
+                         else ""))
             with open(args.out, "w") as fh:
                 fh.write(ident.fragment(source))
             result["out"] = args.out

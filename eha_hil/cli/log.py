@@ -52,10 +52,12 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("log", help="passive bus logger: raw frames and decoded signals",
                        description=__doc__, epilog=EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", type=existing_file, metavar="FILE.toml", help="bus settings as for 'eha-hil run'")
+    p.add_argument("--config", type=existing_file, metavar="FILE.toml",
+                   help="bus settings as for 'eha-hil run'")
     add_bus_options(p)
     p.add_argument("--axis", type=axis_number, default=None)
-    p.add_argument("--dbc", type=existing_file, metavar="FILE", help="the schema (default: the installed eha.dbc)")
+    p.add_argument("--dbc", type=existing_file, metavar="FILE",
+                   help="the schema (default: the installed eha.dbc)")
     p.add_argument("-o", "--output", action="append", default=[], metavar="FILE",
                    help="raw frames; the suffix picks the format (repeatable: -o x.asc -o "
                         "x.log, the candump format being what 'cantools decode' reads)")

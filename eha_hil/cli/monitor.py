@@ -40,11 +40,14 @@ TEXTUAL_HINT = "the terminal view needs textual: pip install 'eha-hil[monitor]' 
 def add_subparser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("monitor", help="live view of a running gateway, from the bus",
                        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--config", type=existing_file, metavar="FILE.toml", help="bus settings as for 'eha-hil run'")
+    p.add_argument("--config", type=existing_file, metavar="FILE.toml",
+                   help="bus settings as for 'eha-hil run'")
     add_bus_options(p)
     p.add_argument("--axis", type=axis_number, default=None)
-    p.add_argument("--dbc", type=existing_file, metavar="FILE", help="the schema (default: the installed eha.dbc)")
-    p.add_argument("--plain", action="store_true", help="one status line per second and on each state change, no TUI")
+    p.add_argument("--dbc", type=existing_file, metavar="FILE",
+                   help="the schema (default: the installed eha.dbc)")
+    p.add_argument("--plain", action="store_true",
+                   help="one status line per second and on each state change, no TUI")
     p.add_argument("--interval", type=positive_float, default=1.0, metavar="S",
                    help="--plain: seconds between lines (default 1)")
     p.add_argument("--duration", type=positive_float, default=None, metavar="S",

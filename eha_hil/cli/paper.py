@@ -156,7 +156,8 @@ def markdown(table: dict, rate: float) -> str:
     for name, row in table.items():
         if "steps" not in row:
             continue
-        lines += ["", f"{name}:", "", "| step at | rise | overshoot | settling | steady-state error |",
+        lines += ["", f"{name}:", "",
+                  "| step at | rise | overshoot | settling | steady-state error |",
                   "|---|---|---|---|---|"]
         for st in row["steps"]:
             rise = "n/a" if st["rise_time_s"] is None else f"{st['rise_time_s']:.3f} s"

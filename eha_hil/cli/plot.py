@@ -40,7 +40,8 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("file", nargs="?", help="record or frame log")
     p.add_argument("--controller-compare", nargs=2, metavar=("A", "B"),
                    help="overlay two runs (records or logs) instead of FILE")
-    p.add_argument("--dbc", type=existing_file, metavar="FILE", help="schema for frame logs (default: installed)")
+    p.add_argument("--dbc", type=existing_file, metavar="FILE",
+                   help="schema for frame logs (default: installed)")
     p.add_argument("--axis", type=axis_number, default=0)
     p.add_argument("--from", dest="t_from", type=finite_float, default=None, metavar="S",
                    help="from S seconds after the first row")

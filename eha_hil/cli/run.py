@@ -3,9 +3,9 @@
 Real time, at absolute deadlines, until ``duration_s`` passes or SIGTERM/SIGINT: then the
 disabled zero-speed commands go out, the log is flushed and closed, and the exit status is 0.
 This is what the systemd unit runs (``tools/systemd/eha-hil.service``): under systemd it
-reports readiness, feeds the watchdog from the loop and keeps a status line (eha_hil.service.systemd);
-events (state changes, faults, resets, missed deadlines, the real-time grant) are logged as
-they happen, at ``--log-level``.
+reports readiness, feeds the watchdog from the loop and keeps a status line
+(eha_hil.service.systemd); events (state changes, faults, resets, missed deadlines, the
+real-time grant) are logged as they happen, at ``--log-level``.
 """
 
 from __future__ import annotations

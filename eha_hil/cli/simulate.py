@@ -124,7 +124,8 @@ def print_human(s: dict) -> None:
               f"{s['spectral_radius']:.6f}\n")
     if s["diverged"]:
         out.write(f"  DIVERGED at t = {s['diverged_at_s']:.4f} s\n")
-    out.write(f"  rms error {format_um(s['rms_error_m'])}, max error {format_um(s['max_error_m'])}, "
+    out.write(f"  rms error {format_um(s['rms_error_m'])}, "
+              f"max error {format_um(s['max_error_m'])}, "
               f"max |command| {s['max_abs_command_rad_s']:.1f} rad/s\n")
     if s["command_hf_rms_rad_s"] is not None:
         out.write(f"  command above 20 Hz: {s['command_hf_rms_rad_s']:.3f} rad/s RMS\n")

@@ -1,10 +1,10 @@
 """``eha-hil step-test``: position steps on a rig, the plant-spec metrics of each, controllers
 side by side.
 
-The steps (``--steps "T:TARGET_MM,..."``: from T seconds on, the reference is TARGET_MM) run
-from rest at the start level; ``--controller eso,pid`` runs the controllers one after the other
-on the same rig, each from rest, and overlays them in one figure (reference, position, error,
-command). The metrics are those of ``simulate`` (one code path: eha_hil.records.metrics.step_metrics),
+The steps (``--steps "T:TARGET_MM,..."``: from T seconds on, the reference is TARGET_MM) run from
+rest at the start level; ``--controller eso,pid`` runs the controllers one after the other on the
+same rig, each from rest, and overlays them in one figure (reference, position, error, command).
+The metrics are those of ``simulate`` (one code path: eha_hil.records.metrics.step_metrics),
 taken on the encoder samples at the instants they were taken.
 """
 

@@ -1,7 +1,8 @@
 """Step-test analysis: the plant-spec step metrics of each step, from the encoder samples.
 
-One code path with ``simulate``: :func:`eha_hil.records.metrics.step_metrics` on the samples (taken at
-``t_scn - age``, the instant each was taken) and the step segments of the reference followed.
+One code path with ``simulate``: :func:`eha_hil.records.metrics.step_metrics` on the samples
+(taken at ``t_scn - age``, the instant each was taken) and the step segments of the reference
+followed.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ MIN_STEP_S = 0.25
 def analyse_steps(t: np.ndarray, y: np.ndarray, t_cmd: np.ndarray, command: np.ndarray,
                   segments: list[StepSegment]) -> list[dict]:
     """Metrics per step: ``t_start``, ``target_m``, rise, overshoot, settling, steady-state
-    error (:class:`eha_hil.records.metrics.StepMetrics`) and ``peak_command_rad_s`` over the segment.
+    error (:class:`eha_hil.records.metrics.StepMetrics`) and ``peak_command_rad_s`` over the
+    segment.
 
     ``t``/``y``: the samples (excitation time, position); ``t_cmd``/``command``: the commands
     sent at each deadline (excitation time). Steps without ``MIN_STEP_S`` of samples are left

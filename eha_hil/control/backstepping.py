@@ -1,13 +1,17 @@
 """Robust nonlinear backstepping position control with ESO (paper eqs. 9-11 and 28).
 
+One module over 500 lines because about a fifth is this docstring, which gives each option's
+reason beside the law that applies it; the code is one controller and the gain records that
+configure it, each option read by the law, the observer's set-up and the check's points alike.
+
 With the estimates in place of the states and ``r = x1d``:
 
     e1 = x1 - r,        x2d = -k1 e1 + r',       e2 = x2 - x2d
     x3d = -k2 e2 + d(x2d)/dt,                    e3 = x3 - x3d
     w = ( -k3 e3 + d(x3d)/dt - d - kd(e1, d) e3 ) / g0
 
-The derivatives of the virtual controls are analytic (docs/model.md section 4), with the estimate
-``x_{i+1}`` standing for the derivative of ``x_i``:
+The derivatives of the virtual controls are analytic (docs/control-design.md section 6.2), with
+the estimate ``x_{i+1}`` standing for the derivative of ``x_i``:
 
     d(x2d)/dt  = -k1 (x2 - r') + r''
     d2(x2d)/dt2 = -k1 (x3 - r'') + r'''
@@ -16,14 +20,14 @@ The derivatives of the virtual controls are analytic (docs/model.md section 4), 
 With kd frozen and perfect estimates the tracking errors obey a triangular system with poles
 -k1, -k2 and -(k3 + kd). The nonlinear damping gain (Remark 3) has three readings:
 
-``sqrt`` (docs/model.md reading, default)    kd1*sqrt(e1^2 + nu1) + kd2*sqrt(d^2 + nu2)
+``sqrt`` (docs/control-design.md reading, default)    kd1*sqrt(e1^2 + nu1) + kd2*sqrt(d^2 + nu2)
 ``quadratic`` (the plain-product reading)    kd1*(e1^2 + nu1) + kd2*(d^2 + nu2)
 ``none``                                     0 (the comparison of "kd = 0")
 
 and is capped at ``kd_max``: a sampled loop tolerates ``(k3 + kd)*Ts`` only up to a bound (the
 preset design rule in :mod:`eha_hil.control.gains` says which).
 
-Flow feedforward (option ``flow_feedforward``, in the ``-plus`` presets)
+Flow feedforward (option ``flow_feedforward``; in ``1khz``, ``2khz`` and the ``-plus`` presets)
     The pump flow that moves the piston at the reference's speed, ``flow_feedforward*dx1d``
     (rad/s; the value is the loaded chamber's area over the pump displacement, ``SA/Dp``, when
     chamber B is held by the charge circuit), added to the command and kept out of the
@@ -31,12 +35,12 @@ Flow feedforward (option ``flow_feedforward``, in the ``-plus`` presets)
     Why: without it the ESO carries the whole flow as its disturbance, ``-g0*SA/Dp*x2``
     (about 550 m/s^3 at the sine's peak speed), and a constant-d model lags that ramp: most of
     the sine error of the 4-state design. The ratio SA/Dp is geometry, not the bulk modulus,
-    so it does not change with beta as ``g0`` does. Measured (docs/control-quality.md): on the
-    4-state ``1khz`` it halves the sine error (11.4 -> 4.9 um RMS) but takes the realistic
+    so it does not change with beta as ``g0`` does. Measured (docs/control-design.md): on the
+    4-state ``1khz`` gains it halves the sine error (11.4 -> 4.9 um RMS) but takes the realistic
     plant without load from 35 to 41 um (the piston stick-slips after each reversal there,
-    both chambers at the charge pressure): above the 40 um of the robustness bound. Since the
-    fourth round it is in the default with the moving gains below. A feedforward along the
-    reference: the linearised loop does not change.
+    both chambers at the charge pressure): above the 40 um of the robustness bound, so the
+    default has it only beside the moving gains below. A feedforward along the reference: the
+    linearised loop does not change.
 
 Moving gains (option ``k_moving``, with ``kd2_moving``; on in ``1khz``, ``2khz``)
     k1 = k2 = k3 while the reference moves; at rest the preset's own. Why: the stick-slip of the
@@ -51,9 +55,10 @@ Soft deadband while moving (option ``deadband_slope_moving``; on in ``1khz``, ``
     hard. Why: the hard band makes the estimate a relay between the edges of the count, whose
     jumps the damping gain at its cap passes to the command; alone it takes the sine HF 1.41
     -> 1.24 rad/s at 1 kHz, 1.03 -> 0.87 at 2 kHz, tracking unchanged. At rest the share is
-    ``deadband_slope_rest`` (0.03 since the sixth round, a hard band before): after the
+    ``deadband_slope_rest`` (0.03 in the rate presets, rather than a hard band): after the
     realistic plant's start the piston then stays where the window's loop brought it back
-    instead of swinging through the target again (hold 2.19 -> 0.33 um at 1 kHz; see
+    instead of swinging through the target again (hold 0.33 um at 1 kHz, 2.19 with a hard
+    band; see
     :mod:`eha_hil.control.gains`). The check takes the band open (gain 1), and a slope within
     [0, 1] keeps the update between "no correction" and that.
 
@@ -71,18 +76,18 @@ on in ``1khz``, ``2khz``)
     than the loop's modes: a slow change between stable loops keeps the loop stable, a fast
     one need not), back to the full gain at once, and the observer takes the full gain for a
     sample ``innovation_full`` (2 um) or more off its prediction (a frozen reading on the move,
-    a blocked piston: with the slow way back only, the fault matrix detected 1-5 ms later).
+    a blocked piston: with the slow way back only, the fault matrix detects 1-5 ms later).
     Only the gain changes; the estimate carries on (no bump). Without the error part "load
-    0 N" of tools/robustness.py went 30 -> 52 um. The check probes the moving mode at the
+    0 N" of tools/dev/robustness.py goes from 30 to 52 um. The check probes the moving mode at the
     shares 0, 1/2 and 1 (the gain is affine in the share, so the error dynamics' polynomial
     is too).
 
 Damping while limited (option ``limited_damping_rest``, on in the rate presets)
     While the last command was cut by the limits (speed or slew rate), the damping gain is
     taken with the disturbance part at rest (``d = 0``). Why: the disturbance estimate of a
-    saturated loop is large (the command the loop wanted is not what moves the piston), so
-    ``kd2*|d|`` drove kd to its cap exactly when the command could not follow it. With a real
-    input gain above ``g0`` (bulk modulus x1.5) the loop then locked into a limit cycle between
+    saturated loop is large (the command the loop wants is not what moves the piston), so
+    ``kd2*|d|`` drives kd to its cap exactly when the command cannot follow it. With a real
+    input gain above ``g0`` (bulk modulus x1.5) the loop then locks into a limit cycle between
     the limits (+-300 rad/s, 62 Hz, 730 um peak to peak after a 10 mm step) that no frozen-gain
     linearisation shows: the limits are open there. The same anti-windup reasoning as for the
     observer (it sees the limited command): a gain acting on a command that is not sent only
@@ -99,15 +104,15 @@ In-position window (option ``in_position``, :class:`InPositionGains`, on in the 
     (a decay rate of 0.45/s): the hunting of the hold scenario, decaying over seconds from
     every start or step, kept alive by the encoder quantum. The window's gains (a slow
     position loop, k1 = 5/s, behind fast velocity and acceleration loops) are chosen by
-    ``tools/in_position_design.py`` on that linearisation: fastest slowest mode, stable over
+    ``tools/dev/in_position_design.py`` on that linearisation: fastest slowest mode, stable over
     the input-gain range x0.5..x1.5 and with up to one period of delay (1.9/s at 1 kHz, 7.5/s
     at 2 kHz). Entering also needs the estimated speed within ``speed_window`` (a pass
     through the target is not being in position); leaving needs twice the window
     (hysteresis: no switching on the quantum), and any reference motion leaves at once. The
     stability check probes the window's gains as a mode of their own.
-    Within the window the damping gain has its own cap (``kd_max``, 20/s in the rate presets
-    since the seventh round): at rest the estimate d is mostly encoder noise through the
-    observer, and the d part of kd made a gain of it (hold with 2 um of noise 41 -> 2.1 um).
+    Within the window the damping gain has its own cap (``kd_max``, 20/s in the rate
+    presets): at rest the estimate d is mostly encoder noise through the observer, and the d
+    part of kd makes a gain of it (hold with 2 um of noise: 2.1 um with the cap, 41 without).
 """
 
 from __future__ import annotations
@@ -204,7 +209,8 @@ def _smoothstep(s: float) -> float:
 
 @dataclass(frozen=True)
 class ESOGains:
-    """Observer bandwidth and backstepping gains; Table 1 are the defaults of the ``paper`` preset."""
+    """Observer bandwidth and backstepping gains; Table 1 are the defaults of the ``paper``
+    preset."""
 
     observer: str = "discrete"   # "discrete" (current observer) or "continuous" (paper eq. 21)
     wo: float = 400.0 * math.pi  # observer bandwidth [rad/s]: all poles at -wo (z = e^{-wo Ts})

@@ -2,9 +2,9 @@
 plus the transport delay) until the next one does.
 
 The gateway's ESO (:mod:`eha_hil.control.eso`) and the supervisor's plant model
-(:mod:`eha_hil.safety.feedback_model`) both predict along the commands actually sent, between instants
-that fall anywhere within a period (sample ages, delays): the same piecewise-constant input,
-kept here once.
+(:mod:`eha_hil.safety.feedback_model`) both predict along the commands actually sent, between
+instants that fall anywhere within a period (sample ages, delays): the same piecewise-constant
+input, kept here once.
 """
 
 from __future__ import annotations

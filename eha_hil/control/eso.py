@@ -1,9 +1,10 @@
 """Extended state observer of paper eqs. 18-24, in a form for a sampled loop.
 
-The observed model is the control-oriented one of docs/model.md section 2 extended by the lumped
-disturbance: ``x = [x1, x2, x3, d]``, ``dx1 = x2, dx2 = x3, dx3 = g0*u + d, dd = 0``; only ``x1`` is
-measured. Both realisations are clocked by the loop (one ``update`` per period ``Ts``) and know
-the loop's transport delay: a command committed at step k acts from ``k*Ts + delay`` on.
+The observed model is the control-oriented one of docs/control-design.md section 3 extended by
+the lumped disturbance: ``x = [x1, x2, x3, d]``, ``dx1 = x2, dx2 = x3, dx3 = g0*u + d, dd = 0``;
+only ``x1`` is measured. Both realisations are clocked by the loop (one ``update`` per period
+``Ts``) and know the loop's transport delay: a command committed at step k acts from
+``k*Ts + delay`` on.
 
 ``discrete`` (:class:`DiscreteESO`)
     The "current observer" ESO of Miklosovic, Radke & Gao, "Discrete implementation and
@@ -38,9 +39,9 @@ Innovation deadband (option of the discrete form, ``deadband``)
     the band), a continuous piecewise-linear update with a slope in [0, 1] inside the band.
     Why: with a hard band the estimate drifts unseen until it leaves the interval, and then
     jumps back by the excess: a relay, which itself put command content at 20-200 Hz (with an
-    ideal encoder the hard band alone made 0.8 of the 1.05 rad/s above 20 Hz away from the
+    ideal encoder the hard band alone makes 0.8 of the 1.05 rad/s above 20 Hz away from the
     reversals). A small share of the innovation inside the band pulls the estimate to the
-    sample's middle slowly instead (docs/control-quality.md, fifth round).
+    sample's middle slowly instead (docs/control-design.md).
 
 Two bandwidths (option of the four-state discrete form, :meth:`DiscreteESO.set_cruise_bandwidth`)
     A second gain, every pole at ``exp(-wo_cruise*Ts)``, and :meth:`DiscreteESO.use_blend` to
@@ -49,7 +50,7 @@ Two bandwidths (option of the four-state discrete form, :meth:`DiscreteESO.set_c
     The characteristic polynomial of the error dynamics is affine in the gain, so a blend's is
     the same blend of the two polynomials (not in general with every root where either has
     its: the check probes the half-way share besides both ends). The controller sets the share
-    from the reference (docs/control-quality.md, sixth round).
+    from the reference (docs/control-design.md).
 
 Disturbance rate (option of the discrete form, ``disturbance_rate=True``)
     One state more, ``x = [x1, x2, x3, d, r]`` with ``dd = r, dr = 0``: the "generalized ESO" of
@@ -253,7 +254,7 @@ class DiscreteESO:
         held command is not what the chain predicts (the plant's hydraulic stiffness turns it
         into a speed, not a jerk), and the one-period gain read the whole mismatch as if it had
         built up within one period: after 21 ms the disturbance estimate jumped by 700 m/s^3
-        and the command chattered by +-100 rad/s (docs/host-stall.md)."""
+        and the command chattered by +-100 rad/s (docs/performance.md)."""
         key = (periods, self.rate_active)
         gain = self._gap_gains.get(key)
         if gain is None:
@@ -395,7 +396,7 @@ class ContinuousESO:
         self.h0, self.h1 = first_order_hold(a_cl, self.gain, ts)
         # The same matrices written out as plain-float products: at the paper's 100 kHz this
         # update runs a million times a simulated second, and numpy's per-call cost on 4x4
-        # products was most of it. The numpy matrices stay the definition (update_reference).
+        # products is most of it. The numpy matrices stay the definition (update_reference).
         self._open = _products(np.hstack([self.phi, self.gamma]), "open loop")
         self._closed = _products(np.hstack([self.f, self.g, self.h0[:, None], self.h1[:, None]]),
                                  "corrected")

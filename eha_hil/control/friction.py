@@ -22,15 +22,14 @@ is a known part of ``d``: the law removes it and the observer predicts with it, 
 has to estimate what the model misses. At rest (zero reference velocity and acceleration) it is
 zero: it does nothing for holding still.
 
-Measured (docs/control-quality.md): alone it takes the sine max error from 61.7 to 58 um only.
+Measured (docs/control-design.md): alone it takes the sine max error from 61.7 to 58 um only.
 The piston still sticks for 30-40 ms at each reversal: with chamber B held by the charge
 circuit the real input gain is about half of g0, so the flow planned with g0 moves half the
 force, and the release of the stick band is slower than the reference crosses it. Scaled or
 widened models did no better. Beside the disturbance-rate state it is worth 20 % in RMS.
-Since the fourth round it is in the default beside the flow feedforward (x2 force); since the
-fifth with a sign band ``v_sign`` three times plant-spec's at 2.5x force: the jerk is a pulse as
-long as the reference takes to cross the band, and at 0.1 mm/s (2.7 ms) most of its command
-content was above 20 Hz.
+The default rate presets use it beside the flow feedforward, with a sign band ``v_sign`` three
+times plant-spec's at 2.5x force: the jerk is a pulse as long as the reference takes to cross
+the band, and at plant-spec's 0.1 mm/s (2.7 ms) most of its command content is above 20 Hz.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from eha_hil.config import ConfigError, require_non_negative
+from eha_hil.config import ConfigError, above, at_least, require_non_negative, setting
 
 
 @dataclass(frozen=True)
@@ -21,13 +21,23 @@ class CommandLimits:
     away from a limit is never restricted, so the actuator can always be brought back.
     """
 
-    w_max: float = 300.0          # |command| bound [rad/s]: the drive's speed limit
-    # |d command/dt| bound [rad/s^2]: standstill to full speed in 3 ms, the drive's own speed
-    # loop (1 ms) being the faster; it costs the step scenario under 2 % in RMS error.
-    slew_max: float = 1e5
-    soft_min: float = -math.inf   # soft position limits [m]
-    soft_max: float = math.inf
-    brake_zone: float = 0.0       # [m]
+    w_max: float = setting(
+        300.0, help="|command| bound [rad/s]: the drive's speed limit.",
+        range=above(0, inf=True), note="within the DBC's MotorSpeedCmd range (+-500 rad/s in "
+                                       "dbc/eha.dbc), checked by run and check-config")
+    slew_max: float = setting(
+        1e5, help="|d command/dt| bound [rad/s^2]: standstill to full speed in 3 ms, the drive's "
+                  "own speed loop (1 ms) being the faster; it costs the step scenario under 2 % "
+                  "in RMS error (inf: no limit).", range=above(0, inf=True))
+    soft_min: float = setting(
+        -math.inf, help="Lower soft position limit [m]. The gateway overrides it with [safety] "
+                        "soft_limits_m.", note="< soft_max")
+    soft_max: float = setting(
+        math.inf, help="Upper soft position limit [m]. The gateway overrides it with [safety] "
+                       "soft_limits_m.")
+    brake_zone: float = setting(
+        0.0, help="Speed towards a soft limit tapers to 0 over this distance [m]. The gateway "
+                  "overrides it with [safety] brake_zone_m.", range=at_least(0))
 
     def __post_init__(self) -> None:
         if not self.w_max > 0:

@@ -65,7 +65,8 @@ class PIDController(PositionController):
         if y is None:
             y = self.y_prev  # no new sample: hold the last one (zero velocity increment)
         e = ref.x - y
-        self.velocity = self.alpha * self.velocity + (1.0 - self.alpha) * (y - self.y_prev) / self.ts
+        self.velocity = (self.alpha * self.velocity
+                         + (1.0 - self.alpha) * (y - self.y_prev) / self.ts)
         self.y_prev = y
         integral = self.integral + self.ts * e
         w = g.kP * e + g.kI * integral + g.kD * (ref.dx - self.velocity) + g.kff * ref.dx

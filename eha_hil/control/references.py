@@ -260,7 +260,7 @@ STEP_LEVELS = ((0.0, 0.0), (1.0, 0.010), (4.0, -0.010), (7.0, 0.0))
 def scenario_reference(name: str, *, jerk_limited: bool = False,
                        jerk_limits: JerkLimits | None = None, duration: float = 10.0
                        ) -> Reference:
-    """The scenarios of docs/model.md section 7, ``sine`` (paper Fig. 3) and the ``step``
+    """The scenarios of docs/control-design.md section 4, ``sine`` (paper Fig. 3) and the ``step``
     sequence, and ``hold``: rest at the start position (what shows hunting at standstill)."""
     if name == "sine":
         return Sine(duration=duration)

@@ -10,8 +10,9 @@ Plant models:
 
 ``chain``
     The design model of the ESO controller: three integrators with the nominal gain ``g0``
-    (docs/model.md section 2, disturbance zero). PID on this model is structurally unstable (its
-    characteristic polynomial misses the s^3 term), so it is checked for the ESO controller only.
+    (docs/control-design.md section 3, disturbance zero). PID on this model is structurally
+    unstable (its characteristic polynomial misses the s^3 term), so it is checked for the ESO
+    controller only.
 ``hydraulic``
     Paper eq. 1 linearised at mid-stroke with the nominal parameters
     (:meth:`sim_target.plant.EHAPlant.linearise`). The ESO treats the oil stiffness as part of
@@ -29,13 +30,13 @@ disturbance estimate, which is large while the command is cut, and a real input 
 rad/s, 730 um peak to peak after a 10 mm step; the frozen-gain radius stayed 0.99). The probe
 runs the controller itself, limits on, against the sampled plant model, steps it by
 ``PROBE_STEP`` and requires the second half of ``PROBE_DURATION`` to be at rest: no command at
-a limit and the position within ``PROBE_RESIDUAL`` of the step. Like tools/robustness.py it
+a limit and the position within ``PROBE_RESIDUAL`` of the step. Like tools/dev/robustness.py it
 varies one thing at a time: the input gain over ``INPUT_GAIN_RANGE`` (what the bulk modulus, a
 held chamber or a drive's gain changes) without delay, and the loop's own delay and sample age
 at the nominal gain, and the input-gain range at the loop's delay up to half a period
-(``COMBINED_DELAY_MAX_TS``; gain and delay together: the first-round 1 kHz presets
-limit-cycled with the input gain x1.5 at half a period of delay, which a probe varying one
-thing at a time passed; docs/control-quality.md).
+(``COMBINED_DELAY_MAX_TS``; gain and delay together: a 1 kHz design with the damping's e1
+part limit-cycles with the input gain x1.5 at half a period of delay, which a probe varying
+one thing at a time passes; docs/control-design.md).
 It is a test at points, not a proof; a loop it passes may still limit-cycle elsewhere.
 """
 
@@ -86,7 +87,7 @@ def held_chamber_plant(c, beta_scale: float = 1.0) -> LinearPlant:
     Why: with chamber B held only chamber A is a spring, so the real input gain is about half
     of g0, a quarter at beta x0.5 (the hydraulic mode at 12 Hz): the plant the ``-plus``
     presets' disturbance-rate state oscillates on (spectral radius 1.01 at beta x0.5, 0.996
-    for ``1khz``; docs/control-quality.md). The paper's eq. 1, which the run's check uses,
+    for ``1khz``; docs/control-design.md). The paper's eq. 1, which the run's check uses,
     has neither the held chamber nor the lag."""
     beta = c.beta * beta_scale
     va, vb = c.VA0, c.VB0
@@ -265,9 +266,9 @@ def large_signal_probe(controller: PositionController, plant: LinearPlant, delay
 
 
 # Gain and delay together: the input-gain range is probed at the loop's delay up to this share
-# of a period (tools/robustness.py's delay of 0.5 Ts beside its bulk modulus x1.5: the 1 kHz
-# limit cycle of the first rounds sat there), beyond it at the nominal gain. With a whole
-# period of delay the 1 kHz design still limit-cycles at x1.5 (docs/control-quality.md).
+# of a period (tools/dev/robustness.py's delay of 0.5 Ts beside its bulk modulus x1.5: where a
+# 1 kHz design with the damping's e1 part limit-cycles), beyond it at the nominal gain. With a
+# whole period of delay the 1 kHz design still limit-cycles at x1.5 (docs/control-design.md).
 COMBINED_DELAY_MAX_TS = 0.5
 
 

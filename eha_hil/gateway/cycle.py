@@ -18,9 +18,10 @@ States (``EHA_GW_STATUS.GwState``)::
 - STOPPED: shutdown; disabled zero-speed commands.
 
 Each cycle: receive (drain the queue, every frame accepted or counted; the newest valid encoder
-sample and its real age), supervise (:class:`~eha_hil.safety.supervisor.Supervisor`: every detection,
-the model check included; the state machine), control (arming and running only), send, record. Time comes in as an argument: the gateway reads no clock but a
-performance counter for its own compute time.
+sample and its real age), supervise (:class:`~eha_hil.safety.supervisor.Supervisor`: every
+detection, the model check included; the state machine), control (arming and running only),
+send, record. Time comes in as an argument: the gateway reads no clock but a performance counter
+for its own compute time.
 """
 from __future__ import annotations
 
@@ -345,8 +346,8 @@ class Gateway:
             # The stamp gives the age modulo its wrap; the frame's receive time bounds it from
             # below (taken before received). A frame that waited in a queue or a transport for
             # more than half a wrap is older than its stamp says by whole wraps: stale, not
-            # fresh (before, one that had waited 66 ms passed as 0.5 ms old and put the sample
-            # sequence 65.5 ms ahead: the genuine samples after it failed as replays). Receive
+            # fresh (taken as fresh, one that waited 66 ms reads 0.5 ms old and puts the sample
+            # sequence 65.5 ms ahead: the genuine samples after it fail as replays). Receive
             # times not on the bus clock (an age from them beyond a second) are not used.
             received_age = bus_now - got.timestamp
             if age < received_age - 0.5 * STAMP_WRAP_S and received_age < 1.0:

@@ -1,4 +1,5 @@
-"""Random and mutated frames for fuzzing a node's receive path (tests and tools/fuzz_receive.py).
+"""Random and mutated frames for fuzzing a node's receive path (tests and
+tools/dev/fuzz_receive.py).
 
 Five kinds, mixed: random frames (identifier from the schema or anywhere in 11 bits, any length,
 random bytes), bit flips of genuine frames (1 to 8 bits), replays of genuine frames seen

@@ -1,4 +1,4 @@
-"""Tracking metrics of docs/model.md section 8, computed from sampled records.
+"""Tracking metrics of docs/control-design.md section 4, computed from sampled records.
 
 Undefined metrics (a step that never settles) are ``None``, never an exception.
 """
@@ -71,7 +71,8 @@ def step_metrics(t: np.ndarray, x: np.ndarray, seg: StepSegment) -> StepMetrics:
 
 
 def tracking_window(t: np.ndarray, scenario: str) -> np.ndarray:
-    """Samples that count for RMS/max error: after 1 s for sine and hold, the whole run otherwise."""
+    """Samples that count for RMS/max error: after 1 s for sine and hold, the whole run
+    otherwise."""
     return t >= SINE_SKIP_S if scenario in SKIPPED_SCENARIOS else np.ones_like(t, dtype=bool)
 
 

@@ -8,8 +8,12 @@ so fields added there flow through; ``state`` and ``fault`` are written by name.
 
 The suffix picks the format:
 
-- ``.csv``: a ``#`` comment line with the units, the header, one line per cycle. A batch is
-  written and flushed as a whole: a killed process loses at most the batch being written.
+- ``.csv``: the header (the field names of ``CYCLE_FIELDS``) as its first line, then one
+  line per cycle, so that ``csv.DictReader``, pandas ``read_csv`` and a spreadsheet take the
+  names as the header; the units are in the sidecar (``units``). A batch is written and
+  flushed as a whole: a killed process loses at most the batch being written. Records written
+  before the header came first start with a ``# ... units: ...`` line, which
+  :func:`load_record` skips.
 - ``.parquet`` (pyarrow, ``pip install 'eha-hil[record]'``): units as field metadata, the run's
   configuration in the file metadata. A Parquet file is readable only once its footer is
   written, so while it is being recorded the rows go to an Arrow IPC stream beside it,
@@ -28,6 +32,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import itertools
 import json
 import math
 import os
@@ -110,8 +115,7 @@ class _CsvSegment:
         self.path = path
         self._file = open(path, "w", newline="", encoding="utf-8")
         self._csv = csv.writer(self._file)
-        units = " ".join(f"{f}={UNITS[f]}" for f in fields if UNITS.get(f))
-        self._file.write(f"# eha-hil cycle record; units: {units}\n")
+        # the header first, nothing before it: readers take the first line as the names
         self._csv.writerow(fields)
         self._file.flush()
 
@@ -356,14 +360,18 @@ def _load_csv(path: Path) -> tuple[dict[str, np.ndarray], dict]:
     from array import array
 
     with open(path, newline="", encoding="utf-8") as f:
-        reader = csv.reader(line for line in f if not line.startswith("#"))
+        first = f.readline()
+        # a record of an older version: its units on a comment line before the header
+        skipped = 1 if first.startswith("#") else 0
+        lines = itertools.chain([] if skipped else [first], f)
+        reader = csv.reader(lines)
         header = next(reader, None)
         if not header or "t" not in header:
             raise ValueError("no header with a 't' column")
         lookups = {i: {m.name: int(m) for m in ENUM_FIELDS[h]}
                    for i, h in enumerate(header) if h in ENUM_FIELDS}
         cols = [array("b") if i in lookups else array("d") for i in range(len(header))]
-        for line_no, row in enumerate(reader, start=2):
+        for line_no, row in enumerate(reader, start=2 + skipped):
             if len(row) != len(header):
                 raise ValueError(f"row {line_no} has {len(row)} fields, the header {len(header)}")
             for i, value in enumerate(row):

@@ -36,7 +36,8 @@ DRIVE_RX = ("EHA_SPEED_CMD",)
 # -- frame log -------------------------------------------------------------------------------
 class FrameLog:
     """Raw frames of the bus to a file; the format follows the suffix as python-can's writers
-    do (``.log`` candump, ``.asc``, ``.blf``, ``.csv``, ``.trc``, ...). Closed on every exit path."""
+    do (``.log`` candump, ``.asc``, ``.blf``, ``.csv``, ``.trc``, ...). Closed on every exit
+    path."""
 
     def __init__(self, path: str | Path):
         self.path = Path(path)

@@ -65,7 +65,8 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
     ts = gw_cfg.timing.period
     delay = gw_cfg.timing.transport_delay_s if transport_delay is None else transport_delay
     if not 0 <= delay < ts:
-        raise ConfigError("transport_delay", f"lock-step needs 0 <= delay < one period, got {delay}")
+        raise ConfigError("transport_delay",
+                          f"lock-step needs 0 <= delay < one period, got {delay}")
     schema = load_schema(dbc)
     clock = SimClock()
     channel = virtual_channel()

@@ -9,7 +9,7 @@ while holding it stalled the drive too (measured: 18 ms stalls of a SCHED_FIFO d
 normal-priority gateway). python-can offers no loopback transport across processes with
 sub-millisecond latency here (python-can-remote: 0.5-5 ms at the p99; ``udp_multicast`` is
 ruled out by the project; socketcand and SocketCAN need AF_CAN, which this kernel lacks);
-``python tools/bench_remote.py`` measures the socket pair beside python-can-remote. On a
+``python tools/dev/bench_remote.py`` measures the socket pair beside python-can-remote. On a
 shared host the drive can still be kept from running for milliseconds; then the gateway
 rightly sees no feedback and stops the axis, and a newcomer reads "the product failed". So
 the demo
@@ -126,10 +126,11 @@ def samples_after_deadline(rows: dict[str, np.ndarray]) -> dict:
     deadline (age < 0), and the longest stretch of such cycles within 10 periods of each other.
 
     The gateway takes such a sample back to its deadline along the estimated velocity
-    (``Gateway._at_deadline``). Taken as if at the deadline, as it once was, the observer was
-    corrected with a position up to half a period newer than it assumed, and over a stretch of
-    late wake-ups the command chattered and the error grew past 0.1 mm without a fault
-    (lock-step with every fifth cycle 0.7 ms late: 48 um RMS against 15 um on time; now 14 um).
+    (``Gateway._at_deadline``). Taken as if at the deadline, the observer would be corrected
+    with a position up to half a period newer than it assumes, and over a stretch of late
+    wake-ups the command chatters and the error grows past 0.1 mm without a fault (lock-step
+    with every fifth cycle 0.7 ms late: 48 um RMS taken as at the deadline, 14 um taken back
+    along the velocity, 15 um with every cycle on time).
     The count stays: it is the host's doing (the gateway was not scheduled on time), the
     command of such a cycle leaves late, and on a drive PC of its own it does not happen.
     """

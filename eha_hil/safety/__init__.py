@@ -1,1 +1,2 @@
-"""What stops the motor: the supervisor, its model checks, the pressure witness, states and fault codes."""
+"""What stops the motor: the supervisor, its model checks, the pressure witness, states and
+fault codes."""

@@ -35,7 +35,8 @@ Two deterministic terms are added to ``k_sigma * s``:
   ``delay_uncertainty`` shifts a command change of at most ``slew_max*Ts`` by as much, a position
   error of at most ``(Dp/SA) * slew_max*Ts * delay_uncertainty`` over the period;
 - sample age: the instant a sample was taken is known to ``age_resolution`` (the 1 us stamp of
-  ``EHA_ENCODER``; with ``age_source = "receive"``, one frame's wire time): ``v_max*age_resolution``.
+  ``EHA_ENCODER``; with ``age_source = "receive"``, one frame's wire time):
+  ``v_max*age_resolution``.
 
 Decision
 --------
@@ -59,8 +60,8 @@ the reading moves the force is no test: in fast steps the valves and the cavitat
 linear model does not know put it past the chambers' whole range.)
 
 The force is read at two oil levels, the model's own and the charge level. Both chambers'
-pressures raised together by ``dp``, with ``F`` lowered by ``(SA - SB)*dp``, is a mode of the model at
-``z = 1`` that no position shows (the one the Riccati recursion above leaves alone): the model
+pressures raised together by ``dp``, with ``F`` lowered by ``(SA - SB)*dp``, is a mode of the model
+at ``z = 1`` that no position shows (the one the Riccati recursion above leaves alone): the model
 cannot know its level, and where the valves and the cavitation floor move the real oil (a fast
 step), its level drifts and ``F`` with it, 25 N per MPa. The real plant's lower chamber is
 joined to the charge accumulator and sits at ``Pc``; a plant without a charge circuit (the
@@ -110,7 +111,7 @@ flow, and names this one 8 ms after the freeze (0.5 mm of true travel to the mot
 The force test here stays as the model's own last word: on a piston that is really held (a
 jam) the supervisor names it ``OVERLOAD`` when the pressures show the piston held.
 
-Measured (``tests/test_safety.py``, ``tools/supervisor_margin.py``): a 2 mm or 0.3 mm jump is
+Measured (``tests/test_safety.py``, ``tools/dev/supervisor_margin.py``): a 2 mm or 0.3 mm jump is
 caught on its third sample (2 ms), a 5000 N load in 4 ms, a stuck reading during a step's
 motion in 2-3 ms; the model alone takes 19 ms on the sine at 4 s (the witness 8 ms).
 """

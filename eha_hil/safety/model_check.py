@@ -27,7 +27,8 @@ from eha_hil.safety.states import FaultCode
 
 
 class ModelCheck:
-    """The innovation test of :mod:`eha_hil.safety.feedback_model` and the classification of its trips."""
+    """The innovation test of :mod:`eha_hil.safety.feedback_model` and the classification of its
+    trips."""
 
     def __init__(self, safety: SafetyConfig, plant: PlantConfig, ts: float, delay: float,
                  slew_max: float, age_resolution: float):

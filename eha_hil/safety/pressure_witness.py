@@ -81,11 +81,11 @@ paper's plant has neither cavitation nor valves).
 Cost: one closed-form speed-loop step per command span between two status frames and a few
 dozen float operations, once per status frame, and only while the reading is frozen (a frame
 taken while it moves only marks its instant, :meth:`PressureWitness.moving`); the fit over the
-span's frames is two ends unless they show motion. What the status frame and the witness cost
-the cycle: ``python tools/status_cost.py``.
+span's frames is two ends unless they show motion: the status frame and the witness add
+3.5 us and 2.6 us to the cycle (docs/performance.md).
 
 Measured (1 ms status, realistic plant, ``tests/test_safety_witness.py``,
-``tools/supervisor_margin.py``): the stuck reading on the sine at 4 s is decided 3 ms after it
+``tools/dev/supervisor_margin.py``): the stuck reading on the sine at 4 s is decided 3 ms after it
 froze (0.21 mm of true travel to the motor's standstill; 8 ms and 0.49 mm over one period),
 during a step's motion in 1 ms.
 """

@@ -7,11 +7,11 @@ the safety settings (:class:`SafetyConfig`) and decides every fault the gateway 
   ``BAD_FRAME``, ``BUS_ERROR``), consecutive failed sends or receives (``BUS_ERROR``);
 - feedback lost: cycles without a valid sample (``ENCODER_TIMEOUT``, or the class of the frames
   that came and were rejected);
-- feedback lying, from its own model (:mod:`eha_hil.safety.feedback_model`), independent of the controller:
-  a reading within one count while the model moves (``ENCODER_STUCK``), readings or an offset
-  the plant cannot have produced (``ENCODER_IMPLAUSIBLE``, implausible samples included: a
-  rejected sample is evidence, not a gap), a piston moving against the command with a
-  growing innovation (``OVERLOAD``); after a gap (samples lost, a host stall) the bound widens
+- feedback lying, from its own model (:mod:`eha_hil.safety.feedback_model`), independent of the
+  controller: a reading within one count while the model moves (``ENCODER_STUCK``), readings or
+  an offset the plant cannot have produced (``ENCODER_IMPLAUSIBLE``, implausible samples
+  included: a rejected sample is evidence, not a gap), a piston moving against the command with
+  a growing innovation (``OVERLOAD``); after a gap (samples lost, a host stall) the bound widens
   with the prediction's age, and a sample the linear model could not carry through the gap
   re-synchronises it rather than counting as a lie;
 - a frozen reading against the drive's chamber pressures (:mod:`eha_hil.safety.pressure_witness`):

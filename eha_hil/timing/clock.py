@@ -24,7 +24,7 @@ from eha_hil.config import ConfigError
 
 AUTO = "auto"                 # [timing] spin_s: the lead learned by WakeLead
 # The lead's quantile of the recent oversleeps: the 1 % of wake-ups beyond it come late by the
-# excess, and every one below it costs the difference in spinning. tools/bench_wake_lead.py
+# excess, and every one below it costs the difference in spinning. tools/dev/bench_wake_lead.py
 # replays this host's recorded oversleeps through the choices: the p99 leaves a p99 lateness
 # of 1-13 us for 3-6 % of a core, the p95 22-33 us for 2 %, a fixed 100 us spin 9-10 %.
 LEAD_QUANTILE = 0.99

@@ -3,57 +3,86 @@ observer models, how a sample's age is measured, and what real time to ask for."
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from eha_hil.config import (
     ConfigError,
+    Range,
+    at_least,
     require_choice,
     require_non_negative,
     require_positive,
+    setting,
 )
 from eha_hil.timing.clock import AUTO, check_spin_s
-from eha_hil.timing.cpu_latency import check_cpu_latency_us
+from eha_hil.timing.cpu_latency import MAX_US, NO_REQUEST, check_cpu_latency_us
 from eha_hil.timing.realtime import REALTIME_MODES
 
 AGE_SOURCES = ("stamp", "receive")
+DRIVE_TIMINGS = ("free", "sync")
 
 
 @dataclass(frozen=True)
 class TimingConfig:
-    rate_hz: float = 1000.0
-    # The observer's model: a command computed at a deadline acts this much later (compute
-    # plus the command frame on the wire).
-    transport_delay_s: float = 0.0002
-    # How the age of an encoder sample is known: "stamp" = now minus the SampleTime the drive
-    # wrote (drive and gateway share a clock: same host, or lock-step); "receive" = since the
-    # frame's bus timestamp, plus its wire time and the drive's sampling latency.
-    age_source: str = "stamp"
-    drive_latency_s: float = 0.0
-    # When the drive samples (sim_target.node): "free" on its own clock, so a sample is 0 to one
-    # period old; "sync" when the command arrives, so it is one period less the delay old.
-    drive_timing: str = "free"
-    # Real time only: how long before each deadline the wait stops sleeping and polls the
-    # clock (eha_hil.timing.clock). "auto": learned from how late this host's sleeps end (their p99
-    # over the last second, at most 0.3 of a period), so that the loop wakes on time and spins
-    # only the rest; a number: that many seconds, fixed; 0: sleep only.
-    spin_s: float | str = AUTO
-    # Real time by request (eha_hil.timing.realtime): "off"; "auto" asks for SCHED_FIFO at
-    # ``priority``, the loop pinned to ``cpu`` (None: any) and, with ``lock_memory``, mlockall,
-    # and logs what it got; "required" refuses to start unless all of it is granted.
-    realtime: str = "off"
-    priority: int = 50
-    cpu: int | None = None
-    lock_memory: bool = True
-    # PM QoS CPU-latency request held while the loop runs (eha_hil.timing.cpu_latency): 0 keeps idle
-    # cores polling, so a sleeping loop wakes without an idle state's exit latency; the cost is
-    # every idle core busy (power, heat; host CPU on a VM). -1: no request.
-    cpu_latency_us: int = 0
+    rate_hz: float = setting(
+        1000.0, help="The loop rate [Hz]: one command and one encoder sample a period.",
+        range=Range(0, 10_000, lo_open=True),
+        note="above 10 kHz is more than a CAN loop carries (4 kHz at 100 % bus load); and "
+             "(safety.encoder_timeout_periods + 1) / rate_hz <= 30 ms, refused as that key")
+    transport_delay_s: float = setting(
+        0.0002, help="The observer's model: a command computed at a deadline acts this much "
+                     "later (compute plus the command frame on the wire) [s].",
+        range=at_least(0))
+    age_source: str = setting(
+        "stamp", help="How the age of an encoder sample is known: stamp = now minus the "
+                      "SampleTime the drive wrote (drive and gateway share a clock: same host, "
+                      "the simulated drive, or lock-step); receive = since the frame's bus "
+                      "timestamp, plus its wire time and drive_latency_s (a drive with its own "
+                      "clock).", choices=AGE_SOURCES)
+    drive_latency_s: float = setting(
+        0.0, help="With age_source = \"receive\": the drive's latency from sampling to "
+                  "transmitting [s].", range=at_least(0))
+    drive_timing: str = setting(
+        "free", help="When the drive samples (sim_target.node): free = on its own clock, so a "
+                     "sample is 0 to one period old; sync = when the command arrives (the "
+                     "command frame is its SYNC), so it is one period less the delay old.",
+        choices=DRIVE_TIMINGS)
+    spin_s: float | str = setting(
+        AUTO, help="Real time only: how long before each deadline the wait stops sleeping and "
+                   "polls the clock (eha_hil.timing.clock) [s]. \"auto\": learned from how late "
+                   "this host's sleeps end (their p99 over the last second, at most 0.3 of a "
+                   "period), so that the loop wakes on time and spins only the rest; a number: "
+                   "that many seconds, fixed; 0: sleep only.",
+        range=Range(0, math.inf, hi_open=True, also=(AUTO,)), note="< 1 / rate_hz")
+    realtime: str = setting(
+        "off", help="Real time by request (eha_hil.timing.realtime): off; auto asks for "
+                    "SCHED_FIFO at priority, the loop pinned to cpu and, with lock_memory, "
+                    "mlockall, and logs what it got; required refuses to start unless all of "
+                    "it is granted (what tools/install-service.sh sets).",
+        choices=REALTIME_MODES)
+    priority: int = setting(
+        50, help="SCHED_FIFO priority of the loop's thread (at most the unit's LimitRTPRIO).",
+        range=(1, 99))
+    cpu: int | None = setting(
+        None, help="Pin the loop's thread to this CPU.", range=(0, 1023),
+        default_doc="any CPU", example=1)
+    lock_memory: bool = setting(
+        True, help="mlockall while real time is asked for: no page fault in the loop (the unit's "
+                   "LimitMEMLOCK=infinity).")
+    cpu_latency_us: int = setting(
+        0, help="PM QoS CPU-latency request held while the loop runs "
+                "(eha_hil.timing.cpu_latency, /dev/cpu_dma_latency) [us]: 0 keeps idle cores "
+                "polling, so a sleeping loop wakes without an idle state's exit latency; the "
+                "cost is every idle core busy (power, heat; host CPU on a VM). -1: no request. "
+                "Part of realtime = \"required\" unless -1.",
+        range=Range(0, MAX_US, also=(NO_REQUEST,)))
 
     def __post_init__(self) -> None:
         require_positive("timing.rate_hz", self.rate_hz)
         check_cpu_latency_us("timing.cpu_latency_us", self.cpu_latency_us)
         check_spin_s("timing.spin_s", self.spin_s, self.period, "a whole period")
-        require_choice("timing.drive_timing", self.drive_timing, ("free", "sync"))
+        require_choice("timing.drive_timing", self.drive_timing, DRIVE_TIMINGS)
         if self.rate_hz > 10_000:
             raise ConfigError("timing.rate_hz", f"{self.rate_hz:g} Hz is beyond what a CAN loop "
                                                 f"carries (4 kHz at 100 % bus load)")

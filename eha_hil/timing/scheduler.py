@@ -1,7 +1,8 @@
 """The fixed-rate scheduler of every real-time loop: absolute deadlines, skips instead of bursts.
 
-``run_fixed_rate`` is what the gateway, the simulated drive and ``eha-hil bench`` run on.
-Before its first wait the loop's thread asks the kernel for two things, both unprivileged and per thread (elsewhere no-ops):
+``run_fixed_rate`` is what the gateway, the simulated drive and ``eha-hil bench`` run on. Before
+its first wait the loop's thread asks the kernel for two things, both unprivileged and per
+thread (elsewhere no-ops):
 
 - a timer slack of 1 ns (:func:`tight_timer_slack`): by default Linux may defer a sleeping
   thread's wake-up by up to 50 us to batch timers, which is, unasked, 5 % of a 1 kHz period of

@@ -2,7 +2,7 @@
 """No false alarm from the supervisor's model checks: the healthy sweep, and its margins.
 
 Lock-step runs of ``--duration`` seconds (60 by default) over both plant fidelities, sine and
-step, 1 kHz and 2 kHz, each under the variations of ``tools/robustness.py`` (bulk modulus
+step, 1 kHz and 2 kHz, each under the variations of ``tools/dev/robustness.py`` (bulk modulus
 x0.5..x1.5, load 0..1000 N, encoder noise, transport delay off the model), plus 1 % random
 encoder drops and the PID controller, and the corners where two of them combine (bulk modulus
 x0.5 and x1.5 with a load of -1000 N and +1000 N: the oil softest or stiffest under the largest
@@ -12,8 +12,8 @@ model's unknown force on a frozen reading, the pressure witness on a frozen read
 controller's disturbance estimate), and the plausibility reach's its reach over the largest
 step between two samples used. The table prints the smallest margin of each check per row.
 
-    python tools/supervisor_margin.py                    # the full sweep, 2 processes
-    python tools/supervisor_margin.py --duration 10 --json
+    python tools/dev/supervisor_margin.py                    # the full sweep, 2 processes
+    python tools/dev/supervisor_margin.py --duration 10 --json
 """
 
 from __future__ import annotations
@@ -66,8 +66,8 @@ def jobs(duration: float, fidelities=("paper", "realistic"), scenarios=("sine", 
 def run(job: tuple) -> dict:
     rate, fidelity, scenario, label, plant_kw, loop_kw, controller, faults, duration = job
     timing = TimingConfig(rate_hz=rate, transport_delay_s=loop_kw.get("model_delay", 0.0002))
-    # The PID over CAN leaves the 5 mm tracking band on these scenarios (TRACKING_ERROR, as
-    # before the model checks): widened here so that its runs last and the checks see them.
+    # The PID over CAN leaves the 5 mm tracking band on these scenarios (TRACKING_ERROR):
+    # widened here so that its runs last and the model checks see them.
     safety = SafetyConfig(tracking_error_m=0.05) if controller == "pid" else SafetyConfig()
     gw = GatewayConfig(controller=controller, scenario=scenario, timing=timing, safety=safety)
     r = run_lockstep(gw, PlantConfig.preset(fidelity, **plant_kw),

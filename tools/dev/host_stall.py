@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Stalls of the gateway's host in simulated time: the control loop after missed deadlines.
+"""Stalls of the gateway's host in simulated time: the control loop after missed deadlines,
+how long a stall it rides out and what the first cycles after it do to the command.
 
 Lock-step sine runs on the realistic plant (the drive sampling half a period after the
 gateway's deadlines, as in the real-time demo) in which the gateway is not scheduled for
@@ -9,7 +10,7 @@ on time or 0.58 ms late (its sample taken after the deadline). Each row: the lar
 error, the largest command and the largest command step, and the damping-gain flips between
 its bounds, over the 0.3 s from the stall's start; faults latched.
 
-    python tools/host_stall.py [--stalls 5 10 20 21] [--late 0 0.58] [--at 3.977]
+    python tools/dev/host_stall.py [--stalls 5 10 20 21] [--late 0 0.58] [--at 3.977]
         [--one-period-gain]
 """
 
@@ -29,7 +30,8 @@ STALL_AT_S = 3.882      # scenario time of the stall
 
 
 def _one_period_gain(k, gateway, drive) -> None:
-    """The observer's correction after a gap with the one-period gain (before gap_gain)."""
+    """The observer's correction after a gap with the one-period gain, instead of
+    ``DiscreteESO.gap_gain``'s (the comparison of docs/performance.md)."""
     if k == 0:
         gateway.controller.observer._gap_after = math.inf
 
@@ -69,8 +71,9 @@ def main() -> int:
                     help=f"scenario time of the stall's start (default {STALL_AT_S} s; "
                          "3.977 s: just before the sine's reversal at 4 s)")
     ap.add_argument("--one-period-gain", action="store_true",
-                    help="correct the first sample after a gap with the one-period gain, as "
-                         "before DiscreteESO.gap_gain (the comparison of docs/host-stall.md)")
+                    help="correct the first sample after a gap with the one-period gain "
+                         "instead of DiscreteESO.gap_gain's (the comparison of "
+                         "docs/performance.md)")
     args = ap.parse_args()
     print(f"{'stall':>5} {'late':>5} {'max |e| [um]':>12} {'|u| peak':>9} {'|du| max':>9} "
           f"{'kd flips':>8} {'|d| peak':>9}  faults")

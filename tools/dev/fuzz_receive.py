@@ -1,13 +1,14 @@
 #!/usr/bin/env python3
-"""Long fuzz run of the gateway's receive path (issue 4), beside the seeded test in tests/.
+"""Long fuzz run of the gateway's receive path, beside the seeded test in tests/: no garbage
+on the bus may raise, change a command or leave a frame uncounted.
 
-Runs the gateway in lock-step against the simulated drive and mixes FRAMES_PER_CYCLE random
+Runs the gateway in lock-step against the simulated drive and mixes PER_CYCLE (50) random
 and mutated frames into every cycle's receive queue (tests/test_fuzz.py does the same with
 100 000 frames). Reports per-kind and per-reason counts, frames per second, whether any
 exception escaped, whether the command differed from the clean run, and whether the counters
 add up.
 
-    python tools/fuzz_receive.py --frames 1000000 --seed 1
+    python tools/dev/fuzz_receive.py --frames 1000000 --seed 1
 """
 
 from __future__ import annotations

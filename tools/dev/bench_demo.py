@@ -1,9 +1,10 @@
 #!/usr/bin/env python3
 """N consecutive ``eha-hil demo`` runs with default settings, each in its own process as a user
 runs it: how many faulted, whether every fault carries its cause, and the RMS error of each run
-without fault against the lock-step run (the same scenario in simulated time).
+without fault against the lock-step run (the same scenario in simulated time). One demo proves
+little on a shared host: this tells whether the real-time demo holds up run after run here.
 
-    python tools/bench_demo.py [--runs 20] [--json] [--keep DIR] [--drive-in both]
+    python tools/dev/bench_demo.py [--runs 20] [--json] [--keep DIR] [--drive-in both]
                                [--config FILE]
 
 ``--keep DIR`` writes each run's whole ``demo --json`` summary there (``run-NN.json``), for a

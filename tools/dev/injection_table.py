@@ -2,9 +2,9 @@
 """The fault-injection table the notes and docs quote: ten lying-encoder and overload cases in
 lock-step, each with the fault it was named as, after how long, and how far the piston really
 travelled meanwhile. Deterministic: two trees compare line by line
-(``PYTHONPATH=<tree> python tools/injection_table.py``).
+(``PYTHONPATH=<tree> python tools/dev/injection_table.py``).
 
-    python tools/injection_table.py [--json]
+    python tools/dev/injection_table.py [--json]
 """
 
 from __future__ import annotations
@@ -33,10 +33,11 @@ def row(scenario: str, spec: str) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true", help="one JSON list on stdout")
+    args = ap.parse_args()
     rows = [row(*case) for case in CASES]
-    if ap.parse_args().json:
+    if args.json:
         print(json.dumps(rows, indent=1))
         return
     print(f"{'case':28s} {'named as':20s} {'after':>8s} {'true travel':>12s}")

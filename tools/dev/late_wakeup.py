@@ -7,7 +7,7 @@ deadline (``run_lockstep(late_wakeup=...)``; the drive runs on meanwhile, the co
 late). The gateway takes such a sample back to its deadline along the estimated velocity
 (``Gateway._at_deadline``); the table shows tracking against the on-time run.
 
-    python tools/late_wakeup.py [--duration 6]
+    python tools/dev/late_wakeup.py [--duration 6]
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import argparse
 import numpy as np
 
 from eha_hil.gateway.config import GatewayConfig
+from eha_hil.records.metrics import SINE_SKIP_S
 from eha_hil.runs.lockstep import run_lockstep
 from eha_hil.safety.states import GatewayState
 from sim_target.node import DriveConfig
@@ -35,6 +36,10 @@ def main() -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=6.0)
     args = ap.parse_args()
+    if args.duration <= SINE_SKIP_S + 0.5:
+        # the sine's tracking error counts only after its first SINE_SKIP_S
+        ap.error(f"--duration must exceed {SINE_SKIP_S + 0.5:g} s: the error counts from "
+                 f"{SINE_SKIP_S:g} s on")
     drive = DriveConfig(sample_phase_s=0.5e-3)
     print(f"{'wake-ups':30} {'rms [um]':>9} {'max [um]':>9} {'late samples':>13}  faults")
     for name, late in PATTERNS:

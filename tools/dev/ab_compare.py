@@ -12,12 +12,12 @@ imported). Make the base tree with ``git worktree add /tmp/base <rev>``.
 ``--python-a``/``--python-b`` run a command that starts with ``python`` under two interpreters
 (each with the project's dependencies installed); the two trees may then be the same one:
 
-    python tools/ab_compare.py . . --python-a .venv/bin/python --python-b /tmp/deb/bin/python \
+    python tools/dev/ab_compare.py . . --python-a .venv/bin/python --python-b /tmp/deb/bin/python \
         --key lockstep_x_realtime -- python -m eha_hil.cli bench --quick --json
 
-    python tools/ab_compare.py /tmp/base . --runs 4 --key lockstep_x_realtime -- \
+    python tools/dev/ab_compare.py /tmp/base . --runs 4 --key lockstep_x_realtime -- \
         eha-hil bench --quick --json
-    python tools/ab_compare.py /tmp/base . --runs 4 --wall -- eha-hil paper --out /tmp/p
+    python tools/dev/ab_compare.py /tmp/base . --runs 4 --wall -- eha-hil paper --out /tmp/p
 """
 
 from __future__ import annotations
@@ -96,6 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--python-b", metavar="PATH", help="the interpreter of B's runs")
     argv = sys.argv[1:] if argv is None else argv
     if "--" not in argv:
+        ap.parse_args(argv)             # --help, or what else is wrong with the arguments
         ap.error("give the command after --")
     cut = argv.index("--")
     args, command = ap.parse_args(argv[:cut]), argv[cut + 1:]

@@ -1,10 +1,11 @@
 #!/usr/bin/env python3
-"""Operating points and open-loop modes of the realistic plant (docs/control-quality.md,
-seventh round): steady motion at a speed and load, and the eigenvalues of the plant's
-Jacobian there (position, speed, both chamber pressures; the drive's speed lag left out).
+"""Operating points and open-loop modes of the realistic plant (docs/control-design.md):
+steady motion at a speed and load, and the eigenvalues of the plant's Jacobian there
+(position, speed, both chamber pressures; the drive's speed lag left out), to tell where the
+plant itself is unstable and the controller must hold it.
 
-    python tools/plant_modes.py
-    python tools/plant_modes.py --load 0 --speed 0.02 --speed -0.02
+    python tools/dev/plant_modes.py
+    python tools/dev/plant_modes.py --load 0 --speed 0.02 --speed -0.02
 
 A positive eigenvalue is an open-loop unstable mode: without load the charge circuit's
 check-valve change-over puts one on every motion towards +x.

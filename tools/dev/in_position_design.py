@@ -11,8 +11,8 @@ decay rate of the slowest mode on that plant, keeping only those stable on it an
 hydraulic model of the check with the input gain x0.5..x1.5, without delay and with one period
 of delay (the window's damping gain over its range).
 
-    python tools/in_position_design.py --rate 1000
-    python tools/in_position_design.py --rate 2000 --top 5
+    python tools/dev/in_position_design.py --rate 1000
+    python tools/dev/in_position_design.py --rate 2000 --top 5
 """
 
 from __future__ import annotations

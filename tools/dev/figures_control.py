@@ -1,19 +1,21 @@
 #!/usr/bin/env python3
-"""Before/after figure of issue 12: the sine on the realistic plant at 1 kHz, ``1khz-basic``
-(the paper's structure, the rule before issue 12) against ``1khz`` (the quantisation-aware
-update; since the fourth round the flow and friction feedforward with the moving gains, since
-the fifth the wider friction band and the soft deadband while moving, since the sixth the
-observer bandwidth scheduled on the reference and the soft deadband at rest), the fifth
-round's default (``1khz`` without the sixth round's two options) and
-``1khz-plus`` (friction feedforward, disturbance-rate state, command filter): the
-tracking error around the velocity reversal at 3 s, and the spectrum of the command; the
-``hold`` scenario (6 s), ``-basic`` and the fifth round against the default with its
-in-position window; and the
-step on the paper plant with the bulk modulus x1.5 and half a period of delay, where the
-first rounds' damping (``-basic`` keeps it) limit-cycles between the command limits.
+"""What the default gain preset adds to the paper's structure, drawn: the control-design
+figure of docs/control-design.md (docs/control-design.png).
 
-    python tools/figures_control.py            # writes docs/control-quality.png
-    python tools/figures_control.py --out f.png --rate 2000
+Four presets on the realistic plant at 1 kHz: ``1khz-basic`` (the paper's structure), ``1khz``
+(the default: the quantisation-aware update, the flow and friction feedforward with the moving
+gains, the wider friction band and the soft deadband while moving, the observer bandwidth
+scheduled on the reference and the soft deadband at rest), ``1khz-no-cruise-no-rest-slope``
+(the default without those last two: what they buy) and ``1khz-plus`` (friction feedforward,
+disturbance-rate state, command filter). Four panels: the sine's tracking error around the
+velocity reversal at 3 s; the spectrum of its command after 1 s; the ``hold`` scenario (6 s,
+the hunting at rest) of the first three, the default with its in-position window; and the step
+on the paper plant with the bulk modulus x1.5 and half a period of delay, where the damping
+gain's e1 part (``-basic`` keeps it) locks the loop into a limit cycle between the command
+limits.
+
+    python tools/dev/figures_control.py            # writes docs/control-design.png
+    python tools/dev/figures_control.py --out f.png --rate 2000
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import sys
+from pathlib import Path
 
 import numpy as np
 from scipy.signal import welch
@@ -29,11 +32,14 @@ from eha_hil.control.gains import PRESETS
 from eha_hil.simulation import SimulationConfig, simulate
 from sim_target.plant import PlantConfig
 
+ROOT = Path(__file__).resolve().parents[2]      # the repository (this file: tools/dev/)
+
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", default="docs/control-quality.png")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "control-design.png",
+                    help="the PNG written (default: docs/control-design.png in this tree)")
     ap.add_argument("--rate", type=float, default=1000.0)
     args = ap.parse_args()
     import matplotlib
@@ -42,12 +48,12 @@ def main() -> int:
     import matplotlib.pyplot as plt
 
     khz = f"{args.rate / 1000:g}khz"
-    fifth = f"{khz}-fifth-round"
+    reduced = f"{khz}-no-cruise-no-rest-slope"
     default = PRESETS[khz]
-    PRESETS[fifth] = dataclasses.replace(default, name=fifth, eso=dataclasses.replace(
+    PRESETS[reduced] = dataclasses.replace(default, name=reduced, eso=dataclasses.replace(
         default.eso, cruise=None, deadband_slope_rest=0.0))
     fig, (ax_e, ax_s, ax_h, ax_l) = plt.subplots(1, 4, figsize=(19, 3.6))
-    for gains in (f"{khz}-basic", fifth, khz, f"{khz}-plus"):
+    for gains in (f"{khz}-basic", reduced, khz, f"{khz}-plus"):
         r = simulate(SimulationConfig(scenario="sine", rate_hz=args.rate, gains=gains,
                                       duration=10.0, plant=PlantConfig.preset("realistic")))
         s = r.summary()
@@ -63,7 +69,7 @@ def main() -> int:
     ax_s.set(xlabel="f [Hz]", ylabel="command [rad/s/sqrt(Hz)]",
              title="command spectrum after 1 s (dashed: 20 Hz)")
     ax_s.legend(fontsize=7)
-    for gains in (f"{khz}-basic", fifth, khz):
+    for gains in (f"{khz}-basic", reduced, khz):
         r = simulate(SimulationConfig(scenario="hold", rate_hz=args.rate, gains=gains,
                                       duration=6.0, plant=PlantConfig.preset("realistic")))
         pp = r.summary()["position_pp_m"]

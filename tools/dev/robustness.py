@@ -1,15 +1,16 @@
 #!/usr/bin/env python3
-"""Robustness of a gain preset (issue 2): sine RMS under plant and loop variations.
+"""Robustness of a gain preset: sine RMS under plant and loop variations, so that a preset is
+chosen on how it holds up off its nominal model, not on the nominal run alone.
 
 Each variation changes the true plant or loop while the controller keeps its nominal model
 (g0 from the nominal bulk modulus, observer assuming no transport delay). Printed as the ratio
 to the nominal RMS of the same plant fidelity; a run that diverges or is refused shows as such.
 Several presets (``--gains a,b,c``) print side by side, each variation marked ``!`` where it
-is above ``--bound`` (40 um, issue 12) or diverged.
+is above ``--bound`` (40 um: every variation of a preset must stay under it) or diverged.
 
-    python tools/robustness.py --rate 1000
-    python tools/robustness.py --rate 1000 --gains 1khz-basic,1khz,1khz-plus
-    python tools/robustness.py --rate 2000 --gains 2khz --json
+    python tools/dev/robustness.py --rate 1000
+    python tools/dev/robustness.py --rate 1000 --gains 1khz-basic,1khz,1khz-plus
+    python tools/dev/robustness.py --rate 2000 --gains 2khz --json
 """
 
 from __future__ import annotations

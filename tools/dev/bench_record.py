@@ -1,7 +1,8 @@
-"""Memory of a long recorded run: RSS of `eha-hil demo --lockstep --record` over time.
+"""Memory of a long recorded run: RSS of `eha-hil demo --lockstep --record` over time, to show
+that a record rotated into files keeps the process's memory flat however long it runs.
 
-    python tools/bench_record.py                       # 600 s simulated, Parquet, 5 MB files
-    python tools/bench_record.py --duration 120 --suffix .csv
+    python tools/dev/bench_record.py                   # 600 s simulated, Parquet, 5 MB files
+    python tools/dev/bench_record.py --duration 120 --suffix .csv
 
 Runs the command in a child process, samples its resident set (VmRSS, and the peak VmHWM) from
 /proc every second, and at the end reads every record file back. Prints RSS after the first
@@ -18,7 +19,7 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))      # the repository's root
 
 from eha_hil.records.sink import load_record  # noqa: E402
 

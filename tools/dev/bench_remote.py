@@ -13,7 +13,7 @@ its own, off the gateway's interpreter lock? Two figures per transport:
 ``--nodelay`` sets TCP_NODELAY on every socket of python-can-remote, the server's too (it
 leaves Nagle's algorithm on).
 
-    python tools/bench_remote.py [--frames 3000] [--nodelay] [--json]
+    python tools/dev/bench_remote.py [--frames 3000] [--nodelay] [--json]
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ quantile: a wake-up whose oversleep exceeds the lead comes late by the excess, o
 spins the difference. The replay takes the oversleeps as independent of the lead (the sleep
 is shorter by the lead, the wake-up path the same); ``eha-hil bench`` measures the real thing.
 
-    python tools/bench_wake_lead.py [--seconds 20] [--json]
+    python tools/dev/bench_wake_lead.py [--seconds 20] [--json]
 """
 
 from __future__ import annotations
@@ -71,7 +71,7 @@ def replay(oversleeps: np.ndarray, period: float, quantile: float | None) -> dic
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()

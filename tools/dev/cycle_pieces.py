@@ -5,8 +5,8 @@ Runs the default lock-step sine (realistic plant, 1 kHz) with each listed method
 timer, counted only while the gateway's cycle runs (the controller's start-up probes are not
 cycles), and prints the median of each. A wrapper adds its own 0.15-0.3 us to every timed call
 and to the calls around it: read the figures against each other and against the untimed cycle
-(`tools/status_cost.py`, `eha-hil bench`), not as absolute costs. Compare two trees with
-``PYTHONPATH=<tree> python tools/cycle_pieces.py``.
+(``eha-hil bench``'s ``cycle_us``), not as absolute costs. Compare two trees with
+``PYTHONPATH=<tree> python tools/dev/cycle_pieces.py``.
 
 ``--unspecialised`` asks which of those bytecodes CPython 3.11's adaptive interpreter left
 generic: the running cycles after the first ``--warm`` of them are counted by instruction,
@@ -24,7 +24,7 @@ busy shared host where their times do not; it is a proxy, not a time (a bytecode
 includes the calls and jumps that specialised instructions make themselves when the cycle runs
 untraced (about 5 % of the count: ``--unspecialised`` leaves them out).
 
-    python tools/cycle_pieces.py [--duration 3] [--bytecodes | --unspecialised [--warm 2000]]
+    python tools/dev/cycle_pieces.py [--duration 3] [--bytecodes | --unspecialised [--warm 2000]]
 """
 
 from __future__ import annotations
