@@ -172,9 +172,11 @@ def _wait_for_a_steady_drive(remote_server, timeout=20.0):
 
 
 def _over_python_can_remote(remote_server, cfg):
-    # the drive outlives the gateway's start-up (2-3 s on a slow host) and its 3 s run
+    # The drive runs until the SIGTERM below, however long the gateway's start-up takes on a
+    # loaded host (its 60 s only bound a test gone wrong): a drive whose own run ended first
+    # would meet that SIGTERM on its way out.
     drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface", "remote",
-                              "--channel", remote_server, "--duration", "8", "--watchdog", "0.5"],
+                              "--channel", remote_server, "--duration", "60", "--watchdog", "0.5"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         _wait_for_a_steady_drive(remote_server)
