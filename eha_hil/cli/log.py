@@ -8,7 +8,8 @@ verdict (``accepted``, or the rejection reason: ``e2e_crc``, ``e2e_repeat``, ``w
 ...; the gateway's own checks), and every signal of the schema with its unit in the column
 name (empty where the frame is of another message). A line on stderr each second gives the
 frames per second of each message and the rejections by reason. Ends after ``--duration``, or
-on SIGINT/SIGTERM; the files are complete either way.
+on SIGINT/SIGTERM; the frames that came before the end but still waited to be read are logged
+too (for at most 2 s more), and the files are complete either way.
 """
 
 from __future__ import annotations
@@ -109,6 +110,28 @@ def _summary_line(elapsed: float, rates: dict, view: BusView) -> str:
     return f"[{elapsed:6.1f} s] {r} | rejected: {rej}"
 
 
+# The longest the logger goes on reading, after its end, the frames that came before it.
+BACKLOG_S = 2.0
+
+
+def _take_backlog(bus: can.BusABC, take) -> bool:
+    """Frames that came before the end but were not read yet (a logger behind a burst, a loaded
+    host) belong to the run: each is taken, up to the first stamped after the end or BACKLOG_S
+    (a busy bus never runs dry). False if the bus failed meanwhile."""
+    cutoff = time.time()            # the clock python-can stamps received frames with
+    until = time.monotonic() + BACKLOG_S
+    while (now := time.monotonic()) < until:
+        try:
+            msg = bus.recv(timeout=0.0)
+        except (can.CanError, OSError) as err:
+            print(f"eha-hil log: the bus failed: {err}", file=sys.stderr, flush=True)
+            return False
+        if msg is None or msg.timestamp > cutoff:
+            break
+        take(msg, now)
+    return True
+
+
 def run(args: argparse.Namespace) -> int:
     s = load_settings(args.config) if args.config else RunSettings(bus=BusConfig())
     s = with_overrides(s, interface=args.interface, channel=args.channel, bitrate=args.bitrate)
@@ -148,6 +171,15 @@ def run(args: argparse.Namespace) -> int:
             pass                    # most interfaces have no listen-only mode: we never send
         print(f"eha-hil log: listening on {s.bus.interface} {s.bus.channel}; this command "
               f"sends nothing", file=sys.stderr, flush=True)
+        def take(msg: can.Message, now: float) -> None:
+            if not wanted or msg.arbitration_id in wanted:
+                frame = view.classify(msg)
+                meter.add(frame.message, now)
+                for raw in raws:
+                    raw.write(msg)
+                if decoded is not None:
+                    decoded.write(frame)
+
         t0 = time.monotonic()
         next_line = t0 + 1.0
         end = None if args.duration is None else t0 + args.duration
@@ -162,13 +194,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"eha-hil log: the bus failed: {err}", file=sys.stderr, flush=True)
                 failed = True
                 break
-            if msg is not None and (not wanted or msg.arbitration_id in wanted):
-                frame = view.classify(msg)
-                meter.add(frame.message, now)
-                for raw in raws:
-                    raw.write(msg)
-                if decoded is not None:
-                    decoded.write(frame)
+            if msg is not None:
+                take(msg, now)
             if now >= next_line:
                 next_line += 1.0
                 if decoded is not None:
@@ -176,6 +203,8 @@ def run(args: argparse.Namespace) -> int:
                 if not args.quiet:
                     print(_summary_line(now - t0, meter.rates(now), view), file=sys.stderr,
                           flush=True)
+        if not failed:
+            failed = not _take_backlog(bus, take)
     finally:
         if bus is not None:
             bus.shutdown()
