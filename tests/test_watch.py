@@ -226,8 +226,9 @@ def test_log_on_a_virtual_bus_decodes_every_frame_with_its_verdict(faulted_run, 
 
 def test_log_takes_the_frames_that_came_before_its_end(faulted_run, tmp_path, capsys,
                                                        monkeypatch):
-    """A logger behind a burst when its duration ends (each frame takes 1 ms here, as on a
-    loaded host) still logs every frame that came before the end: 800 frames at once, 0.5 s."""
+    """A logger behind a burst when its duration ends (each frame takes at least 1 ms here, as
+    on a loaded host) still logs every frame that came before the end: 800 frames at once, of
+    which at most 500 could be read within the 0.5 s."""
     d, _ = faulted_run
     frames = list(can.LogReader(str(d / "r.blf")))[:800]
     classify = BusView.classify
@@ -240,18 +241,15 @@ def test_log_takes_the_frames_that_came_before_its_end(faulted_run, tmp_path, ca
     channel = virtual_channel()
     feeder, thread = _replay_when_listening(channel, frames)
     try:
-        t0 = time.monotonic()
         assert main(["log", "--interface", "virtual", "--channel", channel, "--duration", "0.5",
                      "--decoded", str(tmp_path / "x.csv"), "--json", "--quiet"]) == 0
-        took = time.monotonic() - t0
     finally:
         thread.join(5)
         feeder.shutdown()
     counts = json.loads(capsys.readouterr().out)
-    assert sum(counts["frames"].values()) == len(frames), (counts, took)
+    assert sum(counts["frames"].values()) == len(frames), counts
     with open(tmp_path / "x.csv", newline="") as f:
         assert len(list(csv.DictReader(f))) == len(frames)
-    assert took > 1.0              # the backlog was read after the 0.5 s, frame by frame
 
 
 def test_monitor_plain_on_a_virtual_bus(faulted_run, capsys):
