@@ -312,9 +312,9 @@ def test_step_test_and_sweep_against_a_drive_in_another_process(remote_server, t
                    "[safety]\nencoder_timeout_periods = 29\nmax_stall_periods = 40\n"
                    "bad_frame_limit = 50\n")
     drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface", "remote",
-                              "--channel", remote_server, "--duration", "30", "--watchdog", "0.5"],
+                              "--channel", remote_server, "--duration", "120", "--watchdog", "0.5"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
+    try:                        # the drive outlives both runs, however long they start up
         outs = []
         for argv in (["step-test", "--steps", "0.6:+2,1.4:0", "--hold", "0.6", "--jerk-limited"],
                      ["sweep", "--from", "2", "--to", "4", "--points", "2"]):

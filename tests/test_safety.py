@@ -316,13 +316,17 @@ def test_unknown_identifiers_are_counted_and_ignored():
     assert np.array_equal(clean.rows["command"], flooded.rows["command"])
 
 
-def _wait_for_bytes(path, size, timeout):
-    """Until ``path`` holds ``size`` bytes (a process's start-up varies with the host's load)."""
+def _wait_for_bytes(path, size, timeout=60.0):
+    """Until ``path`` holds ``size`` bytes: a process's start-up varies with the host's load
+    (seconds under two busy loops), so the bound is generous, and reaching it is a failure
+    named as such rather than a kill before the run began."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if path.exists() and path.stat().st_size >= size:
             return
         time.sleep(0.05)
+    got = path.stat().st_size if path.exists() else 0
+    raise AssertionError(f"{path} held {got} of {size} bytes after {timeout:g} s")
 
 
 def _wait_for(path, text, timeout=20.0):
@@ -342,7 +346,7 @@ def test_signal_mid_run_stops_safely_and_closes_the_log(tmp_path, sig):
                             stderr=subprocess.PIPE, text=True)
     # armed and running (real time): over a thousand frames logged, whatever the start-up took
     # on this host (about 3 s on a slow one: imports, the stability check, the drive's process)
-    _wait_for_bytes(log, 75_000, timeout=20.0)
+    _wait_for_bytes(log, 75_000)
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
@@ -372,7 +376,7 @@ def test_sigterm_to_the_service_leaves_a_complete_log(remote_server, tmp_path):
     try:
         # ~1500 candump lines of ~50 bytes, however long the start-ups take on a loaded host;
         # the drive outlives the gateway, which must stop it by its own last frames
-        _wait_for_bytes(log, 75_000, timeout=30.0)
+        _wait_for_bytes(log, 75_000)
         gw.send_signal(signal.SIGTERM)
         out, err = gw.communicate(timeout=20)
         drive.send_signal(signal.SIGTERM)
@@ -398,7 +402,7 @@ def test_killed_gateway_is_caught_by_the_drive_watchdog(remote_server, tmp_path)
     cfg.write_text("[safety]\nencoder_timeout_periods = 20\n")
     log = tmp_path / "frames.log"
     drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface",
-                              "remote", "--channel", remote_server, "--duration", "10"],
+                              "remote", "--channel", remote_server, "--duration", "120"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     gw = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "run", "--config", str(cfg),
                            "--interface", "remote", "--channel", remote_server, "--duration",
@@ -407,7 +411,7 @@ def test_killed_gateway_is_caught_by_the_drive_watchdog(remote_server, tmp_path)
     try:
         # the gateway commanding the drive (frames logged both ways), however long the two
         # start-ups took on this host; then killed with no chance to send a last frame
-        _wait_for_bytes(log, 50_000, timeout=8.0)
+        _wait_for_bytes(log, 50_000)
         gw.send_signal(signal.SIGKILL)
         gw.wait(5)
         time.sleep(0.5)              # ten times the drive's 50 ms command watchdog
@@ -419,7 +423,7 @@ def test_killed_gateway_is_caught_by_the_drive_watchdog(remote_server, tmp_path)
                 p.kill()
                 p.wait()
     d = json.loads(out)
-    assert d["fault"] == DriveFault.CMD_TIMEOUT.name and d["final_state"] == "FAULT"
+    assert d["fault"] == DriveFault.CMD_TIMEOUT.name and d["final_state"] == "FAULT", d
     assert d["motor_command_rad_s"] == 0.0
 
 
