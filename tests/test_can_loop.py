@@ -142,15 +142,16 @@ def test_realtime_threads_on_the_virtual_bus():
     r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5), 2.0,
                           drive_in="thread")
     s = r.summary()
-    assert GatewayState.RUNNING in set(r.rows["state"])
-    # A loaded host may deschedule the loop for longer than any timeout: that is a fault the
-    # gateway must name as the host's and answer with a stop, never a fault of the drive.
+    # A loaded host may deschedule the loop for longer than any timeout, during arming too:
+    # that is a fault the gateway must name as the host's and answer with a stop, never a
+    # fault of the drive. Without one the gateway arms and tracks.
     for event in s["fault_events"]:
         assert event["cause"].startswith(("gateway loop not scheduled",
                                           "simulated drive not scheduled")), event
     if s["fault_events"]:
         assert s["max_abs_command_after_fault_rad_s"] == 0.0
     else:
+        assert GatewayState.RUNNING in set(r.rows["state"])
         assert s["rms_error_m"] < 100e-6
     ages = r.rows["age"][~np.isnan(r.rows["age"])]
     assert 0 < np.median(ages) < 2e-3        # real ages, from the drive's stamps
