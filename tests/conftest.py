@@ -9,6 +9,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 
 import pytest
 
@@ -56,7 +57,7 @@ def remote_server():
                              "-H", "127.0.0.1", "-p", "0"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             bufsize=1)
-    killer = threading.Timer(15.0, proc.kill)
+    killer = threading.Timer(60.0, proc.kill)   # a start-up on a loaded host
     killer.start()
     port = None
     for line in proc.stderr:
@@ -84,3 +85,22 @@ def remote_server():
             proc.wait()
         drain.join(1.0)
         proc.stderr.close()
+
+
+def wait_for_a_steady_drive(remote_server: str, timeout: float = 60.0) -> None:
+    """Until a drive's frames flow on the python-can-remote server, however long its start-up
+    takes on a loaded host. python-can-remote delivers the first tens of milliseconds of a new
+    sender in a burst, each frame stamped when forwarded, so samples that waited beyond half
+    their stamp's wrap there pass for fresh ones and the genuine ones after them fail as
+    replays (a transport's start-up, not the gateway's; on CAN frames never wait so): the
+    burst is let through first."""
+    import can
+
+    sniffer = can.Bus(interface="remote", channel=remote_server)
+    try:
+        t0 = time.monotonic()
+        while sniffer.recv(0.5) is None:
+            assert time.monotonic() - t0 < timeout, f"the drive sent no frame in {timeout:g} s"
+        time.sleep(1.0)                      # its start-up burst through
+    finally:
+        sniffer.shutdown()

@@ -5,15 +5,15 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 
 import can
 import numpy as np
 import pytest
-from conftest import requires_vcan
+from conftest import requires_vcan, wait_for_a_steady_drive
 
 from eha_hil.bus.io import BusConfig
 from eha_hil.gateway.config import GatewayConfig
+from eha_hil.runs.common import virtual_channel
 from eha_hil.runs.live import run_gateway
 from eha_hil.runs.lockstep import run_lockstep
 from eha_hil.runs.realtime_demo import run_realtime_demo
@@ -157,19 +157,32 @@ def test_realtime_threads_on_the_virtual_bus():
     assert 0 < np.median(ages) < 2e-3        # real ages, from the drive's stamps
 
 
-def _wait_for_a_steady_drive(remote_server, timeout=20.0):
-    """Until the drive's frames flow: python-can-remote delivers the first tens of milliseconds
-    of a new sender in a burst, each frame stamped when forwarded, so samples that waited
-    beyond half their stamp's wrap there pass for fresh ones and the genuine ones after them
-    fail as replays (a transport's start-up, not the gateway's; on CAN frames never wait so)."""
-    sniffer = can.Bus(interface="remote", channel=remote_server)
-    try:
-        t0 = time.monotonic()
-        while sniffer.recv(0.5) is None:
-            assert time.monotonic() - t0 < timeout, "the drive never sent a frame"
-        time.sleep(1.0)                      # its start-up burst through
-    finally:
-        sniffer.shutdown()
+def test_the_frame_log_holds_every_frame_the_gateway_sent_however_late_it_reads(
+        tmp_path, monkeypatch):
+    """A log whose reader falls behind (2 ms a frame here, as a relaying transport or a loaded
+    host makes it; the gateway sends about one a millisecond): when the run ends, its stop
+    frames included, every frame the gateway sent is in the file, the last ones the stop."""
+    import time
+
+    from eha_hil.protocol import Protocol, load_schema
+    from eha_hil.runs.common import FrameLog
+
+    write = FrameLog.write
+
+    def slow(self, msg):
+        time.sleep(2e-3)
+        write(self, msg)
+
+    monkeypatch.setattr(FrameLog, "write", slow)
+    log = tmp_path / "run.log"
+    bus = BusConfig(interface="virtual", channel=virtual_channel())
+    r = run_gateway(GatewayConfig(), bus, 0.3, threading.Event(), log_path=log)
+    proto = Protocol(load_schema())
+    frames = list(can.LogReader(str(log)))
+    assert r.log.frames == len(frames) == r.gateway.io.sent > 300     # ~0.3 s behind at the end
+    cmds = [proto.speed_cmd.decode(f.data) for f in frames
+            if f.arbitration_id == proto.speed_cmd.frame_id]
+    assert all(c["Enable"] == 0 and c["MotorSpeedCmd"] == 0.0 for c in cmds[-3:])
 
 
 def _over_python_can_remote(remote_server, cfg):
@@ -180,7 +193,7 @@ def _over_python_can_remote(remote_server, cfg):
                               "--channel", remote_server, "--duration", "60", "--watchdog", "0.5"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        _wait_for_a_steady_drive(remote_server)
+        wait_for_a_steady_drive(remote_server)
         gw = subprocess.run([sys.executable, "-m", "eha_hil.cli", "run", "--config", str(cfg),
                              "--duration", "3", "--json"], capture_output=True, text=True,
                             timeout=60)

@@ -12,6 +12,7 @@ import threading
 
 import numpy as np
 import pytest
+from conftest import wait_for_a_steady_drive
 
 from eha_hil.cli import main
 from eha_hil.commissioning import frequency as fr
@@ -315,6 +316,7 @@ def test_step_test_and_sweep_against_a_drive_in_another_process(remote_server, t
                               "--channel", remote_server, "--duration", "120", "--watchdog", "0.5"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:                        # the drive outlives both runs, however long they start up
+        wait_for_a_steady_drive(remote_server)    # (the step test waits 5 s for feedback)
         outs = []
         for argv in (["step-test", "--steps", "0.6:+2,1.4:0", "--hold", "0.6", "--jerk-limited"],
                      ["sweep", "--from", "2", "--to", "4", "--points", "2"]):

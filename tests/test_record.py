@@ -158,7 +158,10 @@ def test_sigterm_mid_run_leaves_a_complete_record(tmp_path):
                             stderr=subprocess.PIPE, text=True)
     partial = tmp_path / "r.parquet.partial"
     t0 = time.monotonic()         # running and recording: a few batches in the journal
-    while time.monotonic() - t0 < 30 and (not partial.exists() or partial.stat().st_size < 1e5):
+    while not partial.exists() or partial.stat().st_size < 1e5:
+        if time.monotonic() - t0 > 60 or proc.poll() is not None:
+            proc.kill()
+            raise AssertionError(f"no journal of 100 kB in 60 s: {proc.communicate()[1]}")
         time.sleep(0.1)
     proc.send_signal(signal.SIGTERM)
     out, err = proc.communicate(timeout=30)

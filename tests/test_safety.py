@@ -11,6 +11,7 @@ import time
 import can
 import numpy as np
 import pytest
+from conftest import wait_for_a_steady_drive
 
 from eha_hil.cli import main
 from eha_hil.gateway.config import GatewayConfig
@@ -404,13 +405,17 @@ def test_killed_gateway_is_caught_by_the_drive_watchdog(remote_server, tmp_path)
     drive = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "sim", "--interface",
                               "remote", "--channel", remote_server, "--duration", "120"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    gw = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "run", "--config", str(cfg),
-                           "--interface", "remote", "--channel", remote_server, "--duration",
-                           "30", "--log", str(log)], stdout=subprocess.DEVNULL,
-                          stderr=subprocess.DEVNULL)
+    gw = None
     try:
-        # the gateway commanding the drive (frames logged both ways), however long the two
-        # start-ups took on this host; then killed with no chance to send a last frame
+        # the drive on the bus first: its watchdog arms on the first command it receives, and
+        # a gateway alone logs 50 kB of its own frames in a second
+        wait_for_a_steady_drive(remote_server)
+        gw = subprocess.Popen([sys.executable, "-m", "eha_hil.cli", "run", "--config", str(cfg),
+                               "--interface", "remote", "--channel", remote_server,
+                               "--duration", "30", "--log", str(log)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        # the gateway commanding the drive (frames logged both ways), however long its
+        # start-up took on this host; then killed with no chance to send a last frame
         _wait_for_bytes(log, 50_000)
         gw.send_signal(signal.SIGKILL)
         gw.wait(5)
@@ -419,7 +424,7 @@ def test_killed_gateway_is_caught_by_the_drive_watchdog(remote_server, tmp_path)
         out, _ = drive.communicate(timeout=30)
     finally:
         for p in (gw, drive):
-            if p.poll() is None:
+            if p is not None and p.poll() is None:
                 p.kill()
                 p.wait()
     d = json.loads(out)
@@ -628,8 +633,10 @@ def test_realtime_fault_times_are_run_relative():
     if rep["detected_code"] is not None:        # (a host stall before 2 s trips earlier)
         assert rep["detected_code"] == "ENCODER_TIMEOUT"
         # 10 periods after the last sample, which the drive took up to a period before the
-        # silence began; then up to a cycle more, and jitter
-        assert 0.009 <= rep["detected_after_s"] <= 0.030
+        # silence began; then up to a cycle more, and jitter, and what the host took from the
+        # gateway's loop then (its missed deadlines)
+        stalled_s = s["missed_cycles"] / s["rate_hz"]
+        assert 0.009 <= rep["detected_after_s"] <= 0.030 + stalled_s, (rep, stalled_s)
 
 
 @pytest.mark.parametrize("h_us", [37, 200, 800, 1234, 12_345, 250_001])

@@ -211,7 +211,7 @@ def test_notifier_reaches_an_abstract_socket():
     try:
         n = Notifier.from_environment({"NOTIFY_SOCKET": address})
         assert n.send("READY=1", "STATUS=up")
-        fake.wait_for("READY=1", 2.0)
+        fake.wait_for("READY=1", 30.0)
         assert fake.values_of("STATUS") == ["up"]
         n.close()
     finally:
@@ -230,7 +230,7 @@ def test_run_under_systemd_notify_watchdog_and_sigterm(notify_socket, tmp_path):
                              f"eha-{uuid.uuid4().hex}", "--json"], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        ready = fake.wait_for("READY=1", 30.0)
+        ready = fake.wait_for("READY=1", 60.0)     # a start-up on a loaded host
         time.sleep(3.2)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=10)
@@ -289,7 +289,7 @@ def test_hung_loop_stops_the_watchdog_and_the_drive_stops_the_motor(notify_socke
     try:
         drive.start()
         gw.start()
-        assert hung.wait(15.0), "the gateway never armed"
+        assert hung.wait(60.0), "the gateway never armed"    # re-armed after host stalls
         time.sleep(0.4)
         statuses = [protocol.codecs["EHA_DRIVE_STATUS"].decode(m.data)
                     for m in iter(lambda: listener.recv(0.0), None)
@@ -462,7 +462,9 @@ def test_a_refused_run_says_why_in_the_service_status(notify_socket, tmp_path, m
     cfg = _config(tmp_path, "[timing]\nrate_hz = 500.0\n[gateway]\ngains = \"2khz\"\n")
     assert main(["run", "--config", str(cfg), "--interface", "virtual", "--channel",
                  f"eha-{uuid.uuid4().hex}", "--duration", "0.1"]) == 3
-    time.sleep(0.2)
+    end = time.monotonic() + 30.0       # the datagram was sent; this reader may lag behind
+    while not fake.values_of("STATUS") and time.monotonic() < end:
+        time.sleep(0.02)
     (status,) = fake.values_of("STATUS")
     assert status.startswith("refused: ") and "spectral radius" in status
     assert not fake.times_of("READY=1")

@@ -2,6 +2,7 @@
 
 import asyncio
 import csv
+import itertools
 import json
 import re
 import signal
@@ -192,9 +193,17 @@ def _replay_when_listening(channel, frames, listeners=2):
     return feeder, thread
 
 
+def _backlog_unbounded(monkeypatch):
+    """The logger's wait for the frames stamped before its end, long enough for any host:
+    the replay is fed at once, and a loaded host reads it slower than it came."""
+    import importlib
+    monkeypatch.setattr(importlib.import_module("eha_hil.cli.log"), "BACKLOG_S", 60.0)
+
+
 def test_log_on_a_virtual_bus_decodes_every_frame_with_its_verdict(faulted_run, tmp_path,
-                                                                   capsys):
+                                                                   capsys, monkeypatch):
     d, _ = faulted_run
+    _backlog_unbounded(monkeypatch)
     frames = list(can.LogReader(str(d / "r.blf")))
     channel = virtual_channel()
     feeder, thread = _replay_when_listening(channel, frames)
@@ -238,6 +247,7 @@ def test_log_takes_the_frames_that_came_before_its_end(faulted_run, tmp_path, ca
         return classify(self, msg)
 
     monkeypatch.setattr(BusView, "classify", slow)
+    _backlog_unbounded(monkeypatch)
     channel = virtual_channel()
     feeder, thread = _replay_when_listening(channel, frames)
     try:
@@ -260,16 +270,18 @@ def test_monitor_plain_on_a_virtual_bus(faulted_run, capsys):
     feeder, thread = _replay_when_listening(channel, frames)
     try:
         assert main(["monitor", "--plain", "--interface", "virtual", "--channel", channel,
-                     "--duration", "1.2", "--interval", "0.5"]) == 0
+                     "--duration", "3", "--interval", "0.5"]) == 0
     finally:
         thread.join(5)
         feeder.shutdown()
     lines = capsys.readouterr().out.splitlines()
     assert "sends nothing" in lines[0]
     states = [re.search(r"gateway (\w+)", line).group(1) for line in lines[1:]]
-    # a line at once on each change of state; the replay is over in a moment, and half a
-    # second without a status frame the gateway is reported silent
-    assert states[:2] == ["ARMING", "RUNNING"] and states[-1] == "SILENT"
+    # a line at once on each change of state (ARMING lasts 30 ms of the replay: a periodic
+    # line would miss it); the replay is over in a moment, and half a second without a status
+    # frame the gateway is reported silent. Lines before the replay came say NO_STATUS.
+    changes = [k for k, _ in itertools.groupby(x for x in states if x != "NO_STATUS")]
+    assert changes[:2] == ["ARMING", "RUNNING"] and changes[-1] == "SILENT", lines
     running = lines[1 + states.index("RUNNING")]
     assert "gateway RUNNING fault NONE controller eso" in running
     assert "drive ENABLED" in running and "rejected here: none" in running

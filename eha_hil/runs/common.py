@@ -8,8 +8,10 @@ and simulated drive, each on its own clock).
 
 from __future__ import annotations
 
+import time
 import uuid
-from collections.abc import Callable
+from collections import Counter
+from collections.abc import Callable, Iterable
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,9 +29,13 @@ from sim_target.faults import FaultInjector, FaultSpec, injection_report
 from sim_target.node import DriveConfig, DriveNode
 
 GATEWAY_RX = ("EHA_ENCODER", "EHA_DRIVE_STATUS", "EHA_RESET_REQ")
-# A log's reader thread (python-can Notifier) polls every 50 ms: wait that long after the
-# shutdown frames before stopping it, so that they are in the log.
+GATEWAY_TX = ("EHA_SPEED_CMD", "EHA_GW_STATUS")
+# A log's reader thread (python-can Notifier) polls every 50 ms.
 LOG_SETTLE_S = 0.1
+# After the shutdown frames, how long a log may take to receive every frame its node sent: a
+# relaying transport (python-can-remote) or a reader thread a loaded host holds up delivers
+# them late. Reached only when a frame never comes.
+LOG_CATCH_UP_S = 2.0
 DRIVE_RX = ("EHA_SPEED_CMD",)
 
 
@@ -46,6 +52,7 @@ class FrameLog:
         except (ValueError, OSError) as err:
             raise ConfigError("--log", f"{self.path}: {err}") from None
         self.frames = 0
+        self._by_id: Counter[int] = Counter()
 
     def write(self, msg: can.Message) -> None:
         # A channel given by name (a virtual bus's "eha-1f3a...", a remote URL) is no channel
@@ -54,6 +61,18 @@ class FrameLog:
             msg.channel = None
         self.writer.on_message_received(msg)
         self.frames += 1
+        self._by_id[msg.arbitration_id] += 1
+
+    def catch_up(self, ids: Iterable[int], sent: int, timeout: float = LOG_CATCH_UP_S) -> bool:
+        """Until the log holds ``sent`` frames of ``ids`` (all a node sent, its last among them),
+        or ``timeout``; False if they did not all come."""
+        ids = tuple(ids)
+        end = time.monotonic() + timeout
+        while sum(self._by_id[i] for i in ids) < sent:
+            if time.monotonic() >= end:
+                return False
+            time.sleep(0.005)
+        return True
 
     def close(self) -> None:
         self.writer.stop()

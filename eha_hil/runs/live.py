@@ -22,7 +22,7 @@ from eha_hil.records.sink import RecordSink
 from eha_hil.runs.common import (
     DRIVE_RX,
     GATEWAY_RX,
-    LOG_SETTLE_S,
+    GATEWAY_TX,
     RunResult,
     drain,
     finished,
@@ -91,8 +91,8 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
                     before_shutdown(gateway)
             finally:                         # the stop frames go out whatever the hook did
                 gateway.shutdown(clock.now())
-            if log is not None:
-                time.sleep(LOG_SETTLE_S)     # the log's reader thread sees the last frames
+            if log is not None:              # the stop frames in the log, however late
+                log.catch_up(protocol.ids_of(GATEWAY_TX), gateway.io.sent)
     return finished(RunResult(gateway, gateway.recorder.rows(), stability, "realtime",
                                missed_cycles=gateway.overruns,
                                wall_time_s=time.perf_counter() - wall0, log=log,
