@@ -63,11 +63,11 @@ class FrameLog:
         self.frames += 1
         self._by_id[msg.arbitration_id] += 1
 
-    def catch_up(self, ids: Iterable[int], sent: int, timeout: float = LOG_CATCH_UP_S) -> bool:
+    def catch_up(self, ids: Iterable[int], sent: int, timeout: float | None = None) -> bool:
         """Until the log holds ``sent`` frames of ``ids`` (all a node sent, its last among them),
-        or ``timeout``; False if they did not all come."""
+        or ``timeout`` (default LOG_CATCH_UP_S); False if they did not all come."""
         ids = tuple(ids)
-        end = time.monotonic() + timeout
+        end = time.monotonic() + (LOG_CATCH_UP_S if timeout is None else timeout)
         while sum(self._by_id[i] for i in ids) < sent:
             if time.monotonic() >= end:
                 return False
