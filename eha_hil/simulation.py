@@ -14,7 +14,7 @@ import dataclasses
 import math
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,6 +28,7 @@ from eha_hil.control.factory import (
 )
 from eha_hil.control.gains import GainPreset, preset_for
 from eha_hil.control.limits import CommandLimits
+from eha_hil.control.margins import Margins, loop_margins, loop_plants
 from eha_hil.control.references import (
     SCENARIOS,
     JerkLimits,
@@ -114,6 +115,15 @@ class SimulationConfig:
                   hydraulic, self.model_delay)
 
 
+    def margins(self) -> Margins:
+        """Ms and Mt of the loop on the simulated plant, linearised (its true bulk modulus,
+        the loop's true delay; eha_hil.control.margins)."""
+        model_delay = self.delay if self.model_delay is None else self.model_delay
+        controller = make_controller(self.controller, self.preset, self.rate_hz, self.g0,
+                                     self.limits, model_delay)
+        return loop_margins(controller, loop_plants(self.plant), self.delay)
+
+
 @dataclass
 class SimulationResult:
     config: SimulationConfig
@@ -175,6 +185,7 @@ class SimulationResult:
                 command_hf_rms(self.t, self.command, cfg.rate_hz)),
             "duration_s": cfg.duration,
             "delay_s": cfg.delay,
+            "margins": cfg.margins().as_dict(),
             "wall_time_s": self.wall_time_s,
         }
         if cfg.scenario == "step":
@@ -189,18 +200,23 @@ def _finite_or_none(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = None
-             ) -> SimulationResult:
+def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = None,
+             reference: Reference | None = None,
+             load_steps: Sequence[tuple[float, float]] = ()) -> SimulationResult:
     """Run one closed loop; raises UnstableLoopError first if the check refuses it.
 
     ``progress`` is called with the completed fraction about a hundred times per run.
+    ``reference`` replaces the scenario's (the scorecard's stepped sines and steps);
+    ``load_steps``: ``(t, newtons)``, the load force is ``newtons`` from ``t`` on (the plant's
+    ``FL`` before the first).
     """
 
     stability = cfg.stability()
     wall0 = time.perf_counter()
     plant = EHAPlant(cfg.plant)
     encoder = Encoder(cfg.plant.encoder_resolution, cfg.plant.encoder_noise, cfg.seed)
-    reference = cfg.reference()
+    reference = cfg.reference() if reference is None else reference
+    loads = sorted((float(t), float(f)) for t, f in load_steps)
     model_delay = cfg.delay if cfg.model_delay is None else cfg.model_delay
     controller = make_controller(cfg.controller, cfg.preset, cfg.rate_hz, cfg.g0, cfg.limits,
                                  model_delay)
@@ -233,6 +249,8 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
     xp, xv, pa, pb, wm = state
     advance_early = plant.advancer(frac_ts) if frac_ts > 0.0 else None
     advance_late = plant.advancer(ts - frac_ts)
+    # the period in which the next load step falls (it acts from that period's start)
+    next_load_k = int(math.ceil(loads[0][0] / ts - 1e-9)) if loads else n
     read, sample, step = encoder.read, reference.sample, controller.step
     isfinite = math.isfinite
     # commands[j] is u[k-j]; the plant sees u[k-whole-1] early in a period, u[k-whole] late.
@@ -244,6 +262,11 @@ def simulate(cfg: SimulationConfig, progress: Callable[[float], None] | None = N
     with np.errstate(over="ignore", invalid="ignore"):
         for k in range(n):
             t = k * ts
+            if k >= next_load_k:
+                load = loads.pop(0)[1]
+                advance_early = plant.advancer(frac_ts, load) if frac_ts > 0.0 else None
+                advance_late = plant.advancer(ts - frac_ts, load)
+                next_load_k = int(math.ceil(loads[0][0] / ts - 1e-9)) if loads else n
             y = read(xp)
             ref = sample(t)
             u = step(y, ref)

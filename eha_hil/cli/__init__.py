@@ -21,6 +21,7 @@ from . import (
     plot,
     reset,
     run,
+    scorecard,
     sim,
     simulate,
     step_test,
@@ -32,8 +33,8 @@ EXIT_OK = 0                # (an error of ours escaping as a traceback exits 1)
 EXIT_BAD_CONFIG = 2      # also argparse's code for a bad command line
 EXIT_UNSTABLE = 3        # refused by the stability check
 
-SUBCOMMANDS = (demo, run, sim, reset, simulate, paper, step_test, sweep, identify, log, plot,
-               monitor, check_config, bench)
+SUBCOMMANDS = (demo, run, sim, reset, simulate, paper, step_test, sweep, identify, scorecard,
+               log, plot, monitor, check_config, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

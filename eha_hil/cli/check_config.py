@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from eha_hil.service.preflight import STABILITY, check_file
+from eha_hil.service.preflight import STABILITY, check
 
 from .common import existing_file, print_json
 
@@ -24,12 +24,13 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("file", type=existing_file, metavar="FILE.toml",
                    help="settings as for 'eha-hil run --config'")
     p.add_argument("--json", action="store_true",
-                   help='one JSON object: {"file", "ok", "exit", "problems": [{"key", "reason"}]}')
+                   help='one JSON object: {"file", "ok", "exit", "problems": [{"key", "reason"}], '
+                        '"margins": {"ms_db", "mt_db", ...} or null}')
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    problems = check_file(args.file)
+    problems, margins = check(args.file)
     if not problems:
         code = EXIT_OK
     elif all(p.key == STABILITY for p in problems):
@@ -38,10 +39,15 @@ def run(args: argparse.Namespace) -> int:
         code = EXIT_BAD_CONFIG
     if args.json:
         print_json({"file": args.file, "ok": not problems, "exit": code,
-                    "problems": [p.as_dict() for p in problems]})
+                    "problems": [p.as_dict() for p in problems],
+                    "margins": None if margins is None else margins.as_dict()})
     else:
         for p in problems:
             print(f"{args.file}: {p.key}: {p.reason}", file=sys.stderr)
+        if margins is not None:
+            print(f"{args.file}: loop margins: Ms {margins.ms_db:+.2f} dB at "
+                  f"{margins.ms_hz:.1f} Hz ({margins.ms_at}), Mt {margins.mt_db:+.2f} dB at "
+                  f"{margins.mt_hz:.1f} Hz ({margins.mt_at})")
         if not problems:
             print(f"{args.file}: ok")
     return code

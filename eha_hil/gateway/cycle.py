@@ -37,6 +37,7 @@ from eha_hil.config import (
 )
 from eha_hil.control.factory import make_controller, require_stable
 from eha_hil.control.gains import preset_for
+from eha_hil.control.margins import Margins, loop_margins, loop_plants
 from eha_hil.control.references import (
     Blended,
     Reference,
@@ -208,6 +209,14 @@ class Gateway:
                                   c.timing.transport_delay_s, self.limits, self._hydraulic,
                                   sample_age=age) for age in c.timing.sample_ages()]
         return max(reports, key=lambda r: r.spectral_radius)
+
+    def margins(self) -> Margins:
+        """Ms and Mt of the loop on the configured plant at the worst sample age the timing
+        allows (eha_hil.control.margins)."""
+        c = self.cfg
+        plants = loop_plants(c.plant)
+        return max((loop_margins(self.controller, plants, c.timing.transport_delay_s, age)
+                    for age in c.timing.sample_ages()), key=lambda m: m.ms_db)
 
     # -- the cycle ---------------------------------------------------------------------------
     def cycle(self, t: float, lateness: float = 0.0, bus_now: float | None = None) -> None:

@@ -44,7 +44,11 @@ class StepMetrics:
         return asdict(self)
 
 
-def step_metrics(t: np.ndarray, x: np.ndarray, seg: StepSegment) -> StepMetrics:
+def step_metrics(t: np.ndarray, x: np.ndarray, seg: StepSegment, band_floor: float = 0.0
+                 ) -> StepMetrics:
+    """Rise 10-90 %, overshoot, settling into the larger of 2 % of the step and
+    ``band_floor`` [m] (a small step's 2 % is below the encoder's count), steady-state error
+    over the last 0.2 s."""
     sel = (t >= seg.t_start) & (t < seg.t_end)
     ts, xs = t[sel], x[sel]
     size = seg.target - seg.start
@@ -57,7 +61,7 @@ def step_metrics(t: np.ndarray, x: np.ndarray, seg: StepSegment) -> StepMetrics:
     if i10 is not None and i90 is not None and i90 >= i10:
         rise = float(ts[i90] - ts[i10])
     overshoot = max(0.0, float(np.max(progress) - 1.0) * 100.0)
-    outside = np.abs(xs - seg.target) > SETTLING_BAND * abs(size)
+    outside = np.abs(xs - seg.target) > max(SETTLING_BAND * abs(size), band_floor)
     if outside[-1]:
         settling = None
     elif not outside.any():

@@ -4,6 +4,7 @@
 - :func:`plot_record`: a gateway run, from its cycle records or from a raw frame log
   (``eha-hil plot``, ``eha-hil demo --plot``), one or two runs overlaid.
 - :func:`plot_comparison`, :func:`plot_estimates`: the paper's figures (``eha-hil paper``).
+- :func:`plot_scorecard`: ``eha-hil scorecard --plot``.
 - :func:`plot_step_test`, :func:`plot_bode`, :func:`plot_identification`: the commissioning
   commands (``step-test``, ``sweep``, ``identify`` with ``--plot``).
 """
@@ -295,3 +296,79 @@ def plot_identification(path, f, measured, model, title: str) -> Path:
 
     return _bode(path, title, "gain [dB re 1 m per rad/s]", ("measured", f, *polar(measured)),
                  ("fitted model", f, *polar(model)))
+
+
+def plot_scorecard(path: str | Path, card: dict) -> Path:
+    """One page of a scorecard: the frequency responses of each amplitude in every corner,
+    the steps' overshoot and settling time, the load steps' peak and recovery, per corner."""
+    corners = card["corners"]
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8.5))
+    colours = {c: plt.cm.tab10(i) for i, c in enumerate(corners)}
+    styles = {c: s for c, s in zip(card["controllers"], ("-", "--", ":"))}
+    for ax, amplitude in zip(axes[0], sorted({r["amplitude_m"] for r in card["frf"]})):
+        for row in card["frf"]:
+            if row["amplitude_m"] != amplitude or not row["points"]:
+                continue
+            f = [p["f_hz"] for p in row["points"]]
+            g = [p["gain_db"] for p in row["points"]]
+            ax.semilogx(f, g, styles[row["controller"]], color=colours[row["corner"]],
+                        label=f"{row['corner']} ({row['controller']})")
+        ax.axhline(0.0, color="0.6", lw=0.8)
+        ax.axhline(-3.0, color="0.6", lw=0.8, ls=":")
+        ax.set_title(f"reference to position, {amplitude * MM:g} mm")
+        ax.set_xlabel("frequency [Hz]")
+        ax.set_ylabel("gain [dB]")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    x = np.arange(len(corners))
+    for ax, case, metric, scale, label in (
+            (axes[1][0], "steps", "overshoot_pct", 1.0, "step overshoot [%] (worst size)"),
+            (axes[1][1], "steps", "settling_time_s", 1e3, "step settling [ms] (worst size)"),
+            (axes[1][2], "load_steps", "recovery_s", 1e3, "load step recovery [ms] (worst)")):
+        for j, controller in enumerate(card["controllers"]):
+            worst = []
+            for corner in corners:
+                vals = [r.get(metric) for r in card[case]
+                        if r["corner"] == corner and r["controller"] == controller]
+                worst.append(np.nan if any(v is None for v in vals) or not vals
+                             else max(vals) * scale)
+            ax.bar(x + 0.4 * j, worst, width=0.4, label=controller)
+        ax.set_xticks(x + 0.2 * (len(card["controllers"]) - 1), corners, rotation=30,
+                      fontsize=8)
+        ax.set_title(label + " (missing: never settled)")
+        ax.grid(True, axis="y", alpha=0.3)
+    axes[1][0].legend(fontsize=8)
+    fig.suptitle(f"scorecard, {', '.join(card['controllers'])} at {card['rate_hz']:g} Hz, "
+                 f"gains {card['gains']}: {'PASS' if card['verdict']['pass'] else 'FAIL'}")
+    return _save(fig, path)
+
+
+def plot_design_front(path: str | Path, designs: Sequence[dict], front: Sequence[dict],
+                      presets: Mapping[str, dict], rate_hz: float) -> Path:
+    """tools/dev/design_front.py: every linear design's nominal bandwidth against its worst
+    corner's peak, the front joined, the shipped presets marked (linear and measured)."""
+    def bw(r):
+        return np.nan if r["bandwidth_hz"] is None else r["bandwidth_hz"]
+
+    fig, ax = plt.subplots(figsize=(7.5, 5))
+    ax.scatter([bw(r) for r in designs], [r["worst_peak_db"] for r in designs], s=12,
+               color="0.6", label="linear designs (wo, k)")
+    ax.plot([bw(r) for r in front], [r["worst_peak_db"] for r in front], "o-", color="C0",
+            label="front")
+    for r in front:
+        ax.annotate(f"{r['wo']:.0f}/{r['k']:.0f}", (bw(r), r["worst_peak_db"]), fontsize=7,
+                    xytext=(3, 3), textcoords="offset points")
+    for name, p in presets.items():
+        ax.plot(bw(p["linear"]), p["linear"]["worst_peak_db"], "s", color="C3",
+                label=f"{name}, linear")
+        if "measured" in p:
+            ax.plot(bw(p["measured"]), p["measured"]["worst_peak_db"], "*", ms=12, color="C3",
+                    label=f"{name}, measured (scorecard)")
+    ax.axhline(3.0, color="C2", ls=":", label="limit, every corner: +3 dB")
+    ax.axvline(15.0, color="C2", ls="--", label="limit, nominal bandwidth: 15 Hz")
+    ax.set_xlabel("nominal bandwidth, reference to position [Hz]")
+    ax.set_ylabel("worst corner's peak [dB]")
+    ax.set_title(f"linear ESO + backstepping front at {rate_hz:g} Hz")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7)
+    return _save(fig, path)

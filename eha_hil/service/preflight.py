@@ -17,6 +17,7 @@ import can
 from eha_hil.bus.io import BusIO
 from eha_hil.config import ConfigError, load_toml
 from eha_hil.control.factory import UnstableLoopError
+from eha_hil.control.margins import Margins
 from eha_hil.gateway.cycle import Gateway
 from eha_hil.protocol import Protocol, load_schema
 from eha_hil.settings import settings_errors, settings_from_mapping
@@ -35,23 +36,28 @@ class Problem:
         return {"key": self.key, "reason": self.reason}
 
 
-def check_file(path: str | Path) -> list[Problem]:
+def check(path: str | Path) -> tuple[list[Problem], Margins | None]:
+    """The problems of the file, and the loop's sensitivity peaks where the gateway could be
+    built (eha_hil.control.margins: what the stability check's spectral radius does not say,
+    how close to the edge a stable loop is)."""
     try:
         doc = load_toml(path)
     except ConfigError as err:
-        return [Problem(err.field, err.reason)]
+        return [Problem(err.field, err.reason)], None
     problems = [Problem(e.field, e.reason) for e in settings_errors(doc)]
     if problems:
-        return problems
+        return problems, None
     s = settings_from_mapping(doc)
     try:
         schema = load_schema(s.dbc, s.axis)
     except ConfigError as err:
-        return [Problem(f"gateway.{err.field}", err.reason)]
+        return [Problem(f"gateway.{err.field}", err.reason)], None
+    margins = None
     # A bus of its own that nothing else is on: the gateway is built, never run.
     bus = can.Bus(interface="virtual", channel=f"eha-preflight-{id(doc)}")
     try:
         gateway = Gateway(s.gateway, Protocol(schema), BusIO(bus))
+        margins = gateway.margins()
         gateway.check_stability()
     except ConfigError as err:
         problems.append(Problem(err.field, err.reason))
@@ -71,4 +77,4 @@ def check_file(path: str | Path) -> list[Problem]:
                 pass
         except ConfigError as err:
             problems.append(Problem(err.field, err.reason))
-    return problems
+    return problems, margins
