@@ -209,12 +209,28 @@ def test_sweep_measures_the_model_up_to_the_bandwidth(capsys):
             assert abs(p["phase_deg"] - m["phase_deg"]) < 15.0
         assert p["coherence"] > 0.95
     # the default's flow feedforward keeps the reference path flat past the swept 12 Hz (about
-    # 27 Hz on this plant; 6-12 Hz before issue 12's fourth round): every point is compared
+    # 27 Hz on this plant; 6-12 Hz without it): every point is compared
     assert out["bandwidth_hz"] is None
     assert 0.5 < out["peak_db"] < 2.0
     # the plant estimate, command to position, beside the nominal model's
     for q in out["plant"]:
         assert abs(q["gain_db"] - q["model_gain_db"]) < 3.0
+
+
+def test_sweep_model_is_the_realistic_loop_at_one_millimetre(capsys):
+    """The model of the realistic plant as it moves (chamber B held, the drive's lag): within
+    1.5 dB and 15 deg of the measurement up to the measured bandwidth, through the hydraulic
+    mode where eq. 1 alone is 2-4 dB below it."""
+    out = cli_json(capsys, "sweep", "--demo", "--lockstep", "--amplitude-mm", "1", "--from",
+                   "1", "--to", "40", "--points", "10")
+    assert out["complete"] and out["fault_events"] == []
+    bw = out["bandwidth_hz"]
+    assert bw is not None and bw > 15.0
+    compared = [(p, m) for p, m in zip(out["points"], out["model"]) if p["f_hz"] <= bw]
+    assert len(compared) >= 8 and compared[-1][0]["gain_db"] > 2.0    # the resonance is in
+    for p, m in compared:
+        assert abs(p["gain_db"] - m["gain_db"]) < 1.5, p["f_hz"]
+        assert abs(p["phase_deg"] - m["phase_deg"]) < 15.0, p["f_hz"]
 
 
 def test_a_stop_keeps_partial_results_and_stops_the_motor():

@@ -254,3 +254,68 @@ def test_every_corner_is_known_by_name():
     with pytest.raises(ValueError, match="known: nominal"):
         corner("beta_x2")
     assert PlantConfig.preset("realistic").FL == 200.0    # load_0 and load_1000 differ from it
+
+
+# -- lock-step -----------------------------------------------------------------------------------
+def test_lockstep_cases_measure_what_the_offline_loop_measures():
+    offline, lockstep = Rig(gains="1khz"), Rig(gains="1khz", lockstep=True)
+    (s_off,), (s_lock,) = cases.sine(offline, NOMINAL, True), cases.sine(lockstep, NOMINAL, True)
+    assert s_lock["fault"] is None and not s_lock["diverged"]
+    assert s_lock["rms_error_m"] == pytest.approx(s_off["rms_error_m"], rel=0.15)
+    for off, lock in zip(cases.load_steps(offline, NOMINAL), cases.load_steps(lockstep, NOMINAL)):
+        assert (lock["newtons"], lock["during"]) == (off["newtons"], off["during"])
+        # the same plant and law; lock-step adds the frames' sample age and starts from 0
+        assert lock["peak_m"] == pytest.approx(off["peak_m"], rel=0.1)
+
+
+def test_a_lockstep_run_the_gateway_faulted_counts_as_diverged_with_the_motor_stopped():
+    rig = Rig(gains="1khz", lockstep=True)
+    cfg = rig.simulation(NOMINAL, scenario="hold", duration=3.0)
+    # 3 kN is beyond what the relief valve lets chamber A hold (25 MPa x SA = 1.99 kN)
+    r = cases.run_loop(rig, cfg, load_steps=((1.0, 3000.0),))
+    assert r.diverged and r.fault is not None
+    assert r.command[-1] == 0.0 and r.t_command[-1] < 2.0
+    row = {"controller": "eso", "corner": "nominal", "diverged": r.diverged, "fault": r.fault,
+           "position_pp_m": 1e-7, "command_hf_rms_rad_s": 0.0}
+    assert {f["metric"] for f in check_row(DEFAULT_LIMITS, "hold", row)} == {
+        "position_pp_m", "command_hf_rms_rad_s"}
+
+
+# -- the design tools ----------------------------------------------------------------------------
+def test_the_fronts_keep_only_the_designs_no_other_beats():
+    from conftest import load_tool
+
+    front_tool = load_tool("design_front")
+    rows = [{"bandwidth_hz": 30.0, "worst_peak_db": 2.0}, {"bandwidth_hz": 20.0,
+                                                          "worst_peak_db": 3.0},
+            {"bandwidth_hz": 40.0, "worst_peak_db": 5.0}, {"bandwidth_hz": None,
+                                                          "worst_peak_db": 9.0}]
+    # beyond the band (None) is the widest bandwidth there is
+    assert front_tool.front(rows) == [rows[0], rows[2], rows[3]]
+    designs = [{"load_recovery_s": 0.1, "mt_worst": 20.0}, {"load_recovery_s": 0.5,
+                                                          "mt_worst": 3.0},
+               {"load_recovery_s": 0.6, "mt_worst": 4.0},
+               {"load_recovery_s": math.inf, "mt_worst": 1.0}]
+    assert front_tool.recovery_front(designs) == designs[:2]
+
+
+def test_the_linear_load_step_of_a_stiff_loop_recovers_and_of_an_open_one_never():
+    from conftest import load_tool
+
+    from eha_hil.control.margins import loop_plants
+
+    front_tool = load_tool("design_front")
+    plant = loop_plants(PlantConfig.preset("realistic"))[-1]
+    n = 0
+    open_loop = DiscreteLinearModel(np.zeros((n, n)), np.zeros(n), np.zeros(n), 0.0, "open")
+    peak, recovery = front_tool.load_recovery(open_loop, plant, 1e-3, 0.0, 80.0, duration=0.5)
+    assert recovery == math.inf and peak > 1e-3        # the oil's compliance alone: > 1 mm
+    from eha_hil.control.backstepping import ESOBacksteppingController, ESOGains
+    from eha_hil.control.limits import CommandLimits
+
+    eso = ESOGains(wo=450.0, k1=60.0, k2=60.0, k3=60.0, kd1=0.0, kd2=0.0, damping="none")
+    ctl = ESOBacksteppingController(eso, PlantConfig.preset("realistic").g0, 1e-3,
+                                    CommandLimits(), 0.2e-3)
+    peak, recovery = front_tool.load_recovery(ctl.linear_models(0.0)[0], plant, 1e-3, 0.2e-3,
+                                              80.0)
+    assert 0.0 < recovery < 1.0 and peak < 2e-3

@@ -48,6 +48,7 @@ examples:
   eha-hil scorecard --quick                    the 1 kHz default, about a minute on 2 cores
   eha-hil scorecard --rate 2000 --json > card.json
   eha-hil scorecard --controller eso,pid --quick   the baseline beside it
+  eha-hil scorecard --lockstep --quick          the same cases through the CAN path
   eha-hil scorecard --config gateway.toml --limits rig-limits.toml   gate a configuration
 
 exit status: 0 every limit holds, 1 a limit failed (listed), 2 bad input
@@ -100,6 +101,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="processes (default: the cores)")
     p.add_argument("--quick", action="store_true",
                    help="fewer frequencies, shorter holds and sines; every corner")
+    p.add_argument("--lockstep", action="store_true",
+                   help="run every case through the gateway, the CAN frames and the simulated "
+                        "drive in simulated time (about 4x the offline run's time)")
     p.add_argument("--corners", type=corner_list, default=CORNERS, metavar="LIST",
                    help="only these corners (default all; the verdict covers only those run)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
@@ -122,7 +126,7 @@ def rig_from_args(args: argparse.Namespace) -> tuple[Rig, tuple[str, ...]]:
         names = args.controller
     changes = {k: v for k, v in (("rate_hz", args.rate), ("gains", args.gains),
                                  ("delay_s", args.delay)) if v is not None}
-    rig = dataclasses.replace(rig, **changes)
+    rig = dataclasses.replace(rig, lockstep=args.lockstep, **changes)
     rig.simulation(CORNERS[0])      # refused here, with its field, as SimulationConfig checks
     return rig, names
 
@@ -179,7 +183,8 @@ def print_human(out: dict) -> None:
     w = sys.stdout.write
     w(f"scorecard: {', '.join(out['controllers'])} at {out['rate_hz']:g} Hz, gains "
       f"{out['gains']}, {out['plant']} plant, delay {out['delay_s'] * 1e3:g} ms"
-      f"{', quick' if out['quick'] else ''}; corners {', '.join(out['corners'])}\n")
+      f"{', quick' if out['quick'] else ''}{', lock-step' if out['lockstep'] else ''}; "
+      f"corners {', '.join(out['corners'])}\n")
     for controller, cases in out["worst"].items():
         w(f"worst of every corner, {controller}:\n")
         for case, metrics in cases.items():

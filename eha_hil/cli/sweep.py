@@ -19,8 +19,7 @@ from eha_hil.commissioning import session
 from eha_hil.commissioning.excitation import sweep_plan
 from eha_hil.commissioning.frequency import analyse_sweep
 from eha_hil.control.factory import CONTROLLERS
-from eha_hil.control.stability import hydraulic_plant
-from sim_target.plant import EHAPlant
+from eha_hil.control.margins import loop_plants
 
 from . import commission
 from .common import finite_float, positive_float, positive_int, print_json
@@ -72,7 +71,11 @@ def run(args: argparse.Namespace) -> int:
                      record=record)
     progress.done("complete" if ex.complete else "INCOMPLETE")
     gw = ex.gateway
-    plant = hydraulic_plant(*EHAPlant(cfg.plant).linearise(plan.centre))
+    # the plant as it moves about the centre (the simulated drive's own with --demo): on the
+    # realistic plant chamber B held by the charge circuit and the drive's speed lag (eq. 1
+    # alone puts the hydraulic mode at 22 Hz instead of 17, and the model 2-4 dB below the
+    # measurement there)
+    plant = loop_plants(target.plant or cfg.plant, plan.centre)[-1]
     result = analyse_sweep(ex.controlled_rows(), plan, gw.controller, plant,
                            cfg.timing.transport_delay_s)
     result.update(controller=cfg.controller, gains=gw.preset.name, rate_hz=cfg.timing.rate_hz,

@@ -148,7 +148,7 @@ class Progress:
             self.stream.flush()
 
 
-class _Watched(Reference):
+class WatchedReference(Reference):
     """The excitation as the gateway follows it: the latest excitation time it asked for tells
     how far the run has come (the gateway joins it at arming, which on a live bus may wait)."""
 
@@ -175,7 +175,7 @@ def run(target: Target, cfg: GatewayConfig, reference: Reference, stop: threadin
     ``record`` streams every cycle of the run to disk, as ``--record`` does for ``run``.
     """
     duration = reference.duration
-    watched = _Watched(reference)
+    watched = WatchedReference(reference)
     tap = StatusTap()
     end = threading.Event()
     period = cfg.timing.period

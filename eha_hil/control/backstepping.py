@@ -94,6 +94,13 @@ Damping while limited (option ``limited_damping_rest``, on in the rate presets)
     stores trouble. The large-signal part of the stability check
     (:func:`eha_hil.control.stability.large_signal_probe`) is what catches the limit cycle.
 
+Input gain scale (option ``g0_scale``, 1 in every preset)
+    The observer and the law take ``g0_scale * g0`` for the input gain: ADRC's "b0", tuned
+    rather than known. Why: above the real gain the loop is more cautious (it commands less
+    per unit of demanded jerk and leaves the rest to the disturbance estimate); the linear
+    design's search (``tools/dev/design_front.py --search``) finds the designs inside every
+    margin limit of the scorecard only with ``g0_scale`` 1.5-3.7 (docs/scorecard.md).
+
 In-position window (option ``in_position``, :class:`InPositionGains`, on in the rate presets)
     While the reference stands still and the estimated error is within the window, the law
     uses its own backstepping gains (and the damping cap that keeps ``k3 + kd`` where the
@@ -239,6 +246,8 @@ class ESOGains:
                                         # corrects while the reference moves (0: a hard band)
     cruise: CruiseBandwidth | None = None  # lower observer bandwidth at speed (None: off)
     deadband_slope_rest: float = 0.0  # as deadband_slope_moving, while the reference stands still
+    g0_scale: float = 1.0   # the input gain the observer and the law assume, over the
+                            # configured g0 (the "b0" of ADRC; see the module doc)
 
     def __post_init__(self) -> None:
         require_choice("observer", self.observer, OBSERVER_FORMS)
@@ -247,7 +256,7 @@ class ESOGains:
             raise ConfigError("disturbance_rate", "is an option of the discrete observer")
         if self.innovation_deadband and self.observer != "discrete":
             raise ConfigError("innovation_deadband", "is an option of the discrete observer")
-        for name in ("wo", "k1", "k2", "k3"):
+        for name in ("wo", "k1", "k2", "k3", "g0_scale"):
             require_positive(name, getattr(self, name))
         for name in ("kd1", "kd2", "nu1", "nu2", "command_filter_hz",
                      "innovation_deadband", "flow_feedforward"):
@@ -306,8 +315,8 @@ class ESOBacksteppingController(PositionController):
         super().__init__(ts, limits)
         require_positive("g0", g0)
         self.gains = gains
-        self.g0 = g0
-        self.observer = make_observer(g0, gains.wo, ts, model_delay, gains.observer,
+        self.g0 = g0 * gains.g0_scale
+        self.observer = make_observer(self.g0, gains.wo, ts, model_delay, gains.observer,
                                       gains.disturbance_rate, gains.innovation_deadband)
         self.kd = 0.0
         self._frozen_kd: float | None = None

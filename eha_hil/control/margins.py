@@ -52,20 +52,20 @@ def controller_response(model: DiscreteLinearModel, z: np.ndarray) -> np.ndarray
     n = model.a.shape[0]
     if n == 0:
         return np.full(z.shape, complex(model.d))
-    eye = np.eye(n)
-    return np.array([model.c @ np.linalg.solve(zz * eye - model.a, model.b) + model.d
-                     for zz in z])
+    # one batched solve over every frequency: (zI - A) x = B
+    x = np.linalg.solve(z[:, None, None] * np.eye(n) - model.a, np.broadcast_to(
+        model.b.astype(complex), (z.size, n))[..., None])[..., 0]
+    return x @ model.c + model.d
 
 
 def plant_frequency_response(plant: LinearPlant, ts: float, delay: float, z: np.ndarray
                              ) -> np.ndarray:
     """Command (held from ``delay`` after the deadline) to position at the deadline."""
     phi, gammas = zoh_delayed(plant.a, plant.b, ts, delay)
-    eye = np.eye(phi.shape[0])
-    c = plant.c[0]
-    return np.array([c @ np.linalg.solve(zz * eye - phi,
-                                         sum(g[:, 0] * zz ** (-j) for j, g in enumerate(gammas)))
-                     for zz in z])
+    n = phi.shape[0]
+    rhs = sum(np.outer(z ** (-j), g[:, 0]) for j, g in enumerate(gammas))   # (F, n)
+    x = np.linalg.solve(z[:, None, None] * np.eye(n) - phi, rhs[..., None])[..., 0]
+    return x @ plant.c[0]
 
 
 def _peaks(models: list[DiscreteLinearModel], plant: LinearPlant, ts: float, delay: float,
@@ -129,13 +129,14 @@ def _db(x: float) -> float:
     return 20.0 * math.log10(x) if x > 0 else -math.inf
 
 
-def loop_plants(plant_config: PlantConfig) -> list[LinearPlant]:
-    """The linear models of a simulated plant the margins are taken on: eq. 1 about
-    mid-stroke with the drive's speed lag, and on the realistic plant also with chamber B held
-    by the charge circuit (where the piston is when it moves against a load: the real input
-    gain about half of g0, the hydraulic mode at 17 Hz instead of 22)."""
+def loop_plants(plant_config: PlantConfig, xp: float = 0.0) -> list[LinearPlant]:
+    """The linear models of a plant the margins are taken on, about ``xp`` (default
+    mid-stroke): eq. 1 with the drive's speed lag, and on the realistic plant also with
+    chamber B held by the charge circuit, last (where the piston is when it moves against a
+    load: the real input gain about half of g0, the hydraulic mode at 17 Hz instead of 22;
+    the model a sweep of the realistic plant is compared with)."""
     c = plant_config
-    a, b, cm = linearise(c)
+    a, b, cm = linearise(c, xp)
     if c.fidelity == "realistic" and c.tau_w > 0.0:
         n = a.shape[0]
         a_l = np.zeros((n + 1, n + 1))
@@ -147,5 +148,5 @@ def loop_plants(plant_config: PlantConfig) -> list[LinearPlant]:
         a, b, cm = a_l, b_l, c_l
     plants = [hydraulic_plant(a, b, cm)]
     if c.fidelity == "realistic" and c.tau_w > 0.0:
-        plants.append(held_chamber_plant(c)._replace(label="held chamber"))
+        plants.append(held_chamber_plant(c, xp=xp)._replace(label="held chamber"))
     return plants

@@ -78,8 +78,8 @@ def hydraulic_plant(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> LinearPlant:
     return LinearPlant(a_r, b_r, c_r, "hydraulic")
 
 
-def held_chamber_plant(c, beta_scale: float = 1.0) -> LinearPlant:
-    """Eq. 1 about mid-stroke while the piston moves on the realistic plant: chamber B on the
+def held_chamber_plant(c, beta_scale: float = 1.0, xp: float = 0.0) -> LinearPlant:
+    """Eq. 1 about ``xp`` while the piston moves on the realistic plant: chamber B on the
     charge circuit (its check valve's conductance ``Kcv``), the drive's speed lag ``tau_w``,
     viscous friction only, the bulk modulus scaled by ``beta_scale``. States [xp, xv, PA, PB,
     motor speed]; ``c`` is a :class:`eha_hil.model.PlantConfig`.
@@ -90,7 +90,7 @@ def held_chamber_plant(c, beta_scale: float = 1.0) -> LinearPlant:
     for ``1khz``; docs/control-design.md). The paper's eq. 1, which the run's check uses,
     has neither the held chamber nor the lag."""
     beta = c.beta * beta_scale
-    va, vb = c.VA0, c.VB0
+    va, vb = c.VA0 + c.SA * xp, c.VB0 - c.SB * xp
     a = np.array([
         [0.0, 1.0, 0.0, 0.0, 0.0],
         [-c.k / c.m, -(c.b + c.a2) / c.m, c.SA / c.m, -c.SB / c.m, 0.0],

@@ -51,6 +51,7 @@ class Scorecard:
             "plant": rig.plant.fidelity,
             "delay_s": rig.delay_s,
             "quick": self.quick,
+            "lockstep": rig.lockstep,
             "corners": [c.name for c in self.corners],
             **{case: self.rows[case] for case in CASES},
             "worst": self.worst(),

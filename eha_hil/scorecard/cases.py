@@ -1,8 +1,13 @@
 """The scorecard's cases: each a function of a rig and a corner that returns its rows.
 
-Every case runs the offline loop (:func:`eha_hil.simulation.simulate`) on the realistic plant
-of the corner, the controller exactly as configured, and reads its figures from the true
-piston position (the encoder's noise and quantum are part of the loop, not of the figure).
+Every case runs the loop on the realistic plant of the corner, the controller exactly as
+configured, and reads its figures from the true piston position (the encoder's noise and
+quantum are part of the loop, not of the figure). Offline (:func:`eha_hil.simulation.simulate`)
+by default; with ``Rig.lockstep`` through the gateway, the CAN frames and the simulated drive in
+simulated time (:func:`eha_hil.runs.lockstep.run_lockstep`): the same references from the
+moment the gateway armed, a load step set in the drive at its scenario time, the figures from
+the drive's own record of the piston. A run the gateway faulted counts as diverged, with the
+fault named in the row.
 
 ``frf``         stepped sine, reference to position; per frequency the fundamental over whole
                 periods after a settling time (:func:`eha_hil.commissioning.frequency.fundamental`)
@@ -19,6 +24,7 @@ piston position (the encoder's noise and quantum are part of the loop, not of th
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -26,13 +32,20 @@ from eha_hil.commissioning.excitation import Hold, Schedule, SineBurst
 from eha_hil.commissioning.frequency import bandwidth, db, deg, fundamental
 from eha_hil.control.factory import make_controller
 from eha_hil.control.margins import loop_margins, loop_plants
-from eha_hil.control.references import StepSegment, StepSequence, scenario_reference
+from eha_hil.control.references import (
+    Reference,
+    StepSegment,
+    StepSequence,
+    scenario_reference,
+)
 from eha_hil.records.metrics import (
+    SINE_SKIP_S,
     command_hf_rms,
     position_peak_to_peak,
+    rms,
     step_metrics,
 )
-from eha_hil.simulation import simulate
+from eha_hil.simulation import SimulationConfig, simulate
 
 from .corners import Corner, Rig
 
@@ -64,6 +77,82 @@ def _base(rig: Rig, corner: Corner) -> dict:
     return {"controller": rig.controller, "corner": corner.name}
 
 
+@dataclass
+class Run:
+    """What a case reads of one run, on scenario time: the true position and the reference at
+    the samples, the commands sent at the deadlines."""
+
+    t: np.ndarray
+    ref: np.ndarray
+    xp: np.ndarray
+    t_command: np.ndarray
+    command: np.ndarray
+    diverged: bool
+    fault: str | None = None
+
+    @property
+    def error(self) -> np.ndarray:
+        return self.xp - self.ref
+
+    def after(self, t0: float) -> np.ndarray:
+        return self.t >= t0
+
+
+def run_loop(rig: Rig, cfg: SimulationConfig, reference: Reference | None = None,
+             load_steps: tuple[tuple[float, float], ...] = ()) -> Run:
+    """One run of ``cfg`` (a corner's loop), offline or in lock-step as the rig asks."""
+    reference = cfg.reference() if reference is None else reference
+    if not rig.lockstep:
+        r = simulate(cfg, reference=reference, load_steps=load_steps)
+        return Run(r.t, r.ref, r.xp, r.t, r.command, r.diverged_at is not None)
+    return _lockstep(rig, cfg, reference, load_steps)
+
+
+def _lockstep(rig: Rig, cfg: SimulationConfig, reference: Reference,
+              load_steps: tuple[tuple[float, float], ...]) -> Run:
+    import threading
+
+    from eha_hil.commissioning.session import WatchedReference
+    from eha_hil.gateway.config import GatewayConfig
+    from eha_hil.runs.lockstep import run_lockstep
+    from eha_hil.safety.states import GatewayState
+    from eha_hil.timing.config import TimingConfig
+    from sim_target.node import DriveConfig
+
+    gw = GatewayConfig(controller=cfg.controller, gains=cfg.gains, limits=cfg.limits,
+                       timing=TimingConfig(rate_hz=cfg.rate_hz, transport_delay_s=rig.delay_s),
+                       plant=rig.plant)
+    watched = WatchedReference(reference)
+    ts, end = 1.0 / cfg.rate_hz, threading.Event()
+    loads = sorted(load_steps)
+
+    def on_cycle(k: int, gateway, drive) -> None:
+        # the scenario time of the cycle about to run: one period on from the last asked for
+        now = watched.latest + ts if watched.latest >= 0.0 else -math.inf
+        while loads and now >= loads[0][0] - 1e-9:
+            drive.load = loads.pop(0)[1]
+        if now >= cfg.duration or gateway.state == GatewayState.FAULT:
+            end.set()
+
+    result = run_lockstep(gw, cfg.plant, DriveConfig(seed=cfg.seed), cfg.duration + 1.0,
+                          transport_delay=cfg.delay, on_cycle=on_cycle, stop=end,
+                          reference=watched)
+    rows = result.rows
+    armed = np.isfinite(rows["t_scn"])
+    faults = result.gateway.fault_events
+    if not armed.any():
+        return Run(*(np.zeros(0),) * 5, True, faults[0].code.name if faults else "NOT_ARMED")
+    t_arm = float(rows["t"][armed][0] - rows["t_scn"][armed][0])
+    truth = result.drive.record.arrays()
+    t = truth["t"] - t_arm
+    keep = (t >= 0.0) & (t < cfg.duration)
+    t, xp = t[keep], truth["xp"][keep]
+    ref = np.array([reference.position(x) for x in t])
+    t_cmd = rows["t_scn"][armed]
+    return Run(t, ref, xp, t_cmd, rows["command"][armed], bool(faults),
+               faults[0].code.name if faults else None)
+
+
 def frf(rig: Rig, corner: Corner, quick: bool = False) -> list[dict]:
     lo, hi = FRF_BAND_HZ
     n = FRF_POINTS[quick]
@@ -79,12 +168,11 @@ def frf(rig: Rig, corner: Corner, quick: bool = False) -> list[dict]:
                                                                     2 * math.pi * f)))
             windows.append((t + settle * period, t + (settle + measure) * period))
             t += (settle + measure) * period
-        cfg = rig.simulation(corner, duration=t)
-        r = simulate(cfg, reference=Schedule(segments))
+        r = run_loop(rig, rig.simulation(corner, duration=t), Schedule(segments))
         points = []
         for f, (t0, t1) in zip(freqs, windows):
             sel = (r.t >= t0) & (r.t < t1)
-            if r.diverged_at is not None or sel.sum() < 8:
+            if r.diverged or sel.sum() < 8:
                 break
             w = 2 * math.pi * f
             y, _ = fundamental(r.t[sel], r.xp[sel], w)
@@ -95,8 +183,11 @@ def frf(rig: Rig, corner: Corner, quick: bool = False) -> list[dict]:
         bw = bandwidth([p["f_hz"] for p in points], gains)
         rows.append({**_base(rig, corner), "amplitude_m": amplitude, "points": points,
                      "peak_db": max(gains) if gains else None, "bandwidth_hz": bw,
-                     "bandwidth_above_band": bw is None and len(points) == n,
-                     "diverged": r.diverged_at is not None})
+                     # null also when the gain was below -3 dB from the first point on:
+                     # that is no bandwidth above the band
+                     "bandwidth_above_band": bw is None and len(points) == n
+                     and min(gains) >= -3.0,
+                     "diverged": r.diverged, "fault": r.fault})
     return rows
 
 
@@ -105,13 +196,13 @@ def steps(rig: Rig, corner: Corner, quick: bool = False) -> list[dict]:
     for size in STEP_SIZES_M:
         t_back, t_end = STEP_AT_S + STEP_HOLD_S, STEP_AT_S + 2 * STEP_HOLD_S
         ref = StepSequence([(0.0, 0.0), (STEP_AT_S, size), (t_back, 0.0)], duration=t_end)
-        r = simulate(rig.simulation(corner, duration=t_end), reference=ref)
+        r = run_loop(rig, rig.simulation(corner, duration=t_end), ref)
         segments = (("out", StepSegment(STEP_AT_S, t_back, 0.0, size)),
                     ("back", StepSegment(t_back, t_end, size, 0.0)))
         for direction, seg in segments:
             row = {**_base(rig, corner), "size_m": size, "direction": direction,
-                   "diverged": r.diverged_at is not None}
-            if r.diverged_at is None:
+                   "diverged": r.diverged, "fault": r.fault}
+            if not r.diverged:
                 m = step_metrics(r.t, r.xp, seg, SETTLING_FLOOR_M)
                 row.update(overshoot_pct=m.overshoot_pct, settling_time_s=m.settling_time_s,
                            steady_state_error_m=m.steady_state_error_m)
@@ -140,14 +231,19 @@ def load_steps(rig: Rig, corner: Corner, quick: bool = False) -> list[dict]:
         duration = t_step + LOAD_RUN_S
         cfg = rig.simulation(corner, scenario="hold" if during == "rest" else "sine",
                              duration=duration)
-        plain = simulate(cfg) if during == "sine" else None
+        plain = run_loop(rig, cfg) if during == "sine" else None
         for newtons in LOAD_STEP_N:
-            r = simulate(cfg, load_steps=[(t_step, newtons)])
+            r = run_loop(rig, cfg, load_steps=((t_step, newtons),))
             row = {**_base(rig, corner), "newtons": newtons, "during": during,
-                   "diverged": r.diverged_at is not None, "peak_m": None, "recovery_s": None}
-            if r.diverged_at is None:
-                e = r.error if plain is None else r.xp - plain.xp[:r.xp.size]
-                row["peak_m"], row["recovery_s"] = _recovery(r.t, e, t_step)
+                   "diverged": r.diverged, "fault": r.fault, "peak_m": None,
+                   "recovery_s": None}
+            if not r.diverged:
+                if plain is None:
+                    t, e = r.t, r.error
+                else:   # both on the plain run's sample times (lock-step: each from arming)
+                    t = plain.t
+                    e = np.interp(t, r.t, r.xp) - plain.xp
+                row["peak_m"], row["recovery_s"] = _recovery(t, e, t_step)
             rows.append(row)
     return rows
 
@@ -159,24 +255,27 @@ def hold(rig: Rig, corner: Corner, quick: bool = False) -> list[dict]:
         if cfg.plant.encoder_noise in seen:     # the corner's own noise is already this row's
             continue
         seen.add(cfg.plant.encoder_noise)
-        r = simulate(cfg)
-        ok = r.diverged_at is None
+        r = run_loop(rig, cfg)
+        ok = not r.diverged
         rows.append({**_base(rig, corner), "noise_m": cfg.plant.encoder_noise,
-                     "diverged": not ok,
+                     "diverged": not ok, "fault": r.fault,
                      "position_pp_m": _finite(position_peak_to_peak(r.t, r.xp)) if ok else None,
-                     "command_hf_rms_rad_s": _finite(command_hf_rms(r.t, r.command, rig.rate_hz))
+                     "command_hf_rms_rad_s": _finite(command_hf_rms(r.t_command, r.command,
+                                                                    rig.rate_hz))
                      if ok else None})
     return rows
 
 
 def sine(rig: Rig, corner: Corner, quick: bool = False) -> list[dict]:
     cfg = rig.simulation(corner, scenario="sine", duration=SINE_S[quick])
-    r = simulate(cfg, reference=scenario_reference("sine", duration=cfg.duration))
-    rms_e, max_e = r.tracking()
-    ok = r.diverged_at is None
-    return [{**_base(rig, corner), "diverged": not ok, "rms_error_m": _finite(rms_e),
-             "max_error_m": _finite(max_e),
-             "command_hf_rms_rad_s": _finite(command_hf_rms(r.t, r.command, rig.rate_hz))
+    r = run_loop(rig, cfg, scenario_reference("sine", duration=cfg.duration))
+    ok = not r.diverged
+    e = r.error[r.after(SINE_SKIP_S)]
+    return [{**_base(rig, corner), "diverged": not ok, "fault": r.fault,
+             "rms_error_m": _finite(rms(e)) if ok and e.size else None,
+             "max_error_m": float(np.max(np.abs(e))) if ok and e.size else None,
+             "command_hf_rms_rad_s": _finite(command_hf_rms(r.t_command, r.command,
+                                                            rig.rate_hz))
              if ok else None}]
 
 

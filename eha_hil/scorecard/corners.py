@@ -49,6 +49,7 @@ class Rig:
     plant: PlantConfig = dataclasses.field(default_factory=PlantConfig)
     delay_s: float = NOMINAL_DELAY_S
     limits: object = None             # CommandLimits (None: the defaults)
+    lockstep: bool = False            # through the gateway, the bus and the simulated drive
 
     def simulation(self, corner: Corner, scenario: str = "hold", duration: float = 1.0,
                    noise_m: float | None = None, seed: int = 0) -> SimulationConfig:

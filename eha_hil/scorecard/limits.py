@@ -13,9 +13,10 @@ sub-tables that narrow where a bound applies, each more specific than the one ab
     overshoot_pct = 10.0
 
 The most specific bound that matches a row is the one it is held to. A metric is a ceiling,
-except those in ``FLOORS`` (a bandwidth: at least). A row that diverged fails every limit of
-its case; a metric a row has no value for (a step that never settled) fails its limit, except
-a bandwidth beyond the measured band (``bandwidth_above_band``), which meets any floor.
+except those in ``FLOORS`` (a bandwidth: at least). A row that diverged (or, in lock-step,
+whose run the gateway faulted: its ``fault`` names the code) fails every limit of its case;
+a metric a row has no value for (a step that never settled) fails its limit, except a
+bandwidth beyond the measured band (``bandwidth_above_band``), which meets any floor.
 
 ``DEFAULT_LIMITS`` are what the project ships its default presets against. A ``--limits FILE``
 replaces the defaults of each case it has a table for, sub-tables and all (a bound written for

@@ -19,7 +19,15 @@ puts them) and, with ``--measured``, beside their measured scorecard points (the
 of ``eha-hil scorecard --quick``: bandwidth at 1 mm nominal, the worst peak of every corner
 and amplitude).
 
+With ``--search N``, the second front: N designs drawn at random over the whole linear
+structure (wo, k1, k2, k3 each on its own, and ``g0_scale``, the input gain the law and the
+observer assume over the configured g0), each with Ms and Mt nominal and worst, and its
+linear load step: a 1 kN force step on the realistic plant's linear models, the time until the
+position error stays within 10 um. The front of the recovery time against the worst Mt, and
+the designs that meet every margin limit of the scorecard.
+
     python tools/dev/design_front.py --rate 1000 [--measured] [--json] [--plot front.png]
+    python tools/dev/design_front.py --rate 1000 --search 3000 [--seed 0]
 """
 
 from __future__ import annotations
@@ -73,6 +81,99 @@ def evaluate(eso: ESOGains, rate: float) -> dict:
     return out
 
 
+def _force_column(plant, ts: float, mass: float) -> np.ndarray:
+    """A unit force (opposing +x) over one period with a zero-order hold, on the plant's
+    state; the force enters the speed equation, the second state of every loop plant."""
+    from scipy.linalg import expm
+
+    n = plant.a.shape[0]
+    m = np.zeros((n + 1, n + 1))
+    m[:n, :n] = plant.a
+    m[1, n] = -1.0 / mass
+    return expm(m * ts)[:n, n]
+
+
+def load_recovery(model, plant, ts: float, delay: float, mass: float, newtons: float = 1000.0,
+                  duration: float = 1.0) -> tuple[float, float]:
+    """(peak, recovery time) of the linear loop after a force step: inf when not back within
+    RECOVERY_BAND_M by the end of ``duration``."""
+    from eha_hil.control.stability import closed_loop_matrix
+    from eha_hil.scorecard.cases import RECOVERY_BAND_M
+
+    m = closed_loop_matrix(plant, model, ts, delay)
+    n_p = plant.a.shape[0]
+    kick = np.zeros(m.shape[0])
+    kick[:n_p] = _force_column(plant, ts, mass) * newtons
+    x = np.zeros(m.shape[0])
+    y = np.zeros(int(round(duration / ts)))
+    for k in range(y.size):
+        x = m @ x + kick
+        y[k] = plant.c[0] @ x[:n_p]
+    if not np.all(np.isfinite(y)):
+        return math.inf, math.inf
+    outside = np.nonzero(np.abs(y) > RECOVERY_BAND_M)[0]
+    if outside.size and outside[-1] == y.size - 1:
+        return float(np.abs(y).max()), math.inf
+    return float(np.abs(y).max()), (float(outside[-1] + 1) * ts if outside.size else 0.0)
+
+
+MARGIN_LIMITS = {"ms_nominal": 6.0, "mt_nominal": 1.5, "ms_worst": 8.0, "mt_worst": 3.0}
+
+
+def search(rate: float, count: int, seed: int) -> list[dict]:
+    """Random designs over the whole linear structure (see the module doc)."""
+    from eha_hil.control.margins import controller_response, plant_frequency_response
+
+    base = PlantConfig.preset("realistic")
+    ts = 1.0 / rate
+    freqs = np.geomspace(0.05, 0.99 * rate / 2, 250)
+    z = np.exp(2j * np.pi * freqs * ts)
+    corners = []
+    for c in CORNERS:
+        if c.name in LINEAR_CORNERS:
+            delay = NOMINAL_DELAY_S if c.delay_s is None else c.delay_s
+            plants = loop_plants(dataclasses.replace(base, beta=base.beta * c.beta_scale))
+            corners.append((c.name, plants, delay,
+                            [plant_frequency_response(p, ts, delay, z) for p in plants]))
+    rng = np.random.default_rng(seed)
+    rows = []
+    for _ in range(count):
+        wo = float(np.exp(rng.uniform(math.log(200.0), math.log(0.9 * rate))))
+        k1, k2, k3 = (float(np.exp(rng.uniform(math.log(5.0), math.log(800.0))))
+                      for _ in range(3))
+        g0_scale = float(np.exp(rng.uniform(math.log(0.7), math.log(5.0))))
+        eso = ESOGains(observer="discrete", wo=wo, k1=k1, k2=k2, k3=k3, kd1=0.0, kd2=0.0,
+                       damping="none", g0_scale=g0_scale)
+        ctl = ESOBacksteppingController(eso, base.g0, ts, CommandLimits(), NOMINAL_DELAY_S)
+        model = ctl.linear_models(0.0)[0]
+        k = controller_response(model, z)
+        row = {"wo": wo, "k1": k1, "k2": k2, "k3": k3, "g0_scale": g0_scale}
+        for name, plants, delay, responses in corners:
+            s = [1.0 / (1.0 - k * p) for p in responses]
+            row[f"ms_{name}"] = max(20 * math.log10(np.abs(x).max()) for x in s)
+            row[f"mt_{name}"] = max(20 * math.log10(np.abs(1.0 - x).max()) for x in s)
+        row["ms_worst"] = max(row[f"ms_{c[0]}"] for c in corners)
+        row["mt_worst"] = max(row[f"mt_{c[0]}"] for c in corners)
+        peak, recovery = max(load_recovery(model, p, ts, NOMINAL_DELAY_S, base.m)
+                             for p in corners[0][1])
+        row["load_peak_m"], row["load_recovery_s"] = peak, recovery
+        row["within_margins"] = (row["ms_nominal"] <= MARGIN_LIMITS["ms_nominal"]
+                                 and row["mt_nominal"] <= MARGIN_LIMITS["mt_nominal"]
+                                 and row["ms_worst"] <= MARGIN_LIMITS["ms_worst"]
+                                 and row["mt_worst"] <= MARGIN_LIMITS["mt_worst"])
+        rows.append(row)
+    return rows
+
+
+def recovery_front(rows: list[dict]) -> list[dict]:
+    """The designs no other beats on both: a faster linear load recovery, a lower worst Mt."""
+    finite = [r for r in rows if math.isfinite(r["load_recovery_s"])]
+    return sorted((r for r in finite if not any(
+        o["load_recovery_s"] <= r["load_recovery_s"] and o["mt_worst"] <= r["mt_worst"]
+        and (o["load_recovery_s"] < r["load_recovery_s"] or o["mt_worst"] < r["mt_worst"])
+        for o in finite)), key=lambda r: r["load_recovery_s"])
+
+
 def front(rows: list[dict]) -> list[dict]:
     """The designs no other beats on both: a wider nominal bandwidth and a lower worst peak."""
     def bw(r):
@@ -103,7 +204,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="also the presets' measured frf points (about 10 s)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plot", metavar="FILE.png")
+    p.add_argument("--search", type=int, default=0, metavar="N",
+                   help="the second front: N random designs of the whole linear structure")
+    p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
+    if args.search:
+        return print_search(search(args.rate, args.search, args.seed), args)
     rows = []
     for wo in WO:
         if wo / args.rate > 0.9:      # beyond it the discrete observer's poles near z = 0.4
@@ -148,6 +254,35 @@ def main(argv: list[str] | None = None) -> int:
         from eha_hil.records.plotting import plot_design_front
 
         plot_design_front(args.plot, rows, best, presets, args.rate)
+    return 0
+
+
+def print_search(rows: list[dict], args) -> int:
+    best = recovery_front(rows)
+    within = sorted((r for r in rows if r["within_margins"]),
+                    key=lambda r: r["load_recovery_s"])
+    if args.json:
+        json.dump({"rate_hz": args.rate, "designs": rows, "front": best, "within_margins":
+                   within}, sys.stdout, indent=2, default=str)
+        print()
+        return 0
+
+    def line(r):
+        rec = ("never" if not math.isfinite(r["load_recovery_s"])
+               else f"{r['load_recovery_s']:.3f} s")
+        return (f"  wo {r['wo']:6.0f}  k {r['k1']:5.1f} {r['k2']:5.1f} {r['k3']:5.1f}  "
+                f"g0 x{r['g0_scale']:.2f}  recovery {rec:>8}  peak "
+                f"{r['load_peak_m'] * 1e3:5.2f} mm  Ms/Mt nominal {r['ms_nominal']:+5.2f}/"
+                f"{r['mt_nominal']:+5.2f}  worst {r['ms_worst']:+5.2f}/{r['mt_worst']:+5.2f} dB")
+
+    print(f"{len(rows)} random linear designs at {args.rate:g} Hz; front of the 1 kN load "
+          f"step's recovery (linear, nominal) against the worst Mt:")
+    for r in best:
+        print(line(r))
+    print(f"{len(within)} within every margin limit (Ms/Mt nominal <= 6/1.5 dB, worst <= "
+          f"8/3 dB), fastest first:")
+    for r in within[:8]:
+        print(line(r))
     return 0
 
 
