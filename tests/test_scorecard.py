@@ -319,3 +319,18 @@ def test_the_linear_load_step_of_a_stiff_loop_recovers_and_of_an_open_one_never(
     peak, recovery = front_tool.load_recovery(ctl.linear_models(0.0)[0], plant, 1e-3, 0.2e-3,
                                               80.0)
     assert 0.0 < recovery < 1.0 and peak < 2e-3
+
+
+def test_a_configuration_is_scored_as_it_would_run(tmp_path):
+    from eha_hil.cli import build_parser
+    from eha_hil.cli.scorecard import rig_from_args
+
+    path = tmp_path / "gw.toml"
+    path.write_text('[gateway]\ncontroller = "pid"\n[timing]\nrate_hz = 2000.0\n'
+                    'transport_delay_s = 0.0003\n[plant]\nbeta = 1.5e9\n')
+    rig, names = rig_from_args(build_parser().parse_args(["scorecard", "--config", str(path)]))
+    assert names == ("pid",) and rig.rate_hz == 2000.0 and rig.delay_s == 0.0003
+    assert rig.plant.beta == 1.5e9 and rig.simulation(NOMINAL).g0 == rig.plant.g0
+    rig, names = rig_from_args(build_parser().parse_args(
+        ["scorecard", "--config", str(path), "--controller", "eso,pid", "--rate", "1000"]))
+    assert names == ("eso", "pid") and rig.rate_hz == 1000.0

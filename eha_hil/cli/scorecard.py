@@ -78,8 +78,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                                          "against limits",
                        description=__doc__, epilog=EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--controller", type=controllers, default=("eso",), metavar="LIST",
-                   help="controllers to score side by side, e.g. eso,pid (default eso)")
+    p.add_argument("--controller", type=controllers, default=None, metavar="LIST",
+                   help="controllers to score side by side, e.g. eso,pid (default eso, or the "
+                        "configuration's)")
     p.add_argument("--rate", type=offline_rate_hz, default=None, metavar="HZ",
                    help="loop rate (default 1000, or the configuration's)")
     p.add_argument("--gains", type=gain_preset, default=None, metavar="PRESET",
@@ -120,10 +121,10 @@ def rig_from_args(args: argparse.Namespace) -> tuple[Rig, tuple[str, ...]]:
         rig = Rig(controller=gw.controller, rate_hz=gw.timing.rate_hz, gains=gw.gains,
                   plant=gw.plant, delay_s=gw.timing.transport_delay_s,
                   limits=gw.command_limits())
-        names = args.controller if "--controller" in sys.argv else (gw.controller,)
+        names = args.controller or (gw.controller,)
     else:
         rig = Rig(plant=plant_config(args))
-        names = args.controller
+        names = args.controller or ("eso",)
     changes = {k: v for k, v in (("rate_hz", args.rate), ("gains", args.gains),
                                  ("delay_s", args.delay)) if v is not None}
     rig = dataclasses.replace(rig, lockstep=args.lockstep, **changes)

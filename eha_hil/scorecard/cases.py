@@ -24,12 +24,14 @@ fault named in the row.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
 
 from eha_hil.commissioning.excitation import Hold, Schedule, SineBurst
 from eha_hil.commissioning.frequency import bandwidth, db, deg, fundamental
+from eha_hil.commissioning.session import WatchedReference
 from eha_hil.control.factory import make_controller
 from eha_hil.control.margins import loop_margins, loop_plants
 from eha_hil.control.references import (
@@ -38,6 +40,7 @@ from eha_hil.control.references import (
     StepSequence,
     scenario_reference,
 )
+from eha_hil.gateway.config import GatewayConfig
 from eha_hil.records.metrics import (
     SINE_SKIP_S,
     command_hf_rms,
@@ -45,7 +48,11 @@ from eha_hil.records.metrics import (
     rms,
     step_metrics,
 )
+from eha_hil.runs.lockstep import run_lockstep
+from eha_hil.safety.states import GatewayState
 from eha_hil.simulation import SimulationConfig, simulate
+from eha_hil.timing.config import TimingConfig
+from sim_target.node import DriveConfig
 
 from .corners import Corner, Rig
 
@@ -110,15 +117,6 @@ def run_loop(rig: Rig, cfg: SimulationConfig, reference: Reference | None = None
 
 def _lockstep(rig: Rig, cfg: SimulationConfig, reference: Reference,
               load_steps: tuple[tuple[float, float], ...]) -> Run:
-    import threading
-
-    from eha_hil.commissioning.session import WatchedReference
-    from eha_hil.gateway.config import GatewayConfig
-    from eha_hil.runs.lockstep import run_lockstep
-    from eha_hil.safety.states import GatewayState
-    from eha_hil.timing.config import TimingConfig
-    from sim_target.node import DriveConfig
-
     gw = GatewayConfig(controller=cfg.controller, gains=cfg.gains, limits=cfg.limits,
                        timing=TimingConfig(rate_hz=cfg.rate_hz, transport_delay_s=rig.delay_s),
                        plant=rig.plant)

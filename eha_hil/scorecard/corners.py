@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass
 
+from eha_hil.control.limits import CommandLimits
 from eha_hil.simulation import SimulationConfig
 from sim_target.plant import PlantConfig
 
@@ -48,7 +49,7 @@ class Rig:
     gains: str = "auto"
     plant: PlantConfig = dataclasses.field(default_factory=PlantConfig)
     delay_s: float = NOMINAL_DELAY_S
-    limits: object = None             # CommandLimits (None: the defaults)
+    limits: CommandLimits | None = None   # None: the defaults
     lockstep: bool = False            # through the gateway, the bus and the simulated drive
 
     def simulation(self, corner: Corner, scenario: str = "hold", duration: float = 1.0,
