@@ -321,6 +321,26 @@ def test_the_linear_load_step_of_a_stiff_loop_recovers_and_of_an_open_one_never(
     assert 0.0 < recovery < 1.0 and peak < 2e-3
 
 
+def test_a_linear_design_is_inside_the_margins_only_where_every_corner_is():
+    from conftest import load_tool
+
+    front_tool = load_tool("design_front")
+    assert front_tool.margin_limit("mt", "nominal") == DEFAULT_LIMITS["margins"]["nominal"][
+        "mt_db"] and front_tool.margin_limit("ms", "beta_x0.5") == DEFAULT_LIMITS["margins"][
+        "ms_db"]
+    setup = front_tool._linear_corners(1000.0)
+    # the optimiser's design at 1 kHz (docs/scorecard.md): inside, and slow to recover
+    slow = front_tool.linear_design(1000.0, 831.3, 58.6, 69.7, 6.01, 1.501, setup)
+    assert slow["within_margins"] and slow["margin_excess_db"] == 0.0
+    assert slow["mt_worst"] <= 3.0 and slow["ms_nominal"] <= 6.0
+    assert 0.3 < slow["load_recovery_s"] < 1.5
+    # the rate rule's gains made linear: a faster recovery, far outside in the corners
+    fast = front_tool.linear_design(1000.0, 450.0, 80.0, 80.0, 80.0, 1.0, setup)
+    assert not fast["within_margins"] and fast["mt_worst"] > 6.0
+    assert fast["margin_excess_db"] >= fast["mt_worst"] - 3.0
+    assert fast["load_recovery_s"] < slow["load_recovery_s"]
+
+
 def test_a_configuration_is_scored_as_it_would_run(tmp_path):
     from eha_hil.cli import build_parser
     from eha_hil.cli.scorecard import rig_from_args

@@ -24,10 +24,13 @@ structure (wo, k1, k2, k3 each on its own, and ``g0_scale``, the input gain the 
 observer assume over the configured g0), each with Ms and Mt nominal and worst, and its
 linear load step: a 1 kN force step on the realistic plant's linear models, the time until the
 position error stays within 10 um. The front of the recovery time against the worst Mt, and
-the designs that meet every margin limit of the scorecard.
+the designs that meet every margin limit of the scorecard. With ``--optimise GENERATIONS``,
+the fastest of those recoveries inside every margin limit, searched for directly (scipy's
+differential evolution over the same ranges).
 
     python tools/dev/design_front.py --rate 1000 [--measured] [--json] [--plot front.png]
     python tools/dev/design_front.py --rate 1000 --search 3000 [--seed 0]
+    python tools/dev/design_front.py --rate 1000 --optimise 80 [--seed 0]
 """
 
 from __future__ import annotations
@@ -117,12 +120,20 @@ def load_recovery(model, plant, ts: float, delay: float, mass: float, newtons: f
     return float(np.abs(y).max()), (float(outside[-1] + 1) * ts if outside.size else 0.0)
 
 
-MARGIN_LIMITS = {"ms_nominal": 6.0, "mt_nominal": 1.5, "ms_worst": 8.0, "mt_worst": 3.0}
 
 
-def search(rate: float, count: int, seed: int) -> list[dict]:
-    """Random designs over the whole linear structure (see the module doc)."""
-    from eha_hil.control.margins import controller_response, plant_frequency_response
+def margin_limit(metric: str, corner: str) -> float:
+    """The scorecard's default limit of ``metric`` (ms or mt) in ``corner``."""
+    from eha_hil.scorecard.limits import DEFAULT_LIMITS
+
+    table = DEFAULT_LIMITS["margins"]
+    return table.get(corner, {}).get(f"{metric}_db", table[f"{metric}_db"])
+
+
+def _linear_corners(rate: float) -> tuple[PlantConfig, np.ndarray, list]:
+    """The realistic plant, the frequency grid on the unit circle, and per linear corner its
+    name, loop plants, delay and their frequency responses."""
+    from eha_hil.control.margins import plant_frequency_response
 
     base = PlantConfig.preset("realistic")
     ts = 1.0 / rate
@@ -135,34 +146,74 @@ def search(rate: float, count: int, seed: int) -> list[dict]:
             plants = loop_plants(dataclasses.replace(base, beta=base.beta * c.beta_scale))
             corners.append((c.name, plants, delay,
                             [plant_frequency_response(p, ts, delay, z) for p in plants]))
+    return base, z, corners
+
+
+def linear_design(rate: float, wo: float, k1: float, k2: float, k3: float, g0_scale: float,
+                  setup: tuple) -> dict:
+    """One design of the whole linear structure: its Ms and Mt in every linear corner, nominal
+    and worst, its linear 1 kN load step (peak, recovery) and whether it is inside every
+    margin limit."""
+    from eha_hil.control.margins import controller_response
+
+    base, z, corners = setup
+    ts = 1.0 / rate
+    eso = ESOGains(observer="discrete", wo=wo, k1=k1, k2=k2, k3=k3, kd1=0.0, kd2=0.0,
+                   damping="none", g0_scale=g0_scale)
+    ctl = ESOBacksteppingController(eso, base.g0, ts, CommandLimits(), NOMINAL_DELAY_S)
+    model = ctl.linear_models(0.0)[0]
+    k = controller_response(model, z)
+    row = {"wo": wo, "k1": k1, "k2": k2, "k3": k3, "g0_scale": g0_scale}
+    for name, plants, delay, responses in corners:
+        s = [1.0 / (1.0 - k * p) for p in responses]
+        row[f"ms_{name}"] = max(20 * math.log10(np.abs(x).max()) for x in s)
+        row[f"mt_{name}"] = max(20 * math.log10(np.abs(1.0 - x).max()) for x in s)
+    row["ms_worst"] = max(row[f"ms_{c[0]}"] for c in corners)
+    row["mt_worst"] = max(row[f"mt_{c[0]}"] for c in corners)
+    peak, recovery = max(load_recovery(model, p, ts, NOMINAL_DELAY_S, base.m)
+                         for p in corners[0][1])
+    row["load_peak_m"], row["load_recovery_s"] = peak, recovery
+    row["margin_excess_db"] = sum(
+        max(0.0, row[f"{m}_{c[0]}"] - margin_limit(m, c[0]))
+        for c in corners for m in ("ms", "mt"))
+    row["within_margins"] = row["margin_excess_db"] == 0.0
+    return row
+
+
+def _bounds(rate: float) -> list[tuple[float, float]]:
+    """The search's ranges (log scale): wo up to 0.9/Ts, k1 k2 k3, g0_scale."""
+    return [(math.log(200.0), math.log(0.9 * rate))] + [(math.log(5.0), math.log(800.0))] * 3 \
+        + [(math.log(0.7), math.log(5.0))]
+
+
+def search(rate: float, count: int, seed: int) -> list[dict]:
+    """Random designs over the whole linear structure (see the module doc)."""
+    setup = _linear_corners(rate)
     rng = np.random.default_rng(seed)
-    rows = []
-    for _ in range(count):
-        wo = float(np.exp(rng.uniform(math.log(200.0), math.log(0.9 * rate))))
-        k1, k2, k3 = (float(np.exp(rng.uniform(math.log(5.0), math.log(800.0))))
-                      for _ in range(3))
-        g0_scale = float(np.exp(rng.uniform(math.log(0.7), math.log(5.0))))
-        eso = ESOGains(observer="discrete", wo=wo, k1=k1, k2=k2, k3=k3, kd1=0.0, kd2=0.0,
-                       damping="none", g0_scale=g0_scale)
-        ctl = ESOBacksteppingController(eso, base.g0, ts, CommandLimits(), NOMINAL_DELAY_S)
-        model = ctl.linear_models(0.0)[0]
-        k = controller_response(model, z)
-        row = {"wo": wo, "k1": k1, "k2": k2, "k3": k3, "g0_scale": g0_scale}
-        for name, plants, delay, responses in corners:
-            s = [1.0 / (1.0 - k * p) for p in responses]
-            row[f"ms_{name}"] = max(20 * math.log10(np.abs(x).max()) for x in s)
-            row[f"mt_{name}"] = max(20 * math.log10(np.abs(1.0 - x).max()) for x in s)
-        row["ms_worst"] = max(row[f"ms_{c[0]}"] for c in corners)
-        row["mt_worst"] = max(row[f"mt_{c[0]}"] for c in corners)
-        peak, recovery = max(load_recovery(model, p, ts, NOMINAL_DELAY_S, base.m)
-                             for p in corners[0][1])
-        row["load_peak_m"], row["load_recovery_s"] = peak, recovery
-        row["within_margins"] = (row["ms_nominal"] <= MARGIN_LIMITS["ms_nominal"]
-                                 and row["mt_nominal"] <= MARGIN_LIMITS["mt_nominal"]
-                                 and row["ms_worst"] <= MARGIN_LIMITS["ms_worst"]
-                                 and row["mt_worst"] <= MARGIN_LIMITS["mt_worst"])
-        rows.append(row)
-    return rows
+    return [linear_design(rate, *(float(np.exp(rng.uniform(lo, hi))) for lo, hi in _bounds(rate)),
+                          setup=setup) for _ in range(count)]
+
+
+def optimise(rate: float, generations: int, seed: int) -> dict:
+    """The fastest linear load recovery inside every margin limit: differential evolution
+    (scipy) over the search's ranges. A design outside a limit costs more than any inside
+    (20 s, and 10 s per dB of excess: the search's slope towards the limits); one inside that
+    never recovers 2 s plus its peak in mm (a slope there too)."""
+    from scipy.optimize import differential_evolution
+
+    setup = _linear_corners(rate)
+
+    def cost(x: np.ndarray) -> float:
+        row = linear_design(rate, *(float(v) for v in np.exp(x)), setup=setup)
+        recovery = row["load_recovery_s"]
+        if not math.isfinite(recovery):
+            recovery = 2.0 + min(row["load_peak_m"] * 1e3, 10.0)
+        excess = row["margin_excess_db"]
+        return recovery if excess == 0.0 else 20.0 + 10.0 * excess
+
+    result = differential_evolution(cost, _bounds(rate), seed=seed, maxiter=generations,
+                                    popsize=15, tol=1e-6, polish=False)
+    return linear_design(rate, *(float(v) for v in np.exp(result.x)), setup=setup)
 
 
 def recovery_front(rows: list[dict]) -> list[dict]:
@@ -206,8 +257,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--plot", metavar="FILE.png")
     p.add_argument("--search", type=int, default=0, metavar="N",
                    help="the second front: N random designs of the whole linear structure")
+    p.add_argument("--optimise", type=int, default=0, metavar="GENERATIONS",
+                   help="the fastest linear load recovery inside every margin limit "
+                        "(differential evolution over GENERATIONS generations)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
+    if args.optimise:
+        row = optimise(args.rate, args.optimise, args.seed)
+        if args.json:
+            json.dump({"rate_hz": args.rate, "optimum": row}, sys.stdout, indent=2,
+                      default=str)
+            print()
+        else:
+            print(f"fastest linear 1 kN recovery inside every margin limit at {args.rate:g} Hz:")
+            print(_line(row))
+        return 0
     if args.search:
         return print_search(search(args.rate, args.search, args.seed), args)
     rows = []
@@ -257,6 +321,14 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _line(r: dict) -> str:
+    rec = "never" if not math.isfinite(r["load_recovery_s"]) else f"{r['load_recovery_s']:.3f} s"
+    return (f"  wo {r['wo']:6.0f}  k {r['k1']:5.1f} {r['k2']:5.1f} {r['k3']:5.1f}  "
+            f"g0 x{r['g0_scale']:.2f}  recovery {rec:>8}  peak "
+            f"{r['load_peak_m'] * 1e3:5.2f} mm  Ms/Mt nominal {r['ms_nominal']:+5.2f}/"
+            f"{r['mt_nominal']:+5.2f}  worst {r['ms_worst']:+5.2f}/{r['mt_worst']:+5.2f} dB")
+
+
 def print_search(rows: list[dict], args) -> int:
     best = recovery_front(rows)
     within = sorted((r for r in rows if r["within_margins"]),
@@ -267,22 +339,14 @@ def print_search(rows: list[dict], args) -> int:
         print()
         return 0
 
-    def line(r):
-        rec = ("never" if not math.isfinite(r["load_recovery_s"])
-               else f"{r['load_recovery_s']:.3f} s")
-        return (f"  wo {r['wo']:6.0f}  k {r['k1']:5.1f} {r['k2']:5.1f} {r['k3']:5.1f}  "
-                f"g0 x{r['g0_scale']:.2f}  recovery {rec:>8}  peak "
-                f"{r['load_peak_m'] * 1e3:5.2f} mm  Ms/Mt nominal {r['ms_nominal']:+5.2f}/"
-                f"{r['mt_nominal']:+5.2f}  worst {r['ms_worst']:+5.2f}/{r['mt_worst']:+5.2f} dB")
-
     print(f"{len(rows)} random linear designs at {args.rate:g} Hz; front of the 1 kN load "
           f"step's recovery (linear, nominal) against the worst Mt:")
     for r in best:
-        print(line(r))
+        print(_line(r))
     print(f"{len(within)} within every margin limit (Ms/Mt nominal <= 6/1.5 dB, worst <= "
           f"8/3 dB), fastest first:")
     for r in within[:8]:
-        print(line(r))
+        print(_line(r))
     return 0
 
 
