@@ -25,6 +25,7 @@ from eha_hil.config import (
     table_errors,
 )
 from eha_hil.control.limits import CommandLimits
+from eha_hil.drives.config import DriveProfileConfig
 from eha_hil.gateway.config import ArmingConfig, GatewayConfig
 from eha_hil.model import PlantConfig
 from eha_hil.safety.config import SafetyConfig
@@ -43,6 +44,8 @@ TABLES: dict[str, tuple[type, str]] = {
                                "loop free of windup.")),
     "safety": (SafetyConfig, "Every threshold of the supervisor (eha_hil.safety)."),
     "arming": (ArmingConfig, "How the gateway arms: WAIT_FEEDBACK -> ARMING -> RUNNING."),
+    "drive": (DriveProfileConfig, ("The drive's protocol: the simulated EHA drive's own, or any "
+                                   "drive described by DBC files (docs/drives.md).")),
     "plant": (PlantConfig, ("The nominal plant: the controller's g0 and the model of the "
                             "stability check. fidelity picks the preset; any other key "
                             "overrides one of its values.")),
@@ -70,7 +73,9 @@ class RunSettings:
         default_doc="no frame log", example="/var/log/eha-hil/frames.log")
 
 
-def settings_from_mapping(doc: dict[str, Any]) -> RunSettings:
+def settings_from_mapping(doc: dict[str, Any], base: Path | None = None) -> RunSettings:
+    """``base``: the directory the file's relative paths are relative to (its own; default:
+    the working directory)."""
     for key in doc:
         if key not in SECTIONS:
             raise ConfigError(key, f"unknown section (known: {', '.join(SECTIONS)})")
@@ -78,9 +83,13 @@ def settings_from_mapping(doc: dict[str, Any]) -> RunSettings:
     run = {k: gw_table.pop(k) for k in RUN_KEYS if k in gw_table}
     gw_fields: dict[str, Any] = {}
     for name, cls in (("timing", TimingConfig), ("safety", SafetyConfig),
-                      ("arming", ArmingConfig), ("limits", CommandLimits)):
+                      ("arming", ArmingConfig), ("limits", CommandLimits),
+                      ("drive", DriveProfileConfig)):
         if name in doc:
             gw_fields[name] = from_mapping(cls, doc[name], prefix=name)
+    if "drive" in gw_fields:
+        drive = gw_fields["drive"]
+        gw_fields["drive"] = dataclasses.replace(drive, dbc=drive.dbc.resolved(base or Path()))
     if "plant" in doc:
         gw_fields["plant"] = PlantConfig.from_mapping(doc["plant"])
     base = GatewayConfig(**gw_fields) if gw_fields else GatewayConfig()
@@ -104,13 +113,14 @@ def _check_run_key(key: str, value: Any) -> None:
         raise ConfigError(f"gateway.{key}", f"must be a path string, got {value!r}")
 
 
-def settings_errors(doc: dict[str, Any]) -> list[ConfigError]:
+def settings_errors(doc: dict[str, Any], base: Path | None = None) -> list[ConfigError]:
     """Every problem of a configuration document, one per key (``eha-hil check-config``);
     empty if :func:`settings_from_mapping` accepts it."""
     errors = [ConfigError(key, f"unknown section (known: {', '.join(SECTIONS)})")
               for key in doc if key not in SECTIONS]
     for name, cls in (("timing", TimingConfig), ("safety", SafetyConfig),
-                      ("arming", ArmingConfig), ("limits", CommandLimits), ("bus", BusConfig)):
+                      ("arming", ArmingConfig), ("limits", CommandLimits), ("bus", BusConfig),
+                      ("drive", DriveProfileConfig)):
         if name in doc:
             errors += table_errors(cls, doc[name], prefix=name)
     if "plant" in doc:
@@ -135,14 +145,42 @@ def settings_errors(doc: dict[str, Any]) -> list[ConfigError]:
         errors += table_errors(GatewayConfig, gw_table, prefix="gateway")
     if not errors:
         try:      # what only the sections together decide (gains for the rate, ...)
-            settings_from_mapping(doc)
+            s = settings_from_mapping(doc, base)
         except ConfigError as err:
             errors.append(err)
+        else:     # a drive profile's mapping against its files
+            errors += drive_problems(s)
     return errors
 
 
+def drive_problems(s: RunSettings) -> list[ConfigError]:
+    """Every problem of the drive profile's mapping against its files and the settings."""
+    drive = s.gateway.drive
+    if drive.profile != "dbc":
+        return []
+    from eha_hil.drives.dbc import mapping_problems
+    from eha_hil.protocol import load_schema
+
+    try:
+        schema = load_schema(s.dbc, s.axis)
+    except ConfigError as err:
+        return [err]
+    problems = mapping_problems(drive.dbc, schema, s.gateway.limits.w_max)
+    if s.gateway.timing.age_source == "stamp":
+        problems.append(ConfigError("timing.age_source", "\"stamp\", but the position frames "
+                                    "of profile = \"dbc\" carry no sample time: set "
+                                    "age_source = \"receive\""))
+    return problems
+
+
 def load_settings(path: str | Path) -> RunSettings:
-    return settings_from_mapping(load_toml(path))
+    """A configuration file, its relative paths relative to it; a drive profile's mapping is
+    checked against its files (the first problem raises)."""
+    s = settings_from_mapping(load_toml(path), Path(path).resolve().parent)
+    problems = drive_problems(s)
+    if problems:
+        raise problems[0]
+    return s
 
 
 def with_overrides(s: RunSettings, **bus: Any) -> RunSettings:

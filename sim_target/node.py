@@ -38,6 +38,7 @@ from eha_hil.config import (
     require_positive,
 )
 from eha_hil.protocol import FrameReceiver, Protocol, Received
+from eha_hil.protocol.schema import ENCODER_FIELDS, STATUS_FIELDS
 from eha_hil.safety.states import DriveFault, DriveState
 from sim_target.encoder import Encoder
 from sim_target.faults import FaultInjector
@@ -46,11 +47,9 @@ from sim_target.plant import EHAPlant, PlantConfig
 TIMINGS = ("free", "sync")
 POSITION_RANGE = 0.5     # the EHA_ENCODER Position signal covers +-0.5 m
 PRESSURE_RANGE = (-40.96e6, 40.94e6)
-# The signals of the two frames the node publishes each period, in the order it passes them
-# (frame_fields: no dict a frame); a schema with other signals is refused at start, one with
-# them in another order is given them in its own.
-ENCODER_FIELDS = ("EncoderStatus", "Position", "SampleTime", "SampleSeq")
-STATUS_FIELDS = ("DriveState", "DriveFault", "MotorSpeed", "PressureA", "PressureB")
+# The two frames the node publishes each period take their values in the order of
+# ENCODER_FIELDS and STATUS_FIELDS (frame_fields: no dict a frame); a schema with other signals
+# is refused at start, one with them in another order is given them in its own.
 
 
 def _signal_order(codec, fields: tuple[str, ...]) -> tuple[int, ...] | None:
@@ -135,7 +134,12 @@ class DriveNode:
         self.encoder = Encoder(plant_config.encoder_resolution, plant_config.encoder_noise,
                                config.seed)
         self._encoder_order = _signal_order(protocol.encoder, ENCODER_FIELDS)
-        self._status_order = _signal_order(protocol.drive_status, STATUS_FIELDS)
+        self._status_order = (_signal_order(protocol.drive_status, STATUS_FIELDS)
+                              if protocol.drive_status is not None else None)
+        # a drive profile's frames that arm and stop the drive (None: the command's Enable),
+        # and its status message's own period (the DBC's cycle time; None: the configured)
+        self._gate = protocol.drive_gate()
+        self._status_period = protocol.drive_status_period_s or config.status_period_s
         self.protocol = protocol
         self.receiver = FrameReceiver(protocol, ("EHA_SPEED_CMD",),
                                       max_counter_delta=config.max_counter_delta)
@@ -167,11 +171,21 @@ class DriveNode:
     # -- inputs ------------------------------------------------------------------------------
     def on_frame(self, msg: can.Message, arrival: float) -> None:
         """A frame from the bus, arrived at ``arrival`` on the drive clock."""
+        gate = self._gate
+        if gate is not None:
+            taken = gate.take(msg)
+            if taken == "stop":     # at once to zero, as a drive's stop request does
+                self._schedule(arrival, 0.0, False)
+            if taken is not None:
+                return
         got = self.receiver.classify(msg)
         if not isinstance(got, Received):
             return
         speed = float(got.values["MotorSpeedCmd"])
-        enable = bool(got.values["Enable"])
+        enable = bool(got.values["Enable"]) and (gate is None or gate.armed)
+        self._schedule(arrival, speed, enable)
+
+    def _schedule(self, arrival: float, speed: float, enable: bool) -> None:
         pending = self._pending
         pending.append((max(arrival, self.t) + self.config.apply_latency_s, speed, enable))
         # in apply-time order (stable: equal times keep their arrival order); frames nearly
@@ -211,7 +225,7 @@ class DriveNode:
     def _next_event(self) -> tuple[float, str]:
         """The earliest event; at equal times the first by name, as ``min`` of the tuples."""
         c = self.config
-        event = (self._t0 + self._status_index * c.status_period_s, "status")
+        event = (self._t0 + self._status_index * self._status_period, "status")
         # three calls a period in every run: compared one by one, no list built
         if self._pending:
             other = (self._pending[0][0], "command")
@@ -320,6 +334,8 @@ class DriveNode:
             self._emit(frame)
 
     def _send_status(self) -> None:
+        if self.protocol.drive_status is None:    # a profile without a heartbeat
+            return
         s = self.state
         lo, hi = PRESSURE_RANGE
         self._emit(_frame(

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from eha_hil.drives.config import DriveProfileConfig
 from sim_target.compiled import ENV_PURE_PYTHON
 from sim_target.faults import FaultSpec
 from sim_target.node import DriveConfig
@@ -46,6 +47,7 @@ class DriveJob:
     core: int | None
     lateness_capacity: int
     pure_python_plant: bool = False
+    profile: DriveProfileConfig | None = None    # the drive's protocol (None: eha)
 
 
 @dataclass
@@ -181,7 +183,8 @@ def _reply(kind: str, value: Any) -> None:
 def _child(fd: int) -> int:
     # what the drive needs and no more (not the gateway's modules): its start is the demo's
     from eha_hil.bus.local import SocketPairBus
-    from eha_hil.protocol import Protocol, load_schema
+    from eha_hil.drives import protocol_for
+    from eha_hil.protocol import load_schema
     from eha_hil.timing import realtime
     from eha_hil.timing.clock import MonotonicClock
     from eha_hil.timing.drive_lateness import DriveLateness, describe_grant
@@ -204,6 +207,7 @@ def _child(fd: int) -> int:
     bus = SocketPairBus(fd, channel="drive")
     try:
         schema = load_schema(Path(job.dbc) if job.dbc else None)
+        protocol = protocol_for(schema, job.profile)
         load_kernel(job.plant)
         clock = MonotonicClock(job.spin_s)
         lateness = DriveLateness(job.drive.period_s, job.lateness_capacity)
@@ -224,7 +228,7 @@ def _child(fd: int) -> int:
     error = None
     with realtime_gc():
         injector = FaultInjector(list(job.faults), job.drive.seed) if job.faults else None
-        drive = DriveNode(job.plant, job.drive, Protocol(schema), bus.send,
+        drive = DriveNode(job.plant, job.drive, protocol, bus.send,
                           start_time=clock.now(), injector=injector)
         _reply("started", (drive.t, priority))
 

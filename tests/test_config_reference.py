@@ -30,7 +30,16 @@ except ref.MissingHelp as err:      # failed by the first test below, by name
 RANGED = [k for k in KEYS if k.setting.range is not None]
 CHOSEN = [k for k in KEYS if k.setting.choices is not None]
 # what a choice needs of other keys to be accepted, as its key's note says
-CHOICE_NEEDS = {("gateway.gains", "paper"): {"gateway": {"controller": "pid"}}}
+ODRIVE = ROOT / "examples" / "drives" / "odrive"
+CHOICE_NEEDS = {("gateway.gains", "paper"): {"gateway": {"controller": "pid"}},
+                ("drive.profile", "dbc"): {
+                    "drive": {"dbc": {"files": [str(ODRIVE / "odrive-cansimple.dbc"),
+                                                str(ODRIVE / "linear-encoder.dbc")],
+                                      "command": "Set_Input_Vel.Input_Vel",
+                                      "command_per_rad_s": 0.159155,
+                                      "position": "LinEnc_Position.Position",
+                                      "position_m_per_unit": 1e-6}},
+                    "timing": {"age_source": "receive"}}}
 
 
 def _doc(dotted: str, value: Any, base: dict | None = None) -> dict:

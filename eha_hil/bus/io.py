@@ -73,14 +73,18 @@ class BusConfig:
         return self.interface == "socketcan" if self.kernel_filters is None else self.kernel_filters
 
 
-def open_bus(cfg: BusConfig, receive_ids: list[int], **extra: Any) -> can.BusABC:
+def open_bus(cfg: BusConfig, receive_ids: list[int | tuple[int, bool]], **extra: Any
+             ) -> can.BusABC:
+    """The configured bus; with kernel filters, for the identifiers in ``receive_ids`` (each
+    an 11-bit identifier, or (identifier, extended))."""
     kwargs: dict[str, Any] = {"interface": cfg.interface, "channel": cfg.channel, **cfg.options,
                               **extra}
     if cfg.interface not in ("virtual", "remote"):
         kwargs.setdefault("bitrate", cfg.bitrate)
     if cfg.filters_in_use:
-        kwargs["can_filters"] = [{"can_id": i, "can_mask": 0x7FF, "extended": False}
-                                 for i in receive_ids]
+        pairs = [i if isinstance(i, tuple) else (i, False) for i in receive_ids]
+        kwargs["can_filters"] = [{"can_id": i, "can_mask": 0x1FFFFFFF if ext else 0x7FF,
+                                  "extended": ext} for i, ext in pairs]
     try:
         return can.Bus(**kwargs)
     except (can.CanError, OSError, ImportError, ValueError, TypeError) as err:

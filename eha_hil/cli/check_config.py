@@ -25,12 +25,14 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="settings as for 'eha-hil run --config'")
     p.add_argument("--json", action="store_true",
                    help='one JSON object: {"file", "ok", "exit", "problems": [{"key", "reason"}], '
-                        '"margins": {"ms_db", "mt_db", ...} or null}')
+                        '"margins": {"ms_db", "mt_db", ...} or null, "drive": {"profile", '
+                        '"notes": [what the supervisor cannot watch with it]}}')
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    problems, margins = check(args.file)
+    result = check(args.file)
+    problems, margins = result.problems, result.margins
     if not problems:
         code = EXIT_OK
     elif all(p.key == STABILITY for p in problems):
@@ -40,7 +42,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print_json({"file": args.file, "ok": not problems, "exit": code,
                     "problems": [p.as_dict() for p in problems],
-                    "margins": None if margins is None else margins.as_dict()})
+                    "margins": None if margins is None else margins.as_dict(),
+                    "drive": {"profile": result.profile, "notes": list(result.notes)}})
     else:
         for p in problems:
             print(f"{args.file}: {p.key}: {p.reason}", file=sys.stderr)
@@ -48,6 +51,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"{args.file}: loop margins: Ms {margins.ms_db:+.2f} dB at "
                   f"{margins.ms_hz:.1f} Hz ({margins.ms_at}), Mt {margins.mt_db:+.2f} dB at "
                   f"{margins.mt_hz:.1f} Hz ({margins.mt_at})")
+        for note in result.notes:
+            print(f"{args.file}: drive profile {result.profile}: {note}")
         if not problems:
             print(f"{args.file}: ok")
     return code

@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
                  f"the drive's whole period at --rate {args.rate:g}")
     clock = MonotonicClock(spin_s)
     drive = run_drive(plant, drive_cfg, s.bus, args.duration, stop, dbc=s.dbc, axis=axis,
-                      faults=list(args.inject), clock=clock)
+                      faults=list(args.inject), clock=clock, profile=s.gateway.drive)
     json.dump({"samples_sent": drive.samples_sent, "final_state": drive.drive_state.name,
                "fault": drive.fault.name, "motor_command_rad_s": drive.motor_command,
                "motor_speed_rad_s": drive.state.wm, "rx": drive.receiver.summary(),

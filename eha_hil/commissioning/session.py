@@ -63,6 +63,9 @@ class StatusTap:
         self.pressure_b: list[float] = []
 
     def install(self, gateway: Gateway) -> None:
+        """(A drive profile without the chamber pressures leaves nothing to tap.)"""
+        if not gateway.protocol.has_pressures or gateway.protocol.drive_status is None:
+            return
         classify = gateway.receiver.classify
         message = gateway.protocol.drive_status.message
         ranges = {name: (message.get_signal_by_name(name).minimum,

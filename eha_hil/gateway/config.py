@@ -22,6 +22,7 @@ from eha_hil.control.references import (
     SCENARIOS,
     JerkLimits,
 )
+from eha_hil.drives.config import DriveProfileConfig
 from eha_hil.model import PlantConfig
 from eha_hil.safety.config import SafetyConfig
 from eha_hil.timing.config import TimingConfig
@@ -77,6 +78,7 @@ class GatewayConfig:
     timing: TimingConfig = field(default_factory=TimingConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     arming: ArmingConfig = field(default_factory=ArmingConfig)
+    drive: DriveProfileConfig = field(default_factory=DriveProfileConfig)
     status_period_s: float = setting(
         0.02, help="The period of the EHA_GW_STATUS heartbeat [s] (10-100 Hz).",
         range=(0.01, 0.1))

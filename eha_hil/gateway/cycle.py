@@ -45,9 +45,12 @@ from eha_hil.control.references import (
     scenario_reference,
 )
 from eha_hil.control.stability import StabilityReport, hydraulic_plant
+from eha_hil.drives import profile_safety
 from eha_hil.gateway.config import GatewayConfig
+from eha_hil.gateway.samples import SampleSequence
 from eha_hil.model import linearise
 from eha_hil.protocol import FrameReceiver, Protocol, Received, Rejection
+from eha_hil.protocol.schema import COMMAND_FIELDS
 from eha_hil.records.recorder import CycleRecorder
 from eha_hil.safety.states import CONTROLLER_IDS, DriveState, FaultCode, GatewayState
 from eha_hil.safety.supervisor import (
@@ -64,9 +67,9 @@ _START, _WAIT_FEEDBACK, _ARMING, _RUNNING, _FAULT, _STOPPED = (
 _CONTROLLING = (_ARMING, _RUNNING)
 _NO_FAULT = FaultCode.NONE
 _perf_counter = time.perf_counter   # (the module attribute read twice a cycle)
-_COMMAND_FIELDS = ("Enable", "MotorSpeedCmd", "GwCycle")
 # DriveState by its signal value: a lookup per status frame (the decode refuses any other value)
 _DRIVE_STATES = {s.value: s for s in DriveState}
+
 
 @dataclass
 class FaultEvent:
@@ -77,62 +80,6 @@ class FaultEvent:
 
     def as_dict(self) -> dict:
         return {"code": self.code.name, "t": self.t_run, "detail": self.detail}
-
-
-class SampleSequence:
-    """The encoder's sample stream: number, time taken and alive counter, checked together.
-
-    A sample continues the last accepted one if it was taken later, its number advanced by
-    d >= 1 but by no more than the periods elapsed (+2), and its alive counter by d too. While
-    the gateway is not controlling, a drive that restarted (numbers begin anew) is adopted
-    once ``restart_after`` consecutive samples agree with each other: a stray replay never is.
-    """
-
-    def __init__(self, ts: float, restart_after: int):
-        self.ts = ts
-        self.restart_after = restart_after
-        self.last: tuple[int, int, float] | None = None       # (seq, counter, taken)
-        self._candidate: tuple[tuple[int, int, float], int] | None = None
-
-    def reset(self) -> None:
-        self.last = None
-        self._candidate = None
-
-    def accept(self, seq: int, counter: int, t: float, may_restart: bool) -> Rejection | None:
-        frame = (seq, counter, t)
-        last = self.last
-        if last is None:
-            self.last = frame
-            return None
-        # the next sample of the stream, which nearly every call is: _continues inline
-        d = (seq - last[0]) & 0xFF
-        if d == 1 and t > last[2] and (counter - last[1]) & 0x0F == 1:
-            self.last, self._candidate = frame, None
-            return None
-        verdict = self._continues(last, frame)
-        if verdict is None:
-            self.last, self._candidate = frame, None
-            return None
-        if may_restart:
-            if self._candidate is not None and self._continues(self._candidate[0], frame) is None:
-                n = self._candidate[1] + 1
-                if n >= self.restart_after:
-                    self.last, self._candidate = frame, None
-                    return None
-                self._candidate = (frame, n)
-            else:
-                self._candidate = (frame, 1)
-        return verdict
-
-    def _continues(self, last: tuple[int, int, float], frame: tuple[int, int, float]
-                   ) -> Rejection | None:
-        (seq0, c0, t0), (seq, c, t) = last, frame
-        d = (seq - seq0) & 0xFF
-        if d == 0 or t <= t0 or d > round((t - t0) / self.ts) + 2:
-            return Rejection.SAMPLE_SEQ
-        if (c - c0) & 0x0F != d & 0x0F:
-            return Rejection.E2E_REPEAT if c == c0 else Rejection.E2E_JUMP
-        return None
 
 
 class Gateway:
@@ -150,10 +97,15 @@ class Gateway:
         self._hydraulic = hydraulic_plant(*linearise(cfg.plant, 0.0))
         self.preset = preset_for(cfg.gains, cfg.timing.rate_hz)
         self.limits = cfg.command_limits()
-        speed_max = protocol.speed_cmd.message.get_signal_by_name("MotorSpeedCmd").maximum
+        speed_max = protocol.speed_limit()
         if not self.limits.w_max <= speed_max:
-            raise ConfigError("limits.w_max", f"{self.limits.w_max:g} rad/s is beyond the "
-                                              f"schema's MotorSpeedCmd range (+-{speed_max:g})")
+            raise ConfigError("limits.w_max", f"{self.limits.w_max:g} rad/s is beyond what the "
+                                              f"command {protocol.speed_cmd.name} carries "
+                                              f"(+-{speed_max:g} rad/s)")
+        if cfg.timing.age_source == "stamp" and not protocol.has_sample_stamp:
+            raise ConfigError("timing.age_source", "\"stamp\", but the drive profile's "
+                                                   "position frames carry no sample time: set "
+                                                   "age_source = \"receive\"")
         self.controller = make_controller(cfg.controller, self.preset, cfg.timing.rate_hz,
                                           self.g0, self.limits, cfg.timing.transport_delay_s)
         self.receiver = FrameReceiver(protocol, ("EHA_ENCODER", "EHA_DRIVE_STATUS",
@@ -174,7 +126,9 @@ class Gateway:
         self.overruns = 0
         self._sequence = SampleSequence(self.ts, cfg.arming.feedback_samples)
         self._encoder_id = protocol.encoder.frame_id
-        self._status_id = protocol.drive_status.frame_id
+        self._status_id = (protocol.drive_status.frame_id if protocol.drive_status is not None
+                           else None)
+        self._stop_frames_due = False      # a fault's: after the cycle's zero command
         self._max_sample_age = (cfg.safety.encoder_timeout_periods + 1) * self.ts
         self._t_arm: float | None = None
         self._reference = None
@@ -183,7 +137,7 @@ class Gateway:
         # Ages from stamps are known to the stamp's microsecond; from receive times to about
         # one frame on the wire.
         age_resolution = 1e-6 if cfg.timing.age_source == "stamp" else self._encoder_wire_s
-        self.supervisor = Supervisor(cfg.safety, cfg.plant, self.ts,
+        self.supervisor = Supervisor(profile_safety(cfg.safety, protocol), cfg.plant, self.ts,
                                      cfg.timing.transport_delay_s, self.limits.slew_max,
                                      self.limits.w_max, age_resolution, self._trip,
                                      status_time_resolution=0.0 if cfg.timing.age_source == "stamp"
@@ -197,8 +151,8 @@ class Gateway:
         cmd = protocol.speed_cmd
         # _command_frame(t, Enable, MotorSpeedCmd, GwCycle): positional where the DBC orders
         # the signals so, by name otherwise
-        self._command_frame = (cmd.frame_fields if cmd.fields == _COMMAND_FIELDS else (
-            lambda t, *v: cmd.frame(dict(zip(_COMMAND_FIELDS, v)), timestamp=t)))
+        self._command_frame = (cmd.frame_fields if cmd.fields == COMMAND_FIELDS else (
+            lambda t, *v: cmd.frame(dict(zip(COMMAND_FIELDS, v)), timestamp=t)))
 
     # -- start-up ----------------------------------------------------------------------------
     def check_stability(self) -> StabilityReport:
@@ -258,6 +212,9 @@ class Gateway:
         if (sent and not enable and self.fault != _NO_FAULT
                 and self.first_safe_command_t is None):
             self.first_safe_command_t = t
+        if self._stop_frames_due:
+            self._stop_frames_due = False
+            self._send_stop_frames(t)
         # Half a heartbeat out of phase with the drive's status (both start at t = 0): the two
         # extra frames never land in one cycle.
         if self.cycle_index % self._status_every == self._status_phase:
@@ -286,6 +243,7 @@ class Gateway:
         self.state = GatewayState.STOPPED
         for _ in range(frames):
             self._send_command(t, 0.0, False)
+        self._send_stop_frames(t)
         self._send_status(t, essential=True)
 
     # -- receive -----------------------------------------------------------------------------
@@ -388,6 +346,7 @@ class Gateway:
         self.state = GatewayState.FAULT
         self.fault = code
         self._fault_since = t
+        self._stop_frames_due = True
         self.supervisor.disarm()
         origin = t if self.t_origin is None else self.t_origin
         self.fault_events.append(FaultEvent(code, t, detail, t_run=t - origin))
@@ -421,6 +380,9 @@ class Gateway:
         self._reference = Blended(self.scenario, y0, self.cfg.arming.blend_s)
         self.supervisor.arm(y0, t - age)
         self.state = GatewayState.ARMING
+        # the drive profile's frames that arm the drive: before the first enabled command
+        for frame in self.protocol.arm_frames(t):
+            self.io.send(frame, essential=True)
 
     def _control(self, t: float, sample: tuple[float, float] | None, lateness: float = 0.0
                  ) -> tuple[float, bool, float, float]:
@@ -476,6 +438,11 @@ class Gateway:
             self._trip(FaultCode.CONTROLLER_NONFINITE, t, f"command does not encode: {err}")
             frame = self._command_frame(t, 0, 0.0, cycle)
         return self.io.send(frame, owned=True)
+
+    def _send_stop_frames(self, t: float) -> None:
+        """The drive profile's frames that stop the drive, after the zero command."""
+        for frame in self.protocol.stop_frames(t):
+            self.io.send(frame, essential=True)
 
     def _send_status(self, t: float, essential: bool = False) -> None:
         values = {"GwState": int(self.state), "ActiveFault": int(self.fault),

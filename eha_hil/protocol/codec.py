@@ -255,3 +255,30 @@ class Protocol:
 
     def ids_of(self, names) -> list[int]:
         return [self.codecs[n].frame_id for n in names]
+
+    # What a drive profile's protocol (eha_hil.drives) may lack, this one has: stamped samples,
+    # the chamber pressures, a status every period; no frames to arm or stop the drive.
+    has_sample_stamp = True
+    has_pressures = True
+    status_timeout_s: float | None = None   # the [safety] drive status settings hold
+    drive_status_period_s: float | None = None   # the simulated drive's: its configuration
+    notes: tuple[str, ...] = ()
+    by_id_extended: dict = {}
+
+    def receive_filters(self, names) -> list[tuple[int, bool]]:
+        """(identifier, extended) of the messages a node consuming ``names`` receives."""
+        return [(i, False) for i in self.ids_of(names)]
+
+    def speed_limit(self) -> float:
+        """The largest speed [rad/s] the command can carry either way."""
+        s = self.speed_cmd.message.get_signal_by_name("MotorSpeedCmd")
+        return min(-s.minimum, s.maximum)
+
+    def arm_frames(self, timestamp: float) -> list:
+        return []
+
+    def stop_frames(self, timestamp: float) -> list:
+        return []
+
+    def drive_gate(self) -> None:
+        return None

@@ -71,17 +71,25 @@ class FrameReceiver:
 
     def __post_init__(self) -> None:
         codecs = self.protocol.codecs
-        # the alive counters checked here (not those the node checks itself)
+        # a drive profile may lack a role (a drive without a heartbeat): nothing to consume
+        self.consumes = tuple(n for n in self.consumes if n in codecs)
+        # the alive counters checked here (not those the node checks itself, nor of messages
+        # without one: a drive profile's without E2E)
         self._counters = {n: _AliveCounter() for n in self.consumes
-                          if n not in self.node_sequenced}
+                          if n not in self.node_sequenced
+                          and getattr(codecs[n], "alive_counter", True)}
         self._accepted = {n: _Accepted() for n in self.consumes}
         # the messages with accepted frames, in the order the first of each came (as a
         # Counter's keys are)
         self._accepted_order: dict[str, None] = {}
         # by identifier: (name, the codec's decode, its alive counter or None, its accepted
         # count), one lookup
-        self._consumed = {codecs[n].frame_id: (n, codecs[n].decode, self._counters.get(n),
-                                               self._accepted[n]) for n in self.consumes}
+        consumed = {n: (n, codecs[n].decode, self._counters.get(n), self._accepted[n])
+                    for n in self.consumes}
+        self._consumed = {codecs[n].frame_id: c for n, c in consumed.items()
+                          if not getattr(codecs[n], "is_extended", False)}
+        self._consumed_extended = {codecs[n].frame_id: c for n, c in consumed.items()
+                                   if getattr(codecs[n], "is_extended", False)}
         self._rejected_total = sum(self.rejected.values())
         self._counter_steps = frozenset(range(1, self.max_counter_delta + 1))
 
@@ -107,9 +115,11 @@ class FrameReceiver:
         """Accepted frame, the rejection (counted), or None for an ignored schema frame."""
         if msg.is_error_frame:
             return self._reject("-", Rejection.ERROR_FRAME)
-        consumed = self._consumed.get(msg.arbitration_id) if not msg.is_extended_id else None
+        consumed = (self._consumed.get(msg.arbitration_id) if not msg.is_extended_id
+                    else self._consumed_extended.get(msg.arbitration_id))
         if consumed is None:
-            if not msg.is_extended_id and msg.arbitration_id in self.protocol.by_id:
+            if msg.arbitration_id in (self.protocol.by_id if not msg.is_extended_id
+                                      else self.protocol.by_id_extended):
                 self.ignored += 1
                 return None
             return self._reject("-", Rejection.UNKNOWN_ID)
@@ -119,6 +129,9 @@ class FrameReceiver:
         decoded = decode(msg.data)
         if type(decoded) is Rejection:      # (an Enum member's type is its class)
             return self._reject(name, decoded)
+        if decoded is None:      # a multiplexed frame of the message that carries no sample
+            self.ignored += 1
+            return None
         timestamp = msg.timestamp
         if alive is not None:
             last_time = alive.last_time

@@ -17,6 +17,12 @@ from eha_hil.safety.states import DriveFault, DriveState, FaultCode, GatewayStat
 
 MESSAGES = ("EHA_SPEED_CMD", "EHA_ENCODER", "EHA_DRIVE_STATUS", "EHA_GW_STATUS", "EHA_RESET_REQ")
 MAX_AXES = 16
+# The values of each role's frame, in the order the gateway and the simulated drive pass them
+# (a codec's frame_fields): the EHA messages' signals, and what a drive profile's codecs of
+# those roles decode to and encode from (eha_hil.drives).
+COMMAND_FIELDS = ("Enable", "MotorSpeedCmd", "GwCycle")
+ENCODER_FIELDS = ("EncoderStatus", "Position", "SampleTime", "SampleSeq")
+STATUS_FIELDS = ("DriveState", "DriveFault", "MotorSpeed", "PressureA", "PressureB")
 # Value tables that the code relies on: (message, signal, enum).
 CONTRACT_TABLES = (("EHA_GW_STATUS", "GwState", GatewayState),
                    ("EHA_GW_STATUS", "ActiveFault", FaultCode),
@@ -88,7 +94,7 @@ def _load(path: Path, axis: int) -> Schema:
             msg = db.get_message_by_name(name)
         except KeyError:
             raise ConfigError("dbc", f"{path} lacks message {name}") from None
-        specs[name] = MessageSpec(msg, msg.frame_id + axis, _data_ids(path, msg),
+        specs[name] = MessageSpec(msg, msg.frame_id + axis, e2e_data_ids(path, msg),
                                   msg.cycle_time / 1000.0 if msg.cycle_time else None)
     for msg_name, signal, enum in CONTRACT_TABLES:
         choices = {int(k): str(v) for k, v in
@@ -100,7 +106,7 @@ def _load(path: Path, axis: int) -> Schema:
     return Schema(path, axis, specs)
 
 
-def _data_ids(path: Path, msg: Message) -> tuple[int, ...]:
+def e2e_data_ids(path: Path, msg: Message) -> tuple[int, ...]:
     attrs = msg.dbc.attributes if msg.dbc else {}
     profile = attrs.get("E2E_Profile")
     if profile is None or profile.value != "P02":

@@ -14,9 +14,10 @@ from pathlib import Path
 
 from eha_hil.bus.io import BusConfig, BusIO, open_bus
 from eha_hil.control.references import Reference
+from eha_hil.drives import DriveProfileConfig, protocol_for
 from eha_hil.gateway.config import GatewayConfig
 from eha_hil.gateway.cycle import Gateway
-from eha_hil.protocol import Protocol, load_schema
+from eha_hil.protocol import load_schema
 from eha_hil.records.recorder import CycleRecorder
 from eha_hil.records.sink import RecordSink
 from eha_hil.runs.common import (
@@ -57,8 +58,8 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
     ``reference`` replaces the configured scenario; ``record`` streams the cycles to disk.
     """
     schema = load_schema(dbc, axis)
-    protocol = Protocol(schema)
-    rx_ids = protocol.ids_of(GATEWAY_RX)
+    protocol = protocol_for(schema, gw_cfg.drive, gw_cfg.limits.w_max)
+    rx_ids = protocol.receive_filters(GATEWAY_RX)
     n = None if duration is None else int(round(duration * gw_cfg.timing.rate_hz))
     capacity = n + 16 if n is not None else int(600 * gw_cfg.timing.rate_hz)
     clock = MonotonicClock(gw_cfg.timing.spin_s)
@@ -118,15 +119,17 @@ def gateway_cycle(gateway: Gateway, clock: MonotonicClock,
 def run_drive(plant_cfg: PlantConfig, drive_cfg: DriveConfig, bus_cfg: BusConfig,
               duration: float | None, stop: threading.Event, dbc: str | Path | None = None,
               axis: int = 0, faults: list[FaultSpec] | None = None,
-              clock: MonotonicClock | None = None) -> DriveNode:
+              clock: MonotonicClock | None = None,
+              profile: DriveProfileConfig | None = None) -> DriveNode:
     """The simulated drive alone on a bus, standing in for the hardware; its ticks wait on
-    ``clock`` (default: a :class:`MonotonicClock` that only sleeps)."""
+    ``clock`` (default: a :class:`MonotonicClock` that only sleeps). ``profile``: the protocol
+    it speaks (default: eha)."""
     schema = load_schema(dbc, axis)
-    protocol = Protocol(schema)
+    protocol = protocol_for(schema, profile)
     clock = MonotonicClock(0.0) if clock is None else clock
     cycles = None if duration is None else int(math.ceil(duration / drive_cfg.period_s))
     with ExitStack() as stack:
-        bus = open_bus(bus_cfg, protocol.ids_of(DRIVE_RX))
+        bus = open_bus(bus_cfg, protocol.receive_filters(DRIVE_RX))
         stack.callback(bus.shutdown)
         load_kernel(plant_cfg)     # before the drive's clock starts (sim_target.plant)
         drive = DriveNode(plant_cfg, drive_cfg, protocol, bus.send, start_time=clock.now(),

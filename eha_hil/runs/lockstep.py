@@ -19,9 +19,10 @@ import can
 from eha_hil.bus.io import BusIO
 from eha_hil.config import ConfigError
 from eha_hil.control.references import Reference
+from eha_hil.drives import protocol_for
 from eha_hil.gateway.config import GatewayConfig
 from eha_hil.gateway.cycle import Gateway
-from eha_hil.protocol import Protocol, load_schema
+from eha_hil.protocol import load_schema
 from eha_hil.records.recorder import CycleRecorder
 from eha_hil.records.sink import RecordSink
 from eha_hil.runs.common import (
@@ -39,6 +40,12 @@ from sim_target.plant import PlantConfig
 
 
 # -- lock-step ---------------------------------------------------------------------------------
+def _protocol(schema, gw_cfg: GatewayConfig):
+    """The configured drive profile's protocol: one for each node (its codecs keep the
+    node's counters)."""
+    return protocol_for(schema, gw_cfg.drive, gw_cfg.limits.w_max)
+
+
 def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
                  duration: float, transport_delay: float | None = None,
                  log_path: str | Path | None = None, dbc: str | Path | None = None,
@@ -88,10 +95,10 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
         # of what the drive costs a period otherwise. Every frame the node sends is made for
         # that send, so it hands it over (owned).
         drive_io = BusIO(drive_bus, max_drain=1024)
-        drive = DriveNode(plant_cfg, drive_cfg, Protocol(schema),
+        drive = DriveNode(plant_cfg, drive_cfg, _protocol(schema, gw_cfg),
                           functools.partial(drive_io.send, owned=True), start_time=0.0,
                           injector=injector(faults, drive_cfg))
-        gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
+        gateway = Gateway(gw_cfg, _protocol(schema, gw_cfg), BusIO(gw_bus), CycleRecorder(n + 16),
                           reference=reference)
         stability = gateway.check_stability()
         open_record(stack, record, gateway, stability, "lockstep")

@@ -48,9 +48,10 @@ import numpy as np
 
 from eha_hil.config import require_choice
 from eha_hil.control.references import Reference
+from eha_hil.drives import protocol_for
 from eha_hil.gateway.config import GatewayConfig
 from eha_hil.gateway.cycle import FaultEvent, Gateway
-from eha_hil.protocol import Protocol, load_schema
+from eha_hil.protocol import load_schema
 from eha_hil.records.recorder import CycleRecorder
 from eha_hil.records.sink import RecordSink
 from eha_hil.runs.common import (
@@ -205,7 +206,8 @@ def _checked_gateway(stack: ExitStack, gw_cfg: GatewayConfig, schema, gw_bus, n:
     """The demo's gateway on ``gw_bus``, its stability checked and its record open."""
     from eha_hil.bus.io import BusIO
 
-    gateway = Gateway(gw_cfg, Protocol(schema), BusIO(gw_bus), CycleRecorder(n + 16),
+    gateway = Gateway(gw_cfg, protocol_for(schema, gw_cfg.drive, gw_cfg.limits.w_max),
+                      BusIO(gw_bus), CycleRecorder(n + 16),
                       reference=reference)
     stability = gateway.check_stability()
     open_record(stack, record, gateway, stability, "realtime")
@@ -292,7 +294,8 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
         cpu_latency = stack.enter_context(_cpu_latency(gw_cfg))
         with _gateway_thread(real_time, record) as gateway_priority:
             drive_thread = _DriveThread(
-                lambda t0: DriveNode(plant_cfg, drive_cfg, Protocol(schema), drive_bus.send,
+                lambda t0: DriveNode(plant_cfg, drive_cfg, protocol_for(schema, gw_cfg.drive),
+                                     drive_bus.send,
                                      start_time=t0, injector=injector(faults, drive_cfg)),
                 drive_bus, drive_clock, drive_cfg.period_s, drive_stop, lateness, real_time)
             # The two threads share one interpreter: start the gateway's deadlines half a drive
@@ -346,7 +349,7 @@ def _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, db
         drive = DriveProcess(DriveJob(plant_cfg, drive_cfg, None if dbc is None else str(dbc),
                                       tuple(faults or ()), spin_s, real_time, RT_PRIORITY,
                                       _shared_core() if real_time else None, capacity,
-                                      pure_python_plant=True),
+                                      pure_python_plant=True, profile=gw_cfg.drive),
                              drive_end)
         stack.callback(drive.kill)
         gateway, stability = _checked_gateway(stack, gw_cfg, schema, gw_bus, n, reference,

@@ -208,7 +208,8 @@ class Supervisor:
         # An overload shows as the piston moving against the command (the model check), or as
         # a held reading whose pressures show the piston held too (the witness).
         if int(values["DriveState"]) == _DRIVE_FAULT:
-            self.trip(FaultCode.DRIVE_FAULT, t, f"drive reports fault {int(values['DriveFault'])}")
+            self.trip(FaultCode.DRIVE_FAULT, t, "drive reports fault "
+                      + values.get("DriveFaultName", str(int(values["DriveFault"]))))
             return
         self._status_missing = 0
         if self._witness_on and self.model_check.active:

@@ -18,8 +18,9 @@ from eha_hil.bus.io import BusIO
 from eha_hil.config import ConfigError, load_toml
 from eha_hil.control.factory import UnstableLoopError
 from eha_hil.control.margins import Margins
+from eha_hil.drives import protocol_for
 from eha_hil.gateway.cycle import Gateway
-from eha_hil.protocol import Protocol, load_schema
+from eha_hil.protocol import load_schema
 from eha_hil.settings import settings_errors, settings_from_mapping
 from eha_hil.timing.cpu_latency import cpu_latency_request
 from eha_hil.timing.realtime import realtime_thread
@@ -36,27 +37,39 @@ class Problem:
         return {"key": self.key, "reason": self.reason}
 
 
-def check(path: str | Path) -> tuple[list[Problem], Margins | None]:
-    """The problems of the file, and the loop's sensitivity peaks where the gateway could be
-    built (eha_hil.control.margins: what the stability check's spectral radius does not say,
-    how close to the edge a stable loop is)."""
+@dataclass(frozen=True)
+class Preflight:
+    problems: list[Problem]
+    # the loop's sensitivity peaks where the gateway could be built (eha_hil.control.margins:
+    # what the stability check's spectral radius does not say, how close to the edge a stable
+    # loop is)
+    margins: Margins | None
+    profile: str                 # the drive profile ([drive] profile)
+    notes: tuple[str, ...]       # what the supervisor cannot watch with it
+
+
+def check(path: str | Path) -> Preflight:
+    """The problems of the file, the loop's margins and the drive profile's notes."""
     try:
         doc = load_toml(path)
     except ConfigError as err:
-        return [Problem(err.field, err.reason)], None
-    problems = [Problem(e.field, e.reason) for e in settings_errors(doc)]
+        return Preflight([Problem(err.field, err.reason)], None, "eha", ())
+    base = Path(path).resolve().parent
+    problems = [Problem(e.field, e.reason) for e in settings_errors(doc, base)]
     if problems:
-        return problems, None
-    s = settings_from_mapping(doc)
+        return Preflight(problems, None, "eha", ())
+    s = settings_from_mapping(doc, base)
     try:
         schema = load_schema(s.dbc, s.axis)
+        protocol = protocol_for(schema, s.gateway.drive, s.gateway.limits.w_max)
     except ConfigError as err:
-        return [Problem(f"gateway.{err.field}", err.reason)], None
+        return Preflight([Problem(f"gateway.{err.field}" if err.field == "dbc" else err.field,
+                                  err.reason)], None, s.gateway.drive.profile, ())
     margins = None
     # A bus of its own that nothing else is on: the gateway is built, never run.
     bus = can.Bus(interface="virtual", channel=f"eha-preflight-{id(doc)}")
     try:
-        gateway = Gateway(s.gateway, Protocol(schema), BusIO(bus))
+        gateway = Gateway(s.gateway, protocol, BusIO(bus))
         margins = gateway.margins()
         gateway.check_stability()
     except ConfigError as err:
@@ -77,4 +90,4 @@ def check(path: str | Path) -> tuple[list[Problem], Margins | None]:
                 pass
         except ConfigError as err:
             problems.append(Problem(err.field, err.reason))
-    return problems, margins
+    return Preflight(problems, margins, s.gateway.drive.profile, tuple(protocol.notes))
