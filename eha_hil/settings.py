@@ -89,7 +89,8 @@ def settings_from_mapping(doc: dict[str, Any], base: Path | None = None) -> RunS
             gw_fields[name] = from_mapping(cls, doc[name], prefix=name)
     if "drive" in gw_fields:
         drive = gw_fields["drive"]
-        gw_fields["drive"] = dataclasses.replace(drive, dbc=drive.dbc.resolved(base or Path()))
+        gw_fields["drive"] = dataclasses.replace(drive, dbc=drive.dbc.resolved(base or Path()),
+                                                 cia402=drive.cia402.resolved(base or Path()))
     if "plant" in doc:
         gw_fields["plant"] = PlantConfig.from_mapping(doc["plant"])
     base = GatewayConfig(**gw_fields) if gw_fields else GatewayConfig()
@@ -156,20 +157,26 @@ def settings_errors(doc: dict[str, Any], base: Path | None = None) -> list[Confi
 def drive_problems(s: RunSettings) -> list[ConfigError]:
     """Every problem of the drive profile's mapping against its files and the settings."""
     drive = s.gateway.drive
-    if drive.profile != "dbc":
+    if drive.profile == "eha":
         return []
-    from eha_hil.drives.dbc import mapping_problems
     from eha_hil.protocol import load_schema
 
     try:
         schema = load_schema(s.dbc, s.axis)
     except ConfigError as err:
         return [err]
-    problems = mapping_problems(drive.dbc, schema, s.gateway.limits.w_max)
+    if drive.profile == "dbc":
+        from eha_hil.drives.dbc import mapping_problems
+
+        problems = mapping_problems(drive.dbc, schema, s.gateway.limits.w_max)
+    else:
+        from eha_hil.drives.cia402 import configuration_problems
+
+        problems = configuration_problems(drive.cia402, schema)
     if s.gateway.timing.age_source == "stamp":
-        problems.append(ConfigError("timing.age_source", "\"stamp\", but the position frames "
-                                    "of profile = \"dbc\" carry no sample time: set "
-                                    "age_source = \"receive\""))
+        problems.append(ConfigError("timing.age_source", f"\"stamp\", but the position frames "
+                                    f"of profile = \"{drive.profile}\" carry no sample time: "
+                                    "set age_source = \"receive\""))
     return problems
 
 

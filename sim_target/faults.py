@@ -46,6 +46,7 @@ KINDS = {
     "dlc": {"len", "n"},
     "silence": {"for"},
     "drive-fault": set(),
+    "emcy": {"code"},
     "load": {"newtons"},
     "block": {"for"},
 }
@@ -89,10 +90,13 @@ def parse_fault(spec: str) -> FaultSpec:
             allowed = ", ".join(sorted(KINDS[kind])) or "none"
             raise ConfigError(field_name, f"{item!r} is not a parameter of {kind} "
                                           f"(parameters: {allowed})")
-        try:
-            params[key] = float(value)
+        try:       # (an EMCY error code is written in hex: code=0x7500)
+            params[key] = float(int(value, 0) if key == "code" else float(value))
         except ValueError:
             raise ConfigError(field_name, f"{key}={value!r} is not a number") from None
+        if key == "code" and not 0 < params[key] <= 0xFFFF:
+            raise ConfigError(field_name, f"code must be an EMCY error code, 0x0001..0xFFFF, "
+                                          f"got {value}")
         if params[key] < 0 and key not in ("mm", "newtons"):
             raise ConfigError(field_name, f"{key} must be >= 0")
     if kind == "drop" and ("p" in params) == ("n" in params):
@@ -146,7 +150,13 @@ class FaultInjector:
         return None
 
     def drive_fault(self, t: float) -> bool:
-        return any(f.kind == "drive-fault" and t >= f.t for f in self.faults)
+        return any(f.kind in ("drive-fault", "emcy") and t >= f.t for f in self.faults)
+
+    def emcy_code(self, t: float) -> int | None:
+        """The error code of the first ``emcy`` fault due by ``t`` (a CANopen drive's EMCY;
+        the EHA drive reports it as its injected fault), else None."""
+        return next((int(f.params.get("code", 0x1000)) for f in self.faults
+                     if f.kind == "emcy" and t >= f.t), None)
 
     def silent(self, t: float) -> bool:
         return any(f.kind == "silence" and f.active(t) for f in self.faults)

@@ -37,9 +37,11 @@ from eha_hil.config import (
     require_non_negative,
     require_positive,
 )
+from eha_hil.drives.cia402 import Cia402Protocol
 from eha_hil.protocol import FrameReceiver, Protocol, Received
 from eha_hil.protocol.schema import ENCODER_FIELDS, STATUS_FIELDS
 from eha_hil.safety.states import DriveFault, DriveState
+from sim_target.cia402 import Cia402Slave
 from sim_target.encoder import Encoder
 from sim_target.faults import FaultInjector
 from sim_target.plant import EHAPlant, PlantConfig
@@ -138,8 +140,12 @@ class DriveNode:
                               if protocol.drive_status is not None else None)
         # a drive profile's frames that arm and stop the drive (None: the command's Enable),
         # and its status message's own period (the DBC's cycle time; None: the configured)
-        self._gate = protocol.drive_gate()
+        self._gate = (Cia402Slave(protocol, self._emit) if isinstance(protocol, Cia402Protocol)
+                      else protocol.drive_gate(self._emit))
         self._status_period = protocol.drive_status_period_s or config.status_period_s
+        # a CANopen drive samples on each SYNC (the times they came), not on its own clock
+        self._on_sync = protocol.samples_on_sync
+        self._syncs: list[float] = []
         self.protocol = protocol
         self.receiver = FrameReceiver(protocol, ("EHA_SPEED_CMD",),
                                       max_counter_delta=config.max_counter_delta)
@@ -176,6 +182,8 @@ class DriveNode:
             taken = gate.take(msg)
             if taken == "stop":     # at once to zero, as a drive's stop request does
                 self._schedule(arrival, 0.0, False)
+            elif taken == "sync":
+                self._syncs.append(max(arrival, self.t))
             if taken is not None:
                 return
         got = self.receiver.classify(msg)
@@ -217,6 +225,9 @@ class DriveNode:
                 self._watchdog_trip()
             elif kind == "tx":
                 self._emit(self._delayed.pop(0)[1])
+            elif kind == "sync":
+                self._syncs.pop(0)
+                self._sample()
             else:
                 self._fault_times.pop(0)
             self._injected_faults()
@@ -231,8 +242,12 @@ class DriveNode:
             other = (self._pending[0][0], "command")
             if other < event:
                 event = other
-        if c.timing == "free":
+        if c.timing == "free" and not self._on_sync:
             other = (self._t0 + c.sample_phase_s + self._sample_index * c.period_s, "sample")
+            if other < event:
+                event = other
+        if self._syncs:
+            other = (self._syncs[0], "sync")
             if other < event:
                 event = other
         if self.drive_state != DriveState.FAULT and self.last_valid_command is not None:
@@ -259,6 +274,12 @@ class DriveNode:
             self.drive_state = DriveState.FAULT
             self.fault = DriveFault.INJECTED
             self.speed_setpoint = 0.0
+            code = inj.emcy_code(t)
+            if self._gate is not None and hasattr(self._gate, "on_drive_fault"):
+                # a CANopen drive reports it: Fault in the statusword, and an EMCY frame
+                # (generic error 0x1000 unless the injection names the code)
+                for frame in self._gate.on_drive_fault(code or 0x1000, 0x01, self.t):
+                    self._emit(frame)
 
     def _integrate_to(self, t: float) -> None:
         if t > self.t:

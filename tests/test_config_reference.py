@@ -39,6 +39,12 @@ CHOICE_NEEDS = {("gateway.gains", "paper"): {"gateway": {"controller": "pid"}},
                                       "command_per_rad_s": 0.159155,
                                       "position": "LinEnc_Position.Position",
                                       "position_m_per_unit": 1e-6}},
+                    "timing": {"age_source": "receive"}},
+                ("drive.profile", "cia402"): {
+                    "drive": {"cia402": {"eds": str(ROOT / "examples" / "drives" / "cia402"
+                                                    / "eha-cia402-drive.eds"),
+                                         "velocity_per_rad_s": 651.899,
+                                         "position_m_per_unit": 1e-6}},
                     "timing": {"age_source": "receive"}}}
 
 

@@ -25,6 +25,10 @@ def protocol_for(schema: Schema, drive: DriveProfileConfig | None,
         from .dbc import DbcProtocol
 
         return DbcProtocol(schema, drive.dbc, w_max)    # type: ignore[return-value]
+    if drive is not None and drive.profile == "cia402":
+        from .cia402 import Cia402Protocol
+
+        return Cia402Protocol(schema, drive.cia402)     # type: ignore[return-value]
     return Protocol(schema)
 
 

@@ -156,8 +156,11 @@ class _MappedCodec:
         return self._fields is not None
 
     def crc(self, payload: bytes | bytearray, counter: int) -> int:
-        return 0 if self._data_ids is None else profile2_crc(payload,
-                                                             self._data_ids[counter & 0x0F])
+        """The E2E CRC of ``payload`` under ``counter``; without E2E, byte 0 as it is (an
+        injected counter fault then changes no CRC)."""
+        if self._data_ids is None:
+            return payload[0]
+        return profile2_crc(payload, self._data_ids[counter & 0x0F])
 
     def _encode(self, physical: dict[str, float], raw: dict[str, float] | None = None) -> bytes:
         """A payload: every signal at its initial value, ``raw`` values over them, then

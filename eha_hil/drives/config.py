@@ -18,8 +18,9 @@ from typing import Any
 
 from eha_hil.config import ConfigError, require_choice, require_finite, setting
 
-PROFILES = ("eha", "dbc")
+PROFILES = ("eha", "dbc", "cia402")
 E2E_MODES = ("none", "dbc")
+CIA402_MODES = {"csv": 9, "pv": 3}     # the modes of operation (0x6060) the profile drives
 
 
 def split_name(key: str, value: str) -> tuple[str, str]:
@@ -146,16 +147,81 @@ class DbcMapping:
 
 
 @dataclass(frozen=True)
+class Cia402Config:
+    eds: str = setting(
+        "", help="The drive's EDS file (its object dictionary); a path relative to the "
+                 "configuration file.", note="needed with profile = \"cia402\"")
+    node_id: int = setting(2, help="The drive's CANopen node ID.", range=(1, 127))
+    mode: str = setting(
+        "csv", help="The mode of operation: csv (cyclic synchronous velocity, 9) or pv (profile "
+                    "velocity, 3).", choices=tuple(CIA402_MODES))
+    velocity_per_rad_s: float | None = setting(
+        None, help="Drive velocity units (target velocity 0x60FF) per rad/s of pump speed.",
+        default_doc="none", example=651.899, note="needed with profile = \"cia402\"; not 0")
+    position_m_per_unit: float | None = setting(
+        None, help="Metres of piston travel per unit of the position actual value (0x6064).",
+        default_doc="none", example=1e-6, note="needed with profile = \"cia402\"; not 0")
+    heartbeat_timeout_s: float = setting(
+        0.1, help="How long the drive's heartbeat may be silent while controlling [s]; the "
+                  "drive is set to produce it at a quarter of this.", range=(0.004, 1.0))
+    sync: bool = setting(
+        True, help="The gateway produces SYNC every period, before the RPDO, and the drive "
+                   "answers each with its TPDO (else the TPDO comes on the drive's own timer, "
+                   "every period).")
+    sdo_timeout_s: float = setting(
+        0.5, help="How long each start-up step (an SDO transfer, the boot-up, a state of the "
+                  "CiA 402 state machine) may take [s].", range=(0.01, 10.0))
+
+    def __post_init__(self) -> None:
+        require_choice("drive.cia402.mode", self.mode, tuple(CIA402_MODES))
+        if not (isinstance(self.node_id, int) and 1 <= self.node_id <= 127):
+            raise ConfigError("drive.cia402.node_id", f"must be 1..127, got {self.node_id!r}")
+        for key in ("velocity_per_rad_s", "position_m_per_unit"):
+            value = getattr(self, key)
+            if value is not None and not (math.isfinite(value) and value != 0.0):
+                raise ConfigError(f"drive.cia402.{key}", f"must be a finite number other than "
+                                                         f"0, got {value!r}")
+        if not 0.004 <= self.heartbeat_timeout_s <= 1.0:
+            raise ConfigError("drive.cia402.heartbeat_timeout_s",
+                              f"must lie in 0.004..1 s, got {self.heartbeat_timeout_s!r}")
+        if not 0.01 <= self.sdo_timeout_s <= 10.0:
+            raise ConfigError("drive.cia402.sdo_timeout_s",
+                              f"must lie in 0.01..10 s, got {self.sdo_timeout_s!r}")
+
+    def require_complete(self) -> None:
+        if not self.eds:
+            raise ConfigError("drive.cia402.eds", "needed with profile = \"cia402\": the "
+                                                  "drive's EDS file")
+        for key in ("velocity_per_rad_s", "position_m_per_unit"):
+            if getattr(self, key) is None:
+                raise ConfigError(f"drive.cia402.{key}", "needed with profile = \"cia402\": "
+                                                         "the object's unit factor")
+
+    def resolved(self, base: Path) -> Cia402Config:
+        import dataclasses
+
+        if not self.eds or Path(self.eds).is_absolute():
+            return self
+        return dataclasses.replace(self, eds=str(base / self.eds))
+
+
+@dataclass(frozen=True)
 class DriveProfileConfig:
     profile: str = setting(
         "eha", help="The drive's protocol: eha (the simulated EHA drive's, dbc/eha.dbc with "
-                    "E2E on every frame) or dbc (any drive described by DBC files, "
-                    "[drive.dbc]); docs/drives.md.", choices=PROFILES)
+                    "E2E on every frame), dbc (any drive described by DBC files, [drive.dbc]) "
+                    "or cia402 (a CANopen drive, [drive.cia402]); docs/drives.md.",
+        choices=PROFILES)
     dbc: DbcMapping = setting(
         factory=DbcMapping, help="The mapping of profile = \"dbc\": which messages and signals "
                                  "carry the setpoint, the position and the drive's state.")
+    cia402: Cia402Config = setting(
+        factory=Cia402Config, help="The CANopen drive of profile = \"cia402\" (CiA 402 "
+                                   "velocity modes, through the canopen library).")
 
     def __post_init__(self) -> None:
         require_choice("drive.profile", self.profile, PROFILES)
         if self.profile == "dbc":
             self.dbc.require_complete()
+        if self.profile == "cia402":
+            self.cia402.require_complete()

@@ -32,6 +32,7 @@ from cantools.database.can import Database, Message, Signal
 
 from eha_hil.config import ConfigError
 from eha_hil.memo import Memo
+from eha_hil.protocol.codec import DriveProtocol
 from eha_hil.protocol.schema import Schema, e2e_data_ids
 
 from .codecs import (
@@ -105,9 +106,8 @@ class _Ignored:
         self.frame_id = message.frame_id
 
 
-class DbcProtocol:
-    """The codecs of a DBC mapping by role, beside the gateway's own messages of ``schema``;
-    the interface of :class:`eha_hil.protocol.Protocol`."""
+class DbcProtocol(DriveProtocol):
+    """The codecs of a DBC mapping by role, beside the gateway's own messages of ``schema``."""
 
     has_sample_stamp = False
     has_pressures = False
@@ -160,9 +160,6 @@ class DbcProtocol:
         self.drive_status_period_s = cycle_ms / 1000.0 if cycle_ms else None
         self.notes = capability_notes(mapping)
 
-    def ids_of(self, names: Iterable[str]) -> list[int]:
-        return [self.codecs[n].frame_id for n in names if n in self.codecs]
-
     def receive_filters(self, names: Iterable[str]) -> list[tuple[int, bool]]:
         """(identifier, extended) of the messages a node consuming ``names`` receives: the
         drive's side (the command) also the on_arm and on_stop frames."""
@@ -182,7 +179,7 @@ class DbcProtocol:
     def stop_frames(self, timestamp: float) -> list[can.Message]:
         return [c.frame(timestamp) for c in self.on_stop]
 
-    def drive_gate(self) -> DriveGate:
+    def drive_gate(self, send=None) -> DriveGate:
         """The simulated drive's gate of on_arm and on_stop."""
         return DriveGate(self.on_arm, self.on_stop)
 

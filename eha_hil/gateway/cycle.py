@@ -50,7 +50,7 @@ from eha_hil.gateway.config import GatewayConfig
 from eha_hil.gateway.samples import SampleSequence
 from eha_hil.model import linearise
 from eha_hil.protocol import FrameReceiver, Protocol, Received, Rejection
-from eha_hil.protocol.schema import COMMAND_FIELDS
+from eha_hil.protocol.schema import COMMAND_FIELDS, DRIVE_FAULT_IN_SAMPLE
 from eha_hil.records.recorder import CycleRecorder
 from eha_hil.safety.states import CONTROLLER_IDS, DriveState, FaultCode, GatewayState
 from eha_hil.safety.supervisor import (
@@ -129,6 +129,9 @@ class Gateway:
         self._status_id = (protocol.drive_status.frame_id if protocol.drive_status is not None
                            else None)
         self._stop_frames_due = False      # a fault's: after the cycle's zero command
+        # a drive profile's SYNC, sent before each command (None: the command is the SYNC)
+        sync = getattr(protocol, "sync_frame", None)
+        self._sync_frame = sync if sync is not None and protocol.samples_on_sync else None
         self._max_sample_age = (cfg.safety.encoder_timeout_periods + 1) * self.ts
         self._t_arm: float | None = None
         self._reference = None
@@ -306,6 +309,11 @@ class Gateway:
         """
         v = got.values
         if v["EncoderStatus"] != 0:
+            if v["EncoderStatus"] == DRIVE_FAULT_IN_SAMPLE:   # the drive's own fault report
+                self.supervisor.drive_status(t, {"DriveState": int(DriveState.FAULT),
+                                                 "DriveFault": 0, **v},
+                                             self.state in _CONTROLLING)
+                return None
             return Rejection.ENCODER_STATUS
         if self._age_from_stamp:
             now_us = round(t * 1e6)
@@ -430,6 +438,8 @@ class Gateway:
     def _send_command(self, t: float, speed: float, enable: bool) -> bool:
         """Send this cycle's command; True if the bus took it."""
         cycle = self.cycle_index & 0xFFFF
+        if self._sync_frame is not None:
+            self.io.send(self._sync_frame(t), owned=True)
         try:
             # (Enable, MotorSpeedCmd, GwCycle): the order of the codec's fields
             frame = self._command_frame(t, 1 if enable else 0, speed if enable else 0.0, cycle)

@@ -240,8 +240,46 @@ def _always_named(signal) -> bool:
     return {int(k) for k in signal.choices} >= set(range(lo, hi + 1))
 
 
-class Protocol:
-    """The codecs of every message of one axis, and the identifier map."""
+class DriveProtocol:
+    """What the gateway and the simulated drive ask of a drive's protocol, and what a profile
+    (eha_hil.drives) overrides where its frames differ: codecs by role (``codecs``,
+    ``speed_cmd``, ``encoder``, ``drive_status`` or None, ``gw_status``, ``reset_req``), the
+    identifier maps, and what its frames carry."""
+
+    codecs: dict
+    by_id: dict
+    by_id_extended: dict = {}
+    more_codecs: dict = {}          # a role's further codecs (a CANopen drive's EMCY)
+    has_sample_stamp = True         # the sample frame carries the instant it was taken
+    has_pressures = True            # the drive's status carries the chamber pressures
+    status_timeout_s: float | None = None   # None: the [safety] drive status settings hold
+    drive_status_period_s: float | None = None   # the simulated drive's (None: configured)
+    samples_on_sync = False         # the drive samples on a SYNC the gateway produces
+    notes: tuple[str, ...] = ()     # what the supervisor cannot watch with it
+
+    def ids_of(self, names) -> list[int]:
+        return [self.codecs[n].frame_id for n in names if n in self.codecs]
+
+    def receive_filters(self, names) -> list[tuple[int, bool]]:
+        """(identifier, extended) of the messages a node consuming ``names`` receives."""
+        return [(i, False) for i in self.ids_of(names)]
+
+    def arm_frames(self, timestamp: float) -> list:
+        """Frames that arm the drive, sent before the first enabled command."""
+        return []
+
+    def stop_frames(self, timestamp: float) -> list:
+        """Frames that stop the drive, after the zero command, on stop and on every fault."""
+        return []
+
+    def drive_gate(self, send=None):
+        """The simulated drive's side of those frames (None: the command's Enable)."""
+        return None
+
+
+class Protocol(DriveProtocol):
+    """The codecs of every message of one axis, and the identifier map: the ``eha`` profile,
+    ``dbc/eha.dbc``."""
 
     def __init__(self, schema: Schema):
         self.schema = schema
@@ -253,32 +291,7 @@ class Protocol:
         self.gw_status = self.codecs["EHA_GW_STATUS"]
         self.reset_req = self.codecs["EHA_RESET_REQ"]
 
-    def ids_of(self, names) -> list[int]:
-        return [self.codecs[n].frame_id for n in names]
-
-    # What a drive profile's protocol (eha_hil.drives) may lack, this one has: stamped samples,
-    # the chamber pressures, a status every period; no frames to arm or stop the drive.
-    has_sample_stamp = True
-    has_pressures = True
-    status_timeout_s: float | None = None   # the [safety] drive status settings hold
-    drive_status_period_s: float | None = None   # the simulated drive's: its configuration
-    notes: tuple[str, ...] = ()
-    by_id_extended: dict = {}
-
-    def receive_filters(self, names) -> list[tuple[int, bool]]:
-        """(identifier, extended) of the messages a node consuming ``names`` receives."""
-        return [(i, False) for i in self.ids_of(names)]
-
     def speed_limit(self) -> float:
         """The largest speed [rad/s] the command can carry either way."""
         s = self.speed_cmd.message.get_signal_by_name("MotorSpeedCmd")
         return min(-s.minimum, s.maximum)
-
-    def arm_frames(self, timestamp: float) -> list:
-        return []
-
-    def stop_frames(self, timestamp: float) -> list:
-        return []
-
-    def drive_gate(self) -> None:
-        return None

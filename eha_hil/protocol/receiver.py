@@ -86,10 +86,14 @@ class FrameReceiver:
         # count), one lookup
         consumed = {n: (n, codecs[n].decode, self._counters.get(n), self._accepted[n])
                     for n in self.consumes}
-        self._consumed = {codecs[n].frame_id: c for n, c in consumed.items()
-                          if not getattr(codecs[n], "is_extended", False)}
-        self._consumed_extended = {codecs[n].frame_id: c for n, c in consumed.items()
-                                   if getattr(codecs[n], "is_extended", False)}
+        pairs = [(codecs[n], c) for n, c in consumed.items()]
+        more = getattr(self.protocol, "more_codecs", {})
+        pairs += [(codec, (n, codec.decode, None, self._accepted[n]))
+                  for n in self.consumes for codec in more.get(n, ())]
+        self._consumed = {codec.frame_id: c for codec, c in pairs
+                          if not getattr(codec, "is_extended", False)}
+        self._consumed_extended = {codec.frame_id: c for codec, c in pairs
+                                   if getattr(codec, "is_extended", False)}
         self._rejected_total = sum(self.rejected.values())
         self._counter_steps = frozenset(range(1, self.max_counter_delta + 1))
 

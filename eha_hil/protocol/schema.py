@@ -23,6 +23,10 @@ MAX_AXES = 16
 COMMAND_FIELDS = ("Enable", "MotorSpeedCmd", "GwCycle")
 ENCODER_FIELDS = ("EncoderStatus", "Position", "SampleTime", "SampleSeq")
 STATUS_FIELDS = ("DriveState", "DriveFault", "MotorSpeed", "PressureA", "PressureB")
+# A sample's EncoderStatus of a profile whose sample frame also carries the drive's state (a
+# CiA 402 TPDO's statusword): the drive reports a fault (DriveFaultName says which), which the
+# gateway takes as the drive status's DRIVE_FAULT
+DRIVE_FAULT_IN_SAMPLE = 0x80
 # Value tables that the code relies on: (message, signal, enum).
 CONTRACT_TABLES = (("EHA_GW_STATUS", "GwState", GatewayState),
                    ("EHA_GW_STATUS", "ActiveFault", FaultCode),

@@ -72,7 +72,10 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
                           bitrate=bus_cfg.bitrate, reference=reference)
         stability = gateway.check_stability()
         open_record(stack, record, gateway, stability, "realtime")
-        # Frames that queued while the check ran are history, not feedback.
+        start = getattr(protocol, "start_up", None)
+        if start is not None:      # a drive profile's start-up (a CANopen master's)
+            start(bus)
+        # Frames that queued while the check (and a start-up) ran are history, not feedback.
         flushed = len(drain(bus, limit=1_000_000))
         if on_start is not None:
             on_start(gateway)

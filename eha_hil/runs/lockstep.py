@@ -46,6 +46,36 @@ def _protocol(schema, gw_cfg: GatewayConfig):
     return protocol_for(schema, gw_cfg.drive, gw_cfg.limits.w_max)
 
 
+def start_up_beside(start: Callable[[], None], drive_io: BusIO, drive: DriveNode,
+                    timeout: float = 60.0) -> None:
+    """A drive profile's start-up (a CANopen master's SDO transfers, in real time, in a thread
+    of its own) while this thread passes the drive the frames it sends, at the drive's time
+    (simulated time stands still until the loop begins). Raises what the start-up raised."""
+    done, failed = threading.Event(), []
+
+    def run() -> None:
+        try:
+            start()
+        except BaseException as err:     # re-raised in the caller's thread
+            failed.append(err)
+        finally:
+            done.set()
+
+    thread = threading.Thread(target=run, name="eha-drive-start-up", daemon=True)
+    thread.start()
+    deadline = time.monotonic() + timeout
+    while not done.wait(0.0002):
+        for msg in drive_io.drain():
+            drive.on_frame(msg, drive.t)
+        if time.monotonic() > deadline:
+            raise ConfigError("drive", f"the drive's start-up took over {timeout:g} s")
+    thread.join()
+    for msg in drive_io.drain():
+        drive.on_frame(msg, drive.t)
+    if failed:
+        raise failed[0]
+
+
 def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: DriveConfig,
                  duration: float, transport_delay: float | None = None,
                  log_path: str | Path | None = None, dbc: str | Path | None = None,
@@ -101,6 +131,10 @@ def run_lockstep(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: Drive
         gateway = Gateway(gw_cfg, _protocol(schema, gw_cfg), BusIO(gw_bus), CycleRecorder(n + 16),
                           reference=reference)
         stability = gateway.check_stability()
+        start = getattr(gateway.protocol, "start_up", None)
+        if start is not None:
+            start_up_beside(lambda: start(gw_bus), drive_io, drive)
+            gateway.io.drain()    # the start-up's frames are history, not feedback
         open_record(stack, record, gateway, stability, "lockstep")
         t = late = 0.0
         try:

@@ -35,6 +35,7 @@ the demo
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 import time
@@ -200,6 +201,20 @@ class RealtimeDemoResult(RunResult):
         return out
 
 
+def _start_drive(gateway: Gateway, bus, clock: MonotonicClock, t0: float,
+                 period: float) -> float:
+    """A drive profile's start-up (a CANopen master's), the drive already running; the
+    gateway's first deadline, moved past it by whole drive periods (the two keep their
+    interleave)."""
+    start = getattr(gateway.protocol, "start_up", None)
+    if start is None:
+        return t0
+    start(bus)
+    gateway.io.drain()          # the start-up's frames are history, not feedback
+    late = clock.now() + 0.01 - t0
+    return t0 + max(0, math.ceil(late / period)) * period
+
+
 def _checked_gateway(stack: ExitStack, gw_cfg: GatewayConfig, schema, gw_bus, n: int,
                      reference: Reference | None, record: RecordSink | None,
                      on_start: Callable[[Gateway], None] | None):
@@ -307,6 +322,7 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
             drive_thread.start()
             stack.callback(drive_thread.join, 2.0)
             stack.callback(drive_stop.set)
+            t0 = _start_drive(gateway, gw_bus, gw_clock, t0, drive_cfg.period_s)
             try:
                 run_fixed_rate(gw_clock, gw_cfg.timing.period,
                                gateway_cycle(gateway, gw_clock, after_cycle), stop, cycles=n,
@@ -363,6 +379,7 @@ def _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, db
             t_drive, drive_priority = drive.start()
             t0 = t_drive + 0.5 * drive_cfg.period_s + 0.01
             gateway.t_origin = t_drive
+            t0 = _start_drive(gateway, gw_bus, gw_clock, t0, drive_cfg.period_s)
             try:
                 run_fixed_rate(gw_clock, gw_cfg.timing.period,
                                gateway_cycle(gateway, gw_clock, after_cycle), stop, cycles=n,
