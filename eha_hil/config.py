@@ -32,6 +32,10 @@ class ConfigError(ValueError):
         self.reason = reason
         super().__init__(f"{field}: {reason}")
 
+    def __reduce__(self):
+        # rebuilt from both arguments where it crosses processes (a pool's worker)
+        return type(self), (self.field, self.reason)
+
 
 def require_positive(field: str, value: float) -> None:
     if not (math.isfinite(value) and value > 0):
@@ -286,7 +290,9 @@ def table_errors(cls: type, values: Any, *, prefix: str, base: Any = None) -> li
         try:
             from_mapping(cls, {**passed, key: values[key]}, prefix=prefix, base=base)
         except ConfigError as again:
-            errors.append(again if again.field == err.field else err)
+            # refused with the keys that passed too: what the combination says, which names
+            # the key at fault where a check spans two (a node ID the drive's too)
+            errors.append(again)
     if not errors:
         try:
             from_mapping(cls, values, prefix=prefix, base=base)

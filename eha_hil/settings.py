@@ -90,7 +90,8 @@ def settings_from_mapping(doc: dict[str, Any], base: Path | None = None) -> RunS
     if "drive" in gw_fields:
         drive = gw_fields["drive"]
         gw_fields["drive"] = dataclasses.replace(drive, dbc=drive.dbc.resolved(base or Path()),
-                                                 cia402=drive.cia402.resolved(base or Path()))
+                                                 cia402=drive.cia402.resolved(base or Path()),
+                                                 encoder=drive.encoder.resolved(base or Path()))
     if "plant" in doc:
         gw_fields["plant"] = PlantConfig.from_mapping(doc["plant"])
     base = GatewayConfig(**gw_fields) if gw_fields else GatewayConfig()
@@ -170,9 +171,9 @@ def drive_problems(s: RunSettings) -> list[ConfigError]:
 
         problems = mapping_problems(drive.dbc, schema, s.gateway.limits.w_max)
     else:
-        from eha_hil.drives.cia402 import configuration_problems
+        from eha_hil.drives.canopen_master import configuration_problems
 
-        problems = configuration_problems(drive.cia402, schema)
+        problems = configuration_problems(drive.cia402, schema, drive.encoder)
     if s.gateway.timing.age_source == "stamp":
         problems.append(ConfigError("timing.age_source", f"\"stamp\", but the position frames "
                                     f"of profile = \"{drive.profile}\" carry no sample time: "

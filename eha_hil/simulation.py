@@ -44,6 +44,7 @@ from eha_hil.records.metrics import (
     step_metrics,
     tracking_window,
 )
+from eha_hil.schemas import schema_id
 from sim_target.encoder import Encoder
 from sim_target.plant import EHAPlant, PlantConfig
 
@@ -168,6 +169,7 @@ class SimulationResult:
         cfg = self.config
         rms_e, max_e = self.tracking()
         out = {
+            "schema": schema_id("simulate"),
             "controller": cfg.controller,
             "scenario": cfg.scenario,
             "rate_hz": cfg.rate_hz,

@@ -21,15 +21,15 @@ from typing import Any
 
 import can
 
-from eha_hil.drives.cia402 import (
+from eha_hil.drives.canopen_objects import (
     DISABLE_OPERATION,
     ENABLE_OPERATION,
     NMT_OPERATIONAL,
     SHUTDOWN,
     SYNC_ID,
-    Cia402Protocol,
     require_canopen,
 )
+from eha_hil.drives.cia402 import Cia402Protocol
 from eha_hil.drives.config import CIA402_MODES
 
 STATUSWORDS = {"SWITCH ON DISABLED": 0x0250, "READY TO SWITCH ON": 0x0231,
@@ -61,14 +61,25 @@ class Cia402Slave:
         self.node._write_callbacks.remove(self.node.nmt.on_write)
         self.network = canopen.Network(_Transport(send or (lambda msg: None)))
         self.network.add_node(self.node)
+        # the CiA 406 encoder node of position = "encoder": an object dictionary and an SDO
+        # server of its own beside the drive's; its TPDO1 is the sample
+        enc = protocol.encoder_cfg
+        self.encoder_node = None if enc is None else canopen.LocalNode(enc.node_id, enc.eds)
+        self._sdo_ids = {0x600 + cfg.node_id}
+        if self.encoder_node is not None:
+            self.encoder_node._write_callbacks.remove(self.encoder_node.nmt.on_write)
+            self.network.add_node(self.encoder_node)
+            self._sdo_ids.add(0x600 + enc.node_id)
         self.node.add_write_callback(self._on_write)
         self.node.add_read_callback(self._on_read)
         self.state = "SWITCH ON DISABLED"
         self.fault = False
+        # the safe torque off input (the drive node's injector sets it): open, Enable
+        # Operation is refused and Operation Enabled left for Switched On
+        self.torque_off: Callable[[], bool] = lambda: False
         self.mode = 0
-        self._sdo_id = 0x600 + cfg.node_id
         self._rpdo_id = protocol.speed_cmd.frame_id
-        protocol.encoder.statusword = self.statusword
+        (protocol.drive_tpdo or protocol.encoder).statusword = self.statusword
         protocol.drive_status.nmt_state = self.nmt_state
 
     # -- what the drive node asks ------------------------------------------------------------
@@ -95,19 +106,27 @@ class Cia402Slave:
         if fid == self._rpdo_id and len(msg.data) == 6:
             self.controlword(struct.unpack_from("<H", msg.data)[0])
             return None
-        if fid == 0x000 or fid == self._sdo_id:
+        if fid == 0x000 or fid in self._sdo_ids:
             was = self.nmt_state()
             self.network.notify(fid, bytes(msg.data), msg.timestamp)
             if self.nmt_state() == 0:
-                # reset: the node boots, says so, and is pre-operational (canopen's NMT slave
-                # takes the command; booting is the device's own business)
                 self.state, self.mode = "SWITCH ON DISABLED", 0
-                self.network.send_message(0x700 + self.node_id, bytes([0]))
-                self.node.nmt._state = 0x7F
+            for node in (self.node, self.encoder_node):
+                if node is not None and node.nmt._state == 0:
+                    # reset: the node boots, says so, and is pre-operational (canopen's NMT
+                    # slave takes the command; booting is the device's own business)
+                    self.network.send_message(0x700 + node.id, bytes([0]))
+                    node.nmt._state = 0x7F
             if was == NMT_OPERATIONAL and self.nmt_state() != NMT_OPERATIONAL:
                 return "stop"
             return "step"
         return None
+
+    def sample_companions(self, position: float, timestamp: float) -> list[can.Message]:
+        """What the drive sends beside the sample: its own TPDO1 (statusword, position actual
+        value) where the sample is the encoder node's."""
+        tpdo = self.protocol.drive_tpdo
+        return [] if tpdo is None else [tpdo.frame_fields(timestamp, 0, position, 0, 0)]
 
     def on_drive_fault(self, code: int, register: int, timestamp: float) -> list[can.Message]:
         """The drive faulted: Fault in the statusword, and its EMCY frame."""
@@ -133,7 +152,7 @@ class Cia402Slave:
                                                         "OPERATION ENABLED"):
             state = "SWITCHED ON"
         elif command == ENABLE_OPERATION and state in ("SWITCHED ON", "OPERATION ENABLED"):
-            state = "OPERATION ENABLED"
+            state = "SWITCHED ON" if self.torque_off() else "OPERATION ENABLED"
         self.state = state
 
     # -- the object dictionary ---------------------------------------------------------------

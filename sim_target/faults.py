@@ -47,6 +47,7 @@ KINDS = {
     "silence": {"for"},
     "drive-fault": set(),
     "emcy": {"code"},
+    "sto": {"for"},
     "load": {"newtons"},
     "block": {"for"},
 }
@@ -65,6 +66,20 @@ class FaultSpec:
 
     def active(self, t: float) -> bool:
         return self.t <= t < self.until
+
+
+# what corrupts a frame's end-to-end protection: nothing to corrupt without it
+E2E_KINDS = ("crc", "counter-freeze", "counter-skip")
+
+
+def inapplicable(faults, protocol) -> str | None:
+    """Why one of ``faults`` cannot be played with the drive profile's frames, else None."""
+    if not protocol.has_e2e:
+        for f in faults:
+            if f.kind in E2E_KINDS:
+                return (f"{f.text or f.kind}: this drive profile's frames carry no CRC or "
+                        "alive counter to corrupt (no E2E)")
+    return None
 
 
 def parse_fault(spec: str) -> FaultSpec:
@@ -157,6 +172,11 @@ class FaultInjector:
         the EHA drive reports it as its injected fault), else None."""
         return next((int(f.params.get("code", 0x1000)) for f in self.faults
                      if f.kind == "emcy" and t >= f.t), None)
+
+    def torque_off(self, t: float) -> bool:
+        """The drive's safe torque off input is open: the motor gets no torque whatever it is
+        commanded, and a CiA 402 drive refuses Enable Operation."""
+        return any(f.kind == "sto" and f.active(t) for f in self.faults)
 
     def silent(self, t: float) -> bool:
         return any(f.kind == "silence" and f.active(t) for f in self.faults)

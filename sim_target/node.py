@@ -37,13 +37,14 @@ from eha_hil.config import (
     require_non_negative,
     require_positive,
 )
+from eha_hil.drives.canopen_objects import state_of
 from eha_hil.drives.cia402 import Cia402Protocol
 from eha_hil.protocol import FrameReceiver, Protocol, Received
 from eha_hil.protocol.schema import ENCODER_FIELDS, STATUS_FIELDS
 from eha_hil.safety.states import DriveFault, DriveState
 from sim_target.cia402 import Cia402Slave
 from sim_target.encoder import Encoder
-from sim_target.faults import FaultInjector
+from sim_target.faults import FaultInjector, inapplicable
 from sim_target.plant import EHAPlant, PlantConfig
 
 TIMINGS = ("free", "sync")
@@ -131,6 +132,9 @@ class DriveNode:
     def __init__(self, plant_config: PlantConfig, config: DriveConfig, protocol: Protocol,
                  send: Callable[[can.Message], None], start_time: float = 0.0,
                  record_capacity: int = 120_000, injector: FaultInjector | None = None):
+        why = None if injector is None else inapplicable(injector.faults, protocol)
+        if why is not None:
+            raise ConfigError("--inject", why)
         self.config = config
         self.plant = EHAPlant(plant_config)
         self.encoder = Encoder(plant_config.encoder_resolution, plant_config.encoder_noise,
@@ -168,6 +172,15 @@ class DriveNode:
         self.injector = injector
         self._fault_times = [start_time + t for t in injector.times()] if injector else []
         self._delayed: list[tuple[float, can.Message]] = []   # frames held back by a fault
+        if injector is not None and isinstance(self._gate, Cia402Slave):
+            self._gate.torque_off = lambda: injector.torque_off(self.t - self._t0)
+
+    @property
+    def cia402_state(self) -> str | None:
+        """The CiA 402 state machine's state, where the drive plays a CiA 402 node."""
+        if isinstance(self._gate, Cia402Slave):
+            return state_of(self._gate.statusword())
+        return None
 
     @property
     def t_origin(self) -> float:
@@ -191,6 +204,8 @@ class DriveNode:
             return
         speed = float(got.values["MotorSpeedCmd"])
         enable = bool(got.values["Enable"]) and (gate is None or gate.armed)
+        if enable and self.injector is not None:
+            enable = not self.injector.torque_off(max(arrival, self.t) - self._t0)
         self._schedule(arrival, speed, enable)
 
     def _schedule(self, arrival: float, speed: float, enable: bool) -> None:
@@ -340,6 +355,9 @@ class DriveNode:
                        self.t, 0, position, int(round(self.t * 1e6)) & 0xFFFF, self._seq & 0xFF)
         self._seq += 1
         self.samples_sent += 1
+        if self._gate is not None and hasattr(self._gate, "sample_companions"):
+            for companion in self._gate.sample_companions(position, self.t):
+                self._emit(companion)
         if self.injector is None:
             self._emit(frame)
             return

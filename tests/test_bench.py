@@ -8,12 +8,14 @@ import json
 from eha_hil.bench.report import report, run_bench
 from eha_hil.cli import main
 from eha_hil.gateway.config import GatewayConfig
+from eha_hil.schemas import validate
 from eha_hil.timing.cpu_latency import MAX_US, NO_REQUEST, CpuLatencyGrant
 
 
 def test_every_figure_is_measured_and_reported():
     seen = []
     r = run_bench(GatewayConfig(), quick=True, progress=seen.append, scale=0.05)
+    validate("bench", r)                  # what --json prints (tests/test_schemas.py)
     assert len(seen) == 5
     c = r["cycle_us"]
     assert c["n"] == 250 and 0 < c["p50"] <= c["p99"]

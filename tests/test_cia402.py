@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 
 from eha_hil.cli import main
-from eha_hil.drives.cia402 import TPDO1, StartUpError, start_up, state_of
+from eha_hil.drives.canopen_master import StartUpError, start_up
+from eha_hil.drives.canopen_objects import TPDO1, state_of
 from eha_hil.gateway.config import GatewayConfig
 from eha_hil.runs.lockstep import run_lockstep
 from eha_hil.safety.states import FaultCode, GatewayState
@@ -27,7 +28,7 @@ from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
 
 ROOT = Path(__file__).resolve().parents[1]
-EXAMPLE = ROOT / "examples" / "drives" / "cia402"
+EXAMPLE = ROOT / "examples" / "cia402"
 TS = 1e-3
 
 
@@ -63,6 +64,7 @@ def test_the_master_maps_starts_and_enables_the_drive_and_the_loop_tracks(tmp_pa
     assert node.sdo[0x1017].raw == 12 and slave.mode == 9
     # stopped: zero velocity, then disable operation
     assert state_of(slave.statusword()) == "SWITCHED ON" and slave.nmt_state() == 0x05
+    assert s["drive"]["cia402_state"] == "SWITCHED ON"       # as the JSON says it
     frames = list(can.LogReader(str(log)))
     syncs = [f for f in frames if f.arbitration_id == 0x080]
     rpdos = [f for f in frames if f.arbitration_id == 0x202]
@@ -132,6 +134,44 @@ def test_a_drive_fault_is_reported_by_emcy_and_the_statusword_and_stops_the_moto
     rec = r.drive.record.arrays()
     assert np.all(rec["command"][rec["t"] > first.t + 2 * TS] == 0.0)
     assert state_of(r.drive._gate.statusword()) == "FAULT"
+
+
+def test_a_drive_that_never_reaches_operation_enabled_refuses_the_run_with_its_statusword(
+        tmp_path, capsys):
+    """Safe torque off open: the drive stays Switched On at Enable Operation. The start-up
+    gives up after its timeout, with the statusword, and the loop never starts: no RPDO."""
+    import time
+
+    log = tmp_path / "frames.log"
+    start = time.monotonic()
+    code = main(["demo", "--lockstep", "--config", str(EXAMPLE / "gateway.toml"),
+                 "--inject", "sto@0", "--duration", "2", "--log", str(log), "--json"])
+    elapsed = time.monotonic() - start
+    assert code == 2
+    err = capsys.readouterr().err
+    assert ("drive.cia402: node 2: 0x6041 (statusword) 0x0233 (SWITCHED ON) 0.5 s after "
+            "controlword 0x0F: not OPERATION ENABLED") in err
+    assert elapsed >= 0.5                  # it waited its timeout (and no more than a run)
+    frames = list(can.LogReader(str(log))) if log.exists() else []
+    assert not [f for f in frames if f.arbitration_id == 0x202]
+
+
+@pytest.mark.parametrize("profile", ["cia402", "eha"])
+def test_safe_torque_off_while_running_stops_the_motor(profile):
+    """A CiA 402 drive shows it in its statusword (it left Operation Enabled): a fault at the
+    next sample. The EHA drive says nothing: the piston stops following, and the supervisor
+    sees it."""
+    gw = cia402_config() if profile == "cia402" else GatewayConfig()
+    r = lockstep(gw, 2.5, faults=["sto@1.0"])
+    first = r.gateway.fault_events[0]
+    if profile == "cia402":
+        assert first.code == FaultCode.DRIVE_FAULT and 1.0 <= first.t <= 1.0 + 3 * TS
+        assert "0x0233: the drive left Operation Enabled (SWITCHED ON)" in first.detail
+    else:
+        assert first.code == FaultCode.TRACKING_ERROR and first.t < 2.0
+    assert r.summary()["max_abs_command_after_fault_rad_s"] == 0.0
+    rec = r.drive.record.arrays()
+    assert np.all(rec["command"][rec["t"] > first.t + 2 * TS] == 0.0)
 
 
 def test_a_silent_heartbeat_stops_the_motor():
@@ -228,3 +268,66 @@ def test_a_reset_re_arms_through_the_fault_reset_and_the_state_machine():
     t = r.rows["t"]
     assert np.all(r.rows["command"][(t > 1.01) & (t < 1.3)] == 0.0)
     assert np.max(np.abs(r.rows["command"][t > 2.0])) > 1.0       # controlling again
+
+
+def encoder_config() -> GatewayConfig:
+    return load_settings(EXAMPLE / "with-encoder.toml").gateway
+
+
+def test_the_position_from_a_cia406_encoder_node_is_started_mapped_and_sampled(tmp_path):
+    """position = "encoder": the master resets and maps the encoder node too (TPDO1 = the
+    position value 0x6004, by index) and starts it; the sample is its TPDO1, the drive's TPDO1
+    its statusword."""
+    from eha_hil.bus.view import BusView
+
+    log = tmp_path / "run.log"
+    r = lockstep(encoder_config(), 2.0, log_path=log)
+    s = r.summary()
+    assert s["fault_events"] == [] and s["rms_error_m"] < 6e-6     # 5.2 um over 2 s
+    enc = r.drive._gate.encoder_node
+    assert enc.sdo[0x1A00][0].raw == 1 and enc.sdo[0x1A00][1].raw == 0x60040020
+    assert enc.sdo[0x1800][1].raw == 0x183 and enc.sdo[0x1800][2].raw == 1
+    assert enc.nmt._state == 0x05
+    frames = list(can.LogReader(str(log)))
+    samples = [f for f in frames if f.arbitration_id == 0x183]
+    assert len(samples) >= 1999 and all(len(f.data) == 4 for f in samples)
+    # the reading counts from the retracted end: mid-stroke is 100 000 um
+    units = [struct.unpack("<I", f.data)[0] for f in samples]
+    assert 85_000 < min(units) and max(units) < 115_000
+    view = BusView(r.gateway.protocol)
+    decoded = [view.classify(f) for f in frames[-200:]]
+    pos = [f for f in decoded if f.message == "TPDO1_node3"]
+    assert pos and all(abs(f.values["PositionValue"] - f.role_values["Position"]) < 1e-9
+                       for f in pos)
+
+
+@pytest.mark.parametrize("inject, code, detail", [
+    ("drop@1.5,n=20", FaultCode.ENCODER_TIMEOUT, "no valid encoder sample"),
+    ("sto@1.5", FaultCode.DRIVE_FAULT, "the drive left Operation Enabled (SWITCHED ON)"),
+])
+def test_with_an_encoder_node_its_silence_and_the_drives_statusword_stop_the_motor(
+        inject, code, detail):
+    r = lockstep(encoder_config(), 2.0, faults=[inject])
+    first = r.gateway.fault_events[0]
+    assert first.code == code and detail in first.detail
+    assert 1.5 <= first.t <= 1.5 + 5 * TS
+    rec = r.drive.record.arrays()
+    assert np.all(rec["command"][rec["t"] > first.t + 2 * TS] == 0.0)
+
+
+def test_an_encoder_eds_without_the_position_value_is_refused(tmp_path, capsys):
+    eds = (EXAMPLE / "eha-cia406-encoder.eds").read_text()
+    lacking = tmp_path / "encoder.eds"
+    lacking.write_text(eds[:eds.index("[6004]")].replace("4=0x6004\n", "")
+                       .replace("SupportedObjects=4", "SupportedObjects=3"))
+    cfg = tmp_path / "gw.toml"
+    cfg.write_text((EXAMPLE / "with-encoder.toml").read_text()
+                   .replace('eds = "eha-cia402-drive.eds"',
+                            f'eds = "{EXAMPLE / "eha-cia402-drive.eds"}"')
+                   .replace('eds = "eha-cia406-encoder.eds"', f'eds = "{lacking}"'))
+    assert main(["check-config", str(cfg)]) == 2
+    assert "drive.encoder.eds" in capsys.readouterr().err
+    same = tmp_path / "same.toml"
+    same.write_text(cfg.read_text().replace("node_id = 3", "node_id = 2"))
+    assert main(["check-config", str(same)]) == 2
+    assert "drive.encoder.node_id: 2 is the drive's node ID too" in capsys.readouterr().err

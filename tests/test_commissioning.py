@@ -33,16 +33,20 @@ from eha_hil.control.limits import CommandLimits
 from eha_hil.control.stability import closed_loop_matrix, hydraulic_plant
 from eha_hil.gateway.config import GatewayConfig
 from eha_hil.safety.states import DriveState, GatewayState
+from eha_hil.schemas import validate
 from sim_target.node import DriveConfig
 from sim_target.plant import EHAPlant, PlantConfig
 
 
 def cli_json(capsys, *argv):
+    """The command's JSON, checked against its schema (tests/test_schemas.py)."""
     quiet = ["--quiet"] if argv[0] in ("step-test", "sweep", "identify") else []
     code = main(list(argv) + ["--json"] + quiet)
     out = capsys.readouterr().out
     assert code == 0, out
-    return json.loads(out)
+    payload = json.loads(out)
+    validate(argv[0], payload)
+    return payload
 
 
 # -- excitations and refusals --------------------------------------------------------------------
@@ -279,6 +283,7 @@ def test_sigint_during_a_sweep_gives_partial_json(capsys, monkeypatch):
     assert sent
     out = json.loads(capsys.readouterr().out)
     assert code == 0 and out["complete"] is False
+    validate("sweep", out)                     # partial results keep the schema
     assert len(out["points"]) < 3
 
 

@@ -30,7 +30,7 @@ except ref.MissingHelp as err:      # failed by the first test below, by name
 RANGED = [k for k in KEYS if k.setting.range is not None]
 CHOSEN = [k for k in KEYS if k.setting.choices is not None]
 # what a choice needs of other keys to be accepted, as its key's note says
-ODRIVE = ROOT / "examples" / "drives" / "odrive"
+ODRIVE = ROOT / "examples" / "dbc-drive"
 CHOICE_NEEDS = {("gateway.gains", "paper"): {"gateway": {"controller": "pid"}},
                 ("drive.profile", "dbc"): {
                     "drive": {"dbc": {"files": [str(ODRIVE / "odrive-cansimple.dbc"),
@@ -41,7 +41,7 @@ CHOICE_NEEDS = {("gateway.gains", "paper"): {"gateway": {"controller": "pid"}},
                                       "position_m_per_unit": 1e-6}},
                     "timing": {"age_source": "receive"}},
                 ("drive.profile", "cia402"): {
-                    "drive": {"cia402": {"eds": str(ROOT / "examples" / "drives" / "cia402"
+                    "drive": {"cia402": {"eds": str(ROOT / "examples" / "cia402"
                                                     / "eha-cia402-drive.eds"),
                                          "velocity_per_rad_s": 651.899,
                                          "position_m_per_unit": 1e-6}},

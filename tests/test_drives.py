@@ -2,7 +2,7 @@
 
 The mapping is refused key by key against its files; each role's codec is cross-checked against
 cantools; the whole chain runs in lock-step against the simulated drive speaking the same
-frames (the ODrive example of examples/drives/odrive), with its faults stopping the motor.
+frames (the ODrive example of examples/dbc-drive), with its faults stopping the motor.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from sim_target.node import DriveConfig
 from sim_target.plant import PlantConfig
 
 ROOT = Path(__file__).resolve().parents[1]
-ODRIVE = ROOT / "examples" / "drives" / "odrive"
+ODRIVE = ROOT / "examples" / "dbc-drive"
 SCHEMA = load_schema()
 TS = 1e-3
 
@@ -423,3 +423,179 @@ def test_the_drive_in_its_own_process_speaks_the_profile_in_real_time():
     assert rec["command"][-1] == 0.0
     if not s["fault_events"]:      # armed by the on_arm frames (it moved), and stopped
         assert np.abs(rec["command"]).max() > 1.0 and s["drive"]["final_state"] == "READY"
+
+
+@pytest.mark.parametrize("example, sample, signal, command", [
+    ("dbc-drive", "LinEnc_Position", "Position", "Set_Input_Vel"),
+    ("cia402", "TPDO1_node2", "PositionActualValue", "RPDO1_node2"),
+])
+def test_an_observer_decodes_each_profile_by_the_drives_own_names(example, sample, signal,
+                                                                  command, tmp_path):
+    """`log --decoded`, `monitor` and `plot` read the bus through the drive profile's database:
+    the vendor's DBC files, or a CiA 402 node's messages from its PDO mapping, which
+    `log --export-dbc` writes out for other tools."""
+    from eha_hil.bus.view import ACCEPTED, BusView, frame_log_columns
+    from eha_hil.cli.common import observed_protocol
+    from eha_hil.cli.log import DecodedCsv
+
+    config = ROOT / "examples" / example / "gateway.toml"
+    settings = load_settings(config)
+    log = tmp_path / "run.log"
+    r = run_lockstep(settings.gateway, PlantConfig.preset("realistic"), DriveConfig(), 1.0,
+                     log_path=log)
+    assert r.gateway.fault_events == []
+    frames = list(can.LogReader(str(log)))
+    view = BusView(observed_protocol(settings, None, 0))
+    decoded = [view.classify(f) for f in frames]
+    samples = [f for f in decoded if f.message == sample]
+    assert len(samples) >= 990 and {f.verdict for f in samples} == {ACCEPTED}
+    assert {f.role for f in samples} == {"EHA_ENCODER"}
+    # the signal in the drive's units, the gateway's reading in metres: the same position
+    scale = 1e-6 if example == "dbc-drive" else 1.0
+    assert max(abs(f.values[signal] * scale - f.role_values["Position"])
+               for f in samples) < 1e-9
+    assert view.frames[command] >= 990 and "-" not in view.frames
+    csv_path = tmp_path / "decoded.csv"
+    out = DecodedCsv(csv_path, view)
+    for f in decoded[:50]:
+        out.write(f)
+    out.close()
+    header = csv_path.read_text().splitlines()[0].split(",")
+    assert any(c.startswith(f"{sample}.{signal}") for c in header)
+    # plot's columns from the frame log, through the roles
+    cols, _ = frame_log_columns(frames, observed_protocol(settings, None, 0))
+    assert cols["t"].size >= 990 and np.nanmax(np.abs(cols["command"])) > 0.1
+    # the database as a DBC other tools read
+    dbc = tmp_path / "bus.dbc"
+    assert main(["log", "--config", str(config), "--interface", "virtual", "--channel",
+                 f"eha-export-{example}", "--duration", "0.05", "--quiet",
+                 "--export-dbc", str(dbc)]) == 0
+    db = cantools.database.load_file(str(dbc))
+    raw = next(f for f in frames if f.arbitration_id == samples[-1].frame_id)
+    assert db.decode_message(raw.arbitration_id, raw.data)[signal] == pytest.approx(
+        view.messages[sample].decode(raw.data)[signal])
+
+
+# The fault matrix in the two drive profiles for the injections that apply (a profile without
+# E2E has no CRC or counter to corrupt: those are refused). Without a sample time or pressures
+# some faults are seen by another check than with the EHA drive: a jam is a held reading
+# (no pressure witness to tell it from a stuck encoder), a 5 kN load a runaway the model
+# rejects, a frame of the wrong length a missing sample (no E2E counts it bad first).
+PROFILE_MATRIX = [
+    ("silence@1.5", {"ENCODER_TIMEOUT"}, 0.005),
+    ("drop@1.5,n=20", {"ENCODER_TIMEOUT"}, 0.005),
+    ("delay@1.5,ms=20", {"ENCODER_TIMEOUT"}, 0.005),
+    ("dlc@1.5,len=5,n=20", {"ENCODER_TIMEOUT", "BAD_FRAME"}, 0.005),
+    ("jump@1.5,mm=5", {"ENCODER_IMPLAUSIBLE"}, 0.004),
+    ("stuck@1.5", {"ENCODER_STUCK"}, 0.035),
+    ("block@1.5", {"ENCODER_STUCK"}, 0.035),
+    ("load@1.5,newtons=5000", {"ENCODER_IMPLAUSIBLE"}, 0.035),
+    ("drive-fault@1.5", {"DRIVE_FAULT"}, 0.002),
+    ("sto@1.5", {"TRACKING_ERROR", "DRIVE_FAULT"}, 0.35),
+]
+
+
+@pytest.mark.parametrize("example", ["dbc-drive", "cia402"])
+@pytest.mark.parametrize("inject, expected, within", PROFILE_MATRIX,
+                         ids=[m[0] for m in PROFILE_MATRIX])
+def test_the_fault_matrix_in_each_profile_stops_the_motor(example, inject, expected, within):
+    gw = load_settings(ROOT / "examples" / example / "gateway.toml").gateway
+    r = run_lockstep(gw, PlantConfig.preset("realistic"), DriveConfig(), 1.9,
+                     faults=[parse_fault(inject)])
+    s = r.summary()
+    first = r.gateway.fault_events[0]
+    assert first.code.name in expected, s["fault_events"]
+    assert 1.5 <= first.t <= 1.5 + within + 1e-9
+    assert s["first_safe_command_after_fault_s"] <= 2e-3
+    assert s["max_abs_command_after_fault_rad_s"] == 0.0
+    assert r.gateway.state == GatewayState.STOPPED
+    rec = r.drive.record.arrays()
+    assert np.all(rec["command"][rec["t"] > first.t + 2e-3] == 0.0)
+
+
+@pytest.mark.parametrize("example", ["dbc-drive", "cia402"])
+def test_an_injection_the_profile_cannot_play_is_refused(example, capsys):
+    config = str(ROOT / "examples" / example / "gateway.toml")
+    assert main(["demo", "--lockstep", "--config", config, "--inject", "crc@1,n=3"]) == 2
+    assert "crc@1,n=3: this drive profile's frames carry no CRC" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("example", ["dbc-drive", "cia402"])
+def test_fuzzing_the_mapped_messages_ends_in_a_safe_stop(example):
+    """Random, bit-flipped, replayed and cut frames on the profile's own identifiers (in
+    their format: the linear encoder's is extended). Without E2E a forged frame cannot be told
+    from a genuine one; what holds is that none raises, every frame is counted once, and a
+    forged fault report is a fault with the motor at zero, not a drive left running."""
+    from eha_hil.protocol.fuzz import run_fuzzed_lockstep
+
+    gw = load_settings(ROOT / "examples" / example / "gateway.toml").gateway
+    gw = dataclasses.replace(gw, safety=dataclasses.replace(gw.safety, bad_frame_limit=10**9))
+    r, fuzzer, drained = run_fuzzed_lockstep(0.5, 2026, 3, gw)
+    protocol = r.gateway.protocol
+    mapped = {(protocol.encoder.frame_id, bool(getattr(protocol.encoder, "is_extended", False))),
+              (protocol.drive_status.frame_id, False)}
+    assert mapped <= set(fuzzer.ids)
+    assert r.rows.size == 500                     # every cycle ran: nothing raised
+    rx = r.gateway.receiver
+    assert sum(rx.accepted.values()) + rx.ignored + rx.rejected_total == drained
+    reasons = {reason for (_, reason) in rx.rejected}
+    assert {Rejection.WRONG_DLC, Rejection.REMOTE_FRAME, Rejection.UNKNOWN_ID} <= reasons
+    if example == "dbc-drive":                    # its sample counter rejects the replays
+        assert Rejection.SAMPLE_SEQ in reasons
+    first = r.gateway.fault_events[0]
+    assert first.code == FaultCode.DRIVE_FAULT and first.t < 0.1
+    s = r.summary()
+    assert s["max_abs_command_after_fault_rad_s"] == 0.0
+    rec = r.drive.record.arrays()
+    assert np.all(rec["command"][rec["t"] > first.t + 2e-3] == 0.0)
+
+
+@pytest.mark.parametrize("example", ["dbc-drive", "cia402"])
+def test_commissioning_runs_against_the_simulated_drive_of_each_profile(example, capsys):
+    """step-test and sweep with --demo --lockstep speak the configured profile: the same
+    controller, the same figures within what a sample a period old costs."""
+    config = str(ROOT / "examples" / example / "gateway.toml")
+    assert main(["step-test", "--demo", "--lockstep", "--config", config, "--steps", "0.5:+1",
+                 "--hold", "0.8", "--json"]) == 0
+    run = json.loads(capsys.readouterr().out)["runs"][0]
+    assert run["complete"] and run["fault_events"] == []
+    (step,) = run["steps"]
+    assert step["target_m"] == pytest.approx(1e-3)
+    assert step["rise_time_s"] < 0.08 and step["overshoot_pct"] < 20
+    assert abs(step["steady_state_error_m"]) < 20e-6
+    assert main(["sweep", "--demo", "--lockstep", "--config", config, "--from", "1", "--to",
+                 "10", "--points", "2", "--json"]) == 0
+    sweep = json.loads(capsys.readouterr().out)
+    assert sweep["complete"] and sweep["fault_events"] == []
+    gains = [p["gain_db"] for p in sweep["points"]]
+    assert len(gains) == 2 and abs(gains[0]) < 0.5 and abs(gains[1]) < 3.0
+
+
+@pytest.mark.parametrize("example", ["dbc-drive", "cia402"])
+def test_the_scorecard_in_lock_step_scores_the_configured_profile(example, monkeypatch):
+    """`scorecard --config FILE --lockstep` runs each case through the file's drive profile
+    (its files found beside it, as `run` finds them), not the eha drive's frames."""
+    import argparse
+
+    from eha_hil.cli.scorecard import rig_from_args
+    from eha_hil.scoring import cases
+    from eha_hil.scoring.corners import CORNERS
+
+    seen = []
+    real = cases.run_lockstep
+
+    def spy(gw, *args, **kw):
+        seen.append(gw)
+        return real(gw, *args, **kw)
+
+    monkeypatch.setattr(cases, "run_lockstep", spy)
+    args = argparse.Namespace(config=str(ROOT / "examples" / example / "gateway.toml"),
+                              controller=None, rate=None, gains=None, delay=None,
+                              lockstep=True)
+    rig, names = rig_from_args(args)
+    run = cases.run_loop(rig, rig.simulation(CORNERS[0], "hold", 0.3))
+    (gw,) = seen
+    assert gw.drive.profile == ("dbc" if example == "dbc-drive" else "cia402")
+    assert gw.timing.age_source == "receive" and names == ("eso",)
+    assert not run.diverged and run.t.size > 250
+    assert np.max(np.abs(run.xp - run.ref)) < 0.1e-3       # held, from arming on

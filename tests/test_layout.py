@@ -30,15 +30,36 @@ def modules() -> dict[str, Path]:
     return out
 
 
+def _imports(tree: ast.Module, package_init: bool):
+    """The import statements of a module, at any depth, but for those that cannot run while
+    the import graph is being built: under ``if TYPE_CHECKING:`` (never at run time), and in
+    a package's own module ``__getattr__`` (PEP 562: it runs on the first use of a name, once
+    the package is initialised, as eha_hil's public API is imported)."""
+    todo: list[ast.AST] = [tree]
+    while todo:
+        node = todo.pop()
+        if isinstance(node, ast.Import | ast.ImportFrom):
+            yield node
+        elif (isinstance(node, ast.If) and isinstance(node.test, ast.Name)
+              and node.test.id == "TYPE_CHECKING"):
+            todo.extend(node.orelse)
+            continue
+        elif (package_init and node in tree.body and isinstance(node, ast.FunctionDef)
+              and node.name == "__getattr__"):
+            continue
+        todo.extend(ast.iter_child_nodes(node))
+
+
 def import_graph(mods: dict[str, Path]) -> dict[str, set[str]]:
     """Module -> the project modules it imports, at any depth of its code (an import inside a
-    function closes a circle as surely as one at the top, once that function runs). Importing
-    ``a.b.c`` also runs the packages ``a`` and ``a.b``: they are edges too."""
+    function closes a circle as surely as one at the top, once that function runs; but see
+    :func:`_imports`). Importing ``a.b.c`` also runs the packages ``a`` and ``a.b``: they are
+    edges too."""
     graph: dict[str, set[str]] = {}
     for name, path in mods.items():
         package = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
         targets: set[str] = set()
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        for node in _imports(ast.parse(path.read_text(), str(path)), path.name == "__init__.py"):
             if isinstance(node, ast.Import):
                 targets.update(a.name for a in node.names)
             elif isinstance(node, ast.ImportFrom):

@@ -186,7 +186,7 @@ def test_the_drive_process_stopped_by_the_host_is_named_as_the_cause(tmp_path):
     def after_cycle(gateway):
         state["k"] += 1
         if state["k"] == 1000:    # from another thread: the gateway's loop runs on
-            (pid,) = _children()
+            (pid,) = set(_children()) - state["before"]
             state["stall"] = threading.Thread(target=stall, args=(pid,))
             state["stall"].start()
 
@@ -199,6 +199,8 @@ def test_the_drive_process_stopped_by_the_host_is_named_as_the_cause(tmp_path):
     for _attempt in range(3):
         state.clear()
         state["k"] = 0
+        # the children the session already has (a process pool's fork server) are not ours
+        state["before"] = set(_children())
         r = run_realtime_demo(gw, PlantConfig.preset("realistic"), DriveConfig(watchdog_s=0.5),
                               1.5, after_cycle=after_cycle, log_path=log)
         if "stall" in state:
@@ -216,4 +218,4 @@ def test_the_drive_process_stopped_by_the_host_is_named_as_the_cause(tmp_path):
     lines = log.read_text().splitlines()
     # EHA_SPEED_CMD (0x100) sent here, EHA_ENCODER (0x120) from the other process
     assert {x.split()[2].split("#")[0] for x in lines} >= {"100", "120"}
-    assert not _children()          # the drive's process ended with the run
+    assert not set(_children()) - state["before"]       # the drive's process ended with the run

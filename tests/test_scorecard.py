@@ -4,10 +4,12 @@ the sensitivity peaks of the loop; Ms and Mt in ``simulate --json`` and ``check-
 import dataclasses
 import json
 import math
+import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
 
+from eha_hil import schemas
 from eha_hil.cli import main
 from eha_hil.config import ConfigError
 from eha_hil.control.base import DiscreteLinearModel
@@ -15,10 +17,10 @@ from eha_hil.control.margins import model_margins
 from eha_hil.control.references import StepSegment, StepSequence
 from eha_hil.control.stability import LinearPlant
 from eha_hil.records.metrics import step_metrics
-from eha_hil.scorecard import cases
-from eha_hil.scorecard.card import scorecard
-from eha_hil.scorecard.corners import CORNER_NAMES, Rig, corner
-from eha_hil.scorecard.limits import (
+from eha_hil.scoring import cases
+from eha_hil.scoring.card import scorecard
+from eha_hil.scoring.corners import CORNER_NAMES, Rig, corner
+from eha_hil.scoring.limits import (
     DEFAULT_LIMITS,
     bounds_for,
     check_row,
@@ -232,15 +234,33 @@ def test_a_process_pool_gives_the_same_rows(nominal_card):
 
 def test_cli_exit_status_gates_on_the_limits(capsys, tmp_path):
     impossible = tmp_path / "impossible.toml"
-    impossible.write_text("[margins]\nms_db = -100.0\n")
+    impossible.write_text("[margins]\nms_db = -100.0\n[sine]\nrms_error_m = 1e-12\n")
+    junit = tmp_path / "card.xml"
     argv = ["scorecard", "--quick", "--corners", "nominal", "--jobs", "1", "--json",
-            "--limits", str(impossible)]
+            "--limits", str(impossible), "--junit", str(junit)]
     assert main(argv) == 1
     out = json.loads(capsys.readouterr().out)
+    schemas.validate("scorecard", out)
     assert out["verdict"]["pass"] is False
     (failure,) = [f for f in out["verdict"]["failures"] if f["case"] == "margins"]
     assert (failure["metric"], failure["limit"], failure["row"]["corner"]) == (
         "ms_db", -100.0, "nominal")
+    # JUnit: a testcase per limit and row, the failing ones those of the verdict
+    suite = ET.parse(junit).getroot()
+    cases = list(suite.iter("testcase"))
+    failed = [c for c in cases if c.find("failure") is not None]
+    assert suite.get("name") == "eha-hil scorecard"
+    assert int(suite.get("tests")) == len(cases) > len(failed) > 0
+    assert int(suite.get("failures")) == len(failed) == len(out["verdict"]["failures"])
+    by_name = {(c.get("classname"), c.get("name")): c for c in cases}
+    margin = by_name[("scorecard.margins", "ms_db (controller=eso, corner=nominal)")]
+    assert margin.find("failure").get("message") == (
+        f"margins.ms_db = {failure['value']:.6g}, needs <= -100 (controller=eso, "
+        "corner=nominal)")
+    sine = by_name[("scorecard.sine", "rms_error_m (controller=eso, corner=nominal)")]
+    assert "needs <= 1e-12" in sine.find("failure").get("message")
+    # the limits the file leaves (hold's defaults) are testcases too
+    assert any(c.get("classname") == "scorecard.hold" for c in cases)
     bad = tmp_path / "bad.toml"
     bad.write_text("[margins]\nms = 6.0\n")
     assert main(["scorecard", "--limits", str(bad)]) == 2

@@ -33,6 +33,7 @@ from eha_hil.bench.cycle import cycle_parts, lockstep, realtime_cycle, simulate_
 from eha_hil.bench.lateness import PERCENTILES, lateness
 from eha_hil.bench.machine import machine
 from eha_hil.gateway.config import GatewayConfig
+from eha_hil.schemas import schema_id
 from eha_hil.timing.cpu_latency import MAX_US
 
 ABOUT = {
@@ -97,7 +98,7 @@ ABOUT = {
 def run_bench(gw_cfg: GatewayConfig, quick: bool, progress: Callable[[str], None],
               scale: float = 1.0) -> dict:
     """Every figure; ``scale`` shortens every run (the tests' 0.05)."""
-    out: dict = {"quick": quick, "machine": machine()}
+    out: dict = {"schema": schema_id("bench"), "quick": quick, "machine": machine()}
     wall0 = time.perf_counter()
     progress("gateway cycle, lock-step on the virtual bus")
     out.update(lockstep(gw_cfg, (5.0 if quick else 10.0) * scale))

@@ -29,54 +29,68 @@ class DecodedFrame(NamedTuple):
     t: float
     frame_id: int
     dlc: int
-    message: str            # the schema's name, or "-" outside the schema
+    message: str            # the name of the bus's database (the drive's own), "-" outside it
     verdict: str            # "accepted", or the rejection reason ("e2e_crc", ...)
     values: dict            # signal values (physical), also of a rejected frame where it
                             # decodes at all: the verdict column says whether to trust them
     msg: can.Message
+    role: str | None = None     # what the gateway reads it as (EHA_ENCODER, ...), accepted
+    role_values: dict = {}      # the gateway's values of it (SI units), accepted only
 
 
 class BusView:
-    """Classifies frames as they come; counts them per message and per rejection reason."""
+    """Classifies frames as they come; counts them per message and per rejection reason.
+
+    Names and signals come from the drive profile's database
+    (:meth:`~eha_hil.protocol.codec.DriveProtocol.decode_messages`): a vendor's DBC, the
+    messages of a CiA 402 node's PDO mapping, or eha.dbc. The verdict and the role (what the
+    gateway reads a frame as) come from the gateway's own receiver."""
 
     def __init__(self, protocol: Protocol):
         self.protocol = protocol
+        self.messages = {m.name: m for m in protocol.decode_messages()}
+        self._by_id = {(m.frame_id, m.is_extended_frame): m for m in self.messages.values()}
         self.receiver = FrameReceiver(protocol, MESSAGES)
         self.frames: Counter = Counter()            # message -> frames seen
         self.verdicts: Counter = Counter()          # reason -> frames (rejected only)
 
     def classify(self, msg: can.Message) -> DecodedFrame:
         got = self.receiver.classify(msg)
-        codec = None if msg.is_extended_id else self.protocol.by_id.get(msg.arbitration_id)
-        name = codec.name if codec is not None else "-"
+        message = self._by_id.get((msg.arbitration_id, bool(msg.is_extended_id)))
+        name = message.name if message is not None else "-"
+        role, role_values = None, {}
         if isinstance(got, Received):
-            verdict, values = ACCEPTED, got.values
+            verdict, role, role_values = ACCEPTED, got.name, got.values
         else:
             verdict = IGNORED if got is None else Rejection(got).value
-            values = {}
-            if codec is not None and not msg.is_error_frame and not msg.is_remote_frame:
-                try:
-                    values = codec.message.decode(msg.data, decode_choices=False)
-                except Exception:       # noqa: BLE001 - a frame that does not decode at all
-                    values = {}
             if got is not None:
                 self.verdicts[verdict] += 1
+        values = {}
+        if message is not None and not msg.is_error_frame and not msg.is_remote_frame:
+            if role is not None and message.name == role:
+                values = role_values            # eha.dbc's: decoded once, by the receiver
+            else:
+                try:
+                    values = message.decode(msg.data, decode_choices=False)
+                except Exception:   # noqa: BLE001 - a frame that does not decode at all
+                    values = {}
         self.frames[name] += 1
         return DecodedFrame(msg.timestamp, msg.arbitration_id, msg.dlc, name, verdict, values,
-                            msg)
+                            msg, role, role_values)
 
     def signal_columns(self) -> list[tuple[str, str, str]]:
-        """(column, message, signal) of every signal of the schema; columns carry the unit."""
+        """(column, message, signal) of every signal of the database; columns carry the
+        unit."""
         cols = []
-        for name in MESSAGES:
-            for s in self.protocol.codecs[name].message.signals:
+        for name, message in self.messages.items():
+            for s in message.signals:
                 unit = f"[{s.unit}]" if s.unit else ""
                 cols.append((f"{name}.{s.name}{unit}", name, s.name))
         return cols
 
     def choice_name(self, message: str, signal: str, value: float) -> str | float:
         """A value-table signal by its name (GwState RUNNING), any other as its value."""
-        choices = self.protocol.codecs[message].message.get_signal_by_name(signal).choices
+        choices = self.messages[message].get_signal_by_name(signal).choices
         if choices and int(value) in choices:
             return str(choices[int(value)])
         return value
@@ -119,14 +133,15 @@ def frame_log_columns(frames, protocol: Protocol) -> tuple[dict, BusView]:
         f = view.classify(msg)
         if f.verdict != ACCEPTED:
             continue
-        if f.message == "EHA_ENCODER":
-            y, t_enc = f.values["Position"], f.t
+        v = f.role_values
+        if f.role == "EHA_ENCODER":
+            y, t_enc = v["Position"], f.t
             enc_rows.append((f.t, y, 0.0, float("nan"), state, fault))
-        elif f.message == "EHA_GW_STATUS":
-            state, fault = int(f.values["GwState"]), int(f.values["ActiveFault"])
-        elif f.message == "EHA_SPEED_CMD":
+        elif f.role == "EHA_GW_STATUS":
+            state, fault = int(v["GwState"]), int(v["ActiveFault"])
+        elif f.role == "EHA_SPEED_CMD":
             age = f.t - t_enc if t_enc is not None else float("nan")
-            cmd_rows.append((f.t, y, age, f.values["MotorSpeedCmd"], state, fault))
+            cmd_rows.append((f.t, y, age, v["MotorSpeedCmd"], state, fault))
     rows = cmd_rows or enc_rows
     arr = np.array(rows, dtype=float).reshape(-1, 6)
     cols = {"t": arr[:, 0], "y": arr[:, 1], "age": arr[:, 2], "command": arr[:, 3],

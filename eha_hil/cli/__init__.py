@@ -12,6 +12,7 @@ from eha_hil.records.eventlog import logging_to_stderr
 
 from . import (
     bench,
+    campaign,
     check_config,
     demo,
     identify,
@@ -34,7 +35,7 @@ EXIT_BAD_CONFIG = 2      # also argparse's code for a bad command line
 EXIT_UNSTABLE = 3        # refused by the stability check
 
 SUBCOMMANDS = (demo, run, sim, reset, simulate, paper, step_test, sweep, identify, scorecard,
-               log, plot, monitor, check_config, bench)
+               campaign, log, plot, monitor, check_config, bench)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -23,10 +23,11 @@ examples:
   eha-hil bench --json > bench.json   # the full run, about two minutes
   eha-hil bench --config tools/gateway.toml   # 'ours' with the timing settings of that file
 
-keys of --json: cycle_us {p50, p99, n}; cycle_parts_us; lateness_us {naive, ours, ours_rt,
-ours_spin: {p50, p90, p95, p99, max, n, beyond_period_pct} or null; host: {gaps per second,
-host_share_of_gap_time_pct, floor_us {...}}; settings}; lockstep_x_realtime; simulate_x_realtime;
-machine {cores, cores_usable, load_average_at_start, python, ...}; ratios; wall_time_s
+keys of --json: schema (eha-hil/bench/1); cycle_us {p50, p99, n}; cycle_parts_us;
+lateness_us {naive, ours, ours_rt, ours_spin: {p50, p90, p95, p99, max, n, beyond_period_pct}
+or null; host: {gaps per second, host_share_of_gap_time_pct, floor_us {...}}; settings};
+lockstep_x_realtime; simulate_x_realtime; machine {cores, cores_usable, load_average_at_start,
+python, ...}; ratios; wall_time_s
 """
 
 

@@ -11,7 +11,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from eha_hil.service.preflight import STABILITY, check
+from eha_hil.schemas import schema_id
+from eha_hil.service.preflight import STABILITY, Preflight, check
 
 from .common import existing_file, print_json
 
@@ -33,17 +34,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     result = check(args.file)
     problems, margins = result.problems, result.margins
-    if not problems:
-        code = EXIT_OK
-    elif all(p.key == STABILITY for p in problems):
-        code = EXIT_UNSTABLE
-    else:
-        code = EXIT_BAD_CONFIG
+    code = exit_status(result)
     if args.json:
-        print_json({"file": args.file, "ok": not problems, "exit": code,
-                    "problems": [p.as_dict() for p in problems],
-                    "margins": None if margins is None else margins.as_dict(),
-                    "drive": {"profile": result.profile, "notes": list(result.notes)}})
+        print_json(check_config_result(args.file, result))
     else:
         for p in problems:
             print(f"{args.file}: {p.key}: {p.reason}", file=sys.stderr)
@@ -53,6 +46,28 @@ def run(args: argparse.Namespace) -> int:
                   f"{margins.mt_hz:.1f} Hz ({margins.mt_at})")
         for note in result.notes:
             print(f"{args.file}: drive profile {result.profile}: {note}")
+        if result.bus_load is not None:
+            print(f"{args.file}: {result.bus_load.summary()}")
         if not problems:
             print(f"{args.file}: ok")
     return code
+
+
+def exit_status(result: Preflight) -> int:
+    """The status ``run`` would exit with: 0 fine, 3 refused by the stability check alone, 2
+    any other problem."""
+    if not result.problems:
+        return EXIT_OK
+    if all(p.key == STABILITY for p in result.problems):
+        return EXIT_UNSTABLE
+    return EXIT_BAD_CONFIG
+
+
+def check_config_result(path: str, result: Preflight) -> dict:
+    """What ``check-config --json`` prints of the preflight ``result`` of the file ``path``."""
+    margins = result.margins
+    return {"schema": schema_id("check-config"), "file": path, "ok": not result.problems,
+            "exit": exit_status(result), "problems": [p.as_dict() for p in result.problems],
+            "margins": None if margins is None else margins.as_dict(),
+            "drive": {"profile": result.profile, "notes": list(result.notes)},
+            "bus_load": None if result.bus_load is None else result.bus_load.as_dict()}

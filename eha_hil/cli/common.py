@@ -256,9 +256,26 @@ def command_limits(args: argparse.Namespace) -> CommandLimits:
         raise ConfigError("--w-max", err.reason) from None
 
 
+def observed_protocol(settings, dbc: str | None, axis: int):
+    """The protocol an observer of the bus decodes it with (log, monitor, plot): the drive
+    profile of the configuration, beside the gateway's messages of ``dbc`` (else the
+    configuration's, else the installed eha.dbc)."""
+    from eha_hil.drives import protocol_for
+    from eha_hil.protocol import load_schema
+
+    gw = settings.gateway
+    return protocol_for(load_schema(dbc or settings.dbc, axis), gw.drive, gw.limits.w_max)
+
+
 def print_json(obj: dict) -> None:
     json.dump(_jsonable(obj), sys.stdout, indent=2, allow_nan=False)
     sys.stdout.write("\n")
+
+
+def json_value(obj: dict) -> dict:
+    """What :func:`print_json` prints, read back as Python objects (the public API's
+    ``to_json()``)."""
+    return json.loads(json.dumps(_jsonable(obj), allow_nan=False))
 
 
 def _jsonable(x: Any) -> Any:

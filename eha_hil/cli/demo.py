@@ -16,6 +16,7 @@ import threading
 from eha_hil.config import ConfigError
 from eha_hil.gateway.config import GatewayConfig
 from eha_hil.records.eventlog import EventLog
+from eha_hil.records.junit import Check, write_junit
 from eha_hil.runs.common import RunResult
 from eha_hil.runs.lockstep import run_lockstep
 from eha_hil.runs.realtime_demo import DRIVE_IN, run_realtime_demo
@@ -83,15 +84,21 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="real time: the simulated drive in a process of its own over a "
                         "socket-pair bus (default: it never waits for the gateway's "
                         "interpreter lock), or in a thread beside the gateway on the virtual bus")
+    p.add_argument("--junit", type=output_file, metavar="FILE.xml",
+                   help="JUnit XML for CI: no fault latched, final state STOPPED, and after a "
+                        "fault the motor commanded to zero")
     add_record_options(p)
     # Unset unless given, so that a --config file's values stand (defaults: GatewayConfig's).
     p.set_defaults(func=run, controller=None, scenario=None, rate=None, gains=None, w_max=None,
                    slew_max=None, jerk_limited=None)
 
 
-def gateway_config(args: argparse.Namespace) -> GatewayConfig:
-    """The --config file's settings (or the defaults), then what the command line gives."""
-    base = load_settings(args.config).gateway if args.config else GatewayConfig()
+def gateway_config(args: argparse.Namespace, base: GatewayConfig | None = None
+                   ) -> GatewayConfig:
+    """The --config file's settings (or ``base``, a configuration already read: the public
+    API's dict; else the defaults), then what the command line gives."""
+    if base is None:
+        base = load_settings(args.config).gateway if args.config else GatewayConfig()
     timing = {"rate_hz": args.rate, "transport_delay_s": args.transport_delay,
               "drive_timing": args.drive_timing}
     limits = {"w_max": args.w_max, "slew_max": args.slew_max}
@@ -115,7 +122,18 @@ def _given(values: dict) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
-    gw = gateway_config(args)
+    stop = threading.Event()
+    install_stop_signals(stop)
+    finish(args, run_demo(args, stop))
+    return 0
+
+
+def run_demo(args: argparse.Namespace, stop: threading.Event | None = None,
+             base: GatewayConfig | None = None) -> RunResult:
+    """The run the command's arguments ask for (the public API's ``lockstep`` makes the same
+    one); ``base``: the gateway configuration in place of ``--config``'s (:func:`gateway_config`).
+    """
+    gw = gateway_config(args, base)
     require_a_period(args.duration, gw.timing.rate_hz)
     overrides = {} if args.noise is None else {"encoder_noise": args.noise}
     plant = plant_config(args, **overrides)
@@ -123,8 +141,7 @@ def run(args: argparse.Namespace) -> int:
                         status_period_s=gw.safety.drive_status_period_s)
     faults = list(args.inject)
     record = record_sink(args)
-    stop = threading.Event()
-    install_stop_signals(stop)
+    stop = threading.Event() if stop is None else stop
     events = EventLog()
     if args.lockstep:
         result = run_lockstep(gw, plant, drive, args.duration, log_path=args.log, stop=stop,
@@ -136,14 +153,19 @@ def run(args: argparse.Namespace) -> int:
                                    after_cycle=events.observe, record=record,
                                    drive_in=args.drive_in)
     events.close(result.gateway)
-    finish(args, result)
-    return 0
+    return result
 
 
 def finish(args: argparse.Namespace, result: RunResult) -> None:
+    summary = result.summary()
+    if args.junit:
+        write_junit(args.junit, "eha-hil demo", junit_checks(summary), summary["wall_time_s"],
+                    {k: summary[k] for k in ("mode", "controller", "scenario", "rate_hz",
+                                             "gains", "cycles", "missed_cycles",
+                                             "rms_error_m", "max_error_m")}
+                    | {"injected": [i["spec"] for i in summary["injections"]]})
     if args.plot:
         plot(args.plot, result)
-    summary = result.summary()
     if args.json:
         print_json(summary)
         return
@@ -160,6 +182,41 @@ def finish(args: argparse.Namespace, result: RunResult) -> None:
               f"deadline, taken back to it along the estimated velocity (stretches up to "
               f"{after['longest_stretch_s']:.2f} s): the host, not the drive; their commands "
               "left late")
+
+
+def junit_checks(s: dict) -> list[Check]:
+    """What a demo run is judged on (its summary ``s``): no fault latched and the run ended
+    STOPPED; after a fault, the first disabled zero-speed command within a period of it and
+    no command but zero from then on until a reset (the checks after a fault are skipped in a
+    run without one)."""
+    where = f"demo.{s['mode']}"
+    faults = s["fault_events"]
+    found = "; ".join(f"{e['code']} at t = {e['t']:.4f} s: {e['detail']}"
+                      + (f" (cause: {e['cause']})" if e.get("cause") else "") for e in faults)
+    checks = [Check(where, "no fault latched", found or None),
+              Check(where, "final state STOPPED", None if s["final_state"] == "STOPPED"
+                    else f"final state {s['final_state']}")]
+    period = 1.0 / s["rate_hz"]
+    first, largest = (s["first_safe_command_after_fault_s"],
+                      s["max_abs_command_after_fault_rad_s"])
+    if not faults:
+        skip = "no fault latched"
+        return checks + [Check(where, SAFE_COMMAND, skipped=skip),
+                         Check(where, ZERO_AFTER_FAULT, skipped=skip)]
+    if first is None:
+        late = "no disabled zero-speed command after the fault"
+    elif first > period * (1 + 1e-9):
+        late = (f"the first disabled zero-speed command {first * 1e3:.3f} ms after the fault, "
+                f"beyond one period ({period * 1e3:g} ms)")
+    else:
+        late = None
+    return checks + [Check(where, SAFE_COMMAND, late),
+                     Check(where, ZERO_AFTER_FAULT, None if largest == 0.0 else
+                           f"a command of {largest:.6g} rad/s after the fault")]
+
+
+SAFE_COMMAND = "disabled zero-speed command within a period of the fault"
+ZERO_AFTER_FAULT = "motor commanded to zero after the fault"
 
 
 def plot(path: str, r: RunResult) -> None:

@@ -35,6 +35,7 @@ from eha_hil.commissioning.identification import (
     model_response,
 )
 from eha_hil.config import ConfigError
+from eha_hil.schemas import schema_id
 
 from . import commission
 from .common import finite_float, output_file, positive_float, print_json
@@ -117,15 +118,9 @@ def run(args: argparse.Namespace) -> int:
             best = (ident, record)
         if stop.is_set() or (best is not None and best[0].dynamics.rms_db <= GOOD_FIT_DB):
             break
-    result = {"complete": best is not None and not stop.is_set(),
-              "fault_events": [ev for p in passes for ev in p["fault_events"]],
-              "passes": passes}
-    if best is None:
-        result["error"] = passes[-1].get("error", "nothing identified")
-    else:
+    result = identify_result(passes, best, stop.is_set())
+    if best is not None:
         ident = best[0]
-        result["test_g0"] = best[1]["test_g0"]
-        result.update(ident.summary())
         if args.out:
             # the fidelity the simulated drive ran: --plant-config's own, where it names one,
             # overrides --plant
@@ -153,6 +148,21 @@ def run(args: argparse.Namespace) -> int:
     else:
         print_table(result)
     return 0
+
+
+def identify_result(passes: list[dict], best: tuple | None, stopped: bool) -> dict:
+    """What ``identify --json`` prints (before ``out``, the fragment's path, where one was
+    written): ``passes``, one record per test loop run; ``best``, (identification, its pass)
+    of the best fit, None if none; ``stopped``: by a signal."""
+    result = {"schema": schema_id("identify"), "complete": best is not None and not stopped,
+              "fault_events": [ev for p in passes for ev in p["fault_events"]],
+              "passes": passes}
+    if best is None:
+        result["error"] = passes[-1].get("error", "nothing identified")
+    else:
+        result["test_g0"] = best[1]["test_g0"]
+        result.update(best[0].summary())
+    return result
 
 
 def _identify(ex: session.Excitation, plan, cfg):

@@ -5,8 +5,10 @@ listen-only mode). Every frame goes to ``-o FILE`` as it came, in any python-can
 suffix (``.asc``, ``.blf``, ``.log`` candump, ``.trc``, ``.csv``, ...), and with
 ``--decoded FILE.csv`` to one row per frame: time, identifier, message name, the receive
 verdict (``accepted``, or the rejection reason: ``e2e_crc``, ``e2e_repeat``, ``wrong_dlc``,
-...; the gateway's own checks), and every signal of the schema with its unit in the column
-name (empty where the frame is of another message). A line on stderr each second gives the
+...; the gateway's own checks), and every signal of the bus's database with its unit in the
+column name (empty where the frame is of another message). The database is the drive
+profile's (``--config``): eha.dbc, the drive's DBC files, or a CiA 402 node's messages from its
+PDO mapping (``--export-dbc`` writes it as a DBC). A line on stderr each second gives the
 frames per second of each message and the rejections by reason. Ends after ``--duration``, or
 on SIGINT/SIGTERM; the frames that came before the end but still waited to be read are logged
 too (for at most 2 s more), and the files are complete either way.
@@ -19,16 +21,18 @@ import csv
 import sys
 import threading
 import time
+from pathlib import Path
 
 import can
+import cantools
 
 from eha_hil.bus.io import BusConfig, open_bus
 from eha_hil.bus.view import META_COLUMNS, BusView, RateMeter
 from eha_hil.config import ConfigError
-from eha_hil.protocol import Protocol, load_schema
 from eha_hil.protocol.schema import MESSAGES
 from eha_hil.records.sink import check_output_path
 from eha_hil.runs.common import FrameLog
+from eha_hil.schemas import schema_id
 from eha_hil.settings import RunSettings, load_settings, with_overrides
 
 from .common import (
@@ -36,6 +40,7 @@ from .common import (
     axis_number,
     existing_file,
     install_stop_signals,
+    observed_protocol,
     positive_float,
     print_json,
 )
@@ -63,10 +68,15 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
                    help="raw frames; the suffix picks the format (repeatable: -o x.asc -o "
                         "x.log, the candump format being what 'cantools decode' reads)")
     p.add_argument("--decoded", metavar="FILE.csv", help="one row per frame, decoded")
+    p.add_argument("--export-dbc", metavar="FILE.dbc",
+                   help="write the database the frames are decoded with as a DBC (the drive "
+                        "profile's messages: a CiA 402 node's from its PDO mapping), for "
+                        "'cantools decode' and other tools")
     p.add_argument("--duration", type=positive_float, default=None, metavar="S",
                    help="stop after S seconds (default: until SIGINT)")
     p.add_argument("--filter", action="append", default=[], metavar="MESSAGE",
-                   help=f"only this message (repeatable): {', '.join(MESSAGES)}")
+                   help=f"only this message (repeatable), of the drive profile's database "
+                        f"(the eha profile: {', '.join(MESSAGES)})")
     p.add_argument("--force", action="store_true", help="overwrite existing files")
     p.add_argument("--json", action="store_true", help="print the counts as JSON at the end")
     p.add_argument("--quiet", action="store_true", help="no per-second summary line")
@@ -132,16 +142,45 @@ def _take_backlog(bus: can.BusABC, take) -> bool:
     return True
 
 
+def dbc_text(messages: list) -> str:
+    """``messages`` as one DBC, with the attribute definitions their attributes come from
+    (eha.dbc's E2E attributes, a vendor's cycle times): a file cantools loads strictly."""
+    from collections import OrderedDict
+
+    from cantools.database.can.formats.dbc.dbc_specifics import DbcSpecifics
+
+    definitions: OrderedDict = OrderedDict()
+    for m in messages:
+        for item in (m, *m.signals):
+            for attr in (item.dbc.attributes.values() if item.dbc else ()):
+                definitions.setdefault(attr.definition.name, attr.definition)
+    db = cantools.database.Database(messages=messages,
+                                    dbc_specifics=DbcSpecifics(
+                                        attribute_definitions=definitions))
+    return db.as_dbc_string()
+
+
+def log_result(view: BusView, duration_s: float) -> dict:
+    """What ``log --json`` prints: the frames ``view`` classified over ``duration_s``."""
+    return {"schema": schema_id("log"), "duration_s": duration_s, "frames": dict(view.frames),
+            "rejected": dict(view.verdicts), "accepted": dict(view.receiver.accepted)}
+
+
 def run(args: argparse.Namespace) -> int:
     s = load_settings(args.config) if args.config else RunSettings(bus=BusConfig())
     s = with_overrides(s, interface=args.interface, channel=args.channel, bitrate=args.bitrate)
     axis = args.axis if args.axis is not None else s.axis
-    protocol = Protocol(load_schema(args.dbc or s.dbc, axis))
+    protocol = observed_protocol(s, args.dbc, axis)
+    messages = {m.name: m for m in protocol.decode_messages()}
     for name in args.filter:
-        if name not in protocol.codecs:
-            raise ConfigError("--filter", f"unknown message {name!r}; the schema has "
-                                          f"{', '.join(MESSAGES)}")
-    wanted = {protocol.codecs[n].frame_id for n in args.filter}
+        if name not in messages:
+            raise ConfigError("--filter", f"unknown message {name!r}; the bus's database has "
+                                          f"{', '.join(messages)}")
+    wanted = sorted({(messages[n].frame_id, messages[n].is_extended_frame)
+                     for n in args.filter})
+    if args.export_dbc:
+        check_output_path("--export-dbc", args.export_dbc, (".dbc",), args.force)
+        Path(args.export_dbc).write_text(dbc_text(list(messages.values())), encoding="utf-8")
     for path in args.output:
         check_output_path("-o", path, None, args.force)
     if args.decoded:
@@ -164,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
             except ConfigError as err:          # FrameLog speaks of --log; here it is -o
                 raise ConfigError("-o", err.reason) from None
         decoded = DecodedCsv(args.decoded, view) if args.decoded else None
-        bus = open_bus(s.bus, sorted(wanted))
+        bus = open_bus(s.bus, wanted)
         try:
             bus.state = can.BusState.PASSIVE
         except (NotImplementedError, can.CanError, AttributeError, ValueError):
@@ -172,7 +211,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"eha-hil log: listening on {s.bus.interface} {s.bus.channel}; this command "
               f"sends nothing", file=sys.stderr, flush=True)
         def take(msg: can.Message, now: float) -> None:
-            if not wanted or msg.arbitration_id in wanted:
+            if not wanted or (msg.arbitration_id, bool(msg.is_extended_id)) in wanted:
                 frame = view.classify(msg)
                 meter.add(frame.message, now)
                 for raw in raws:
@@ -212,9 +251,7 @@ def run(args: argparse.Namespace) -> int:
             raw.close()
         if decoded is not None:
             decoded.close()
-    counts = {"duration_s": time.monotonic() - t0, "frames": dict(view.frames),
-              "rejected": dict(view.verdicts),
-              "accepted": dict(view.receiver.accepted)}
+    counts = log_result(view, time.monotonic() - t0)
     if args.json:
         print_json(counts)
     else:

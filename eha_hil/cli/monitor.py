@@ -23,7 +23,6 @@ from eha_hil.bus.io import BusConfig, open_bus
 from eha_hil.bus.view import BusView
 from eha_hil.config import ConfigError
 from eha_hil.monitor.model import MonitorModel
-from eha_hil.protocol import Protocol, load_schema
 from eha_hil.settings import RunSettings, load_settings, with_overrides
 
 from .common import (
@@ -31,6 +30,7 @@ from .common import (
     axis_number,
     existing_file,
     install_stop_signals,
+    observed_protocol,
     positive_float,
 )
 
@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     s = load_settings(args.config) if args.config else RunSettings(bus=BusConfig())
     s = with_overrides(s, interface=args.interface, channel=args.channel, bitrate=args.bitrate)
     axis = args.axis if args.axis is not None else s.axis
-    protocol = Protocol(load_schema(args.dbc or s.dbc, axis))
+    protocol = observed_protocol(s, args.dbc, axis)
     if not args.interval > 0:
         raise ConfigError("--interval", f"must be > 0 s, got {args.interval}")
     if not args.plain:

@@ -18,10 +18,10 @@ import can
 
 from eha_hil.bus.view import frame_log_columns
 from eha_hil.config import ConfigError
-from eha_hil.protocol import Protocol, load_schema
 from eha_hil.records.sink import PARTIAL, check_output_path, load_record
+from eha_hil.settings import RunSettings, load_settings
 
-from .common import axis_number, existing_file, finite_float
+from .common import axis_number, existing_file, finite_float, observed_protocol
 
 EPILOG = """\
 examples:
@@ -43,6 +43,9 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--dbc", type=existing_file, metavar="FILE",
                    help="schema for frame logs (default: installed)")
     p.add_argument("--axis", type=axis_number, default=0)
+    p.add_argument("--config", type=existing_file, metavar="FILE.toml",
+                   help="the gateway configuration whose drive profile a frame log speaks "
+                        "(default: the eha profile)")
     p.add_argument("--from", dest="t_from", type=finite_float, default=None, metavar="S",
                    help="from S seconds after the first row")
     p.add_argument("--to", dest="t_to", type=finite_float, default=None, metavar="S")
@@ -64,7 +67,8 @@ def is_record(path: Path) -> bool:
     return False
 
 
-def load_run(path: str | Path, dbc: str | None, axis: int = 0) -> tuple[dict, str]:
+def load_run(path: str | Path, dbc: str | None, axis: int = 0, config: str | None = None
+             ) -> tuple[dict, str]:
     """Columns of a record or a frame log, and a line describing it."""
     path = Path(path)
     if not path.is_file():
@@ -75,7 +79,8 @@ def load_run(path: str | Path, dbc: str | None, axis: int = 0) -> tuple[dict, st
         what = (f"{cfg.get('controller', '?')} / {cfg.get('scenario', '?')}, record"
                 if cfg else "record")
         return cols, what
-    schema = load_schema(dbc, axis)
+    settings = load_settings(config) if config else RunSettings()
+    protocol = observed_protocol(settings, dbc, axis)
     try:
         frames = list(can.LogReader(str(path)))
     except Exception as err:        # noqa: BLE001 - each reader fails in its own way
@@ -83,11 +88,14 @@ def load_run(path: str | Path, dbc: str | None, axis: int = 0) -> tuple[dict, st
                                   f"({type(err).__name__}: {err})") from None
     if not frames:
         raise ConfigError("plot", f"{path}: no CAN frames in it (not a frame log?)")
-    cols, view = frame_log_columns(frames, Protocol(schema))
+    cols, view = frame_log_columns(frames, protocol)
     if not sum(view.receiver.accepted.values()):
         rej = ", ".join(f"{k} {v}" for k, v in view.verdicts.most_common(3))
-        raise ConfigError("--dbc", f"{schema.path} does not match the frames of {path}: none "
-                                   f"of {len(frames)} frames decodes ({rej})")
+        what = (f"the {settings.gateway.drive.profile} profile of {config}" if config
+                else protocol.schema.path)
+        raise ConfigError("--config" if config else "--dbc",
+                          f"{what} does not match the frames of {path}: none of "
+                          f"{len(frames)} frames decodes ({rej})")
     return cols, f"frame log, {len(frames)} frames"
 
 
@@ -104,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     runs = {}
     descr = []
     for path in inputs:
-        cols, what = load_run(path, args.dbc, args.axis)
+        cols, what = load_run(path, args.dbc, args.axis, args.config)
         missing = [c for c in PLOTTED if c not in cols]
         if missing:
             raise ConfigError("plot", f"{path}: no column {', '.join(missing)} (not a record of "

@@ -15,11 +15,15 @@ import argparse
 import dataclasses
 import math
 import sys
+from pathlib import Path
 
 from eha_hil.config import ConfigError, load_toml
 from eha_hil.control.factory import CONTROLLERS
-from eha_hil.scorecard.card import scorecard
-from eha_hil.scorecard.corners import (
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.records.junit import Check, write_junit
+from eha_hil.scoring.card import Scorecard, scorecard
+from eha_hil.scoring.cases import CASES
+from eha_hil.scoring.corners import (
     CORNER_NAMES,
     CORNERS,
     NOMINAL_DELAY_S,
@@ -27,7 +31,7 @@ from eha_hil.scorecard.corners import (
     Rig,
     corner,
 )
-from eha_hil.scorecard.limits import load_limits
+from eha_hil.scoring.limits import load_limits, row_checks
 
 from .common import (
     existing_file,
@@ -50,6 +54,7 @@ examples:
   eha-hil scorecard --controller eso,pid --quick   the baseline beside it
   eha-hil scorecard --lockstep --quick          the same cases through the CAN path
   eha-hil scorecard --config gateway.toml --limits rig-limits.toml   gate a configuration
+  eha-hil scorecard --quick --junit card.xml   the verdict as JUnit XML, a testcase per limit
 
 exit status: 0 every limit holds, 1 a limit failed (listed), 2 bad input
 """
@@ -108,20 +113,30 @@ def add_subparser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--corners", type=corner_list, default=CORNERS, metavar="LIST",
                    help="only these corners (default all; the verdict covers only those run)")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--junit", type=output_file, metavar="FILE.xml",
+                   help="JUnit XML for CI: a testcase per limit and row, failing ones naming "
+                        "the value, the limit and the row")
     p.add_argument("--plot", type=output_file, metavar="FILE.png",
                    help="one page: frequency responses, steps, load steps")
     p.set_defaults(func=run)
 
 
-def rig_from_args(args: argparse.Namespace) -> tuple[Rig, tuple[str, ...]]:
-    if args.config:
+def rig_from_args(args: argparse.Namespace, gateway: GatewayConfig | None = None
+                  ) -> tuple[Rig, tuple[str, ...]]:
+    """What is scored: ``--config``'s gateway (or ``gateway``, a configuration already read:
+    the public API's dict), else the plant options; then the command line's changes."""
+    if gateway is None and args.config:
         from eha_hil.settings import settings_from_mapping
 
-        gw = settings_from_mapping(load_toml(args.config)).gateway
-        rig = Rig(controller=gw.controller, rate_hz=gw.timing.rate_hz, gains=gw.gains,
-                  plant=gw.plant, delay_s=gw.timing.transport_delay_s,
-                  limits=gw.command_limits())
-        names = args.controller or (gw.controller,)
+        # paths in it (a drive profile's files) relative to the file, as `run` reads them
+        gateway = settings_from_mapping(load_toml(args.config),
+                                        Path(args.config).resolve().parent).gateway
+    if gateway is not None:
+        rig = Rig(controller=gateway.controller, rate_hz=gateway.timing.rate_hz,
+                  gains=gateway.gains, plant=gateway.plant,
+                  delay_s=gateway.timing.transport_delay_s, limits=gateway.command_limits(),
+                  gateway=gateway)
+        names = args.controller or (gateway.controller,)
     else:
         rig = Rig(plant=plant_config(args))
         names = args.controller or ("eso",)
@@ -147,6 +162,10 @@ def run(args: argparse.Namespace) -> int:
     card = scorecard(rig, limits, names, quick=args.quick, jobs=args.jobs, progress=progress,
                      corners=args.corners)
     out = card.as_dict()
+    if args.junit:
+        write_junit(args.junit, "eha-hil scorecard", junit_checks(card), out["wall_time_s"],
+                    {k: out[k] for k in ("controllers", "rate_hz", "gains", "plant", "delay_s",
+                                         "quick", "lockstep", "corners")})
     if args.plot:
         from eha_hil.records.plotting import plot_scorecard
 
@@ -200,10 +219,39 @@ def print_human(out: dict) -> None:
     if failures:
         w(f"FAIL: {len(failures)} limit(s)\n")
         for f in failures:
-            row = ", ".join(f"{k}={v}" for k, v in f["row"].items())
-            sign = ">=" if f["kind"] == "min" else "<="
-            w(f"  {f['case']}.{f['metric']} = {_fmt(f['metric'], f['value'])}, needs {sign} "
-              f"{_fmt(f['metric'], f['limit'])} ({row})\n")
+            w(f"  {limit_text(f)} ({_row_text(f['row'])})\n")
     else:
         w("PASS: every limit holds\n")
     w(f"wall time {out['wall_time_s']:.1f} s\n")
+
+
+def _row_text(row: dict) -> str:
+    return ", ".join(f"{k}={v}" for k, v in row.items())
+
+
+def limit_text(f: dict) -> str:
+    """``case.metric = value, needs <= limit`` of a failure of the verdict, for a person."""
+    sign = ">=" if f["kind"] == "min" else "<="
+    return (f"{f['case']}.{f['metric']} = {_fmt(f['metric'], f['value'])}, needs {sign} "
+            f"{_fmt(f['metric'], f['limit'])}")
+
+
+def junit_checks(card: Scorecard) -> list[Check]:
+    """A testcase per limit held against a row: classname ``scorecard.CASE``, named by the
+    metric and the row; a failing one's message gives the value and the limit (SI units, as in
+    the JSON), the row, and why a row that diverged or faulted fails every limit of its case."""
+    checks = []
+    for case in CASES:
+        for row in card.rows[case]:
+            for c in row_checks(card.limits, case, row):
+                where = _row_text(c["row"])
+                failure = None
+                if not c["ok"]:
+                    sign = ">=" if c["kind"] == "min" else "<="
+                    value = "none" if c["value"] is None else f"{c['value']:.6g}"
+                    why = (f"; the run faulted ({row['fault']})" if row.get("fault") else
+                           "; the run diverged" if row.get("diverged") else "")
+                    failure = (f"{case}.{c['metric']} = {value}, needs {sign} "
+                               f"{c['limit']:.6g} ({where}){why}")
+                checks.append(Check(f"scorecard.{case}", f"{c['metric']} ({where})", failure))
+    return checks

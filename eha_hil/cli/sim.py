@@ -13,6 +13,7 @@ import sys
 import threading
 
 from eha_hil.runs.live import run_drive
+from eha_hil.schemas import schema_id
 from eha_hil.settings import RunSettings, load_settings, with_overrides
 from eha_hil.timing.clock import MonotonicClock, check_spin_s
 from sim_target.node import TIMINGS, DriveConfig
@@ -72,10 +73,15 @@ def run(args: argparse.Namespace) -> int:
     clock = MonotonicClock(spin_s)
     drive = run_drive(plant, drive_cfg, s.bus, args.duration, stop, dbc=s.dbc, axis=axis,
                       faults=list(args.inject), clock=clock, profile=s.gateway.drive)
-    json.dump({"samples_sent": drive.samples_sent, "final_state": drive.drive_state.name,
-               "fault": drive.fault.name, "motor_command_rad_s": drive.motor_command,
-               "motor_speed_rad_s": drive.state.wm, "rx": drive.receiver.summary(),
-               "send_failures": drive.send_failures, "wake_lead": clock.wake_lead_report()},
-              sys.stdout)
+    json.dump(sim_result(drive, clock), sys.stdout)
     sys.stdout.write("\n")
     return 0
+
+
+def sim_result(drive, clock: MonotonicClock) -> dict:
+    """What ``sim`` prints at its end: the drive's counts and state, and its waits."""
+    return {"schema": schema_id("sim"), "samples_sent": drive.samples_sent,
+            "final_state": drive.drive_state.name, "fault": drive.fault.name,
+            "motor_command_rad_s": drive.motor_command, "motor_speed_rad_s": drive.state.wm,
+            "rx": drive.receiver.summary(), "send_failures": drive.send_failures,
+            "wake_lead": clock.wake_lead_report()}

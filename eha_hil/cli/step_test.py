@@ -20,6 +20,7 @@ from eha_hil.commissioning.excitation import DEFAULT_STEPS, parse_steps, step_re
 from eha_hil.commissioning.steps import analyse_steps
 from eha_hil.config import ConfigError
 from eha_hil.control.factory import CONTROLLERS
+from eha_hil.schemas import schema_id
 
 from . import commission
 from .common import positive_float, print_json
@@ -30,7 +31,8 @@ examples:
   eha-hil step-test --demo --lockstep --steps "1:+5,2.5:-5,4:0" --jerk-limited --json
   eha-hil step-test --config rig.toml --steps "1:+2,3:0"
 
-JSON: {"runs": [{"controller", "gains", "complete", "fault_events",
+JSON: {"schema": "eha-hil/step-test/1",
+       "runs": [{"controller", "gains", "complete", "fault_events",
                  "steps": [{"t_start", "target_m", "rise_time_s", "overshoot_pct",
                             "settling_time_s", "steady_state_error_m",
                             "peak_command_rad_s"}]}]}
@@ -89,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         runs.append(summary(ex, reference))
         progress.done("complete" if ex.complete else "INCOMPLETE")
         traces.append((cfg.controller, ex))
-    result = {"runs": runs}
+    result = step_test_result(runs)
     if args.plot:
         plot(args.plot, traces)
     if args.csv:
@@ -105,6 +107,11 @@ def run(args: argparse.Namespace) -> int:
 
 STEP_KEYS = ["t_start", "target_m", "rise_time_s", "overshoot_pct", "settling_time_s",
              "steady_state_error_m", "peak_command_rad_s"]
+
+
+def step_test_result(runs: list[dict]) -> dict:
+    """What ``step-test --json`` prints: the :func:`summary` of each controller's run."""
+    return {"schema": schema_id("step-test"), "runs": runs}
 
 
 def summary(ex: session.Excitation, reference) -> dict:

@@ -20,6 +20,9 @@ from eha_hil.commissioning.excitation import sweep_plan
 from eha_hil.commissioning.frequency import analyse_sweep
 from eha_hil.control.factory import CONTROLLERS
 from eha_hil.control.margins import loop_plants
+from eha_hil.gateway.config import GatewayConfig
+from eha_hil.schemas import schema_id
+from sim_target.plant import PlantConfig
 
 from . import commission
 from .common import finite_float, positive_float, positive_int, print_json
@@ -30,7 +33,8 @@ examples:
   eha-hil sweep --demo --lockstep --rate 2000 --plant paper --json
   eha-hil sweep --config rig.toml --from 1 --to 20 --points 8 --amplitude-mm 0.5
 
-JSON: {"points": [{"f_hz", "gain_db", "phase_deg", "coherence", "amplitude_m"}],
+JSON: {"schema": "eha-hil/sweep/1",
+       "points": [{"f_hz", "gain_db", "phase_deg", "coherence", "amplitude_m"}],
        "model": [{"f_hz", "gain_db", "phase_deg"}], "bandwidth_hz", "peak_db",
        "model_bandwidth_hz", "model_peak_db",
        "plant": [{"f_hz", "gain_db", "phase_deg", "model_gain_db", "model_phase_deg"}],
@@ -70,16 +74,7 @@ def run(args: argparse.Namespace) -> int:
     ex = session.run(target, cfg, plan.reference, stop, progress, log_path=args.log,
                      record=record)
     progress.done("complete" if ex.complete else "INCOMPLETE")
-    gw = ex.gateway
-    # the plant as it moves about the centre (the simulated drive's own with --demo): on the
-    # realistic plant chamber B held by the charge circuit and the drive's speed lag (eq. 1
-    # alone puts the hydraulic mode at 22 Hz instead of 17, and the model 2-4 dB below the
-    # measurement there)
-    plant = loop_plants(target.plant or cfg.plant, plan.centre)[-1]
-    result = analyse_sweep(ex.controlled_rows(), plan, gw.controller, plant,
-                           cfg.timing.transport_delay_s)
-    result.update(controller=cfg.controller, gains=gw.preset.name, rate_hz=cfg.timing.rate_hz,
-                  complete=ex.complete, fault_events=ex.fault_events())
+    result = sweep_result(ex, plan, cfg, target.plant or cfg.plant)
     if args.plot:
         plot(args.plot, result)
     if args.csv:
@@ -95,6 +90,21 @@ def run(args: argparse.Namespace) -> int:
     else:
         print_table(result)
     return 0
+
+
+def sweep_result(ex: session.Excitation, plan, cfg: GatewayConfig, plant: PlantConfig) -> dict:
+    """What ``sweep --json`` prints of the run ``ex`` of ``plan`` with ``cfg``; the model is
+    ``plant`` (the simulated drive's own with --demo, else the configuration's)."""
+    gw = ex.gateway
+    # the plant as it moves about the centre: on the realistic plant chamber B held by the
+    # charge circuit and the drive's speed lag (eq. 1 alone puts the hydraulic mode at 22 Hz
+    # instead of 17, and the model 2-4 dB below the measurement there)
+    linear = loop_plants(plant, plan.centre)[-1]
+    result = analyse_sweep(ex.controlled_rows(), plan, gw.controller, linear,
+                           cfg.timing.transport_delay_s)
+    return {"schema": schema_id("sweep"), **result, "controller": cfg.controller,
+            "gains": gw.preset.name, "rate_hz": cfg.timing.rate_hz, "complete": ex.complete,
+            "fault_events": ex.fault_events()}
 
 
 def print_table(r: dict) -> None:

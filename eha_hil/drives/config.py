@@ -158,9 +158,17 @@ class Cia402Config:
     velocity_per_rad_s: float | None = setting(
         None, help="Drive velocity units (target velocity 0x60FF) per rad/s of pump speed.",
         default_doc="none", example=651.899, note="needed with profile = \"cia402\"; not 0")
+    position: str = setting(
+        "drive", help="Where the piston's position comes from: drive (the position actual value "
+                      "0x6064 of the drive) or encoder (the position value 0x6004 of a CiA 406 "
+                      "encoder node, [drive.encoder]).", choices=("drive", "encoder"))
     position_m_per_unit: float | None = setting(
-        None, help="Metres of piston travel per unit of the position actual value (0x6064).",
+        None, help="Metres of piston travel per unit of the position (0x6064, or the "
+                   "encoder's 0x6004).",
         default_doc="none", example=1e-6, note="needed with profile = \"cia402\"; not 0")
+    position_offset_m: float = setting(
+        0.0, help="The position [m] at the reading's zero, subtracted (an encoder counting "
+                  "from one end of the stroke: its distance to mid-stroke).")
     heartbeat_timeout_s: float = setting(
         0.1, help="How long the drive's heartbeat may be silent while controlling [s]; the "
                   "drive is set to produce it at a quarter of this.", range=(0.004, 1.0))
@@ -174,6 +182,10 @@ class Cia402Config:
 
     def __post_init__(self) -> None:
         require_choice("drive.cia402.mode", self.mode, tuple(CIA402_MODES))
+        require_choice("drive.cia402.position", self.position, ("drive", "encoder"))
+        if not math.isfinite(self.position_offset_m):
+            raise ConfigError("drive.cia402.position_offset_m",
+                              f"must be a finite number, got {self.position_offset_m!r}")
         if not (isinstance(self.node_id, int) and 1 <= self.node_id <= 127):
             raise ConfigError("drive.cia402.node_id", f"must be 1..127, got {self.node_id!r}")
         for key in ("velocity_per_rad_s", "position_m_per_unit"):
@@ -206,6 +218,25 @@ class Cia402Config:
 
 
 @dataclass(frozen=True)
+class EncoderNodeConfig:
+    eds: str = setting(
+        "", help="The encoder node's EDS file; a path relative to the configuration file.",
+        note="needed with drive.cia402.position = \"encoder\"")
+    node_id: int = setting(3, help="The encoder's CANopen node ID.", range=(1, 127))
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.node_id, int) and 1 <= self.node_id <= 127):
+            raise ConfigError("drive.encoder.node_id", f"must be 1..127, got {self.node_id!r}")
+
+    def resolved(self, base: Path) -> EncoderNodeConfig:
+        import dataclasses
+
+        if not self.eds or Path(self.eds).is_absolute():
+            return self
+        return dataclasses.replace(self, eds=str(base / self.eds))
+
+
+@dataclass(frozen=True)
 class DriveProfileConfig:
     profile: str = setting(
         "eha", help="The drive's protocol: eha (the simulated EHA drive's, dbc/eha.dbc with "
@@ -218,6 +249,10 @@ class DriveProfileConfig:
     cia402: Cia402Config = setting(
         factory=Cia402Config, help="The CANopen drive of profile = \"cia402\" (CiA 402 "
                                    "velocity modes, through the canopen library).")
+    encoder: EncoderNodeConfig = setting(
+        factory=EncoderNodeConfig, help="The CiA 406 encoder node of drive.cia402.position = "
+                                        "\"encoder\": the piston's position from a node of "
+                                        "its own.")
 
     def __post_init__(self) -> None:
         require_choice("drive.profile", self.profile, PROFILES)
@@ -225,3 +260,10 @@ class DriveProfileConfig:
             self.dbc.require_complete()
         if self.profile == "cia402":
             self.cia402.require_complete()
+            if self.cia402.position == "encoder":
+                if not self.encoder.eds:
+                    raise ConfigError("drive.encoder.eds", "needed with drive.cia402.position "
+                                                           "= \"encoder\": the encoder's EDS")
+                if self.encoder.node_id == self.cia402.node_id:
+                    raise ConfigError("drive.encoder.node_id", f"{self.encoder.node_id} is the "
+                                                               "drive's node ID too")

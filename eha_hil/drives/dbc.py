@@ -118,8 +118,9 @@ class DbcProtocol(DriveProtocol):
             raise problems[0]
         self.schema = schema
         self.mapping = mapping
-        db = load_database(mapping.files)
+        self.database = db = load_database(mapping.files)
         e2e = mapping.e2e == "dbc"
+        self.has_e2e = e2e
         ids = (lambda m: e2e_data_ids(Path(mapping.files[0]), m)) if e2e else (lambda m: None)
         msg, sig = _signal(db, "drive.dbc.command", mapping.command)
         self.speed_cmd = CommandCodec(msg, sig, mapping.command_per_rad_s, e2e, ids(msg))
@@ -159,6 +160,10 @@ class DbcProtocol(DriveProtocol):
         cycle_ms = self.drive_status.message.cycle_time if self.drive_status else None
         self.drive_status_period_s = cycle_ms / 1000.0 if cycle_ms else None
         self.notes = capability_notes(mapping)
+
+    def decode_messages(self) -> list:
+        """Every message of the files, and the gateway's own."""
+        return [*self.database.messages, self.gw_status.message, self.reset_req.message]
 
     def receive_filters(self, names: Iterable[str]) -> list[tuple[int, bool]]:
         """(identifier, extended) of the messages a node consuming ``names`` receives: the

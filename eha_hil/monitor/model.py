@@ -51,14 +51,14 @@ class MonitorModel:
         self.rates.add(frame.message, now)
         if frame.verdict != ACCEPTED:
             return
-        v = frame.values
-        if frame.message == "EHA_GW_STATUS":
+        v, role = frame.role_values, frame.role      # the drive profile's frames as roles
+        if role == "EHA_GW_STATUS":
             self.gw, self.gw_seen = v, now
-        elif frame.message == "EHA_DRIVE_STATUS":
+        elif role == "EHA_DRIVE_STATUS":
             self.drive = v
-        elif frame.message == "EHA_ENCODER":
+        elif role == "EHA_ENCODER":
             self.position = v["Position"]
-        elif frame.message == "EHA_SPEED_CMD":
+        elif role == "EHA_SPEED_CMD":
             self.command, self.enabled = v["MotorSpeedCmd"], bool(v["Enable"])
         if now >= self._next_point and self.position is not None:
             self._next_point = now + self._step

@@ -250,8 +250,10 @@ class DriveProtocol:
     by_id: dict
     by_id_extended: dict = {}
     more_codecs: dict = {}          # a role's further codecs (a CANopen drive's EMCY)
+    more_cyclic: tuple = ()         # (name, codec) of further frames the drive sends each period
     has_sample_stamp = True         # the sample frame carries the instant it was taken
     has_pressures = True            # the drive's status carries the chamber pressures
+    has_e2e = True                  # the drive's frames carry a CRC and an alive counter
     status_timeout_s: float | None = None   # None: the [safety] drive status settings hold
     drive_status_period_s: float | None = None   # the simulated drive's (None: configured)
     samples_on_sync = False         # the drive samples on a SYNC the gateway produces
@@ -275,6 +277,11 @@ class DriveProtocol:
     def drive_gate(self, send=None):
         """The simulated drive's side of those frames (None: the command's Enable)."""
         return None
+
+    def decode_messages(self) -> list:
+        """The cantools messages an observer of the bus decodes it with (``eha-hil log``,
+        ``monitor``): the drive's own messages and signals, beside the gateway's."""
+        return [self.codecs[n].message for n in MESSAGES if n in self.codecs]
 
 
 class Protocol(DriveProtocol):

@@ -1,11 +1,12 @@
 """Random and mutated frames for fuzzing a node's receive path (tests and
 tools/dev/fuzz_receive.py).
 
-Five kinds, mixed: random frames (identifier from the schema or anywhere in 11 bits, any length,
-random bytes), bit flips of genuine frames (1 to 8 bits), replays of genuine frames seen
-earlier, genuine frames cut or padded to another length, and oddities (remote frames, error
-frames, extended identifiers carrying a schema number). Seeded: a run is repeatable.
-Wrong lengths are cuts: a classic CAN frame cannot carry more than 8 bytes.
+Five kinds, mixed: random frames (identifier one the gateway decodes, in the drive profile's
+format, or anywhere in 11 bits; any length, random bytes), bit flips of genuine frames (1 to 8
+bits), replays of genuine frames seen earlier, genuine frames cut or padded to another length,
+and oddities (remote frames, error frames, a decoded number in the other identifier format).
+Seeded: a run is repeatable. Wrong lengths are cuts: a classic CAN frame cannot carry more than
+8 bytes.
 """
 
 from __future__ import annotations
@@ -24,7 +25,12 @@ WEIGHTS = (0.3, 0.3, 0.2, 0.1, 0.1)
 class FrameFuzzer:
     def __init__(self, protocol: Protocol, seed: int = 0, history: int = 5000):
         self.rng = np.random.Generator(np.random.PCG64(seed))
-        self.ids = [c.frame_id for c in protocol.codecs.values()]
+        # the identifiers the gateway decodes, each with its format (a drive profile's
+        # frames may be extended)
+        codecs = [*protocol.codecs.values(),
+                  *(c for more in protocol.more_codecs.values() for c in more)]
+        self.ids = sorted({(c.frame_id, bool(getattr(c, "is_extended", False)))
+                           for c in codecs})
         self.history: deque[can.Message] = deque(maxlen=history)
         self.made = {k: 0 for k in KINDS}
 
@@ -43,22 +49,23 @@ class FrameFuzzer:
             kind = "random"
         self.made[kind] += 1
         if kind == "random":
-            ident = (int(rng.choice(self.ids)) if rng.random() < 0.5
-                     else int(rng.integers(0, 0x800)))
+            ident, extended = (self.ids[int(rng.integers(0, len(self.ids)))]
+                               if rng.random() < 0.5 else (int(rng.integers(0, 0x800)), False))
             dlc = int(rng.integers(0, 9))
-            return can.Message(arbitration_id=ident, data=rng.bytes(dlc), is_extended_id=False,
-                               timestamp=ts)
+            return can.Message(arbitration_id=ident, data=rng.bytes(dlc),
+                               is_extended_id=extended, timestamp=ts)
         if kind == "odd":
             which = rng.integers(0, 3)
-            ident = int(rng.choice(self.ids))
+            ident, extended = self.ids[int(rng.integers(0, len(self.ids)))]
             if which == 0:
                 return can.Message(arbitration_id=ident, is_remote_frame=True, dlc=8,
-                                   is_extended_id=False, timestamp=ts)
+                                   is_extended_id=extended, timestamp=ts)
             if which == 1:
                 return can.Message(arbitration_id=0x20000000 | int(rng.integers(0, 0x1FF)),
                                    is_error_frame=True, timestamp=ts)
-            return can.Message(arbitration_id=ident, data=rng.bytes(8), is_extended_id=True,
-                               timestamp=ts)
+            # the other format of a decoded number: another message altogether
+            return can.Message(arbitration_id=ident & 0x7FF if extended else ident,
+                               data=rng.bytes(8), is_extended_id=not extended, timestamp=ts)
         # pick from all but the newest frame: a replay is of the past
         src = self.history[int(rng.integers(0, len(self.history) - 1))]
         data = bytearray(src.data)
@@ -68,7 +75,7 @@ class FrameFuzzer:
         elif kind == "dlc":
             data = data[: int(rng.integers(0, len(data)))]   # classic CAN: at most 8 bytes
         return can.Message(arbitration_id=src.arbitration_id, data=bytes(data),
-                           is_extended_id=False, timestamp=ts)
+                           is_extended_id=src.is_extended_id, timestamp=ts)
 
 
 class FuzzedDrain:

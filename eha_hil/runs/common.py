@@ -25,6 +25,7 @@ from eha_hil.gateway.cycle import Gateway
 from eha_hil.records.metrics import rms, step_metrics, tracking_window
 from eha_hil.records.sink import RecordSink
 from eha_hil.safety.states import GatewayState
+from eha_hil.schemas import schema_id
 from sim_target.faults import FaultInjector, FaultSpec, injection_report
 from sim_target.node import DriveConfig, DriveNode
 
@@ -107,6 +108,7 @@ class RunResult:
     log: FrameLog | None = None
     extra: dict = field(default_factory=dict)
     record: RecordSink | None = None
+    command: str = "demo"             # whose JSON the summary is: demo, or run (a live bus)
 
     def tracking(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(scenario time at the sample, measured position, reference there) while controlled."""
@@ -126,6 +128,7 @@ class RunResult:
         comp = rows["compute"]
         faults = [e.as_dict() for e in gw.fault_events]
         out = {
+            "schema": schema_id(self.command),
             "mode": self.mode,
             "controller": cfg.controller,
             "scenario": cfg.scenario,
@@ -178,6 +181,9 @@ class RunResult:
                             "final_state": self.drive.drive_state.name,
                             "fault": self.drive.fault.name,
                             "rx": self.drive.receiver.summary()}
+            cia402_state = getattr(self.drive, "cia402_state", None)
+            if cia402_state is not None:
+                out["drive"]["cia402_state"] = cia402_state
         if self.log is not None:
             out["log"] = {"path": str(self.log.path), "frames": self.log.frames}
         if self.record is not None:

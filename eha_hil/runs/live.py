@@ -12,6 +12,8 @@ from collections.abc import Callable
 from contextlib import ExitStack
 from pathlib import Path
 
+import can
+
 from eha_hil.bus.io import BusConfig, BusIO, open_bus
 from eha_hil.control.references import Reference
 from eha_hil.drives import DriveProfileConfig, protocol_for
@@ -47,7 +49,8 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
                 after_cycle: Callable[[Gateway], None] | None = None,
                 before_shutdown: Callable[[Gateway], None] | None = None,
                 reference: Reference | None = None,
-                record: RecordSink | None = None) -> RunResult:
+                record: RecordSink | None = None,
+                bus: can.BusABC | None = None) -> RunResult:
     """The gateway against whatever drive is on the configured bus, until ``stop``.
 
     The loop's thread gets the real time ``gw_cfg.timing`` asks for (:mod:`eha_hil.timing.realtime`,
@@ -56,6 +59,8 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
     ``after_cycle(gateway)`` runs after each cycle in the loop's thread (watchdog, status,
     event log: eha_hil.service.systemd), ``before_shutdown(gateway)`` before the shutdown frames.
     ``reference`` replaces the configured scenario; ``record`` streams the cycles to disk.
+    ``bus``: a bus already open to run on instead of ``bus_cfg``'s (the public API's
+    :class:`eha_hil.Rig`); its owner closes it, and it has the filters its owner gave it.
     """
     schema = load_schema(dbc, axis)
     protocol = protocol_for(schema, gw_cfg.drive, gw_cfg.limits.w_max)
@@ -66,8 +71,9 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
     wall0 = time.perf_counter()
     with ExitStack() as stack:
         log = start_log(stack, lambda: open_bus(bus_cfg, []), log_path)
-        bus = open_bus(bus_cfg, rx_ids)
-        stack.callback(bus.shutdown)
+        if bus is None:
+            bus = open_bus(bus_cfg, rx_ids)
+            stack.callback(bus.shutdown)
         gateway = Gateway(gw_cfg, protocol, BusIO(bus), CycleRecorder(capacity),
                           bitrate=bus_cfg.bitrate, reference=reference)
         stability = gateway.check_stability()
@@ -102,7 +108,8 @@ def run_gateway(gw_cfg: GatewayConfig, bus_cfg: BusConfig, duration: float | Non
                                wall_time_s=time.perf_counter() - wall0, log=log,
                                extra={"flushed_at_start": flushed, "realtime": rt.as_dict(),
                                       "cpu_latency": cpu_latency.as_dict(),
-                                      "wake_lead": clock.wake_lead_report()}),
+                                      "wake_lead": clock.wake_lead_report()},
+                               command="run"),
                      record)
 
 

@@ -47,7 +47,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from eha_hil.config import require_choice
+from eha_hil.config import ConfigError, require_choice
 from eha_hil.control.references import Reference
 from eha_hil.drives import protocol_for
 from eha_hil.gateway.config import GatewayConfig
@@ -77,7 +77,7 @@ from eha_hil.timing.drive_lateness import (  # noqa: F401
     describe_grant,
 )
 from eha_hil.timing.scheduler import realtime_gc, run_fixed_rate
-from sim_target.faults import FaultSpec
+from sim_target.faults import FaultSpec, inapplicable
 from sim_target.node import DriveConfig, DriveNode
 from sim_target.plant import PlantConfig, load_kernel
 
@@ -283,6 +283,9 @@ def run_realtime_demo(gw_cfg: GatewayConfig, plant_cfg: PlantConfig, drive_cfg: 
     the configured scenario; ``on_start(gateway)`` once the stability check has passed;
     ``record`` streams the cycles to disk from a writer thread."""
     require_choice("drive_in", drive_in, DRIVE_IN)
+    why = inapplicable(faults or (), protocol_for(load_schema(dbc), gw_cfg.drive))
+    if why is not None:             # refused here, not in the drive's process
+        raise ConfigError("--inject", why)
     if drive_in == "process":
         return _run_with_drive_process(gw_cfg, plant_cfg, drive_cfg, duration, log_path, dbc,
                                        stop, spin_s, faults, real_time, after_cycle, reference,

@@ -18,7 +18,7 @@ from eha_hil.bus.io import BusIO
 from eha_hil.config import ConfigError, load_toml
 from eha_hil.control.factory import UnstableLoopError
 from eha_hil.control.margins import Margins
-from eha_hil.drives import protocol_for
+from eha_hil.drives import BusLoad, bus_load, protocol_for
 from eha_hil.gateway.cycle import Gateway
 from eha_hil.protocol import load_schema
 from eha_hil.settings import settings_errors, settings_from_mapping
@@ -46,6 +46,7 @@ class Preflight:
     margins: Margins | None
     profile: str                 # the drive profile ([drive] profile)
     notes: tuple[str, ...]       # what the supervisor cannot watch with it
+    bus_load: BusLoad | None = None   # the loop's cyclic frames at the configured rate
 
 
 def check(path: str | Path) -> Preflight:
@@ -90,4 +91,5 @@ def check(path: str | Path) -> Preflight:
                 pass
         except ConfigError as err:
             problems.append(Problem(err.field, err.reason))
-    return Preflight(problems, margins, s.gateway.drive.profile, tuple(protocol.notes))
+    load = bus_load(protocol, tm.rate_hz, s.gateway.status_period_s, s.bus.bitrate)
+    return Preflight(problems, margins, s.gateway.drive.profile, tuple(protocol.notes), load)

@@ -18,9 +18,9 @@ import json
 import sys
 
 from eha_hil.control import gains as presets
-from eha_hil.scorecard.card import scorecard
-from eha_hil.scorecard.corners import Rig
-from eha_hil.scorecard.limits import DEFAULT_LIMITS
+from eha_hil.scoring.card import scorecard
+from eha_hil.scoring.corners import Rig
+from eha_hil.scoring.limits import DEFAULT_LIMITS
 
 # option -> the ESOGains changes that switch it off
 OPTIONS = {

@@ -48,7 +48,7 @@ from eha_hil.control.backstepping import ESOBacksteppingController, ESOGains
 from eha_hil.control.gains import MOVING_FLOW_FEEDFORWARD, preset_for
 from eha_hil.control.limits import CommandLimits
 from eha_hil.control.margins import loop_margins, loop_plants
-from eha_hil.scorecard.corners import CORNERS, NOMINAL_DELAY_S
+from eha_hil.scoring.corners import CORNERS, NOMINAL_DELAY_S
 from sim_target.plant import PlantConfig
 
 LINEAR_CORNERS = ("nominal", "beta_x0.5", "beta_x1.5", "delay_0.5ms")
@@ -101,7 +101,7 @@ def load_recovery(model, plant, ts: float, delay: float, mass: float, newtons: f
     """(peak, recovery time) of the linear loop after a force step: inf when not back within
     RECOVERY_BAND_M by the end of ``duration``."""
     from eha_hil.control.stability import closed_loop_matrix
-    from eha_hil.scorecard.cases import RECOVERY_BAND_M
+    from eha_hil.scoring.cases import RECOVERY_BAND_M
 
     m = closed_loop_matrix(plant, model, ts, delay)
     n_p = plant.a.shape[0]
@@ -124,7 +124,7 @@ def load_recovery(model, plant, ts: float, delay: float, mass: float, newtons: f
 
 def margin_limit(metric: str, corner: str) -> float:
     """The scorecard's default limit of ``metric`` (ms or mt) in ``corner``."""
-    from eha_hil.scorecard.limits import DEFAULT_LIMITS
+    from eha_hil.scoring.limits import DEFAULT_LIMITS
 
     table = DEFAULT_LIMITS["margins"]
     return table.get(corner, {}).get(f"{metric}_db", table[f"{metric}_db"])
@@ -237,8 +237,8 @@ def front(rows: list[dict]) -> list[dict]:
 
 
 def measured(preset: str, rate: float) -> dict:
-    from eha_hil.scorecard.cases import frf
-    from eha_hil.scorecard.corners import Rig
+    from eha_hil.scoring.cases import frf
+    from eha_hil.scoring.corners import Rig
 
     rig = Rig(rate_hz=rate, gains=preset)
     rows = [r for c in CORNERS for r in frf(rig, c, quick=True)]

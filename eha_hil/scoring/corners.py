@@ -13,6 +13,7 @@ import dataclasses
 from dataclasses import dataclass
 
 from eha_hil.control.limits import CommandLimits
+from eha_hil.gateway.config import GatewayConfig
 from eha_hil.simulation import SimulationConfig
 from sim_target.plant import PlantConfig
 
@@ -51,6 +52,9 @@ class Rig:
     delay_s: float = NOMINAL_DELAY_S
     limits: CommandLimits | None = None   # None: the defaults
     lockstep: bool = False            # through the gateway, the bus and the simulated drive
+    # the configuration scored in lock-step (its drive profile, timing, safety), its
+    # controller, gains, limits, rate and delay as above; None: the defaults
+    gateway: GatewayConfig | None = None
 
     def simulation(self, corner: Corner, scenario: str = "hold", duration: float = 1.0,
                    noise_m: float | None = None, seed: int = 0) -> SimulationConfig:

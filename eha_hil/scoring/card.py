@@ -8,6 +8,8 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
+from eha_hil.schemas import schema_id
+
 from .cases import CASES, run_case
 from .corners import CORNERS, Corner, Rig
 from .limits import FLOORS, METRICS, check_row, describe
@@ -45,6 +47,7 @@ class Scorecard:
         failures = self.failures()
         rig = self.rigs[0]
         return {
+            "schema": schema_id("scorecard"),
             "controllers": [r.controller for r in self.rigs],
             "rate_hz": rig.rate_hz,
             "gains": rig.gains,

@@ -23,6 +23,7 @@ fault named in the row.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 from dataclasses import dataclass
@@ -51,7 +52,6 @@ from eha_hil.records.metrics import (
 from eha_hil.runs.lockstep import run_lockstep
 from eha_hil.safety.states import GatewayState
 from eha_hil.simulation import SimulationConfig, simulate
-from eha_hil.timing.config import TimingConfig
 from sim_target.node import DriveConfig
 
 from .corners import Corner, Rig
@@ -117,9 +117,11 @@ def run_loop(rig: Rig, cfg: SimulationConfig, reference: Reference | None = None
 
 def _lockstep(rig: Rig, cfg: SimulationConfig, reference: Reference,
               load_steps: tuple[tuple[float, float], ...]) -> Run:
-    gw = GatewayConfig(controller=cfg.controller, gains=cfg.gains, limits=cfg.limits,
-                       timing=TimingConfig(rate_hz=cfg.rate_hz, transport_delay_s=rig.delay_s),
-                       plant=rig.plant)
+    base = rig.gateway or GatewayConfig()
+    gw = dataclasses.replace(
+        base, controller=cfg.controller, gains=cfg.gains, limits=cfg.limits, plant=rig.plant,
+        timing=dataclasses.replace(base.timing, rate_hz=cfg.rate_hz,
+                                   transport_delay_s=rig.delay_s))
     watched = WatchedReference(reference)
     ts, end = 1.0 / cfg.rate_hz, threading.Event()
     loads = sorted(load_steps)

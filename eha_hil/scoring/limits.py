@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Mapping
 from typing import Any
 
 from eha_hil.config import ConfigError, load_toml
@@ -109,13 +110,16 @@ def _selector_value(text: str, where: str) -> float | str:
         return text
 
 
-def load_limits(path: str | None) -> dict:
+def load_limits(path: str | Mapping[str, Any] | None) -> dict:
     """The default limits, each case's replaced by the TOML file's table at ``path`` where it
-    has one (None: the defaults)."""
+    has one (None: the defaults; a mapping: that file's content, the public API's dict)."""
     limits = copy.deepcopy(DEFAULT_LIMITS)
     if path is not None:
-        data = load_toml(path)
-        validate(data, str(path))
+        if isinstance(path, Mapping):
+            data, source = copy.deepcopy(dict(path)), "limits"
+        else:
+            data, source = load_toml(path), str(path)
+        validate(data, source)
         limits.update(data)
     return limits
 
@@ -153,7 +157,13 @@ def bounds_for(limits: dict, case: str, row: dict) -> dict[str, float]:
 
 def check_row(limits: dict, case: str, row: dict) -> list[dict]:
     """The failures of one row: one per metric outside its bound."""
-    failures = []
+    return [{k: v for k, v in c.items() if k != "ok"} for c in row_checks(limits, case, row)
+            if not c["ok"]]
+
+
+def row_checks(limits: dict, case: str, row: dict) -> list[dict]:
+    """Every bound one row is held to, met or not: case, metric, value, limit, kind, row, ok."""
+    checks = []
     for metric, bound in bounds_for(limits, case, row).items():
         value = row.get(metric)
         if row.get("diverged"):
@@ -163,11 +173,10 @@ def check_row(limits: dict, case: str, row: dict) -> list[dict]:
                 value is not None and value >= bound)
         else:
             ok = value is not None and value <= bound
-        if not ok:
-            failures.append({"case": case, "metric": metric, "value": value,
-                             "limit": bound, "kind": "min" if metric in FLOORS else "max",
-                             "row": describe(case, row)})
-    return failures
+        checks.append({"case": case, "metric": metric, "value": value, "limit": bound,
+                       "kind": "min" if metric in FLOORS else "max",
+                       "row": describe(case, row), "ok": bool(ok)})
+    return checks
 
 
 def describe(case: str, row: dict) -> dict:
