@@ -22,6 +22,7 @@ from eha_hil.control.references import SCENARIOS
 
 from .common import (
     existing_file,
+    format_metric,
     non_negative_int,
     output_file,
     positive_int,
@@ -181,19 +182,8 @@ def _base_dict(base) -> dict:
 
 # -- the human summary ---------------------------------------------------------------------------
 def _fmt(metric: str, value) -> str:
-    if value is None:
-        return "inf" if metric == "settling_time_max_s" else "n/a"
-    if metric.endswith("_rad_s"):
-        return f"{value:.3g} rad/s"
-    if metric.endswith("_m"):
-        return f"{value * 1e3:.3f} mm" if abs(value) >= 1e-3 else f"{value * 1e6:.2f} um"
-    if metric.endswith("_s"):
-        return f"{value * 1e3:.1f} ms"
-    if metric.endswith("_db"):
-        return f"{value:.2f} dB"
-    if metric.endswith("_pct"):
-        return f"{value:.2f} %"
-    return f"{value:.4g}" if isinstance(value, float) and math.isfinite(value) else str(value)
+    return format_metric(metric, value,
+                         "inf" if metric == "settling_time_max_s" else "n/a")
 
 
 def _values(parameters: dict) -> str:

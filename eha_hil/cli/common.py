@@ -294,6 +294,31 @@ def format_um(x: float | None) -> str:
     return "n/a" if x is None or not math.isfinite(x) else f"{x * 1e6:.2f} um"
 
 
+def format_metric(metric: str, value, missing: str = "none") -> str:
+    """A metric's value for a person, its unit read from the name (``_m``, ``_s``, ``_db``,
+    ``_hz``, ``_pct``, ``_rad_s``): the scorecard's and the campaign's tables."""
+    if value is None:
+        return missing
+    if metric.endswith("_rad_s"):
+        return f"{value:.3g} rad/s"
+    if metric in ("size_m", "amplitude_m"):
+        return f"{value * 1e3:g} mm"
+    if metric == "newtons":
+        return f"{value:+.0f} N"
+    if metric.endswith("_m"):
+        return (f"{value * 1e3:.3f} mm" if math.isfinite(value) and abs(value) >= 1e-3
+                else format_um(value))
+    if metric.endswith("_s"):
+        return f"{value * 1e3:.1f} ms"
+    if metric.endswith("_db"):
+        return f"{value:+.2f} dB"
+    if metric.endswith("_hz"):
+        return f"{value:.1f} Hz"
+    if metric.endswith("_pct"):
+        return f"{value:.1f} %"
+    return f"{value:.3g}" if isinstance(value, float) and math.isfinite(value) else str(value)
+
+
 def install_stop_signals(stop: threading.Event) -> None:
     """SIGTERM and SIGINT end the run through the loop's own shutdown (disabled zero-speed
     commands, logs flushed and closed), never by unwinding from inside a cycle."""

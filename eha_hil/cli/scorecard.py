@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import sys
 from pathlib import Path
 
@@ -35,7 +34,7 @@ from eha_hil.scoring.limits import load_limits, row_checks
 
 from .common import (
     existing_file,
-    format_um,
+    format_metric,
     gain_preset,
     non_negative_float,
     offline_rate_hz,
@@ -177,28 +176,6 @@ def run(args: argparse.Namespace) -> int:
     return EXIT_PASS if out["verdict"]["pass"] else EXIT_FAIL
 
 
-def _fmt(metric: str, value) -> str:
-    if value is None:
-        return "none"
-    if metric.endswith("_rad_s"):
-        return f"{value:.2f} rad/s"
-    if metric in ("size_m", "amplitude_m"):
-        return f"{value * 1e3:g} mm"
-    if metric == "newtons":
-        return f"{value:+.0f} N"
-    if metric.endswith("_m"):
-        return format_um(value)
-    if metric.endswith("_s"):
-        return f"{value * 1e3:.0f} ms"
-    if metric.endswith("_db"):
-        return f"{value:+.2f} dB"
-    if metric.endswith("_hz"):
-        return f"{value:.1f} Hz"
-    if metric.endswith("_pct"):
-        return f"{value:.1f} %"
-    return f"{value:.3g}" if isinstance(value, float) and math.isfinite(value) else str(value)
-
-
 def print_human(out: dict) -> None:
     w = sys.stdout.write
     w(f"scorecard: {', '.join(out['controllers'])} at {out['rate_hz']:g} Hz, gains "
@@ -211,9 +188,9 @@ def print_human(out: dict) -> None:
             parts = []
             for metric, slot in metrics.items():
                 row = {k: v for k, v in slot["row"].items() if k != "controller"}
-                where = ", ".join(_fmt(k, v) if isinstance(v, float) else str(v)
+                where = ", ".join(format_metric(k, v) if isinstance(v, float) else str(v)
                                   for k, v in row.items())
-                parts.append(f"{metric} {_fmt(metric, slot['value'])} ({where})")
+                parts.append(f"{metric} {format_metric(metric, slot['value'])} ({where})")
             w(f"  {case:11s} " + "; ".join(parts) + "\n")
     failures = out["verdict"]["failures"]
     if failures:
@@ -232,8 +209,8 @@ def _row_text(row: dict) -> str:
 def limit_text(f: dict) -> str:
     """``case.metric = value, needs <= limit`` of a failure of the verdict, for a person."""
     sign = ">=" if f["kind"] == "min" else "<="
-    return (f"{f['case']}.{f['metric']} = {_fmt(f['metric'], f['value'])}, needs {sign} "
-            f"{_fmt(f['metric'], f['limit'])}")
+    return (f"{f['case']}.{f['metric']} = {format_metric(f['metric'], f['value'])}, needs {sign} "
+            f"{format_metric(f['metric'], f['limit'])}")
 
 
 def junit_checks(card: Scorecard) -> list[Check]:
